@@ -1,0 +1,14 @@
+"""Fabrica operators (import, clipping, extrusion). Each module has register()/unregister()."""
+from . import import_volume
+
+_modules = (import_volume,)
+
+
+def register():
+    for m in _modules:
+        m.register()
+
+
+def unregister():
+    for m in reversed(_modules):
+        m.unregister()

@@ -1,0 +1,62 @@
+"""Test session: build-or-take the extension zip, install and enable it headless, test the installed module.
+
+Every test starts from a fresh empty file (autouse fixture ``fresh_file``). The installed package is the
+``fab`` fixture (``bl_ext.user_default.fabrica``); tests never import the source tree directly.
+"""
+import glob
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+OUT = ROOT / "out" / "tests"
+OUT.mkdir(parents=True, exist_ok=True)
+
+_user = tempfile.mkdtemp(prefix="fabrica-user-")
+os.environ["BLENDER_USER_RESOURCES"] = _user
+
+import bpy  # noqa: E402  (after BLENDER_USER_RESOURCES)
+
+bpy.utils.expose_bundled_modules()
+
+
+def _zip_path():
+    z = os.environ.get("FABRICA_ZIP")
+    if z and Path(z).exists():
+        return Path(z)
+    subprocess.run(["make", "-s", "build"], cwd=ROOT, check=True)
+    return Path(sorted(glob.glob(str(ROOT / "dist" / "fabrica-*.zip")))[-1])
+
+
+def _install():
+    z = _zip_path()
+    r = bpy.ops.extensions.package_install_files(filepath=str(z), repo="user_default", enable_on_install=True)
+    assert r == {"FINISHED"}, r
+    import importlib
+    return importlib.import_module("bl_ext.user_default.fabrica")
+
+
+FAB = _install()
+
+
+@pytest.fixture(scope="session")
+def fab():
+    return FAB
+
+
+@pytest.fixture(autouse=True)
+def fresh_file():
+    bpy.ops.wm.read_homefile(use_empty=True)
+    yield
+
+
+@pytest.fixture
+def tmp_out(request):
+    """A per-test folder under out/tests, kept after the run for looking at the images."""
+    d = OUT / request.node.name.replace("/", "_").replace("[", "_").replace("]", "")
+    d.mkdir(parents=True, exist_ok=True)
+    return d

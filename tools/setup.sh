@@ -1,0 +1,42 @@
+#!/usr/bin/env bash
+# One-time set-up of the development environment, idempotent; called by every make target that needs it.
+#  - checks Python 3.11 (the bpy 5.0 wheel is built for it)
+#  - installs the system libraries the bpy wheel links against (Mesa EGL/GL, X11 client libs) when missing
+#  - creates .venv with the pinned requirements
+#  - downloads the reader wheels that the extension bundles into ./wheels
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-python3.11}
+if ! command -v "$PY" >/dev/null; then
+  echo "fabrica setup: Python 3.11 is required (bpy==5.0.1 is built for it); '$PY' was not found." >&2
+  echo "Install python3.11 (e.g. 'apt-get install python3.11 python3.11-venv') or set PYTHON=/path/to/python3.11." >&2
+  exit 1
+fi
+need_libs="libEGL.so.1 libGL.so.1 libX11.so.6 libXi.so.6 libXxf86vm.so.1 libXfixes.so.3 libXrender.so.1 libxkbcommon.so.0 libSM.so.6 libICE.so.6"
+missing=""
+for l in $need_libs; do ldconfig -p | grep -q "$l" || missing="$missing $l"; done
+if [ -n "$missing" ]; then
+  echo "fabrica setup: missing system libraries:$missing" >&2
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq \
+      libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libx11-6 libxi6 libxxf86vm1 libxfixes3 libxrender1 \
+      libxkbcommon0 libsm6 libice6 >/dev/null
+  else
+    echo "Install them with: apt-get install libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libx11-6 libxi6 libxxf86vm1 libxfixes3 libxrender1 libxkbcommon0 libsm6 libice6" >&2
+    exit 1
+  fi
+fi
+stamp=.venv/.fabrica-stamp
+want=$(cat requirements-dev.txt requirements-wheels.txt | sha1sum | cut -c1-12)
+if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
+  [ -x .venv/bin/python ] || "$PY" -m venv .venv
+  .venv/bin/python -m pip install -q --upgrade pip
+  .venv/bin/python -m pip install -q -r requirements-dev.txt
+  echo "$want" > "$stamp"
+fi
+mkdir -p wheels
+for spec in $(grep -v '^#' requirements-wheels.txt); do
+  name=${spec%%==*}; ver=${spec##*==}
+  ls wheels/"${name}"-"${ver}"-*.whl >/dev/null 2>&1 || \
+    .venv/bin/python -m pip download -q --no-deps --only-binary :all: -d wheels "$spec"
+done
