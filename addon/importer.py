@@ -1,0 +1,122 @@
+"""Import a scan as an OpenVDB-backed Blender Volume object, transactionally.
+
+``import_volume(...)`` reads the file (addon/readers), writes the .vdb cache, then creates the Volume datablock,
+object and TF material. Any failure removes everything it created (datablocks and the cache file) and raises a
+FabricaError with the reason; nothing half-made stays behind.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import tempfile
+import time
+
+import numpy as np
+
+from . import readers, tf, vdb_io
+from .errors import FabricaError
+
+DEFAULT_SCALE = 0.01  # Blender units per millimetre: a 200 mm head is 2 units, like the default cube
+timings = {}
+
+
+def _package():
+    return __package__.rsplit(".", 1)[0]
+
+
+def cache_dir():
+    """Beside the .blend when it is saved (//fabrica_cache), else the extension's user folder."""
+    import bpy
+    if bpy.data.filepath:
+        return os.path.join(os.path.dirname(bpy.path.abspath(bpy.data.filepath)), "fabrica_cache")
+    try:
+        return bpy.utils.extension_path_user(_package(), path="cache", create=True)
+    except (ValueError, TypeError, RuntimeError):  # running from a source checkout, not installed
+        return os.path.join(tempfile.gettempdir(), "fabrica_cache")
+
+
+def _cache_name(path, name, opts):
+    st = os.stat(path) if os.path.exists(path) else None
+    h = hashlib.sha1(repr((os.path.abspath(path), st and st.st_mtime_ns, st and st.st_size,
+                           sorted(opts.items()))).encode()).hexdigest()[:10]
+    safe = "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in name)[:48]
+    return f"{safe}-{h}.vdb"
+
+
+def default_name(path):
+    base = os.path.basename(os.path.normpath(path))
+    for ext in (".nii.gz", ".nii", ".nrrd", ".nhdr", ".tiff", ".tif", ".npy", ".vdb", ".raw", ".img", ".bin"):
+        if base.lower().endswith(ext):
+            return base[: -len(ext)] or "Volume"
+    return base or "Volume"
+
+
+def import_volume(context, path, *, fmt=None, series_uid=None, frame=None, raw=None, spacing=None,
+                  scale=DEFAULT_SCALE, labels_path=None, name=None, preset="AUTO", modality=None,
+                  directory=None, collection=None):
+    """Import a scan. Returns (object, warnings). Raises FabricaError (and leaves nothing behind) on failure."""
+    import bpy
+    if not (np.isfinite(scale) and 1e-9 < scale < 1e9):
+        raise FabricaError(f"the unit scale {scale} is not usable: give a positive Blender-units-per-mm factor")
+    t0 = time.perf_counter()
+    kw = {}
+    if spacing is not None:
+        kw["spacing"] = spacing
+    vol = readers.read_volume(path, fmt=fmt, series_uid=series_uid, frame=frame, raw=raw, **kw)
+    if modality:
+        vol.meta["modality"] = modality
+        if modality == "CT":
+            vol.meta.setdefault("units", "HU")
+    labels = readers.read_labels(labels_path, like=vol) if labels_path else None
+    t1 = time.perf_counter()
+    name = name or default_name(path)
+    d = directory or cache_dir()
+    vdb_file = os.path.join(d, _cache_name(path, name, {"fmt": fmt, "series": series_uid, "frame": frame,
+                                                        "labels": labels_path, "t": time.time_ns()}))
+    created = []
+    try:
+        vdb_io.write_vdb(vdb_file, vol, labels)
+        t2 = time.perf_counter()
+        vd = bpy.data.volumes.new(name)
+        created.append(vd)
+        vd.filepath = bpy.path.relpath(vdb_file) if bpy.data.filepath else vdb_file
+        if not vd.grids.load():
+            raise FabricaError(f"Blender could not load the written grid: {vd.grids.error_message}")
+        meta = vol.meta
+        for k in ("modality", "units", "format", "source", "description"):
+            if k in meta:
+                vd["fabrica_" + k] = str(meta[k])
+        vd["fabrica_value_min"] = float(meta["value_min"])
+        vd["fabrica_value_max"] = float(meta["value_max"])
+        vd["fabrica_dims"] = [int(v) for v in meta["dims"]]
+        vd["fabrica_spacing"] = [float(v) for v in meta["spacing"]]
+        vd["fabrica_has_labels"] = labels is not None
+        obj = bpy.data.objects.new(name, vd)
+        created.insert(0, obj)
+        for k in ("modality", "units", "source"):
+            if k in meta:
+                obj["fabrica_" + k] = str(meta[k])
+        obj.scale = (scale, scale, scale)
+        key = preset if preset not in ("AUTO", "", None) else tf.preset_for_modality(meta.get("modality"))
+        mat = tf.ensure_material(vd, key, meta["value_min"], meta["value_max"])
+        created.append(mat)
+        vd.fabrica.preset = key  # sets the ramp and the window through the update callback
+        coll = collection or context.collection or context.scene.collection
+        coll.objects.link(obj)
+        t3 = time.perf_counter()
+    except BaseException:
+        for idb in created:
+            try:
+                if isinstance(idb, bpy.types.Object):
+                    bpy.data.objects.remove(idb)
+                elif isinstance(idb, bpy.types.Volume):
+                    bpy.data.volumes.remove(idb)
+                elif isinstance(idb, bpy.types.Material):
+                    bpy.data.materials.remove(idb)
+            except ReferenceError:
+                pass
+        if os.path.exists(vdb_file):
+            os.unlink(vdb_file)
+        raise
+    timings.update(read=t1 - t0, write_vdb=t2 - t1, create_object=t3 - t2, total=t3 - t0)
+    return obj, list(vol.warnings)

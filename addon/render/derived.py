@@ -1,0 +1,94 @@
+"""Derived data, built lazily and cached by what it depends on (never by the camera or the TF unless it must).
+
+    density_unorm16(item)   -> uint16 (nz, ny, nx)      depends on the voxels only
+    brick_minmax(item, B)   -> (min, max) per brick     depends on the voxels only (1-voxel apron)
+    occupancy(item, B)      -> uint8 per brick          depends on the voxels, the LUT, window and opacity
+
+Every builder is keyed by ``item.key`` plus its own parameters; ``stats`` counts builds so tests can check that
+nothing is rebuilt when only the camera moves.
+"""
+from __future__ import annotations
+
+from collections import Counter, OrderedDict
+
+import numpy as np
+
+from .desc import quantize_unorm16, tf_mapping
+
+_cache: "OrderedDict[tuple, object]" = OrderedDict()
+_MAX_ENTRIES = 24
+stats = Counter()
+
+
+def cached(key, build):
+    hit = _cache.get(key)
+    if hit is not None:
+        _cache.move_to_end(key)
+        return hit
+    val = build()
+    stats[key[0]] += 1
+    _cache[key] = val
+    while len(_cache) > _MAX_ENTRIES:
+        _cache.popitem(last=False)
+    return val
+
+
+def clear():
+    _cache.clear()
+    stats.clear()
+
+
+def value_range(item):
+    return cached(("range", item.key), lambda: (float(item.array.min()), float(item.array.max())))
+
+
+def density_unorm16(item):
+    vmin, vmax = value_range(item)
+    return cached(("unorm16", item.key), lambda: quantize_unorm16(item.array, vmin, vmax))
+
+
+def brick_minmax(item, brick):
+    def build():
+        q = density_unorm16(item)
+        nz, ny, nx = q.shape
+        # Apron: a sample in brick b interpolates voxels b*B-1 .. (b+1)*B, so pad by one with edge values.
+        p = np.pad(q, 1, mode="edge")
+        bz, by, bx = (-(-n // brick) for n in (nz, ny, nx))
+        lo = np.empty((bz, by, bx), np.uint16)
+        hi = np.empty((bz, by, bx), np.uint16)
+        # Max/min over overlapping windows [b*B, b*B + B + 2) of the padded array, separably per axis.
+        def win(a, axis, op):
+            n_b = -(-(a.shape[axis] - 2) // brick)
+            out = []
+            for b in range(n_b):
+                sl = [slice(None)] * 3
+                sl[axis] = slice(b * brick, min(b * brick + brick + 2, a.shape[axis]))
+                out.append(op(a[tuple(sl)], axis=axis, keepdims=True))
+            return np.concatenate(out, axis=axis)
+        for op, dst in ((np.min, lo), (np.max, hi)):
+            t = win(win(win(p, 0, op), 1, op), 2, op)
+            dst[...] = t
+        return lo, hi
+    return cached(("bricks", item.key, brick), build)
+
+
+def occupancy(item, brick):
+    """1 where some sample inside the brick may get a non-zero TF opacity (conservative), else 0."""
+    lut_a = np.asarray(item.lut[:, 3], dtype=np.float64) * item.opacity_scale
+    key = ("occupancy", item.key, brick, hash(lut_a.tobytes()), tuple(item.window))
+
+    def build():
+        lo, hi = brick_minmax(item, brick)
+        vmin, vmax = value_range(item)
+        s, o = tf_mapping(vmin, vmax, item.window)
+        n = len(lut_a)
+        # LUT position of a normalised density v is v*s + o, clamped; covers entries floor..ceil of x*(n-1).
+        xa = np.clip((lo / 65535.0) * s + o, 0, 1) * (n - 1)
+        xb = np.clip((hi / 65535.0) * s + o, 0, 1) * (n - 1)
+        i0 = np.floor(np.minimum(xa, xb)).astype(np.int64) - 1
+        i1 = np.ceil(np.maximum(xa, xb)).astype(np.int64) + 1
+        i0 = np.clip(i0, 0, n - 1)
+        i1 = np.clip(i1, 0, n - 1)
+        nz_count = np.concatenate([[0], np.cumsum(lut_a > 0)])
+        return ((nz_count[i1 + 1] - nz_count[i0]) > 0).astype(np.uint8)
+    return cached(key, build)

@@ -1,0 +1,176 @@
+"""The plain scene description that the GPU renderer and the numpy reference both consume.
+
+``snapshot(engine, depsgraph)`` is the bpy boundary: after it there are only numbers and arrays. Tests build
+descriptions directly (``make_view``/``VolumeItem``) with any matrices.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+BACKGROUND_DEPTH = 1.0e10  # what Blender's Depth pass holds where nothing was hit
+
+
+@dataclass
+class View:
+    name: str
+    view_matrix: np.ndarray   # world -> camera, 4x4 float64
+    proj_matrix: np.ndarray   # camera -> clip (OpenGL), 4x4 float64
+    width: int
+    height: int
+
+
+@dataclass
+class RenderSettings:
+    samples_per_voxel: float = 2.0
+    jitter: bool = False
+    early_termination: float = 0.99
+    empty_space_skipping: bool = True
+    ambient: float = 0.3
+    diffuse: float = 0.7
+    specular: float = 0.25
+    shininess: float = 32.0
+    depth_opacity: float = 0.5
+    seed: int = 0
+
+
+@dataclass
+class VolumeItem:
+    key: tuple                 # identity of the voxel data (path, mtime, size) or any hashable for tests
+    array: np.ndarray          # float32 (nz, ny, nx) original units
+    index_to_world: np.ndarray  # voxel centre index -> Blender world, 4x4 float64
+    lut: np.ndarray            # (N, 4) float64 RGBA; alpha = opacity per voxel-length step
+    window: tuple              # (lo, hi) data values mapped to LUT positions 0 and 1
+    opacity_scale: float = 1.0
+    shading: bool = True
+    mode: str = "DVR"
+    name: str = ""
+    labels: np.ndarray | None = None
+    effects: dict = field(default_factory=dict)  # effect NAME -> plain settings (dict)
+
+    @property
+    def value_range(self):
+        return float(self.array.min()), float(self.array.max())
+
+
+@dataclass
+class SceneDesc:
+    views: list
+    volumes: list
+    settings: RenderSettings
+    background: tuple = (0.0, 0.0, 0.0, 1.0)   # linear RGB + alpha 1
+    film_transparent: bool = False
+    frame: int = 1
+
+
+# ----------------------------------------------------------------------------------------------- cameras
+def perspective(fov_x, aspect, near, far, shift=(0.0, 0.0)):
+    """OpenGL projection like Blender's for a sensor fit of HORIZONTAL; fov in radians; aspect = w/h."""
+    r = near * np.tan(fov_x / 2)
+    t = r / aspect
+    sx, sy = shift
+    l, rr = -r + 2 * r * sx, r + 2 * r * sx
+    b, tt = -t + 2 * r * sy, t + 2 * r * sy
+    return np.array([
+        [2 * near / (rr - l), 0, (rr + l) / (rr - l), 0],
+        [0, 2 * near / (tt - b), (tt + b) / (tt - b), 0],
+        [0, 0, -(far + near) / (far - near), -2 * far * near / (far - near)],
+        [0, 0, -1, 0]], dtype=np.float64)
+
+
+def orthographic(scale_x, aspect, near, far):
+    r, t = scale_x / 2, scale_x / 2 / aspect
+    return np.array([
+        [1 / r, 0, 0, 0],
+        [0, 1 / t, 0, 0],
+        [0, 0, -2 / (far - near), -(far + near) / (far - near)],
+        [0, 0, 0, 1]], dtype=np.float64)
+
+
+def look_at(eye, target, up=(0, 0, 1)):
+    """World -> camera matrix of a camera at eye looking at target (camera looks along its -z)."""
+    eye, target, up = (np.asarray(v, dtype=np.float64) for v in (eye, target, up))
+    f = target - eye
+    f /= np.linalg.norm(f)
+    if abs(np.dot(f, up / np.linalg.norm(up))) > 0.999:
+        up = np.array([0.0, 1.0, 0.0]) if abs(f[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    s = np.cross(f, up)
+    s /= np.linalg.norm(s)
+    u = np.cross(s, f)
+    m = np.eye(4)
+    m[0, :3], m[1, :3], m[2, :3] = s, u, -f
+    m[:3, 3] = -m[:3, :3] @ eye
+    return m
+
+
+@dataclass
+class Rays:
+    """Rays of one view through one volume, in that volume's voxel index space.
+
+    For the pixel with NDC (x, y): origin o = O0 + x*Ox + y*Oy, direction d = D0 + x*Dx + y*Dy, scaled so that
+    the parameter s along o + s*d is the camera-space depth (-z): clip s in [near, far]. Linear in NDC for both
+    perspective and orthographic projections.
+    """
+    O0: np.ndarray
+    Ox: np.ndarray
+    Oy: np.ndarray
+    D0: np.ndarray
+    Dx: np.ndarray
+    Dy: np.ndarray
+    near: float
+    far: float
+    ortho: bool
+
+
+def rays_for(view: View, index_to_world: np.ndarray) -> Rays:
+    P = np.asarray(view.proj_matrix, dtype=np.float64)
+    Pinv = np.linalg.inv(P)
+
+    def unproj(x, y, z):
+        h = Pinv @ np.array([x, y, z, 1.0])
+        return h[:3] / h[3]
+
+    ortho = abs(P[3, 3] - 1.0) < 1e-9 and abs(P[3, 2]) < 1e-12
+    near = -unproj(0, 0, -1)[2]
+    far = -unproj(0, 0, 1)[2]
+
+    def od(x, y):
+        q = unproj(x, y, -1)
+        if ortho:
+            return np.array([q[0], q[1], 0.0]), np.array([0.0, 0.0, -1.0])
+        return np.zeros(3), q / -q[2]
+
+    (o0, d0), (o1, d1), (o2, d2) = od(0, 0), od(1, 0), od(0, 1)
+    M = np.linalg.inv(np.asarray(index_to_world, dtype=np.float64)) @ np.linalg.inv(view.view_matrix)
+    pt = lambda v: M[:3, :3] @ v + M[:3, 3]  # noqa: E731
+    dr = lambda v: M[:3, :3] @ v  # noqa: E731
+    return Rays(pt(o0), dr(o1 - o0), dr(o2 - o0), dr(d0), dr(d1 - d0), dr(d2 - d0), float(near), float(far), ortho)
+
+
+def pixel_ndc(width, height):
+    """NDC of pixel centres, arrays of shape (H, W), row 0 = bottom (Blender's result order)."""
+    x = (np.arange(width) + 0.5) / width * 2 - 1
+    y = (np.arange(height) + 0.5) / height * 2 - 1
+    return np.meshgrid(x, y)
+
+
+# ------------------------------------------------------------------------------------------- data mapping
+def quantize_unorm16(array, vmin, vmax):
+    """The density texture: values normalised over [vmin, vmax] and quantised to 16 bits (exact for integer
+    data spanning <= 65535 steps). A constant volume maps to 0. Returns uint16."""
+    span = vmax - vmin
+    if not np.isfinite(span) or span <= 0:
+        return np.zeros(array.shape, np.uint16)
+    q = (np.asarray(array, dtype=np.float64) - vmin) * (65535.0 / span)
+    return np.clip(np.rint(q), 0, 65535).astype(np.uint16)
+
+
+def tf_mapping(vmin, vmax, window):
+    """(scale, offset) with lut_pos = normalised_density * scale + offset, lut_pos 0..1 across the window."""
+    lo, hi = float(window[0]), float(window[1])
+    w = hi - lo
+    if not np.isfinite(w) or abs(w) < 1e-12:
+        w = 1e-12
+    span = vmax - vmin if vmax > vmin else 0.0
+    return span / w, (vmin - lo) / w

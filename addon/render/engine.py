@@ -1,0 +1,159 @@
+"""The FABRICA RenderEngine: F12, `blender -b` batch renders and the viewport's Rendered mode."""
+from __future__ import annotations
+
+import time
+import traceback
+
+import bpy
+import numpy as np
+
+from ..errors import FabricaError
+from . import frame, snapshot
+from .desc import View
+
+last_stats = {}
+
+
+class FabricaRenderEngine(bpy.types.RenderEngine):
+    bl_idname = "FABRICA"
+    bl_label = "Fabrica"
+    bl_use_gpu_context = True
+    bl_use_preview = False
+    bl_use_postprocess = True
+    bl_use_eevee_viewport = False
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._view_key = None
+        self._view_tex = None
+        self._last_move = 0.0
+        self._refined = False
+
+    # ------------------------------------------------------------------ final render
+    def update_render_passes(self, scene=None, renderlayer=None):
+        self.register_pass(scene, renderlayer, "Combined", 4, "RGBA", "COLOR")
+        if renderlayer.use_pass_z:
+            self.register_pass(scene, renderlayer, "Depth", 1, "Z", "VALUE")
+
+    def render(self, depsgraph):
+        try:
+            self._render(depsgraph)
+        except FabricaError as e:
+            self.report({"ERROR"}, str(e))
+        except Exception as e:  # never take Blender down; say what happened
+            traceback.print_exc()
+            self.report({"ERROR"}, f"Fabrica render failed: {e}")
+
+    def _render(self, depsgraph):
+        scene = depsgraph.scene
+        W, H = snapshot.resolution(scene)
+        t0 = time.perf_counter()
+        multiview = scene.render.use_multiview
+        names = [v.name for v in scene.render.views if v.use] if multiview else [""]
+        if multiview and scene.render.views_format == "STEREO_3D":
+            names = [n for n in ("left", "right") if n in names] or names
+        desc = None
+        for name in names:
+            if name:
+                self.active_view_set(name)
+            view = snapshot.camera_view(self, depsgraph, name=name, width=W, height=H)
+            if desc is None:
+                desc = snapshot.snapshot(self, depsgraph, views=[view])
+            rgba, depth = frame.render_view(desc, view)
+            result = self.begin_result(0, 0, W, H, view=name) if name else self.begin_result(0, 0, W, H)
+            layer = result.layers[0]
+            layer.passes["Combined"].rect = rgba.reshape(-1, 4)
+            if "Depth" in layer.passes:
+                layer.passes["Depth"].rect = depth.reshape(-1, 1)
+            self.end_result(result)
+        last_stats.update(seconds=time.perf_counter() - t0, width=W, height=H, views=len(names))
+
+    # ------------------------------------------------------------------ viewport
+    def view_update(self, context, depsgraph):
+        self._view_key = None  # data or settings changed: redraw at full quality next
+
+    def view_draw(self, context, depsgraph):
+        try:
+            self._view_draw(context, depsgraph)
+        except Exception as e:  # noqa: BLE001
+            traceback.print_exc()
+            self.report({"ERROR"}, f"Fabrica viewport: {e}")
+
+    def _refine_later(self):
+        try:
+            self.tag_redraw()
+        except ReferenceError:  # the engine was freed (viewport closed) before the timer fired
+            pass
+        return None
+
+    def _view_draw(self, context, depsgraph):
+        import gpu
+        region, rv3d = context.region, context.region_data
+        scene = depsgraph.scene
+        W, H = region.width, region.height
+        vm = np.array(rv3d.view_matrix, dtype=np.float64)
+        pm = np.array(rv3d.window_matrix, dtype=np.float64)
+        key = (vm.tobytes(), pm.tobytes(), W, H)
+        now = time.monotonic()
+        moving = key != self._view_key
+        if moving:
+            self._last_move = now
+            self._view_key = key
+            self._refined = False
+        rgba = draw_viewport_image(depsgraph, vm, pm, W, H, coarse=moving)
+        if moving:
+            bpy.app.timers.register(self._refine_later, first_interval=0.25)
+        else:
+            self._refined = True
+        tex = gpu.types.GPUTexture((rgba.shape[1], rgba.shape[0]), format="RGBA16F",
+                                   data=gpu.types.Buffer("FLOAT", rgba.size, rgba.ravel()))
+        gpu.state.blend_set("ALPHA_PREMULT")
+        self.bind_display_space_shader(scene)
+        from gpu_extras.presets import draw_texture_2d
+        draw_texture_2d(tex, (0, 0), W, H)
+        self.unbind_display_space_shader()
+        gpu.state.blend_set("NONE")
+
+
+def draw_viewport_image(depsgraph, view_matrix, window_matrix, width, height, coarse=False):
+    """The viewport's image for given view matrices (also used by tests, into an offscreen).
+
+    While navigating (coarse) it renders at 1/divider resolution with half the viewport samples."""
+    scene = depsgraph.scene
+    s = scene.fabrica
+    div = s.viewport_divider if coarse else 1
+    w, h = max(1, width // div), max(1, height // div)
+    view = View("", view_matrix, window_matrix, w, h)
+    desc = snapshot.snapshot(None, depsgraph, views=[view])
+    desc.settings = snapshot.render_settings(scene, viewport=True)
+    spv = desc.settings.samples_per_voxel * (0.5 if coarse else 1.0)
+    rgba, _ = frame.render_view(desc, view, spv=spv)
+    if div > 1:
+        rgba = np.repeat(np.repeat(rgba, div, axis=0), div, axis=1)
+        out = np.zeros((height, width, 4), np.float32)
+        out[: rgba.shape[0], : rgba.shape[1]] = rgba[:height, :width]
+        rgba = out
+    return np.ascontiguousarray(rgba, dtype=np.float32)
+
+
+def get_panels():
+    exclude = {"VIEWLAYER_PT_filter", "VIEWLAYER_PT_layer_passes"}
+    panels = []
+    for panel in bpy.types.Panel.__subclasses__():
+        if hasattr(panel, "COMPAT_ENGINES") and "BLENDER_RENDER" in panel.COMPAT_ENGINES:
+            if panel.__name__ not in exclude:
+                panels.append(panel)
+    return panels
+
+
+def register():
+    bpy.utils.register_class(FabricaRenderEngine)
+    for p in get_panels():
+        p.COMPAT_ENGINES.add("FABRICA")
+
+
+def unregister():
+    for p in get_panels():
+        if "FABRICA" in p.COMPAT_ENGINES:
+            p.COMPAT_ENGINES.remove("FABRICA")
+    bpy.utils.unregister_class(FabricaRenderEngine)

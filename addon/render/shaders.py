@@ -1,0 +1,69 @@
+"""Build ray-march shader variants from gpu_shaders/ templates; compile only what a scene uses.
+
+``get_shader(defines, includes)`` resolves ``#include "file"`` textually, adds the defines through
+GPUShaderCreateInfo and caches the compiled shader per (defines, includes). Compile errors are raised with the
+GLSL log captured from the C-level stderr, so the message says what is wrong.
+"""
+from __future__ import annotations
+
+import os
+import re
+import tempfile
+
+from ..errors import FabricaError
+
+SHADER_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
+                          "gpu_shaders")
+_INCLUDE = re.compile(r'^\s*#include\s+"([^"]+)"\s*$', re.M)
+_cache: dict = {}
+compile_count = 0  # how many variants were compiled in this session (tests check reuse)
+
+
+def load_source(name, _seen=None):
+    seen = _seen if _seen is not None else set()
+    path = os.path.join(SHADER_DIR, name)
+    if name in seen:
+        return ""
+    seen.add(name)
+    with open(path, encoding="utf-8") as f:
+        src = f.read()
+    return _INCLUDE.sub(lambda m: load_source(m.group(1), seen), src)
+
+
+def _capture_stderr(fn):
+    """Run fn() with the C-level stderr redirected into a temp file; return (result, captured text)."""
+    fd = 2
+    saved = os.dup(fd)
+    with tempfile.TemporaryFile(mode="w+b") as tmp:
+        os.dup2(tmp.fileno(), fd)
+        try:
+            res, err = fn(), None
+        except Exception as e:  # noqa: BLE001 - re-raised below with the log
+            res, err = None, e
+        finally:
+            os.dup2(saved, fd)
+            os.close(saved)
+        tmp.seek(0)
+        log = tmp.read().decode("utf-8", "replace")
+    return res, err, log
+
+
+def get_shader(key, make_info):
+    """Cached compile. ``key`` identifies the variant; ``make_info()`` returns the GPUShaderCreateInfo."""
+    global compile_count
+    sh = _cache.get(key)
+    if sh is not None:
+        return sh
+    import gpu
+    info = make_info()
+    sh, err, log = _capture_stderr(lambda: gpu.shader.create_from_info(info))
+    if err is not None:
+        lines = [ln for ln in log.splitlines() if "error" in ln.lower() or "ERROR" in ln]
+        raise FabricaError("Fabrica shader failed to compile: " + ("; ".join(lines[:6]) or str(err)))
+    _cache[key] = sh
+    compile_count += 1
+    return sh
+
+
+def clear():
+    _cache.clear()

@@ -1,0 +1,93 @@
+"""The bpy boundary: Blender state -> SceneDesc (numbers and arrays only)."""
+from __future__ import annotations
+
+import numpy as np
+
+from .. import readback, tf
+from ..errors import FabricaError
+from .desc import RenderSettings, SceneDesc, View, VolumeItem
+from ..effects import ALL as EFFECTS
+
+
+def render_settings(scene, viewport=False) -> RenderSettings:
+    s = scene.fabrica
+    return RenderSettings(
+        samples_per_voxel=s.viewport_samples_per_voxel if viewport else s.samples_per_voxel,
+        jitter=s.jitter, early_termination=s.early_termination,
+        empty_space_skipping=s.empty_space_skipping, ambient=s.ambient, diffuse=s.diffuse,
+        specular=s.specular, shininess=s.shininess, depth_opacity=s.depth_opacity,
+        seed=int(scene.frame_current))
+
+
+def _effect_settings(owner):
+    out = {}
+    for eff in EFFECTS:
+        if getattr(eff, "SCOPE", "volume") != "volume":
+            continue
+        st = getattr(owner, eff.NAME, None)
+        if st is not None and eff.enabled(st):
+            out[eff.NAME] = eff.plain(st)
+    return out
+
+
+def volume_items(depsgraph):
+    items = []
+    for inst in depsgraph.object_instances:
+        obj = inst.object
+        if obj.type != "VOLUME":
+            continue
+        vol = obj.data
+        fs = getattr(vol, "fabrica", None)
+        if fs is None or not fs.enabled:
+            continue
+        try:
+            va = readback.read_cached(readback.vdb_path(vol))
+        except FabricaError:
+            raise
+        ramp = tf.find_ramp(vol)
+        lut = tf.lut_from_ramp(ramp) if ramp is not None else tf.lut_from_stops(tf.PRESETS["LINEAR_GREY"][4])
+        lo = fs.window_center - 0.5 * fs.window_width
+        hi = fs.window_center + 0.5 * fs.window_width
+        m = np.array(inst.matrix_world, dtype=np.float64) @ va.grid_affine
+        items.append(VolumeItem(key=va.key, array=va.array, index_to_world=m, lut=lut, window=(lo, hi),
+                                opacity_scale=fs.opacity_scale, shading=fs.shading, mode=fs.mode,
+                                name=obj.name, labels=va.labels, effects=_effect_settings(fs)))
+    return items
+
+
+def background(scene):
+    w = scene.world
+    c = tuple(w.color) if w is not None else (0.0, 0.0, 0.0)
+    return (float(c[0]), float(c[1]), float(c[2]), 1.0)
+
+
+def resolution(scene):
+    r = scene.render
+    return (max(1, int(r.resolution_x * r.resolution_percentage / 100)),
+            max(1, int(r.resolution_y * r.resolution_percentage / 100)))
+
+
+def camera_view(engine, depsgraph, name="", width=None, height=None) -> View:
+    scene = depsgraph.scene
+    cam = scene.camera
+    if cam is None:
+        raise FabricaError("the scene has no active camera: add one (Add > Camera) and set it active")
+    W, H = (width, height) if width else resolution(scene)
+    r = scene.render
+    cam_eval = cam.evaluated_get(depsgraph)
+    model = engine.camera_model_matrix(cam_eval, use_spherical_stereo=False) if name else cam_eval.matrix_world
+    proj = cam_eval.calc_matrix_camera(depsgraph, x=W, y=H, scale_x=r.pixel_aspect_x, scale_y=r.pixel_aspect_y)
+    if name:
+        sx = engine.camera_shift_x(cam_eval, use_spherical_stereo=False)
+        proj = np.array(proj, dtype=np.float64)
+        # calc_matrix_camera already holds the camera's own shift; multiview adds the per-eye shift.
+        proj[0, 2] += 2.0 * (sx - cam_eval.data.shift_x) * (max(W, H) / W if W < H else 1.0)
+    return View(name, np.linalg.inv(np.array(model, dtype=np.float64)), np.array(proj, dtype=np.float64), W, H)
+
+
+def snapshot(engine, depsgraph, views=None) -> SceneDesc:
+    scene = depsgraph.scene
+    views = views if views is not None else [camera_view(engine, depsgraph)]
+    return SceneDesc(views=views, volumes=volume_items(depsgraph), settings=render_settings(scene),
+                     background=background(scene), film_transparent=scene.render.film_transparent,
+                     frame=scene.frame_current)

@@ -1,0 +1,38 @@
+// Shared helpers for the Fabrica ray caster. Included by raycast.frag.glsl.
+
+// Ray / axis-aligned box intersection; returns (t_enter, t_exit), empty when x > y.
+vec2 fab_box_intersect(vec3 o, vec3 dir, vec3 lo, vec3 hi)
+{
+  vec3 inv = 1.0 / dir;  // IEEE: +-inf for zero components, handled by min/max below
+  vec3 ta = (lo - o) * inv;
+  vec3 tb = (hi - o) * inv;
+  vec3 tmin = min(ta, tb);
+  vec3 tmax = max(ta, tb);
+  return vec2(max(max(tmin.x, tmin.y), tmin.z), min(min(tmax.x, tmax.y), tmax.z));
+}
+
+// Numerically stable helpers (GLSL has no log1p/expm1).
+float fab_log1p(float x)
+{
+  return abs(x) < 1e-4 ? x * (1.0 - x * (0.5 - x / 3.0)) : log(1.0 + x);
+}
+float fab_expm1(float y)
+{
+  return abs(y) < 1e-3 ? y * (1.0 + y * (0.5 + y / 6.0)) : exp(y) - 1.0;
+}
+// Opacity correction a' = 1 - (1 - a)^(step / 1 voxel), stable for tiny steps and a -> 1.
+float fab_opacity_correct(float a, float step_vox)
+{
+  a = clamp(a, 0.0, 1.0 - 1e-6);
+  return -fab_expm1(step_vox * fab_log1p(-a));
+}
+
+// Deterministic per-pixel jitter in [0, 1) (PCG hash).
+float fab_hash(uvec2 p, uint seed)
+{
+  uint v = p.x * 1973u + p.y * 9277u + seed * 26699u;
+  v = v * 747796405u + 2891336453u;
+  uint w = ((v >> ((v >> 28u) + 4u)) ^ v) * 277803737u;
+  w = (w >> 22u) ^ w;
+  return float(w >> 8) * (1.0 / 16777216.0);
+}

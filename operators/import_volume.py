@@ -1,0 +1,102 @@
+"""File > Import > Medical Volume (NIfTI, NRRD/NHDR, DICOM folder, TIFF stack, raw, .npy, .vdb)."""
+import os
+
+import bpy
+from bpy.props import (BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty,
+                       IntVectorProperty, StringProperty)
+from bpy_extras.io_utils import ImportHelper
+
+from ..addon import importer, readers, tf
+from ..addon.errors import FabricaError
+
+_series_cache = {}
+
+
+def _series_items(self, context):
+    folder = self.filepath if os.path.isdir(self.filepath) else os.path.dirname(self.filepath)
+    items = _series_cache.get(folder)
+    if items is None:
+        try:
+            series = readers.list_dicom_series(folder) if os.path.isdir(folder) else []
+        except Exception:  # noqa: BLE001 - no DICOM here: nothing to choose
+            series = []
+        items = [("AUTO", "Only / first series", "")] + [
+            (s["uid"], f"{s.get('description') or s['uid'][-12:]} ({s['n_slices']} slices, {s.get('modality')})",
+             s["uid"]) for s in series]
+        _series_cache[folder] = items
+    return items
+
+
+class FABRICA_OT_import_volume(bpy.types.Operator, ImportHelper):
+    """Import a CT/MRI scan as an OpenVDB volume rendered by Fabrica"""
+    bl_idname = "fabrica.import_volume"
+    bl_label = "Import Medical Volume"
+    bl_options = {"REGISTER", "UNDO", "PRESET"}
+
+    filter_glob: StringProperty(default="*.nii;*.nii.gz;*.nrrd;*.nhdr;*.dcm;*.tif;*.tiff;*.npy;*.vdb;*.raw;*.img",
+                                options={"HIDDEN"})
+    directory: StringProperty(subtype="DIR_PATH", options={"HIDDEN", "SKIP_SAVE"})
+    format: EnumProperty(name="Format", default="AUTO", items=[
+        ("AUTO", "Auto", "From the file extension (a folder: DICOM or TIFF)"),
+        ("nifti", "NIfTI", ""), ("nrrd", "NRRD", ""), ("dicom", "DICOM Folder", ""), ("tiff", "TIFF Stack", ""),
+        ("raw", "Raw", ""), ("npy", "NumPy", ""), ("vdb", "OpenVDB", "")])
+    series: EnumProperty(name="DICOM Series", items=_series_items,
+                         description="Which series of the folder to import")
+    frame: IntProperty(name="Frame", default=-1, min=-1, description="Frame of a 4D file (-1: the file is 3D)")
+    scale: FloatProperty(name="Scale (BU per mm)", default=importer.DEFAULT_SCALE, min=1e-6, max=1e3,
+                         precision=4, description="Blender units per millimetre")
+    preset: EnumProperty(name="Transfer Function", default="AUTO",
+                         items=[("AUTO", "From Modality", "CT: skin + bone; MR: T1 head")] + tf.preset_items())
+    labels_path: StringProperty(name="Label Volume", subtype="FILE_PATH",
+                                description="Optional NIfTI/NRRD segmentation on the same grid")
+    spacing: FloatVectorProperty(name="Spacing (mm)", default=(1.0, 1.0, 1.0), size=3, min=1e-6,
+                                 description="Voxel size for TIFF, NumPy and raw files")
+    raw_dims: IntVectorProperty(name="Raw Dimensions", default=(0, 0, 0), size=3, min=0)
+    raw_dtype: EnumProperty(name="Raw Type", default="int16", items=[
+        (t, t, "") for t in ("uint8", "int8", "uint16", "int16", "uint32", "int32", "float32", "float64")])
+    raw_big_endian: BoolProperty(name="Big Endian", default=False)
+    raw_header: IntProperty(name="Header Bytes", default=0, min=0)
+
+    def execute(self, context):
+        path = self.filepath
+        if self.directory and (not path or os.path.isdir(path) or path.endswith(os.sep)):
+            path = self.directory
+        fmt = None if self.format == "AUTO" else self.format
+        raw = None
+        if (fmt == "raw") or (fmt is None and path.lower().endswith((".raw", ".img", ".bin"))):
+            raw = readers.RawOptions(dims=tuple(self.raw_dims), dtype=self.raw_dtype,
+                                     endian="big" if self.raw_big_endian else "little",
+                                     spacing=tuple(self.spacing), header_bytes=self.raw_header)
+        kw = {}
+        if fmt in ("tiff", "npy") or path.lower().endswith((".tif", ".tiff", ".npy")):
+            kw["spacing"] = tuple(self.spacing)
+        try:
+            obj, warnings = importer.import_volume(
+                context, path, fmt=fmt, series_uid=None if self.series in ("AUTO", "") else self.series,
+                frame=None if self.frame < 0 else self.frame, raw=raw, scale=self.scale,
+                labels_path=bpy.path.abspath(self.labels_path) or None, preset=self.preset, **kw)
+        except FabricaError as e:
+            self.report({"ERROR"}, str(e))
+            return {"CANCELLED"}
+        for w in warnings:
+            self.report({"WARNING"}, w)
+        for o in context.selected_objects:
+            o.select_set(False)
+        obj.select_set(True)
+        context.view_layer.objects.active = obj
+        self.report({"INFO"}, f"Imported '{obj.name}' {tuple(obj.data['fabrica_dims'])} voxels")
+        return {"FINISHED"}
+
+
+def menu_import(self, context):
+    self.layout.operator(FABRICA_OT_import_volume.bl_idname, text="Medical Volume (Fabrica)")
+
+
+def register():
+    bpy.utils.register_class(FABRICA_OT_import_volume)
+    bpy.types.TOPBAR_MT_file_import.append(menu_import)
+
+
+def unregister():
+    bpy.types.TOPBAR_MT_file_import.remove(menu_import)
+    bpy.utils.unregister_class(FABRICA_OT_import_volume)

@@ -1,0 +1,123 @@
+"""Shared test helpers: build scenes with real Volume objects and render them through bpy.ops.render.render()."""
+import math
+import os
+
+import bpy
+import numpy as np
+from mathutils import Matrix, Vector
+
+
+def add_volume(fab, array, affine, tmpdir, name="vol", preset="LINEAR_GREY", scale=1.0, labels=None,
+               modality="OT"):
+    """Write `array` (nz, ny, nx) with `affine` (index -> mm) as a VDB and import it like a user would."""
+    V = fab.addon.volume
+    vol = V.finalize(np.asarray(array), np.asarray(affine, float), {"modality": modality, "format": "test"})
+    path = os.path.join(str(tmpdir), f"{name}.vdb")
+    fab.addon.vdb_io.write_vdb(path, vol, labels)
+    obj, _ = fab.addon.importer.import_volume(bpy.context, path, fmt="vdb", scale=scale, name=name,
+                                              preset=preset, directory=str(tmpdir))
+    return obj
+
+
+def set_ramp(obj, stops, window):
+    """Replace the volume's colour ramp with linear stops [(pos, (r,g,b,a))] and set the window (lo, hi)."""
+    mat = obj.data.materials[0]
+    ramp = mat.node_tree.nodes["Fabrica TF"].color_ramp
+    els = ramp.elements
+    while len(els) > 1:
+        els.remove(els[-1])
+    els[0].position, els[0].color = stops[0][0], stops[0][1]
+    for p, c in stops[1:]:
+        e = els.new(p)
+        e.color = c
+    ramp.interpolation = "LINEAR"
+    fs = obj.data.fabrica
+    fs.window_center = 0.5 * (window[0] + window[1])
+    fs.window_width = window[1] - window[0]
+
+
+def add_camera(location, target, ortho_scale=None, lens=50.0, clip=(0.01, 1000.0)):
+    scene = bpy.context.scene
+    cam_data = bpy.data.cameras.new("cam")
+    cam = bpy.data.objects.new("cam", cam_data)
+    scene.collection.objects.link(cam)
+    cam.location = location
+    d = Vector(target) - Vector(location)
+    cam.rotation_euler = d.to_track_quat("-Z", "Y").to_euler()
+    cam_data.clip_start, cam_data.clip_end = clip
+    cam_data.lens = lens
+    if ortho_scale:
+        cam_data.type = "ORTHO"
+        cam_data.ortho_scale = ortho_scale
+    scene.camera = cam
+    return cam
+
+
+def setup_render(width=64, height=64, spv=1.0, jitter=False, transparent=False, world=(0.0, 0.0, 0.0)):
+    scene = bpy.context.scene
+    scene.render.engine = "FABRICA"
+    scene.render.resolution_x, scene.render.resolution_y = width, height
+    scene.render.resolution_percentage = 100
+    scene.render.film_transparent = transparent
+    scene.view_settings.view_transform = "Standard"
+    scene.fabrica.samples_per_voxel = spv
+    scene.fabrica.jitter = jitter
+    if scene.world is None:
+        scene.world = bpy.data.worlds.new("World")
+    scene.world.color = world
+    scene.view_layers[0].use_pass_z = True
+
+
+def render(path_png=None):
+    """F12 through bpy.ops.render.render(); returns (rgba float32 (H, W, 4) bottom row first, depth (H, W)).
+
+    The linear result is written as a float EXR and read back with OpenImageIO (the real output path); a PNG
+    through the view transform is written beside it for looking at."""
+    import OpenImageIO as oiio
+    scene = bpy.context.scene
+    base = path_png[:-4] if path_png else os.path.join(bpy.app.tempdir, "fabrica_test")
+    s = scene.render.image_settings
+    s.media_type = "MULTI_LAYER_IMAGE"
+    s.color_depth = "32"
+    scene.render.filepath = base + ".exr"
+    r = bpy.ops.render.render(write_still=True)
+    assert r == {"FINISHED"}, r
+    inp = oiio.ImageInput.open(base + ".exr")
+    spec = inp.spec()
+    names = list(spec.channelnames)
+    px = inp.read_image(0, 0, 0, spec.nchannels, "float")
+    inp.close()
+    px = np.asarray(px).reshape(spec.height, spec.width, spec.nchannels)[::-1]  # EXR: top row first
+
+    def ch(suffix):
+        return px[..., names.index(next(n for n in names if n.endswith(suffix)))]
+    rgba = np.stack([ch("Combined.R"), ch("Combined.G"), ch("Combined.B"), ch("Combined.A")], axis=-1)
+    depth = ch("Depth.Z") if any(n.endswith("Depth.Z") for n in names) else None
+    if path_png:
+        save_png(rgba, path_png)
+    return rgba, depth
+
+
+def srgb(x):
+    x = np.clip(x, 0, 1)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+
+
+def save_png(rgba, path):
+    """Write linear RGBA (bottom row first) as an sRGB PNG with OpenImageIO."""
+    import OpenImageIO as oiio
+    img = np.ascontiguousarray(srgb(np.asarray(rgba, np.float64))[::-1].astype(np.float32))
+    img[..., 3] = np.clip(rgba[::-1, :, 3], 0, 1)
+    h, w, c = img.shape
+    out = oiio.ImageOutput.create(path)
+    out.open(path, oiio.ImageSpec(w, h, c, "uint8"))
+    out.write_image(img)
+    out.close()
+
+
+def desc_from_scene(fab):
+    """The same SceneDesc the engine builds, for the numpy reference (no GPU needed)."""
+    dg = bpy.context.evaluated_depsgraph_get()
+    snap = fab.addon.render.snapshot
+    view = snap.camera_view(None, dg)
+    return snap.snapshot(None, dg, views=[view])
