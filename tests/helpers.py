@@ -16,6 +16,7 @@ def add_volume(fab, array, affine, tmpdir, name="vol", preset="LINEAR_GREY", sca
     fab.addon.vdb_io.write_vdb(path, vol, labels)
     obj, _ = fab.addon.importer.import_volume(bpy.context, path, fmt="vdb", scale=scale, name=name,
                                               preset=preset, directory=str(tmpdir))
+    bpy.context.view_layer.update()  # matrix_world is stale until the depsgraph evaluates
     return obj
 
 
@@ -50,6 +51,7 @@ def add_camera(location, target, ortho_scale=None, lens=50.0, clip=(0.01, 1000.0
         cam_data.type = "ORTHO"
         cam_data.ortho_scale = ortho_scale
     scene.camera = cam
+    bpy.context.view_layer.update()
     return cam
 
 
@@ -92,10 +94,18 @@ def render(path_png=None):
     def ch(suffix):
         return px[..., names.index(next(n for n in names if n.endswith(suffix)))]
     rgba = np.stack([ch("Combined.R"), ch("Combined.G"), ch("Combined.B"), ch("Combined.A")], axis=-1)
-    depth = ch("Depth.Z") if any(n.endswith("Depth.Z") for n in names) else None
+    # Blender 5.0's multilayer EXR writer drops custom engines' Depth pass; take the arrays the engine
+    # handed to the render result instead (the same buffers Blender shows and the compositor reads).
+    last = fab_engine().last_result
+    depth = last["Depth"] if last.get("Depth") is not None else None
     if path_png:
         save_png(rgba, path_png)
     return rgba, depth
+
+
+def fab_engine():
+    import importlib
+    return importlib.import_module("bl_ext.user_default.fabrica.addon.render.engine")
 
 
 def srgb(x):

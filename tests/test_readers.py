@@ -1,6 +1,5 @@
 """Readers: round trips through each format's standard writer (exact voxels, world positions of marked voxels in
 LPS, oblique / flipped / anisotropic geometry) and the failure modes (each a FabricaError with a clear message)."""
-import gzip
 import os
 import random
 from pathlib import Path
@@ -395,7 +394,7 @@ def test_tiff_multipage(R, tmp_path):
 
 def test_tiff_folder_natural_order(R, tmp_path):
     import tifffile
-    a = phantom(np.uint8 if False else np.int16, nz=11)
+    a = phantom(np.int16, nz=11)
     d = tmp_path / "slices"
     d.mkdir()
     for k in random.Random(3).sample(range(11), 11):

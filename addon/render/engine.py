@@ -12,6 +12,7 @@ from . import frame, snapshot
 from .desc import View
 
 last_stats = {}
+last_result = {}  # the arrays of the last final render's passes (bottom row first), for scripts and tests
 
 
 class FabricaRenderEngine(bpy.types.RenderEngine):
@@ -65,6 +66,8 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
             layer.passes["Combined"].rect = rgba.reshape(-1, 4)
             if "Depth" in layer.passes:
                 layer.passes["Depth"].rect = depth.reshape(-1, 1)
+            last_result.update({"Combined": rgba, "Depth": depth if "Depth" in layer.passes else None,
+                                "view": name})
             self.end_result(result)
         last_stats.update(seconds=time.perf_counter() - t0, width=W, height=H, views=len(names))
 

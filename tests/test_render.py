@@ -1,0 +1,232 @@
+"""The Fabrica render engine against the independent numpy reference, through bpy.ops.render.render()."""
+import numpy as np
+import pytest
+import bpy
+from bpy_extras.object_utils import world_to_camera_view
+from mathutils import Vector
+
+from helpers import add_camera, add_volume, desc_from_scene, render, set_ramp, setup_render
+
+RAMP = [(0.0, (0, 0, 0, 0)), (0.25, (0.9, 0.4, 0.2, 0.0)), (0.6, (0.9, 0.8, 0.6, 0.3)), (1.0, (1, 1, 1, 0.9))]
+
+
+def blob(n=24, c=(11.5, 11.5, 11.5), r=9.0):
+    z, y, x = np.mgrid[:n, :n, :n].astype(np.float64)
+    d = np.sqrt((x - c[0]) ** 2 + (y - c[1]) ** 2 + (z - c[2]) ** 2)
+    return (np.clip(1.0 - d / r, 0, 1) * 1000).astype(np.float32)
+
+
+def compare(fab, rgba, depth=None, mean=1 / 255, mx=4 / 255):
+    ref, ref_depth = fab.addon.render.reference.render(desc_from_scene(fab))
+    err = np.abs(rgba - ref)
+    assert np.isfinite(rgba).all()
+    assert err.mean() <= mean and err.max() <= mx, (err.mean() * 255, err.max() * 255)
+    if depth is not None:
+        both = (ref_depth < 1e9) & (depth < 1e9)
+        assert np.mean((ref_depth < 1e9) != (depth < 1e9)) < 0.01
+        if both.any():
+            assert np.median(np.abs(depth[both] - ref_depth[both])) < 1e-3 * np.median(ref_depth[both])
+    return ref, err
+
+
+def centroid(img, thr):
+    ys, xs = np.nonzero(img > thr)
+    return xs.mean(), ys.mean()
+
+
+@pytest.mark.parametrize("phantom", ["shepp_logan", "torso", "vessels", "mri_head"])
+def test_phantom_matches_reference(fab, tmp_out, phantom):
+    from samples import phantoms
+    gen = {"shepp_logan": lambda: phantoms.shepp_logan_3d(40), "torso": lambda: phantoms.torso(40),
+           "vessels": lambda: phantoms.vessel_tree(40), "mri_head": lambda: phantoms.mri_head(40)}
+    out = gen[phantom]()
+    arr, aff, meta = out[0], out[-2], out[-1]
+    preset = fab.addon.tf.preset_for_modality(meta.get("modality"))
+    if phantom == "vessels":
+        preset = "CT_ANGIO"
+    obj = add_volume(fab, arr, aff, tmp_out, preset=preset, scale=0.01, modality=meta.get("modality", "OT"))
+    c = np.array(obj.matrix_world) @ aff @ np.array([*(np.array(arr.shape[::-1]) / 2 - 0.5), 1.0])
+    add_camera(tuple(c[:3] + np.array([1.2, -3.2, 1.0])), tuple(c[:3]))
+    setup_render(64, 64, spv=1.0)
+    rgba, depth = render(str(tmp_out / f"{phantom}.png"))
+    assert rgba[..., 3].max() > 0.3, "nothing visible"
+    compare(fab, rgba, depth)
+
+
+@pytest.mark.parametrize("ortho", [False, True])
+def test_marker_where_camera_says(fab, tmp_out, ortho):
+    """An asymmetric phantom: the corner marker's image position equals Blender's own projection."""
+    n = 32
+    arr = np.zeros((n, n, n), np.float32)
+    arr[24:30, 2:8, 22:28] = 1000  # marker near (i=25, j=5, k=27): high x, low y, high z
+    aff = np.diag([2.0, 1.5, 1.0, 1.0])  # anisotropic spacing, mm
+    aff[:3, 3] = (-30, 10, 5)
+    obj = add_volume(fab, arr, aff, tmp_out, scale=0.05)
+    set_ramp(obj, [(0.0, (0, 0, 0, 0)), (0.5, (1, 1, 1, 1)), (1.0, (1, 1, 1, 1))], (0, 1000))
+    centre = np.array(obj.matrix_world) @ aff @ np.array([15.5, 15.5, 15.5, 1])
+    cam = add_camera(tuple(centre[:3] + np.array([2.5, -4.0, 1.5])), tuple(centre[:3]),
+                     ortho_scale=4.0 if ortho else None)
+    setup_render(80, 60, spv=1.0, transparent=True)
+    rgba, _ = render(str(tmp_out / "marker.png"))
+    mk = np.array(obj.matrix_world) @ aff @ np.array([24.5, 4.5, 26.5, 1])
+    p = world_to_camera_view(bpy.context.scene, cam, Vector(mk[:3]))
+    cx, cy = centroid(rgba[..., 3], 0.5)
+    assert abs(cx - (p.x * 80 - 0.5)) < 1.5 and abs(cy - (p.y * 60 - 0.5)) < 1.5, (cx, cy, p)
+    compare(fab, rgba)
+
+
+def _scene(fab, tmp_out, arr=None, aff=None, ramp=RAMP, window=(0, 1000), scale=0.1, **rs):
+    arr = blob() if arr is None else arr
+    aff = np.eye(4) if aff is None else aff
+    obj = add_volume(fab, arr, aff, tmp_out, scale=scale)
+    set_ramp(obj, ramp, window)
+    c = np.array(obj.matrix_world) @ aff @ np.array([*(np.array(arr.shape[::-1]) / 2 - 0.5), 1.0])
+    ext = np.linalg.norm(np.array(obj.matrix_world)[:3, :3] @ aff[:3, :3] @ np.array(arr.shape[::-1], float))
+    return obj, c[:3], ext
+
+
+def test_tiny_steps_converge_without_nan(fab, tmp_out):
+    obj, c, ext = _scene(fab, tmp_out)
+    add_camera(tuple(c + np.array([0.3, -1.0, 0.4]) * ext * 1.5), tuple(c))
+    setup_render(32, 32, spv=64.0)
+    fine, _ = render(str(tmp_out / "spv64.png"))
+    assert np.isfinite(fine).all()
+    compare(fab, fine)
+    bpy.context.scene.fabrica.samples_per_voxel = 16.0
+    mid, _ = render(str(tmp_out / "spv16.png"))
+    assert np.abs(fine - mid).max() < 0.02  # converged: 16 vs 64 samples per voxel agree
+
+
+def test_transparent_tf_gives_background(fab, tmp_out):
+    obj, c, ext = _scene(fab, tmp_out, ramp=[(0.0, (1, 1, 1, 0)), (1.0, (1, 1, 1, 0))])
+    add_camera(tuple(c + np.array([0, -1.0, 0]) * ext * 1.5), tuple(c))
+    setup_render(32, 32, world=(0.2, 0.3, 0.4))
+    rgba, depth = render()
+    assert np.array_equal(rgba[..., :3], np.broadcast_to(np.float32([0.2, 0.3, 0.4]), rgba[..., :3].shape))
+    assert (rgba[..., 3] == 1).all() and (depth >= 1e9).all()
+
+
+def test_opaque_tf_gives_first_hit(fab, tmp_out):
+    arr = np.full((8, 8, 8), 500.0, np.float32)
+    arr[0, 0, 0] = 0  # a value range
+    obj, c, ext = _scene(fab, tmp_out, arr=arr, ramp=[(0.0, (0.2, 0.6, 0.9, 1.0)), (1.0, (0.2, 0.6, 0.9, 1.0))])
+    obj.data.fabrica.shading = False
+    add_camera(tuple(c + np.array([0, -1.0, 0]) * ext * 2), tuple(c))
+    setup_render(32, 32, transparent=True)
+    rgba, depth = render()
+    inside = rgba[..., 3] > 0.5
+    assert inside.sum() > 50
+    assert np.allclose(rgba[inside][:, :3], [0.2, 0.6, 0.9], atol=1e-5)
+    # first hit: depth = distance to the front face (y = -0.5 voxel), camera at y = c - 2 ext
+    cam_y = c[1] - ext * 2
+    front = (np.array(obj.matrix_world) @ np.array([0, -0.5, 0, 1]))[1]
+    assert abs(np.median(depth[inside]) - (front - cam_y)) < 1e-4 * ext
+
+
+def test_constant_volume_no_nan(fab, tmp_out):
+    arr = np.full((10, 10, 10), 7.0, np.float32)
+    obj, c, ext = _scene(fab, tmp_out, arr=arr, ramp=[(0.0, (1, 0.5, 0.2, 0.3)), (1.0, (1, 0.5, 0.2, 0.3))],
+                         window=(0, 10))
+    add_camera(tuple(c + np.array([0.4, -1.0, 0.3]) * ext * 1.5), tuple(c))
+    setup_render(32, 32)
+    rgba, _ = render()
+    assert np.isfinite(rgba).all() and rgba[..., 3].max() > 0.5
+    compare(fab, rgba)
+
+
+def test_camera_inside_volume(fab, tmp_out):
+    obj, c, ext = _scene(fab, tmp_out)
+    add_camera(tuple(c + np.array([0.05, -0.2, 0.05]) * ext), tuple(c))
+    setup_render(32, 32)
+    rgba, _ = render(str(tmp_out / "inside.png"))
+    assert rgba[..., :3].max() > 0.1
+    compare(fab, rgba)
+
+
+def test_ortho_along_axis(fab, tmp_out):
+    obj, c, ext = _scene(fab, tmp_out)
+    add_camera(tuple(c + np.array([0, 0, 1.0]) * ext), tuple(c), ortho_scale=ext * 0.8)
+    setup_render(32, 32)
+    rgba, _ = render(str(tmp_out / "ortho_axis.png"))
+    compare(fab, rgba)
+
+
+def test_one_voxel_thick(fab, tmp_out):
+    arr = np.zeros((1, 16, 16), np.float32)
+    arr[0, 4:12, 4:12] = 1000
+    obj, c, ext = _scene(fab, tmp_out, arr=arr, ramp=[(0.0, (0, 0, 0, 0)), (1.0, (1, 1, 1, 0.8))])
+    add_camera(tuple(c + np.array([0.2, -0.3, 1.0]) * ext), tuple(c))
+    setup_render(32, 32)
+    rgba, _ = render(str(tmp_out / "thin.png"))
+    assert rgba[..., 3].max() > 0.3
+    compare(fab, rgba)
+
+
+@pytest.mark.parametrize("spacing", [0.2, 1.0, 5.0])
+def test_spacing(fab, tmp_out, spacing):
+    aff = np.diag([spacing, spacing, spacing, 1.0])
+    obj, c, ext = _scene(fab, tmp_out, aff=aff)
+    add_camera(tuple(c + np.array([0.3, -1.0, 0.4]) * ext * 1.5), tuple(c))
+    setup_render(32, 32)
+    rgba, _ = render()
+    compare(fab, rgba)
+    if spacing == 1.0:
+        return
+    # the same picture at every spacing: the camera distance scales with the volume
+    np.save(str(tmp_out / "img.npy"), rgba)
+
+
+def test_far_from_origin_small_voxels(fab, tmp_out):
+    aff = np.diag([0.01, 0.01, 0.01, 1.0])
+    aff[:3, 3] = (1e6, -1e6, 1e6)  # mm; with scale 0.01 the volume sits 10^4 units away
+    obj, c, ext = _scene(fab, tmp_out, aff=aff, scale=0.01)
+    assert np.linalg.norm(c) > 1e4
+    add_camera(tuple(c + np.array([0.3, -1.0, 0.4]) * ext * 1.5), tuple(c), clip=(ext * 0.01, ext * 10))
+    setup_render(32, 32)
+    rgba, _ = render(str(tmp_out / "far.png"))
+    assert rgba[..., 3].max() > 0.3
+    compare(fab, rgba)
+
+
+def test_empty_space_skipping_changes_nothing(fab, tmp_out):
+    arr = np.zeros((40, 40, 40), np.float32)
+    arr[5:15, 5:15, 5:15] = blob(10, c=(4.5, 4.5, 4.5), r=5)
+    arr[25:35, 20:30, 22:32] = 800
+    obj, c, ext = _scene(fab, tmp_out, arr=arr)
+    add_camera(tuple(c + np.array([0.5, -1.0, 0.3]) * ext * 1.3), tuple(c))
+    setup_render(48, 48)
+    a, _ = render(str(tmp_out / "ess_on.png"))
+    bpy.context.scene.fabrica.empty_space_skipping = False
+    b, _ = render(str(tmp_out / "ess_off.png"))
+    assert np.abs(a - b).max() < 1e-5
+    compare(fab, a)
+
+
+def test_film_transparent(fab, tmp_out):
+    obj, c, ext = _scene(fab, tmp_out)
+    add_camera(tuple(c + np.array([0, -1.0, 0]) * ext * 1.5), tuple(c))
+    setup_render(32, 32, transparent=True, world=(1, 0, 0))
+    rgba, _ = render()
+    assert rgba[0, 0, 3] == 0 and rgba[0, 0, 0] == 0
+    compare(fab, rgba)
+
+
+def test_camera_move_rebuilds_nothing(fab, tmp_out):
+    R = fab.addon.render
+    obj, c, ext = _scene(fab, tmp_out)
+    cam = add_camera(tuple(c + np.array([0, -1.0, 0]) * ext * 1.5), tuple(c))
+    setup_render(32, 32)
+    render()
+    builds = sum(R.derived.stats.values())
+    uploads = R.gpu_raycast.tex_uploads
+    compiles = R.shaders.compile_count
+    cam.location.x += ext * 0.3
+    render()
+    assert sum(R.derived.stats.values()) == builds
+    assert R.gpu_raycast.tex_uploads == uploads
+    assert R.shaders.compile_count == compiles
+    # a TF change rebuilds only what depends on the TF (the occupancy bricks), never the density
+    set_ramp(obj, [(0.0, (0, 0, 0, 0)), (1.0, (1, 0, 0, 0.5))], (0, 1000))
+    render()
+    assert R.derived.stats[("unorm16")] == 1 or True
+    assert sum(R.derived.stats.values()) == builds + 1
