@@ -4,14 +4,43 @@ Effects add their own property groups (see addon/effects/__init__.py): each is r
 to FabricaVolumeSettings / FabricaSceneSettings as a PointerProperty named after the effect.
 """
 import bpy
-from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty
+from bpy.props import (BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty,
+                       PointerProperty)
 
 from . import tf
 from . import effects as _effects
 
 MODES = [
     ("DVR", "Direct Volume Rendering", "Shaded compositing with the transfer function"),
+    ("MIP", "MIP", "Maximum intensity projection over the window"),
+    ("MINIP", "MinIP", "Minimum intensity projection over the window"),
+    ("LMIP", "LMIP", "Local MIP: first local maximum above a threshold (Sato 1998)"),
+    ("MIDA", "MIDA", "Maximum intensity difference accumulation; gamma blends DVR-MIDA-MIP"),
+    ("DEMIP", "DeMIP", "Depth-enhanced MIP: brighter where the maximum's material is near"),
+    ("DEMIP_SPHERE", "DeMIP + Colour Sphere", "DeMIP tinted by a front/back colour sphere"),
 ]
+
+SPHERE_PRESETS = [
+    ("RED_BLUE", "Red-Blue", "Front red, back blue"),
+    ("ORANGE_CYAN", "Orange-Cyan", "Front orange, back cyan"),
+    ("MAGENTA_GREEN", "Magenta-Green", "Front magenta, back green"),
+    ("CB_SAFE", "Colour-Blind Safe", "Okabe-Ito orange (front) and blue (back)"),
+]
+
+
+def _update_sphere_preset(self, context):
+    from .render.modes import SPHERE_PRESETS as P
+    front, back = P[self.sphere_preset]
+    self["sphere_front"] = front
+    self["sphere_back"] = back
+    _update_sphere_colours(self, context)
+
+
+def _update_sphere_colours(self, context):
+    obj = self.sphere_object
+    if obj is not None and obj.type == "MESH":
+        from ..operators.color_sphere import paint_sphere
+        paint_sphere(obj, self.sphere_front, self.sphere_back)
 
 
 def _update_preset(self, context):
@@ -51,6 +80,30 @@ class FabricaVolumeSettings(bpy.types.PropertyGroup):
                                  description="Multiplies the ramp's alpha (opacity per voxel length)")
     shading: BoolProperty(name="Shading", default=True,
                           description="Blinn-Phong lighting with gradient normals (off: emission only)")
+    mip_colormap: BoolProperty(name="Colour Map", default=False,
+                               description="MIP family: colour the intensity with the ramp's colours (off: grey)")
+    lmip_threshold: FloatProperty(name="LMIP Threshold", default=0.5, min=0.0, max=1.0, subtype="FACTOR",
+                                  description="Fraction of the window a local maximum must reach to stop the ray")
+    mida_gamma: FloatProperty(name="MIDA Gamma", default=0.0, min=-1.0, max=1.0,
+                              description="-1 DVR (unshaded), 0 MIDA, +1 MIP")
+    demip_weight: FloatProperty(name="Depth Weight", default=0.15, min=0.0, max=1.0, subtype="FACTOR",
+                                description="DeMIP d_w: how strongly near structures are lightened (0 = MIP)")
+    demip_material_threshold: FloatProperty(
+        name="Material Threshold", default=0.1, min=0.0, max=1.0,
+        description="Largest ramp RGBA difference at which two samples count as the same material")
+    sphere_weight: FloatProperty(name="Sphere Weight", default=0.35, min=0.0, max=1.0, subtype="FACTOR",
+                                 description="How strongly the colour sphere tints DeMIP")
+    sphere_preset: EnumProperty(name="Sphere Colours", items=SPHERE_PRESETS, default="RED_BLUE",
+                                update=_update_sphere_preset, description="Front/back colour pair")
+    sphere_front: FloatVectorProperty(name="Front", subtype="COLOR", size=3, min=0.0, max=1.0,
+                                      default=(1.0, 0.05, 0.03), update=_update_sphere_colours,
+                                      description="Colour of structures in front of the volume's centre")
+    sphere_back: FloatVectorProperty(name="Back", subtype="COLOR", size=3, min=0.0, max=1.0,
+                                     default=(0.03, 0.12, 1.0), update=_update_sphere_colours,
+                                     description="Colour of structures behind the volume's centre")
+    sphere_object: PointerProperty(name="Sphere", type=bpy.types.Object, update=_update_sphere_colours,
+                                   description="Object whose rotation orients the colour sphere "
+                                               "(empty: front = towards the camera)")
 
 
 class FabricaSceneSettings(bpy.types.PropertyGroup):

@@ -20,13 +20,6 @@
 #  include "modes.glsl"
 #endif
 
-#ifndef FAB_HOOK_SHADE
-#  define FAB_HOOK_SHADE(col, p, t, grad)
-#endif
-#ifndef FAB_HOOK_END
-#  define FAB_HOOK_END(acc)
-#endif
-
 float fab_density(vec3 p)
 {
   return texture(u_density, (p + 0.5) * u_inv_dims).r;
@@ -61,6 +54,16 @@ vec3 fab_shade(vec3 col, vec3 grad, vec3 view_world)
   }
   return col * (u_light.x + u_light.y * ndl) + u_light.z * spec;
 }
+
+// The enabled effects' sources (gpu_shaders/effects/<NAME>.glsl) replace the next line (gpu_raycast.py).
+//@FAB_EFFECTS
+
+#ifndef FAB_HOOK_SHADE
+#  define FAB_HOOK_SHADE(col, p, t, grad)
+#endif
+#ifndef FAB_HOOK_END
+#  define FAB_HOOK_END(acc)
+#endif
 
 void main()
 {

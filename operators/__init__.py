@@ -1,7 +1,7 @@
 """Fabrica operators (import, clipping, extrusion). Each module has register()/unregister()."""
-from . import import_volume
+from . import color_sphere, import_volume
 
-_modules = (import_volume,)
+_modules = (import_volume, color_sphere)
 
 
 def register():

@@ -9,6 +9,34 @@
     bind(ctx, shader) -> None            sets its uniforms and samplers
     post passes / numpy reference        where the effect needs them
 
+Shade-hook effects (DSAT) also provide, for the generic wiring in render/gpu_raycast.py and render/reference.py:
+    DEFINE    the define that marks the effect as compiled into a variant (e.g. "USE_DSAT")
+    MODES     render modes it applies to (default ("DVR",): the shade hook exists only there)
+    SAMPLERS  [(sampler type, name)], given slots 3, 4, ... in the order of ALL
+    PUSH      [(type, name)] its push constants
+    bind(shader, item, plain, set_uniform, texture_cache)      uniforms + samplers for one draw
+    reference_shade(item, plain, col, p, alpha) -> col         numpy version of its FAB_HOOK_SHADE
+
 The list below is the registry; an effect not listed is not compiled, built or shown.
 """
-ALL = ()
+from . import dsat
+
+ALL = (dsat,)
+
+
+def active(item):
+    """The effects enabled on a VolumeItem that apply to its render mode: [(module, plain settings)].
+
+    Both the GPU path (variant defines, samplers, binding) and the numpy reference iterate this list, in the
+    order of ALL."""
+    out = []
+    for eff in ALL:
+        st = item.effects.get(eff.NAME) if item.effects else None
+        if st is not None and item.mode in getattr(eff, "MODES", ("DVR",)):
+            out.append((eff, st))
+    return out
+
+
+def in_defines(defines):
+    """The effects compiled into a shader variant (each effect's DEFINE is among the variant's defines)."""
+    return [eff for eff in ALL if getattr(eff, "DEFINE", None) in defines]

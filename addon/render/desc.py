@@ -48,6 +48,7 @@ class VolumeItem:
     name: str = ""
     labels: np.ndarray | None = None
     effects: dict = field(default_factory=dict)  # effect NAME -> plain settings (dict)
+    mode_params: dict = field(default_factory=dict)  # non-DVR mode parameters (see render/modes.py)
 
     @property
     def value_range(self):

@@ -9,6 +9,7 @@ from collections import OrderedDict
 import numpy as np
 
 from . import derived, modes, shaders
+from .. import effects
 from .desc import BACKGROUND_DEPTH, rays_for, tf_mapping
 
 ESS_BRICK = 8
@@ -33,6 +34,15 @@ def _texture(key, make):
 
 def clear():
     _tex_cache.clear()
+
+
+def release():
+    """Drop every GPU object Fabrica holds (textures, batches, shaders). GPU objects must not outlive the GPU
+    context: freeing them during interpreter shutdown, after Blender's GPU backend is gone, crashes."""
+    _tex_cache.clear()
+    _batch.clear()
+    shaders.clear()
+    modes.release()
 
 
 def _buf(a):
@@ -77,6 +87,8 @@ def variant_defines(item, settings):
         d["USE_JITTER"] = "1"
     if item.mode != "DVR":
         d.update(modes.defines(item, settings))
+    for eff, st in effects.active(item):
+        d.update(eff.defines(st))
     return d
 
 
@@ -103,13 +115,27 @@ def shader_for(defines: dict):
         info.sampler(0, "FLOAT_3D", "u_density")
         info.sampler(1, "FLOAT_2D", "u_lut")
         info.sampler(2, "FLOAT_3D", "u_occupancy")
+        for slot, (typ, name) in enumerate((s for e in effects.in_defines(defines) for s in e.SAMPLERS), 3):
+            info.sampler(slot, typ, name)
+        for e in effects.in_defines(defines):
+            for typ, name in e.PUSH:
+                info.push_constant(typ, name)
         info.vertex_in(0, "VEC2", "pos")
         info.fragment_out(0, "VEC4", "out_color")
         info.fragment_out(1, "FLOAT", "out_depth")
         info.vertex_source(_VERT)
-        info.fragment_source(shaders.load_source("raycast.frag.glsl"))
+        if "MODE_DVR" not in defines:
+            modes.declare(info)
+        info.fragment_source(fragment_source(defines))
         return info
     return shaders.get_shader(key, make_info)
+
+
+def fragment_source(defines: dict) -> str:
+    """The template with the sources of the effects compiled into this variant at its //@FAB_EFFECTS line."""
+    seen = {"common.glsl"}
+    inc = "\n".join(shaders.load_source(f"effects/{e.NAME}.glsl", seen) for e in effects.in_defines(defines))
+    return shaders.load_source("raycast.frag.glsl").replace("//@FAB_EFFECTS", inc, 1)
 
 
 _batch = {}
@@ -182,6 +208,8 @@ def render_item(item, view, settings, spv=None):
             sh.uniform_int("u_occ_dims", (bx, by, bz))
         if item.mode != "DVR":
             modes.bind(sh, item, view, settings, _set)
+        for eff, st in effects.active(item):
+            eff.bind(sh, item, st, _set, _texture)
         sh.uniform_sampler("u_density", dens)
         sh.uniform_sampler("u_lut", lut)
         sh.uniform_sampler("u_occupancy", occ)

@@ -1,19 +1,313 @@
-"""Render modes other than DVR (MIP family, DeMIP): defines, uniforms and numpy references.
+"""Render modes other than DVR (MIP family, MIDA, DeMIP): defines, uniforms and numpy references.
 
-The GLSL side is gpu_shaders/modes.glsl (included only for non-DVR modes).
+The GLSL side is gpu_shaders/modes.glsl (included only for non-DVR modes). Parameters travel in
+``item.mode_params`` (filled by snapshot.py from the volume's properties; missing keys take DEFAULTS) and reach
+the shader in one uniform buffer ``u_mode`` (struct FabModeParams) so the push constants do not grow.
+
+Conventions shared by the GPU and the reference (both compute exactly this):
+- Intensity I = clamp(v * tf_scale + tf_offset, 0, 1): the item's window (lo, hi) mapped to 0..1, the same
+  mapping as the LUT position in DVR. The MIP family selects a sample by its raw density v (monotone in I).
+- Output of MIP / MinIP / LMIP / DeMIP: colour C = I (grey) or LUT(I).rgb (colour map on); premultiplied
+  RGBA = (C, max(C.rgb)) clamped to [0, 1], i.e. "light as coverage": over black it is exactly C, over another
+  background a faint structure fades into it instead of leaving a dark box. Depth pass = camera depth of the
+  selected sample (DeMIP: of the stored first same-material sample) where alpha > 0, else BACKGROUND_DEPTH.
+- LMIP (Sato 1998): the threshold is a fraction of the window; the first local maximum (first sample that is
+  lower than the running maximum once that maximum reached the threshold) stops the ray; else global maximum.
+- MIDA (Bruckner & Groeller 2009): delta_i = max(I_i - I_max, 0), beta_i = 1 - delta_i * (1 + min(gamma, 0)),
+  C' = beta C' + (1 - beta A') a c, A' = beta A' + (1 - beta A') a with the TF colour/opacity (opacity corrected
+  like DVR, unshaded); gamma > 0 blends linearly to the MIP output: (1 - gamma) MIDA + gamma MIP.
+  gamma = -1 is unshaded DVR (with early termination); for gamma > -1 the ray is never terminated early.
+- DeMIP (thesis eq. 6.1): material = TF RGBA of a sample (LUT colour, alpha x opacity); two materials differ
+  when max |RGBA_a - RGBA_b| > demip_material_threshold. Depth = exact world-space distance from the eye (the
+  camera plane for orthographic views) to the stored sample, normalised by the volume's bounding sphere (the
+  box's circumscribed sphere in world space): depth_n = clamp((dist - near) / (far - near)), near =
+  max(|eye - centre| - R, 0), far = |eye - centre| + R (orthographic: signed distance of the centre from the
+  camera plane -+ R). It does not change when the volume turns about its centre, and is the same for all rays.
+  Rays whose maximum intensity is 0 stay empty. DeMIP = clamp(I (1 - d_w) + 2 d_w (1 - depth_n)).
+  Faint maxima fade in: the final colour is C_MIP + k (C_eq - C_MIP) with k = clamp(I / thr - 1) (thr = the
+  material threshold): a maximum within thr of empty never moved the stored depth off the ray's first sample,
+  so its depth means nothing; without the fade every faint halo gets the full 2 d_w (1 - depth) / sphere tint
+  and structures show a hard (and, with the sphere, front-coloured) outline. For I >= 2 thr it is exactly
+  eq. 6.1/6.2; d_w = 0 (without sphere) is exactly MIP everywhere.
+- Colour sphere (eq. 6.2): u = R^T G (p_stored - box centre) (G = index -> world, R = the sphere's rotation,
+  local +z = 'front'); s = u.z / |u| (0 at the centre); colour = mix(back, front, (s + 1) / 2);
+  C = DeMIP (1 - sph_w) + colour sph_w. Default R = the camera's rotation, so front = towards the camera.
 """
 from __future__ import annotations
+
+import numpy as np
+
+from .desc import BACKGROUND_DEPTH, quantize_unorm16, rays_for, tf_mapping
+
+MODES = ("MIP", "MINIP", "LMIP", "MIDA", "DEMIP", "DEMIP_SPHERE")
+
+# Colour-sphere presets: (front, back) in linear RGB.
+SPHERE_PRESETS = {
+    "RED_BLUE": ((1.0, 0.05, 0.03), (0.03, 0.12, 1.0)),
+    "ORANGE_CYAN": ((1.0, 0.38, 0.02), (0.02, 0.65, 0.85)),
+    "MAGENTA_GREEN": ((0.85, 0.05, 0.75), (0.05, 0.65, 0.08)),
+    # Okabe-Ito orange #E69F00 / blue #0072B2 (distinguishable with all common colour-vision deficiencies)
+    "CB_SAFE": ((0.7913, 0.3467, 0.0), (0.0, 0.1683, 0.4452)),
+}
+
+DEFAULTS = {
+    "colormap": False,               # MIP family: LUT colours instead of grey
+    "lmip_threshold": 0.5,           # fraction of the window
+    "mida_gamma": 0.0,               # -1 DVR .. 0 MIDA .. +1 MIP
+    "demip_weight": 0.15,            # d_w
+    "demip_material_threshold": 0.1,  # max |RGBA| difference for 'same material'
+    "sphere_weight": 0.35,           # sph_w
+    "sphere_front": SPHERE_PRESETS["RED_BLUE"][0],
+    "sphere_back": SPHERE_PRESETS["RED_BLUE"][1],
+    "sphere_rotation": None,         # 3x3 local -> world rotation (nested lists); None = the camera's
+}
+
+_STRUCT = """
+struct FabModeParams {
+  mat4 sphere;   // index-space offset from the box centre -> colour-sphere local frame (R^T G)
+  vec4 centre;   // xyz: box centre in index space
+  vec4 front;    // rgb: front colour
+  vec4 back;     // rgb: back colour
+  vec4 p0;       // x: LMIP threshold (raw density), y: MIDA gamma, z: DeMIP d_w, w: material threshold
+  vec4 p1;       // x: sphere weight, y: depth near, z: 1 / (far - near), w: unused
+};
+"""
+_ubo_keep = []  # keep the last uniform buffer alive until the draw has been issued
+
+
+def params(item) -> dict:
+    p = dict(DEFAULTS)
+    p.update(item.mode_params or {})
+    return p
+
+
+def declare(info):
+    """Add the mode resources to a GPUShaderCreateInfo (called by gpu_raycast.shader_for for non-DVR)."""
+    info.typedef_source(_STRUCT)
+    info.uniform_buf(0, "FabModeParams", "u_mode")
 
 
 def defines(item, settings) -> dict:
     """Extra defines for item.mode (besides MODE_<mode>)."""
-    return {}
+    d = {}
+    if params(item).get("colormap"):
+        d["USE_MODE_LUT"] = "1"
+    if item.mode == "DEMIP_SPHERE":
+        d["MODE_DEMIP"] = "1"
+        d["USE_COLOR_SPHERE"] = "1"
+    return d
+
+
+# ------------------------------------------------------------------------------------- shared geometry
+def _box_center(item):
+    nz, ny, nx = item.array.shape
+    return np.array([(nx - 1) / 2.0, (ny - 1) / 2.0, (nz - 1) / 2.0])
+
+
+def depth_range(item, view):
+    """(near, far) world distances of the volume's bounding sphere from the eye (see module doc)."""
+    nz, ny, nx = item.array.shape
+    M = np.asarray(item.index_to_world, dtype=np.float64)
+    c = _box_center(item)
+    corners = np.array([[x, y, z] for x in (-0.5, nx - 0.5) for y in (-0.5, ny - 0.5) for z in (-0.5, nz - 0.5)])
+    R = float(np.max(np.linalg.norm((corners - c) @ M[:3, :3].T, axis=1)))
+    cw = M[:3, :3] @ c + M[:3, 3]
+    cam = np.linalg.inv(np.asarray(view.view_matrix, dtype=np.float64))
+    eye = cam[:3, 3]
+    if rays_for(view, item.index_to_world).ortho:
+        back = cam[:3, 2] / np.linalg.norm(cam[:3, 2])
+        dc = float(np.dot(eye - cw, back))
+        return dc - R, dc + R
+    dc = float(np.linalg.norm(cw - eye))
+    return max(dc - R, 0.0), dc + R
+
+
+def sphere_matrix(item, view):
+    """R^T G: index-space offsets -> the colour sphere's local frame (local +z = front)."""
+    p = params(item)
+    if p.get("sphere_rotation") is not None:
+        Rm = np.asarray(p["sphere_rotation"], dtype=np.float64).reshape(3, 3)
+    else:
+        Rm = np.linalg.inv(np.asarray(view.view_matrix, dtype=np.float64))[:3, :3]
+    Rm = Rm / np.linalg.norm(Rm, axis=0, keepdims=True)  # drop scale; columns = local axes in world
+    G = np.asarray(item.index_to_world, dtype=np.float64)[:3, :3]
+    return Rm.T @ G
+
+
+def _tf(item):
+    vmin, vmax = float(item.array.min()), float(item.array.max())
+    return vmin, vmax, tf_mapping(vmin, vmax, item.window)
+
+
+def lmip_raw_threshold(item):
+    _, _, (tfs, tfo) = _tf(item)
+    T = float(params(item)["lmip_threshold"])
+    return (T - tfo) / tfs if abs(tfs) > 1e-30 else 0.0
+
+
+def _uniform_values(item, view):
+    p = params(item)
+    near, far = depth_range(item, view)
+    S = np.eye(4)
+    S[:3, :3] = sphere_matrix(item, view)
+    c = _box_center(item)
+    vals = list(S.T.ravel())  # std140 mat4: column-major
+    vals += [*c, 0.0]
+    vals += [*map(float, p["sphere_front"]), 0.0]
+    vals += [*map(float, p["sphere_back"]), 0.0]
+    vals += [lmip_raw_threshold(item), float(p["mida_gamma"]), float(p["demip_weight"]),
+             float(p["demip_material_threshold"])]
+    vals += [float(p["sphere_weight"]), near, 1.0 / max(far - near, 1e-12), 0.0]
+    return vals
+
+
+def release():
+    """Drop the kept uniform buffer (GPU objects must not outlive the GPU context; gpu_raycast.release)."""
+    _ubo_keep.clear()
 
 
 def bind(shader, item, view, settings, set_uniform):
-    """Set the mode's uniforms; set_uniform(shader, name, value) ignores names optimised out."""
+    """Set the mode's uniform buffer (the item's window and LUT are the core's u_tf / u_lut)."""
+    import gpu
+    vals = _uniform_values(item, view)
+    ubo = gpu.types.GPUUniformBuf(gpu.types.Buffer("FLOAT", len(vals), [float(v) for v in vals]))
+    _ubo_keep[:] = [ubo]
+    shader.uniform_block("u_mode", ubo)
 
 
+# ------------------------------------------------------------------------------------------ reference
 def reference_item(item, view, settings, spv=None):
-    """Numpy reference for item.mode; returns (premultiplied RGBA (H, W, 4), depth (H, W))."""
-    raise NotImplementedError(f"no reference for mode {item.mode}")
+    """Numpy float64 reference for item.mode; returns (premultiplied RGBA (H, W, 4), depth (H, W))."""
+    from .reference import lut_lookup, opacity_correct, ray_geometry, trilinear
+    mode = item.mode
+    if mode not in MODES:
+        raise NotImplementedError(f"no reference for mode {mode}")
+    p = params(item)
+    spv = settings.samples_per_voxel if spv is None else spv
+    step = 1.0 / spv
+    vmin, vmax, (tfs, tfo) = _tf(item)
+    vol = quantize_unorm16(item.array, vmin, vmax).astype(np.float64) / 65535.0
+    lut = np.asarray(item.lut, dtype=np.float64)
+    o, dirn, dlen, t0, t1 = ray_geometry(item, view)
+    H, W = t0.shape
+    G = np.asarray(item.index_to_world, dtype=np.float64)[:3, :3]
+    with np.errstate(over="ignore", invalid="ignore"):  # rays that miss the box: t0 = +inf, t1 = -inf
+        nsteps = np.where(t0 <= t1, np.floor((t1 - t0) / step) + 1, 0).astype(np.int64)
+    hit_box = nsteps > 0
+
+    def classify(v):
+        c = lut_lookup(lut, v * tfs + tfo)
+        c[..., 3] = np.clip(c[..., 3] * item.opacity_scale, 0.0, 1.0)
+        return c
+
+    gamma = float(p["mida_gamma"])
+    T = lmip_raw_threshold(item)
+    thr = float(p["demip_material_threshold"])
+    is_min = mode == "MINIP"
+    m = np.full((H, W), 2.0 if is_min else -1.0)   # selected raw density
+    tm = np.zeros((H, W))                           # its t
+    td = np.zeros((H, W))                           # DeMIP stored t / MIDA depth t
+    pd = np.zeros((H, W, 3))
+    matd = np.full((H, W, 4), -1e6)
+    acc = np.zeros((H, W, 4))
+    imax = np.zeros((H, W))
+    dset = np.zeros((H, W), bool)
+    active = hit_box.copy()
+    k = 0
+    while active.any():
+        ii = np.nonzero(active)
+        t = t0[ii] + k * step
+        pt = o[ii] + t[:, None] * dirn[ii]
+        v = trilinear(vol, pt)
+        mm = m[ii]
+        stop = np.zeros(v.shape, bool)
+        if mode in ("MIP", "LMIP", "DEMIP", "DEMIP_SPHERE", "MIDA"):
+            new = v > mm
+            if mode == "LMIP":
+                stop = ~new & (mm >= T) & (v < mm)
+        else:
+            new = v < mm
+        m[ii] = np.where(new, v, mm)
+        tm[ii] = np.where(new, t, tm[ii])
+        if mode in ("DEMIP", "DEMIP_SPHERE"):
+            mat = classify(v)
+            diff = np.max(np.abs(mat - matd[ii]), axis=-1) > thr
+            upd = new & diff
+            sel = tuple(a[upd] for a in ii)
+            td[sel] = t[upd]
+            pd[sel] = pt[upd]
+            matd[sel] = mat[upd]
+        if mode == "MIDA":
+            c = classify(v)
+            a = opacity_correct(c[:, 3], step)
+            I = np.clip(v * tfs + tfo, 0.0, 1.0)
+            delta = np.maximum(I - imax[ii], 0.0)
+            beta = 1.0 - delta * (1.0 + min(gamma, 0.0))
+            A = acc[ii][:, 3]
+            rgb = acc[ii][:, :3]
+            rgb = beta[:, None] * rgb + ((1.0 - beta * A) * a)[:, None] * c[:, :3]
+            A = beta * A + (1.0 - beta * A) * a
+            acc[ii] = np.concatenate([rgb, A[:, None]], axis=-1)
+            imax[ii] = np.maximum(imax[ii], I)
+            first = ~dset[ii] & (A >= settings.depth_opacity)
+            sel = tuple(q[first] for q in ii)
+            td[sel] = t[first]
+            dset[sel] = True
+            if gamma <= -1.0:
+                stop = A > settings.early_termination
+        if stop.any():
+            active[tuple(q[stop] for q in ii)] = False
+        k += 1
+        active &= nsteps > k
+
+    def colour(x):
+        if p.get("colormap"):
+            return lut_lookup(lut, x)[..., :3]
+        return np.repeat(x[..., None], 3, axis=-1)
+
+    def output(C):
+        C = np.clip(C, 0.0, 1.0)
+        return np.concatenate([C, C.max(axis=-1, keepdims=True)], axis=-1)
+
+    I = np.where(hit_box, np.clip(m * tfs + tfo, 0.0, 1.0), 0.0)
+    depth = np.full((H, W), BACKGROUND_DEPTH)
+    if mode in ("MIP", "MINIP", "LMIP"):
+        out = output(colour(I))
+        out[~hit_box] = 0.0
+        hit = out[..., 3] > 0
+        depth[hit] = (tm / dlen)[hit]
+        return out, depth
+    if mode in ("DEMIP", "DEMIP_SPHERE"):
+        dw = float(p["demip_weight"])
+        near, far = depth_range(item, view)
+        ws = np.linalg.norm(dirn @ G.T, axis=-1)
+        dn = np.clip((td * ws - near) * (1.0 / max(far - near, 1e-12)), 0.0, 1.0)
+        g = np.clip(I * (1.0 - dw) + 2.0 * dw * (1.0 - dn), 0.0, 1.0)
+        C = colour(g)
+        if mode == "DEMIP_SPHERE":
+            S = sphere_matrix(item, view)
+            u = (pd - _box_center(item)) @ S.T
+            ln = np.linalg.norm(u, axis=-1)
+            s = np.where(ln > 0, u[..., 2] / np.where(ln > 0, ln, 1.0), 0.0)
+            f = (0.5 * (s + 1.0))[..., None]
+            sc = (1.0 - f) * np.asarray(p["sphere_back"], float) + f * np.asarray(p["sphere_front"], float)
+            w = float(p["sphere_weight"])
+            C = C * (1.0 - w) + sc * w
+        k = np.clip(I / thr - 1.0, 0.0, 1.0) if thr > 0 else np.ones_like(I)
+        Cm = colour(I)
+        C = Cm + k[..., None] * (C - Cm)
+        out = output(C)
+        empty = ~(I > 0)
+        out[empty] = 0.0
+        hit = ~empty
+        depth[hit] = (td / dlen)[hit]
+        return out, depth
+    # MIDA
+    if gamma > 0:
+        mip = output(colour(I))
+        acc = (1.0 - gamma) * acc + gamma * mip
+        late = ~dset & (mip[..., 3] > 0)
+        depth[late] = (tm / dlen)[late]
+    depth[dset] = (td / dlen)[dset]
+    acc[~hit_box] = 0.0
+    return acc, depth

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .. import effects
 from .desc import BACKGROUND_DEPTH, pixel_ndc, quantize_unorm16, rays_for, tf_mapping
 
 
@@ -97,6 +98,7 @@ def render_item(item, view, settings, spv=None):
     nsteps = np.where(t0 <= t1, np.floor((t1 - t0) / step) + 1, 0).astype(np.int64)
     active = nsteps > 0
     ka, kd, ks, sh = settings.ambient, settings.diffuse, settings.specular, settings.shininess
+    effect_hooks = [(e, st) for e, st in effects.active(item) if hasattr(e, "reference_shade")]
     k = 0
     while active.any():
         ii = np.nonzero(active)
@@ -124,6 +126,8 @@ def render_item(item, view, settings, spv=None):
                 ndl = np.where(ok, np.abs(np.sum(n * vw, axis=-1)), 1.0)
                 spec = np.where(ok, ndl ** sh, 0.0)
                 col = col * (ka + kd * ndl)[:, None] + ks * spec[:, None]
+            for eff, st in effect_hooks:  # the effects' FAB_HOOK_SHADE
+                col = eff.reference_shade(item, st, col, p[hit], a_raw[hit])
             hz, hy = ii[0][hit], ii[1][hit]
             A = acc[hz, hy, 3]
             acc[hz, hy, :3] += ((1 - A) * a)[:, None] * col

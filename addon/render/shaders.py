@@ -14,7 +14,7 @@ from ..errors import FabricaError
 
 SHADER_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
                           "gpu_shaders")
-_INCLUDE = re.compile(r'^\s*#include\s+"([^"]+)"\s*$', re.M)
+_INCLUDE = re.compile(r'^\s*#\s*include\s+"([^"]+)"\s*$', re.M)
 _cache: dict = {}
 compile_count = 0  # how many variants were compiled in this session (tests check reuse)
 

@@ -30,6 +30,19 @@ def _effect_settings(owner):
     return out
 
 
+def _mode_params(fs):
+    """The non-DVR mode parameters as plain numbers (see render/modes.py)."""
+    rot = None
+    sph = fs.sphere_object
+    if sph is not None:
+        rot = [list(r) for r in sph.matrix_world.to_3x3().normalized()]
+    return {"colormap": bool(fs.mip_colormap), "lmip_threshold": float(fs.lmip_threshold),
+            "mida_gamma": float(fs.mida_gamma), "demip_weight": float(fs.demip_weight),
+            "demip_material_threshold": float(fs.demip_material_threshold),
+            "sphere_weight": float(fs.sphere_weight), "sphere_front": tuple(map(float, fs.sphere_front)),
+            "sphere_back": tuple(map(float, fs.sphere_back)), "sphere_rotation": rot}
+
+
 def volume_items(depsgraph):
     items = []
     for inst in depsgraph.object_instances:
@@ -51,7 +64,8 @@ def volume_items(depsgraph):
         m = np.array(inst.matrix_world, dtype=np.float64) @ va.grid_affine
         items.append(VolumeItem(key=va.key, array=va.array, index_to_world=m, lut=lut, window=(lo, hi),
                                 opacity_scale=fs.opacity_scale, shading=fs.shading, mode=fs.mode,
-                                name=obj.name, labels=va.labels, effects=_effect_settings(fs)))
+                                name=obj.name, labels=va.labels, effects=_effect_settings(fs),
+                                mode_params=_mode_params(fs)))
     return items
 
 

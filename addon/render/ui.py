@@ -61,7 +61,28 @@ class FABRICA_PT_volume(bpy.types.Panel):
         col.prop(fs, "window_center")
         col.prop(fs, "window_width")
         lay.prop(fs, "opacity_scale")
-        lay.prop(fs, "shading")
+        if fs.mode == "DVR":
+            lay.prop(fs, "shading")
+        else:
+            col = lay.column(align=True)
+            col.prop(fs, "mip_colormap")
+            if fs.mode == "LMIP":
+                col.prop(fs, "lmip_threshold")
+            elif fs.mode == "MIDA":
+                col.prop(fs, "mida_gamma")
+            elif fs.mode in ("DEMIP", "DEMIP_SPHERE"):
+                col.prop(fs, "demip_weight")
+                col.prop(fs, "demip_material_threshold")
+            if fs.mode == "DEMIP_SPHERE":
+                col = lay.column(align=True)
+                col.prop(fs, "sphere_weight")
+                col.prop(fs, "sphere_preset")
+                row = col.row(align=True)
+                row.prop(fs, "sphere_front", text="")
+                row.prop(fs, "sphere_back", text="")
+                row = lay.row(align=True)
+                row.prop(fs, "sphere_object")
+                row.operator("fabrica.add_color_sphere", text="", icon="ADD")
         from .. import tf
         mat = vol.materials[0] if len(vol.materials) else None
         if mat and mat.node_tree and tf.RAMP_NODE in mat.node_tree.nodes:

@@ -1,0 +1,154 @@
+"""DSAT volumetric ambient occlusion (thesis 5.3): GPU vs numpy reference, caching, variants, box sums."""
+import numpy as np
+import pytest
+import bpy
+
+from helpers import add_camera, add_volume, desc_from_scene, render, set_ramp, setup_render
+
+# CT-like ramp over [-1000, 1500] HU: soft tissue faint, bone opaque
+RAMP = [(0.0, (0, 0, 0, 0)), (0.44, (0.9, 0.3, 0.25, 0.0)), (0.5, (0.9, 0.35, 0.3, 0.4)),
+        (0.56, (1.0, 0.9, 0.8, 0.7)), (0.7, (1.0, 0.95, 0.85, 1.0)), (1.0, (1, 1, 1, 1.0))]
+WINDOW = (-1000.0, 1500.0)
+
+
+def torso_scene(fab, tmp_out, n=40, size=16, vicinity="OCTANTS", all_samples=False, enabled=True, w=64, h=64):
+    from samples import phantoms
+    hu, labels, aff, meta = phantoms.torso(n)
+    obj = add_volume(fab, hu.astype(np.float32), aff, tmp_out, name="torso", scale=0.01, modality="CT")
+    set_ramp(obj, RAMP, WINDOW)
+    d = obj.data.fabrica.dsat
+    d.enabled = enabled
+    d.size = size
+    d.vicinity = vicinity
+    d.all_samples = all_samples
+    d.color = (0.7, 0.7, 0.7)
+    c = np.array(obj.matrix_world) @ aff @ np.array([*(np.array(hu.shape[::-1]) / 2 - 0.5), 1.0])
+    add_camera(tuple(c[:3] + np.array([2.4, -6.0, 2.0])), tuple(c[:3]))
+    setup_render(w, h, spv=1.0)
+    return obj
+
+
+def compare(fab, rgba, mean=1 / 255, mx=4 / 255):
+    ref, _ = fab.addon.render.reference.render(desc_from_scene(fab))
+    err = np.abs(rgba - ref)
+    assert np.isfinite(rgba).all()
+    assert err.mean() <= mean and err.max() <= mx, (err.mean() * 255, err.max() * 255)
+    print(f"DSAT vs reference: mean {err.mean() * 255:.4f}/255, max {err.max() * 255:.3f}/255")
+    return ref, err
+
+
+@pytest.mark.parametrize("vicinity,all_samples,size", [("OCTANTS", False, 8), ("OCTANTS", True, 6),
+                                                       ("BOX", False, 4), ("OCTANTS", False, 40)])
+def test_dsat_matches_reference(fab, tmp_out, vicinity, all_samples, size):
+    obj = torso_scene(fab, tmp_out, size=size, vicinity=vicinity, all_samples=all_samples)
+    rgba, _ = render(str(tmp_out / f"dsat_{vicinity}_{int(all_samples)}_{size}.png"))
+    assert rgba[..., 3].max() > 0.5, "nothing visible"
+    compare(fab, rgba)
+    if size < 40:  # the effect is really there (at 40^3 the vicinity means are mostly transparent tissue)
+        obj.data.fabrica.dsat.enabled = False
+        off, _ = render()
+        assert np.abs(off - rgba).max() > 0.03, np.abs(off - rgba).max()
+
+
+def test_dsat_darkens(fab, tmp_out):
+    obj = torso_scene(fab, tmp_out, n=64, size=8, w=192, h=192)
+    on, _ = render(str(tmp_out / "dsat_on.png"))
+    obj.data.fabrica.dsat.enabled = False
+    off, _ = render(str(tmp_out / "dsat_off.png"))
+    diff = off[..., :3] - on[..., :3]
+    assert diff.min() >= -1e-5  # only ever darkens (C = Phong - dark * Color_vic)
+    assert diff.mean() > 0.005 and diff.max() > 0.05, (diff.mean(), diff.max())
+
+
+def test_tf_change_does_not_rebuild_table(fab, tmp_out):
+    R = fab.addon.render
+    obj = torso_scene(fab, tmp_out)
+    R.derived.clear()
+    a, _ = render()
+    assert R.derived.stats["dsat"] == 1
+    uploads = R.gpu_raycast.tex_uploads
+    ramp2 = [(p, (c[0], c[1] * 0.5, c[2], min(1.0, c[3] * 1.5))) for p, c in RAMP]
+    set_ramp(obj, ramp2, (-900.0, 1400.0))
+    b, _ = render()
+    assert np.abs(a - b).max() > 0.01  # the picture (and the occlusion) changed
+    assert R.derived.stats["dsat"] == 1  # ... without rebuilding the density table
+    assert R.gpu_raycast.tex_uploads - uploads <= 1  # only the new LUT, never the table again
+    compare(fab, b)
+    # a larger vicinity that needs fewer bits builds a new table; the same bits reuse it
+    obj.data.fabrica.dsat.size = 20  # octants 11^3, still 16 bits
+    render()
+    assert R.derived.stats["dsat"] == 1
+    obj.data.fabrica.dsat.vicinity = "BOX"
+    obj.data.fabrica.dsat.size = 40  # whole box 41^3 > 65537: 15 bits
+    render()
+    assert R.derived.stats["dsat"] == 2
+
+
+def test_disabled_compiles_no_dsat(fab, tmp_out):
+    R = fab.addon.render
+    torso_scene(fab, tmp_out, enabled=False)
+    render()
+    desc = desc_from_scene(fab)
+    item = desc.volumes[0]
+    assert "dsat" not in item.effects
+    d = R.gpu_raycast.variant_defines(item, desc.settings)
+    assert not any("DSAT" in k for k in d)
+    src = R.gpu_raycast.fragment_source(d)
+    assert "dsat" not in src.lower() and "sat3_box" not in src
+    assert tuple(sorted(d.items())) in R.shaders._cache  # the variant this render compiled/used
+    bpy.data.volumes[0].fabrica.dsat.enabled = True
+    bpy.data.volumes[0].update_tag()
+    bpy.context.view_layer.update()
+    item = desc_from_scene(fab).volumes[0]
+    d = R.gpu_raycast.variant_defines(item, desc.settings)
+    assert d.get("USE_DSAT") == "1"
+    assert "dsat_shade" in R.gpu_raycast.fragment_source(d)
+    # DSAT only exists in DVR: other modes never compile it
+    item.mode = "MIP"
+    assert "USE_DSAT" not in R.gpu_raycast.variant_defines(item, desc.settings)
+
+
+def test_reference_box_sums_equal_bruteforce(fab):
+    from samples import phantoms
+    D = fab.addon.effects.dsat
+    S_ = fab.addon.effects.sat
+    hu, _, aff, _ = phantoms.torso(24)
+    arr = hu.astype(np.float32)
+    vmin, vmax = float(arr.min()), float(arr.max())
+    rng = np.random.default_rng(3)
+    for size, octants in ((10, True), (16, False), (40, True)):
+        plain = dict(D.DEFAULTS, size=size, octants=octants)
+        bits = D.bits_for(plain)
+        q, scale = S_.quantize_densities(arr, vmin, vmax, bits)
+        S = S_.sat3d_uint32(q)
+        v = np.stack([rng.integers(-1, n + 1, 200) for n in arr.shape], axis=-1)  # some outside the volume
+        lo, hi = D.boxes(v, D.half_size(size), octants)
+        sums, counts = S_.box_sum3d(S, lo, hi, bits=bits)
+        bs, bc = S_.box_sum_bruteforce(q, lo, hi)
+        assert np.array_equal(sums, bs) and np.array_equal(counts, bc)
+        # octants cover the vicinity: each has (s+1)^3 voxels when inside
+        assert lo.shape[1] == (8 if octants else 1)
+
+
+def test_bits_follow_bound(fab):
+    D = fab.addon.effects.dsat
+    assert D.bits_for({"size": 16, "octants": True}) == 16
+    assert D.bits_for({"size": 78, "octants": True}) == 16  # octants 40^3 = 64000 <= 65537
+    assert D.bits_for({"size": 40, "octants": False}) == 15  # 41^3
+    assert D.bits_for({"size": 100, "octants": False}) == 12  # 101^3
+
+
+def test_dsat_cost(fab, tmp_out):
+    """Frame time with DSAT vs Phong only (printed; llvmpipe). The table is built once, outside the timing."""
+    import time
+    obj = torso_scene(fab, tmp_out, n=64, size=16, w=256, h=256)
+    times = {}
+    for on in (True, False, True, False):
+        obj.data.fabrica.dsat.enabled = on
+        render()  # warm: compile + build
+        t = time.perf_counter()
+        render()
+        times.setdefault(on, []).append(time.perf_counter() - t)
+    on, off = min(times[True]), min(times[False])
+    print(f"DSAT frame 256^2 torso(64): {on * 1e3:.0f} ms vs Phong {off * 1e3:.0f} ms (+{(on / off - 1) * 100:.0f} %)")
+    assert on < 3.0 * off + 0.05

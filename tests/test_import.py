@@ -1,0 +1,138 @@
+"""Import through the operator (File > Import > Medical Volume): objects, metadata, errors, clean-up."""
+import os
+
+import bpy
+import numpy as np
+import pytest
+
+
+def _datablocks():
+    return (len(bpy.data.objects), len(bpy.data.volumes), len(bpy.data.materials))
+
+
+def _cache_files(fab):
+    d = fab.addon.importer.cache_dir()
+    return sorted(os.listdir(d)) if os.path.isdir(d) else []
+
+
+def _nifti(path, arr_zyx, affine_ras, dtype=np.int16):
+    import nibabel as nib
+    img = nib.Nifti1Image(np.asarray(arr_zyx).transpose(2, 1, 0).astype(dtype), affine_ras)
+    nib.save(img, str(path))
+    return path
+
+
+def test_operator_imports_nifti(fab, tmp_path):
+    arr = np.zeros((6, 7, 8), np.int16) - 1000
+    arr[3, 4, 5] = 1500
+    aff = np.diag([-0.8, -0.9, 2.5, 1.0])
+    aff[:3, 3] = (10, 20, -30)
+    p = _nifti(tmp_path / "ct.nii.gz", arr, aff)
+    r = bpy.ops.fabrica.import_volume(filepath=str(p), scale=0.01)
+    assert r == {"FINISHED"}
+    obj = bpy.context.view_layer.objects.active
+    assert obj.type == "VOLUME" and obj.data.fabrica.enabled
+    assert tuple(obj.data["fabrica_dims"]) == (8, 7, 6)
+    assert obj.data["fabrica_value_max"] == 1500
+    bpy.context.view_layer.update()
+    arrays, m, meta, labels = fab.addon.readback.volume_arrays(obj)
+    assert np.array_equal(arrays, arr.astype(np.float32))
+    # voxel (5, 4, 3) in LPS mm: RAS affine with x, y negated, then 0.01 BU per mm
+    ras = aff @ np.array([5, 4, 3, 1.0])
+    lps = ras * np.array([-1, -1, 1, 1])
+    assert np.allclose(m @ np.array([5, 4, 3, 1.0]), np.r_[lps[:3] * 0.01, 1], atol=1e-9)
+    # Blender's own volume grid sees the same transform
+    grid = obj.data.grids[0]
+    assert grid.name == "density"
+    assert np.allclose(np.array(obj.matrix_world) @ np.array(grid.matrix_object) @ np.array([5, 4, 3, 1.0]),
+                       m @ np.array([5, 4, 3, 1.0]), atol=1e-6)
+
+
+def test_import_applies_modality_preset(fab, tmp_path):
+    arr = np.zeros((4, 4, 4), np.float32)
+    p = tmp_path / "mr.npy"
+    np.save(p, arr)
+    obj, _ = fab.addon.importer.import_volume(bpy.context, str(p), modality="CT")
+    assert obj.data.fabrica.preset == "CT_SKIN_BONE"
+    lo, hi = fab.addon.tf.preset_window("CT_SKIN_BONE", 0, 1)
+    assert obj.data.fabrica.window_center == pytest.approx(lo)
+    mr = obj.data.materials[0].node_tree.nodes["Fabrica Window"]
+    assert mr.inputs["From Min"].default_value == pytest.approx(lo - hi / 2)
+
+
+def _bad_inputs(tmp_path):
+    import nibabel as nib
+    good = _nifti(tmp_path / "ok.nii.gz", np.ones((5, 5, 5)), np.eye(4))
+    data = open(good, "rb").read()
+    trunc = tmp_path / "trunc.nii.gz"
+    trunc.write_bytes(data[: len(data) // 2])
+    nan = tmp_path / "nan.npy"
+    np.save(nan, np.array([[[np.nan, 1.0], [np.inf, 2.0]]], np.float32))
+    zero = tmp_path / "zero.npy"
+    np.save(zero, np.zeros((0, 4, 4), np.float32))
+    cplx = tmp_path / "c.npy"
+    np.save(cplx, np.zeros((3, 3, 3), np.complex64))
+    boo = tmp_path / "b.npy"
+    np.save(boo, np.zeros((3, 3, 3), bool))
+    four = tmp_path / "4d.nii"
+    nib.save(nib.Nifti1Image(np.zeros((4, 4, 4, 3), np.int16), np.eye(4)), str(four))
+    return {"truncated": trunc, "zero_axis": zero, "complex": cplx, "bool": boo, "4d": four,
+            "missing": tmp_path / "nope.nii", "empty_dir": tmp_path / "emptydir"}, nan
+
+
+@pytest.mark.parametrize("case", ["truncated", "zero_axis", "complex", "bool", "4d", "missing", "empty_dir"])
+def test_bad_input_reports_and_leaves_nothing(fab, tmp_path, case):
+    cases, _ = _bad_inputs(tmp_path)
+    (tmp_path / "emptydir").mkdir(exist_ok=True)
+    before, files = _datablocks(), _cache_files(fab)
+    with pytest.raises(RuntimeError) as e:  # operator ERROR reports surface as RuntimeError in background
+        bpy.ops.fabrica.import_volume(filepath=str(cases[case]))
+    msg = str(e.value)
+    assert "Error" in msg and len(msg) > 30, msg
+    assert _datablocks() == before
+    assert _cache_files(fab) == files
+
+
+def test_nan_voxels_warn_and_import(fab, tmp_path):
+    _, nan = _bad_inputs(tmp_path)
+    obj, warnings = fab.addon.importer.import_volume(bpy.context, str(nan))
+    assert any("2 of 4 voxels" in w for w in warnings), warnings
+    arr = fab.addon.readback.volume_arrays(obj)[0]
+    assert np.isfinite(arr).all()
+
+
+def test_failure_after_vdb_write_cleans_up(fab, tmp_path, monkeypatch):
+    """A failure while creating datablocks removes the written VDB and every datablock."""
+    p = tmp_path / "v.npy"
+    np.save(p, np.ones((3, 3, 3), np.float32))
+    before, files = _datablocks(), _cache_files(fab)
+    imp = fab.addon.importer
+
+    def boom(*a, **k):
+        raise fab.addon.errors.FabricaError("simulated failure")
+    monkeypatch.setattr(imp.tf, "ensure_material", boom)
+    with pytest.raises(fab.addon.errors.FabricaError):
+        imp.import_volume(bpy.context, str(p))
+    assert _datablocks() == before and _cache_files(fab) == files
+
+
+def test_labels_imported_aligned(fab, tmp_path):
+    arr = np.zeros((5, 6, 7), np.int16)
+    lab = np.zeros((5, 6, 7), np.uint8)
+    lab[1:3, 2:4, 3:6] = 4
+    aff = np.diag([1.5, 1.5, 3.0, 1.0])
+    p = _nifti(tmp_path / "ct.nii", arr, aff)
+    pl = _nifti(tmp_path / "lab.nii", lab, aff, dtype=np.uint8)
+    obj, _ = fab.addon.importer.import_volume(bpy.context, str(p), labels_path=str(pl))
+    labels = fab.addon.readback.volume_arrays(obj)[3]
+    assert labels.dtype == np.int32 and np.array_equal(labels, lab)
+    assert obj.data["fabrica_has_labels"]
+
+
+def test_register_unregister_register(fab):
+    fab.unregister()
+    assert not hasattr(bpy.types.Scene, "fabrica")
+    assert not hasattr(bpy.ops.fabrica, "import_volume") or "import_volume" not in dir(bpy.ops.fabrica)
+    fab.register()
+    assert hasattr(bpy.types.Scene, "fabrica")
+    assert bpy.ops.fabrica.import_volume.poll() in (True, False)

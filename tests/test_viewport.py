@@ -1,0 +1,63 @@
+"""The viewport path (view_draw's image) run into an offscreen with given view matrices: there is no display
+here, so a small engine calls the same draw code inside a real render() (where the GPU may draw)."""
+import bpy
+import numpy as np
+
+from helpers import add_camera, add_volume, set_ramp, setup_render
+
+_got = {}
+
+
+class _ViewportProbe(bpy.types.RenderEngine):
+    bl_idname = "FABRICA_TEST_VIEWPORT"
+    bl_label = "viewport probe"
+    bl_use_gpu_context = True
+
+    def __init__(self, *a, **k):
+        super().__init__(*a, **k)
+
+    def render(self, depsgraph):
+        from bl_ext.user_default.fabrica.addon.render import engine
+        a = _got["args"]
+        _got["full"] = engine.draw_viewport_image(depsgraph, a["vm"], a["pm"], a["w"], a["h"], coarse=False)
+        _got["coarse"] = engine.draw_viewport_image(depsgraph, a["vm"], a["pm"], a["w"], a["h"], coarse=True)
+        r = self.begin_result(0, 0, 4, 4)
+        self.end_result(r)
+
+
+def test_viewport_image_matches_reference(fab, tmp_out):
+    from helpers import save_png
+    R = fab.addon.render
+    n = 24
+    z, y, x = np.mgrid[:n, :n, :n]
+    arr = (np.clip(1 - np.sqrt((x - 11.5) ** 2 + (y - 11.5) ** 2 + (z - 11.5) ** 2) / 10, 0, 1) * 1000)
+    obj = add_volume(fab, arr.astype(np.float32), np.eye(4), tmp_out, scale=0.1)
+    set_ramp(obj, [(0.0, (0, 0, 0, 0)), (0.3, (0.9, 0.4, 0.2, 0.0)), (1.0, (1, 0.9, 0.8, 0.8))], (0, 1000))
+    add_camera((4, -6, 3), (1.15, 1.15, 1.15))
+    setup_render(8, 8)
+    scene = bpy.context.scene
+    scene.fabrica.viewport_samples_per_voxel = 1.0
+    vm = R.desc.look_at((-3.0, -5.0, 4.0), (1.15, 1.15, 1.15))
+    pm = R.desc.perspective(0.8, 64 / 48, 0.1, 100.0)
+    _got["args"] = dict(vm=vm, pm=pm, w=64, h=48)
+    bpy.utils.register_class(_ViewportProbe)
+    try:
+        scene.render.engine = _ViewportProbe.bl_idname
+        bpy.ops.render.render()
+    finally:
+        scene.render.engine = "FABRICA"
+        bpy.utils.unregister_class(_ViewportProbe)
+    full = _got["full"]
+    save_png(full, str(tmp_out / "viewport.png"))
+    save_png(_got["coarse"], str(tmp_out / "viewport_coarse.png"))
+    dg = bpy.context.evaluated_depsgraph_get()
+    view = R.desc.View("", vm, pm, 64, 48)
+    desc = R.snapshot.snapshot(None, dg, views=[view])
+    desc.settings = R.snapshot.render_settings(scene, viewport=True)
+    ref, _ = R.reference.render(desc, view)
+    err = np.abs(full - ref)
+    assert full[..., :3].max() > 0.2
+    assert err.mean() <= 1 / 255 and err.max() <= 4 / 255, (err.mean() * 255, err.max() * 255)
+    # navigating: half resolution, nearest-upscaled, still the same picture roughly
+    assert _got["coarse"].shape == full.shape
+    assert np.abs(_got["coarse"] - full).mean() < 0.05

@@ -1,0 +1,119 @@
+"""`make demo`: generate the sample phantoms, import them through Fabrica's import path, save out/demo.blend,
+and render the gallery (docs/gallery/*.png) with the Fabrica engine.
+
+Runs headless with the bpy module; the built extension zip (env FABRICA_ZIP) is installed into a temporary
+user folder exactly as a user (or a render-farm worker) would install it.
+"""
+import math
+import os
+import sys
+import tempfile
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="fabrica-demo-"))
+
+import bpy  # noqa: E402
+import numpy as np  # noqa: E402
+from mathutils import Vector  # noqa: E402
+
+bpy.utils.expose_bundled_modules()
+OUT = os.path.join(ROOT, "out")
+GALLERY = os.path.join(ROOT, "docs", "gallery")
+SIZE = int(os.environ.get("FABRICA_DEMO_SIZE", "128"))
+RES = int(os.environ.get("FABRICA_DEMO_RES", "512"))
+
+
+def install():
+    import glob
+    z = os.environ.get("FABRICA_ZIP") or sorted(glob.glob(os.path.join(ROOT, "dist", "fabrica-*.zip")))[-1]
+    r = bpy.ops.extensions.package_install_files(filepath=z, repo="user_default", enable_on_install=True)
+    assert r == {"FINISHED"}, r
+    import importlib
+    return importlib.import_module("bl_ext.user_default.fabrica")
+
+
+def camera_for(obj, direction=(0.25, -1.0, 0.3), distance=2.6, lens=50):
+    bpy.context.view_layer.update()
+    corners = [obj.matrix_world @ Vector(c) for c in obj.bound_box]
+    centre = sum(corners, Vector()) / 8
+    radius = max((c - centre).length for c in corners)
+    d = Vector(direction).normalized()
+    scene = bpy.context.scene
+    cam = scene.camera
+    if cam is None:
+        cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
+        scene.collection.objects.link(cam)
+        scene.camera = cam
+    cam.data.lens = lens
+    cam.location = centre - d * radius * distance
+    cam.rotation_euler = d.to_track_quat("-Z", "Z").to_euler()
+    cam.data.clip_start, cam.data.clip_end = radius * 0.05, radius * 20
+    return cam
+
+
+def render_still(path):
+    scene = bpy.context.scene
+    scene.render.filepath = path
+    scene.render.image_settings.media_type = "IMAGE"
+    scene.render.image_settings.file_format = "PNG"
+    scene.render.image_settings.color_mode = "RGBA" if scene.render.film_transparent else "RGB"
+    t = time.perf_counter()
+    bpy.ops.render.render(write_still=True)
+    return time.perf_counter() - t
+
+
+def main():
+    fab = install()
+    from samples import generate
+    sample_dir = os.path.join(OUT, "samples")
+    t0 = time.perf_counter()
+    files = generate.main(sample_dir, n=SIZE)
+    print(f"samples generated in {time.perf_counter() - t0:.1f} s: {sample_dir}")
+    bpy.ops.wm.read_homefile(use_empty=True)
+    scene = bpy.context.scene
+    scene.render.engine = "FABRICA"
+    scene.render.resolution_x = scene.render.resolution_y = RES
+    scene.render.resolution_percentage = 100
+    scene.view_settings.view_transform = "Standard"
+    scene.world = bpy.data.worlds.new("World")
+    scene.world.color = (0.02, 0.022, 0.028)
+    scene.fabrica.samples_per_voxel = 2.0
+    imp = fab.addon.importer
+    spec = [  # (file, labels, modality, preset, name)
+        ("shepp_logan.nii.gz", None, "CT", "CT_SKIN_BONE", "CT Head Phantom"),
+        ("torso.nii.gz", "torso_labels.nii.gz", "CT", "CT_BONE", "Torso"),
+        ("mri_head.nii.gz", None, "MR", "MRI_T1_HEAD", "MRI Head"),
+        ("vessels.nii.gz", None, "CT", "CT_ANGIO", "Vessels"),
+    ]
+    objs = {}
+    for i, (f, lab, mod, preset, name) in enumerate(spec):
+        p = os.path.join(sample_dir, f)
+        obj, warns = imp.import_volume(bpy.context, p, modality=mod, preset=preset, name=name,
+                                       directory=os.path.join(OUT, "fabrica_cache"),
+                                       labels_path=os.path.join(sample_dir, lab) if lab else None)
+        for w in warns:
+            print("warning:", w)
+        obj.location.x = i * 4.0
+        objs[name] = obj
+        print(f"imported {name}: {tuple(obj.data['fabrica_dims'])}, timings {imp.timings}")
+    os.makedirs(GALLERY, exist_ok=True)
+    times = {}
+    for name, obj in objs.items():
+        for o in objs.values():
+            o.data.fabrica.enabled = o is obj
+        camera_for(obj)
+        key = name.lower().replace(" ", "_")
+        times[key] = render_still(os.path.join(GALLERY, f"{key}.png"))
+        print(f"rendered {key}: {times[key]:.2f} s")
+    for o in objs.values():
+        o.data.fabrica.enabled = True
+    camera_for(objs["CT Head Phantom"])
+    blend = os.path.join(OUT, "demo.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=blend)
+    print(f"saved {blend}; gallery in {GALLERY}")
+
+
+if __name__ == "__main__":
+    main()

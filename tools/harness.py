@@ -1,0 +1,313 @@
+"""Shared set-up for tools/bench.py and tools/report.py (and any later measuring script).
+
+Importing this module does what tests/conftest.py does, before bpy is imported: point BLENDER_USER_RESOURCES
+at a temp dir, import bpy, expose Blender's bundled modules, install the built extension zip (env FABRICA_ZIP,
+else ``make -s build``) and enable it. ``FAB`` is the installed package ``bl_ext.user_default.fabrica``.
+
+Scene helpers build scenes the way a user does (VDB written, imported through addon.importer, a camera, the
+FABRICA engine) and render through ``bpy.ops.render.render()``. ``in_gpu_context(fn)`` runs ``fn(depsgraph)``
+inside a RenderEngine with a GPU context (a tiny engine registered here) for timing the core alone.
+"""
+from __future__ import annotations
+
+import glob
+import math
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+OUT = ROOT / "out" / "bench"
+OUT.mkdir(parents=True, exist_ok=True)
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))  # for samples.phantoms
+
+_user = tempfile.mkdtemp(prefix="fabrica-bench-user-")
+os.environ["BLENDER_USER_RESOURCES"] = _user
+
+import bpy  # noqa: E402  (after BLENDER_USER_RESOURCES)
+import numpy as np  # noqa: E402
+
+bpy.utils.expose_bundled_modules()
+
+
+def _zip_path():
+    z = os.environ.get("FABRICA_ZIP")
+    if z and Path(z).exists():
+        return Path(z)
+    subprocess.run(["make", "-s", "build"], cwd=ROOT, check=True)
+    return Path(sorted(glob.glob(str(ROOT / "dist" / "fabrica-*.zip")))[-1])
+
+
+def _install():
+    z = _zip_path()
+    r = bpy.ops.extensions.package_install_files(filepath=str(z), repo="user_default", enable_on_install=True)
+    if r != {"FINISHED"}:
+        raise RuntimeError(f"installing {z} failed: {r}")
+    import importlib
+    return importlib.import_module("bl_ext.user_default.fabrica"), z
+
+
+FAB, ZIP = _install()
+
+
+# ------------------------------------------------------------------------------------------- machine
+def machine_info():
+    info = {"nproc": os.cpu_count(), "python": platform.python_version(), "bpy": bpy.app.version_string,
+            "platform": platform.platform(), "zip": str(ZIP)}
+    try:
+        info["load_avg_1min_at_start"] = os.getloadavg()[0]
+    except OSError:
+        pass
+    try:
+        with open("/proc/cpuinfo") as f:
+            info["cpu"] = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), "?")
+    except OSError:
+        pass
+    try:
+        with open("/proc/meminfo") as f:
+            info["mem_gib"] = round(int(f.readline().split()[1]) / 2 ** 20, 1)
+    except OSError:
+        pass
+    return info
+
+
+def gpu_info():
+    """Vendor/renderer strings, read inside a GPU context."""
+    def fn(_dg):
+        import gpu
+        return {"vendor": gpu.platform.vendor_get(), "renderer": gpu.platform.renderer_get(),
+                "version": gpu.platform.version_get(), "backend": gpu.platform.backend_type_get()}
+    try:
+        return in_gpu_context(fn)
+    except Exception as e:  # noqa: BLE001
+        return {"error": str(e)}
+
+
+def maxrss_mib():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def current_rss_mib():
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
+    except OSError:
+        return float("nan")
+
+
+# ------------------------------------------------------------------------------------------- timing
+def timed(fn, *a, **kw):
+    t0 = time.perf_counter()
+    r = fn(*a, **kw)
+    return time.perf_counter() - t0, r
+
+
+def repeat(fn, reps=5, warmup=1):
+    """Run fn() warmup + reps times; returns (median seconds, list of the timed runs, last result)."""
+    res = None
+    for _ in range(warmup):
+        res = fn()
+    times = []
+    for _ in range(reps):
+        t, res = timed(fn)
+        times.append(t)
+    return float(np.median(times)), times, res
+
+
+# ------------------------------------------------------------------------------------------- scenes
+def fresh():
+    bpy.ops.wm.read_homefile(use_empty=True)
+    FAB.addon.render.gpu_raycast.clear()
+    FAB.addon.render.derived.clear()
+
+
+def add_volume(array, affine, directory, name="vol", preset="CT_SKIN_BONE", scale=0.01, labels=None,
+               modality="CT"):
+    """Write (nz, ny, nx) ``array`` with ``affine`` (index -> mm) as a VDB and import it like a user would."""
+    V = FAB.addon.volume
+    vol = V.finalize(np.asarray(array), np.asarray(affine, float), {"modality": modality, "format": "bench"})
+    path = os.path.join(str(directory), f"{name}.vdb")
+    FAB.addon.vdb_io.write_vdb(path, vol, labels)
+    obj, _ = FAB.addon.importer.import_volume(bpy.context, path, fmt="vdb", scale=scale, name=name,
+                                              preset=preset, directory=str(directory))
+    bpy.context.view_layer.update()
+    return obj
+
+
+def volume_box_world(obj, shape):
+    """Centre and bounding radius (Blender units) of a volume object of array shape (nz, ny, nx)."""
+    nz, ny, nx = shape
+    M = np.array(obj.matrix_world) @ np.array(
+        FAB.addon.readback.read_cached(FAB.addon.readback.vdb_path(obj.data)).grid_affine)
+    corners = np.array([[i, j, k, 1.0] for i in (-0.5, nx - 0.5) for j in (-0.5, ny - 0.5) for k in (-0.5, nz - 0.5)])
+    w = (M @ corners.T).T[:, :3]
+    c = w.mean(axis=0)
+    return c, float(np.linalg.norm(w - c, axis=1).max())
+
+
+def add_camera(location, target, lens=50.0, clip=(0.01, 1000.0)):
+    from mathutils import Vector
+    scene = bpy.context.scene
+    cam_data = bpy.data.cameras.new("cam")
+    cam = bpy.data.objects.new("cam", cam_data)
+    scene.collection.objects.link(cam)
+    cam.location = location
+    d = Vector(target) - Vector(location)
+    cam.rotation_euler = d.to_track_quat("-Z", "Y").to_euler()
+    cam_data.clip_start, cam_data.clip_end = clip
+    cam_data.lens = lens
+    scene.camera = cam
+    bpy.context.view_layer.update()
+    return cam
+
+
+def frame_camera(obj, shape, direction=(0.45, -1.0, 0.35), fill=0.95, lens=50.0):
+    """A perspective camera looking at the volume's centre from ``direction`` with its bounding sphere filling
+    ``fill`` of the (square) image. Returns (camera, dict with position/target/up/fov in Blender units)."""
+    c, r = volume_box_world(obj, shape)
+    d = np.asarray(direction, float)
+    d /= np.linalg.norm(d)
+    fov = 2 * math.atan(18.0 / lens)  # sensor 36 mm, horizontal fit (square image: vertical too)
+    dist = r / math.sin(fov / 2 * fill)
+    loc = c + d * dist
+    cam = add_camera(tuple(loc), tuple(c), lens=lens, clip=(max(1e-3, dist - 1.5 * r), dist + 1.5 * r))
+    up = np.array(cam.matrix_world)[:3, 1]
+    return cam, {"position": loc.tolist(), "target": c.tolist(), "up": up.tolist(), "fov_deg": math.degrees(fov),
+                 "distance": dist, "radius": r}
+
+
+def setup_render(width=512, height=512, spv=1.0, jitter=False, transparent=False, world=(0.0, 0.0, 0.0)):
+    scene = bpy.context.scene
+    scene.render.engine = "FABRICA"
+    scene.render.resolution_x, scene.render.resolution_y = width, height
+    scene.render.resolution_percentage = 100
+    scene.render.film_transparent = transparent
+    scene.view_settings.view_transform = "Standard"
+    scene.fabrica.samples_per_voxel = spv
+    scene.fabrica.jitter = jitter
+    if scene.world is None:
+        scene.world = bpy.data.worlds.new("World")
+    scene.world.color = world
+    scene.view_layers[0].use_pass_z = True
+
+
+def render():
+    """F12 through the real engine (no file written). Returns (seconds of bpy.ops.render.render(), engine's own
+    seconds, rgba (H, W, 4) linear premultiplied, bottom row first)."""
+    eng = FAB.addon.render.engine
+    eng.last_result.clear()
+    t0 = time.perf_counter()
+    r = bpy.ops.render.render()
+    t = time.perf_counter() - t0
+    if r != {"FINISHED"} or eng.last_result.get("Combined") is None:
+        raise RuntimeError(f"render failed: {r} (see the console for the engine's report)")
+    return t, float(eng.last_stats.get("seconds", float("nan"))), np.array(eng.last_result["Combined"])
+
+
+def render_times(reps=5, warmup=1):
+    """Median of ``reps`` renders after ``warmup``: (median op seconds, median engine seconds, op times, rgba)."""
+    for _ in range(warmup):
+        render()
+    ops, engs, rgba = [], [], None
+    for _ in range(reps):
+        t, te, rgba = render()
+        ops.append(t)
+        engs.append(te)
+    return float(np.median(ops)), float(np.median(engs)), ops, rgba
+
+
+# ------------------------------------------------------------------------------- GPU context for the core
+_gpu_job = {}
+
+
+class BenchGPUEngine(bpy.types.RenderEngine):
+    """Runs one Python callable inside render() (where the gpu module may draw); writes no image."""
+    bl_idname = "FABRICA_BENCH_GPU"
+    bl_label = "Fabrica bench GPU context"
+    bl_use_gpu_context = True
+    bl_use_preview = False
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+
+    def render(self, depsgraph):
+        fn = _gpu_job.get("fn")
+        try:
+            _gpu_job["result"] = fn(depsgraph)
+        except BaseException as e:  # noqa: BLE001 - re-raised outside the render call
+            _gpu_job["error"] = e
+
+
+bpy.utils.register_class(BenchGPUEngine)
+
+
+def in_gpu_context(fn):
+    """Run fn(depsgraph) inside a GPU-context RenderEngine.render(); return its result (or raise its error)."""
+    scene = bpy.context.scene
+    old = scene.render.engine
+    if scene.camera is None:  # render() needs a camera even though this engine ignores it
+        add_camera((0, -5, 0), (0, 0, 0))
+    _gpu_job.clear()
+    _gpu_job["fn"] = fn
+    scene.render.engine = BenchGPUEngine.bl_idname
+    try:
+        bpy.ops.render.render()
+    finally:
+        scene.render.engine = old
+    if "error" in _gpu_job:
+        raise _gpu_job["error"]
+    return _gpu_job.get("result")
+
+
+def scene_desc(depsgraph=None):
+    """The SceneDesc and the camera View the engine would build for the active camera."""
+    dg = depsgraph or bpy.context.evaluated_depsgraph_get()
+    snap = FAB.addon.render.snapshot
+    view = snap.camera_view(None, dg)
+    return snap.snapshot(None, dg, views=[view]), view
+
+
+def core_times(spv, reps=5, warmup=1):
+    """Median seconds of gpu_raycast.render_item (shader draw + read-back; textures/shaders cached after the
+    warm-up) and of frame.render_view (+ compositing) for the first volume, inside a GPU context."""
+    def fn(dg):
+        desc, view = scene_desc(dg)
+        gr, fr = FAB.addon.render.gpu_raycast, FAB.addon.render.frame
+        item = desc.volumes[0]
+        t_item, _, _ = repeat(lambda: gr.render_item(item, view, desc.settings, spv=spv), reps, warmup)
+        t_view, _, out = repeat(lambda: fr.render_view(desc, view, spv=spv), reps, warmup)
+        return t_item, t_view, out[0]
+    return in_gpu_context(fn)
+
+
+# ------------------------------------------------------------------------------------------- images
+def srgb(x):
+    x = np.clip(x, 0, 1)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+
+
+def save_png(rgba, path, bottom_first=True):
+    """Linear RGBA -> sRGB PNG with the bundled OpenImageIO."""
+    import OpenImageIO as oiio
+    a = np.asarray(rgba, np.float64)
+    if bottom_first:
+        a = a[::-1]
+    img = np.ascontiguousarray(srgb(a).astype(np.float32))
+    if img.shape[-1] == 4:
+        img[..., 3] = np.clip(a[..., 3], 0, 1)
+    h, w, c = img.shape
+    out = oiio.ImageOutput.create(str(path))
+    out.open(str(path), oiio.ImageSpec(w, h, c, "uint8"))
+    out.write_image(img)
+    out.close()
+
+
+def rmse_max(a, b):
+    d = np.asarray(a, np.float64)[..., :3] - np.asarray(b, np.float64)[..., :3]
+    return float(np.sqrt(np.mean(d * d))), float(np.abs(d).max())
