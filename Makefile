@@ -20,7 +20,7 @@ validate: setup
 	$(PY) $(BLENDER_EXT) validate . --valid-tags=$(VALID_TAGS)
 
 test: build
-	FABRICA_ZIP=$(ZIP) $(PY) -m pytest -q tests $(PYTEST_ARGS)
+	FABRICA_ZIP=$(ZIP) $(PY) -m pytest -c tests/pytest.ini -q tests $(PYTEST_ARGS)
 
 demo: build
 	FABRICA_ZIP=$(ZIP) $(PY) tools/demo.py

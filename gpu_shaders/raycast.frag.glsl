@@ -9,6 +9,7 @@
 // Effects add their includes and fill the hooks below (each hook is a no-op unless defined):
 //   FAB_HOOK_DECL      declarations at file scope
 //   FAB_HOOK_SHADE(col, p, t, grad)   modify the shaded colour of a sample
+//   FAB_HOOK_COMPOSITED(acc, t, dlen) after a DVR sample was composited into acc (e.g. VOM depth)
 //   FAB_HOOK_END(acc)  after the march, before writing
 
 #include "common.glsl"
@@ -60,6 +61,9 @@ vec3 fab_shade(vec3 col, vec3 grad, vec3 view_world)
 
 #ifndef FAB_HOOK_SHADE
 #  define FAB_HOOK_SHADE(col, p, t, grad)
+#endif
+#ifndef FAB_HOOK_COMPOSITED
+#  define FAB_HOOK_COMPOSITED(acc, t, dlen)
 #endif
 #ifndef FAB_HOOK_END
 #  define FAB_HOOK_END(acc)
@@ -119,6 +123,7 @@ void main()
         if (depth == BACKGROUND_DEPTH && acc.a >= u_depth_opacity) {
           depth = t / dlen;
         }
+        FAB_HOOK_COMPOSITED(acc, t, dlen);
         if (acc.a > u_ert) {
           break;
         }

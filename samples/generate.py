@@ -52,9 +52,9 @@ def main(out_dir="out/samples", n=128):
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written = []
-    a, aff, meta = phantoms.shepp_logan_3d(n)
+    a, aff, meta = phantoms.shepp_logan_3d(n, antialias=True)
     written.append(write_nifti(out / "shepp_logan.nii.gz", a, aff, meta))
-    a, aff, meta = phantoms.mri_head(n)
+    a, aff, meta = phantoms.mri_head(n, antialias=True)
     written.append(write_nifti(out / "mri_head.nii.gz", a, aff, meta))
     hu, labels, aff, meta = phantoms.torso(n)
     written.append(write_nifti(out / "torso.nii.gz", hu, aff, {k: v for k, v in meta.items()

@@ -172,28 +172,45 @@ def _marker_meta(aff, scale, centre_ph, radius_ph, value):
             "where": "patient left-anterior-superior, on the outer surface of the head"}
 
 
-def shepp_logan_3d(n=128, spacing=None):
+def _supersampled(fn, X1, Y1, Z1, k0, k1, antialias):
+    """fn(X, Y, Z) -> float32 slab; with antialias, the mean over 2x2x2 sub-voxel positions (partial-volume
+    effect of a real scanner: smooth edges instead of voxel terraces in gradient-shaded renders)."""
+    X, Y, Z = X1[None, None, :], Y1[None, :, None], Z1[k0:k1, None, None]
+    if not antialias:
+        return fn(X, Y, Z)
+    hx, hy, hz = (abs(float(a[1] - a[0])) / 4 if len(a) > 1 else 0.0 for a in (X1, Y1, Z1))
+    acc = None
+    for sx in (-hx, hx):
+        for sy in (-hy, hy):
+            for sz in (-hz, hz):
+                v = fn(X + sx, Y + sy, Z + sz)
+                acc = v if acc is None else acc + v
+    return acc * np.float32(0.125)
+
+
+def shepp_logan_3d(n=128, spacing=None, antialias=False):
     """3D modified Shepp-Logan head as CT: int16 HU, shape (n, n, n), isotropic ``spacing`` mm.
 
     Default spacing 290/n mm makes the skull 200 mm wide (x), 267 mm long (y), 235 mm tall (z).
     Values: air -1000, skull +1200, brain 35, ventricles 5, lesions 70 (105 where two overlap), and a dense bead
     (``CT_MARKER_HU`` = 2000) centred on the skull's outer surface at the patient's left-anterior-superior
     (``meta['marker']``): the table itself is only subtly asymmetric, the bead makes flips obvious.
-    No noise (analytic).
+    No noise (analytic). ``antialias`` averages 2x2x2 sub-voxel samples (partial-volume edges).
     """
     n = int(n)
     aff, X1, Y1, Z1, scale = _sl_axes(n, spacing)
     out = np.empty((n, n, n), np.int16)
     mc = _marker_centre()
-    X, Y = X1[None, None, :], Y1[None, :, None]
-    for k0, k1 in _slabs(out.shape):
-        Z = Z1[k0:k1, None, None]
-        hu = np.full((k1 - k0, n, n), -1000.0, np.float32)
+
+    def slab(X, Y, Z):
+        hu = np.full(np.broadcast_shapes(X.shape, Y.shape, Z.shape), -1000.0, np.float32)
         for e, add in zip(SHEPP_LOGAN_MODIFIED, _SL_HU):
             hu[_ellipsoid_q(X, Y, Z, e) <= 1.0] += add
         bead = (X - mc[0]) ** 2 + (Y - mc[1]) ** 2 + (Z - mc[2]) ** 2 <= _SL_MARKER_RADIUS ** 2
         hu[bead] = CT_MARKER_HU
-        out[k0:k1] = np.rint(hu).astype(np.int16)
+        return hu
+    for k0, k1 in _slabs(out.shape):
+        out[k0:k1] = np.rint(_supersampled(slab, X1, Y1, Z1, k0, k1, antialias)).astype(np.int16)
     meta = {
         "modality": "CT", "units": "HU",
         "description": "3D modified Shepp-Logan head phantom in HU (air -1000, skull 1200, brain 35, "
@@ -206,7 +223,7 @@ def shepp_logan_3d(n=128, spacing=None):
     return out, aff, meta
 
 
-def mri_head(n=128, seed=0, spacing=None):
+def mri_head(n=128, seed=0, spacing=None, antialias=False):
     """T1-weighted-like MR head on the Shepp-Logan geometry: uint16, shape (n, n, n), modality 'MR'.
 
     Layers from outside in: air ~0 (Rician noise floor), skin 350, scalp fat 800, skull 60 (dark),
@@ -221,12 +238,10 @@ def mri_head(n=128, seed=0, spacing=None):
     out = np.empty((n, n, n), np.uint16)
     scalp_grow = 1.07
     mc = _marker_centre(scalp_grow)
-    X, Y = X1[None, None, :], Y1[None, :, None]
     sigma = 10.0
-    for k0, k1 in _slabs(out.shape):
-        Z = Z1[k0:k1, None, None]
-        shape = (k1 - k0, n, n)
-        s = np.zeros(shape, np.float32)
+
+    def slab(X, Y, Z):
+        s = np.zeros(np.broadcast_shapes(X.shape, Y.shape, Z.shape), np.float32)
         q_scalp = _ellipsoid_q(X, Y, Z, skull, scalp_grow)
         s[q_scalp <= 1.0] = 350.0
         s[_ellipsoid_q(X, Y, Z, skull, 1.035) <= 1.0] = 800.0
@@ -248,6 +263,10 @@ def mri_head(n=128, seed=0, spacing=None):
         bead = (X - mc[0]) ** 2 + (Y - mc[1]) ** 2 + (Z - mc[2]) ** 2 <= _SL_MARKER_RADIUS ** 2
         s[bead] = MR_MARKER_VALUE
         s *= (1.0 + 0.04 * Z).astype(np.float32)  # a mild receive-coil bias field along z
+        return s
+    for k0, k1 in _slabs(out.shape):
+        shape = (k1 - k0, n, n)
+        s = _supersampled(slab, X1, Y1, Z1, k0, k1, antialias)
         re = s + _noise(rng, shape, sigma)
         im = _noise(rng, shape, sigma)
         out[k0:k1] = np.rint(np.sqrt(re * re + im * im)).astype(np.uint16)

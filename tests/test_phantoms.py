@@ -262,7 +262,7 @@ def test_generate_writes_nifti_round_trip(tmp_path):
         img = nib.load(str(tmp_path / name))
         return np.asarray(img.dataobj).transpose(2, 1, 0), ras_to_lps @ img.affine, img
     a, aff, img = load("shepp_logan.nii.gz")
-    a0, aff0, _ = phantoms.shepp_logan_3d(32)
+    a0, aff0, _ = phantoms.shepp_logan_3d(32, antialias=True)
     assert np.array_equal(a, a0) and np.allclose(aff, aff0) and a.dtype == np.int16
     assert nib.aff2axcodes(img.affine) == ("L", "P", "S")
     l, laff, limg = load("torso_labels.nii.gz")
@@ -282,3 +282,18 @@ def test_generators_are_fast():
         if dt > 5.0:  # the budget is 2 s on 2 cores; allow a loaded test machine some slack
             slow[name] = dt
     assert not slow, slow
+
+
+def test_antialias_is_partial_volume_of_the_same_phantom():
+    """The anti-aliased head is the sub-voxel mean of the sharp one: same interior values, smooth edges."""
+    sharp = phantoms.shepp_logan_3d(48)[0].astype(np.float64)
+    aa = phantoms.shepp_logan_3d(48, antialias=True)[0].astype(np.float64)
+    interior = np.ones_like(sharp, bool)
+    for ax in range(3):  # voxels whose 6 neighbours share their value keep it exactly
+        for sh in (-1, 1):
+            interior &= np.roll(sharp, sh, axis=ax) == sharp
+    # (a sub-voxel sample may still cross a surface that passes a voxel diagonally: allow a few)
+    assert np.mean(aa[interior] == sharp[interior]) > 0.995
+    edges = ~interior
+    assert np.mean(aa[edges] != sharp[edges]) > 0.3   # edges take intermediate values
+    assert aa.min() >= sharp.min() and aa.max() <= sharp.max()

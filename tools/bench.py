@@ -71,30 +71,52 @@ def write_nifti(path, arr_zyx, spacing):
     nib.save(img, str(path))
 
 
-def split_import(path, directory):
+def split_import(path, directory, memory=False):
     """The import's steps timed one by one with the same calls the importer makes:
     read (addon.readers.read_volume), convert (astype float32 + transpose to the (x, y, z) C array that
-    copyFromArray needs), grid (FloatGrid.copyFromArray), file (openvdb.write). Returns a dict of seconds."""
+    copyFromArray needs), grid (FloatGrid.copyFromArray), file (openvdb.write). Returns a dict of seconds.
+    memory=True adds, after each step, the process's peak RSS so far above the RSS before the first step (MiB;
+    run it in a fresh process: freed memory that the allocator keeps would hide later growth)."""
     vdb = FAB.addon.vdb_io.openvdb()
     t = {}
-    t0 = time.perf_counter()
-    vol = FAB.addon.readers.read_volume(str(path))
-    t1 = time.perf_counter()
-    dens = vol.array.astype(np.float32, copy=False)
-    xyz = np.ascontiguousarray(dens.transpose(2, 1, 0))
-    t2 = time.perf_counter()
-    g = vdb.FloatGrid(background=float(dens.min()))
-    g.copyFromArray(xyz)
-    g.transform = FAB.addon.vdb_io._transform(vdb, vol.affine)
-    g.name = "density"
-    t3 = time.perf_counter()
+    mem = {}
+    state = {}
+
+    def step(name, fn):
+        ts = time.perf_counter()
+        fn()
+        t[name] = time.perf_counter() - ts
+        if memory:  # cumulative: the process's peak RSS so far above the RSS before the first step
+            mem[f"mem_{name}_peak_mib"] = H.peak_rss_mib() - state["rss0"]
+
+    if memory:
+        gc.collect()
+        H.reset_peak_rss()
+        state["rss0"] = H.current_rss_mib()
+    def read():
+        state["vol"] = FAB.addon.readers.read_volume(str(path))
+
+    def convert():
+        state["dens"] = state["vol"].array.astype(np.float32, copy=False)
+        state["xyz"] = np.ascontiguousarray(state["dens"].transpose(2, 1, 0))
+
+    def grid():
+        g = vdb.FloatGrid(background=float(state["dens"].min()))
+        g.copyFromArray(state["xyz"])
+        g.transform = FAB.addon.vdb_io._transform(vdb, state["vol"].affine)
+        g.name = "density"
+        state["g"] = g
+
     out = os.path.join(str(directory), "split.vdb")
-    vdb.write(out, grids=[g])
-    t4 = time.perf_counter()
-    t.update(read=t1 - t0, convert=t2 - t1, grid=t3 - t2, file=t4 - t3, total=t4 - t0,
-             vdb_mib=os.path.getsize(out) / 2 ** 20)
+    step("read", read)
+    step("convert", convert)
+    step("grid", grid)
+    step("file", lambda: vdb.write(out, grids=[state["g"]]))
+    t["total"] = sum(t[k] for k in ("read", "convert", "grid", "file"))
+    t["vdb_mib"] = os.path.getsize(out) / 2 ** 20
+    t.update(mem)
     os.unlink(out)
-    del vol, dens, xyz, g
+    state.clear()
     return t
 
 
@@ -115,6 +137,9 @@ def import_once(path, directory):
 def import_memory_child(path):
     """Run in a fresh process: one import with tracemalloc on; peak Python allocations and the RSS peak."""
     d = tempfile.mkdtemp(prefix="fabrica-bench-mem-")
+    tiny = os.path.join(d, "tiny.nii")  # first-use costs (openvdb, Blender's volume code) out of the measurement
+    write_nifti(tiny, np.full((8, 8, 8), -1000, np.int16), [1.0, 1.0, 1.0])
+    import_once(tiny, d)
     gc.collect()
     rss0 = H.current_rss_mib()
     maxrss0 = H.maxrss_mib()
@@ -129,9 +154,17 @@ def import_memory_child(path):
                                   "rss_peak_delta_mib": maxrss1 - rss0, "timings_traced": t}))
 
 
-def run_child_memory(path):
+def split_memory_child(path):
+    """Run in a fresh process: the split steps with the cumulative peak RSS after each."""
+    d = tempfile.mkdtemp(prefix="fabrica-bench-mem-")
+    steps = split_import(path, d, memory=True)
+    shutil.rmtree(d, ignore_errors=True)
+    print("RESULT " + json.dumps({k: v for k, v in steps.items() if k.startswith("mem_")}))
+
+
+def run_child_memory(path, flag="--import-one"):
     env = dict(os.environ)
-    p = subprocess.run([sys.executable, __file__, "--import-one", str(path)], capture_output=True, text=True,
+    p = subprocess.run([sys.executable, __file__, flag, str(path)], capture_output=True, text=True,
                        env=env, timeout=900)
     for ln in p.stdout.splitlines():
         if ln.startswith("RESULT "):
@@ -188,6 +221,8 @@ def bench_import(res, quick):
         res[f"{p}_rss_peak_delta_mib"] = mem["rss_peak_delta_mib"]
         res[f"{p}_peak_over_int16_bytes"] = mem["rss_peak_delta_mib"] * 2 ** 20 / nbytes
         res[f"{p}_fresh_process_total_s"] = mem["timings_traced"]["total"]
+        for k, v in run_child_memory(path, "--split-one").items():
+            res[f"{p}_split_{k}"] = v
         os.unlink(path)
     shutil.rmtree(work, ignore_errors=True)
 
@@ -468,7 +503,12 @@ def write_docs(res, meta, quick):
             ("peak Python allocations, tracemalloc (MiB)", "import_{k}_tracemalloc_peak_mib", 0),
             ("RSS peak above pre-import RSS (MiB)", "import_{k}_rss_peak_delta_mib", 0),
             ("RSS peak / int16 voxel bytes", "import_{k}_peak_over_int16_bytes", 1),
-            ("import total in a fresh process, traced (s)", "import_{k}_fresh_process_total_s", 2)]
+            ("import total in a fresh process, traced (s)", "import_{k}_fresh_process_total_s", 2),
+            ("split, fresh process: peak RSS so far above start, after read (MiB)",
+             "import_{k}_split_mem_read_peak_mib", 0),
+            ("  after convert (MiB)", "import_{k}_split_mem_convert_peak_mib", 0),
+            ("  after copyFromArray (MiB)", "import_{k}_split_mem_grid_peak_mib", 0),
+            ("  after openvdb.write (MiB)", "import_{k}_split_mem_file_peak_mib", 0)]
     for label, pat, nd in rows:
         L.append(f"| {label} | {fmt(g(pat.format(k='256'), 'n/a'), nd)} | {fmt(g(pat.format(k='512'), 'n/a'), nd)} |")
     L.append("")
@@ -573,10 +613,14 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--import-one")
+    ap.add_argument("--split-one")
     ap.add_argument("--only", choices=["import", "dvr"])
     a = ap.parse_args()
     if a.import_one:
         import_memory_child(a.import_one)
+        return
+    if a.split_one:
+        split_memory_child(a.split_one)
         return
     t0 = time.time()
     meta = {"machine": H.machine_info(), "gpu": H.gpu_info(), "date": time.strftime("%Y-%m-%d %H:%M"),

@@ -64,6 +64,23 @@ def render_still(path):
     return time.perf_counter() - t
 
 
+def strip(paths, out, height=256):
+    """Place images side by side (downscaled to `height`) into one PNG for the README."""
+    import OpenImageIO as oiio
+    tiles = []
+    for p in paths:
+        buf = oiio.ImageBuf(p)
+        spec = buf.spec()
+        w = int(round(spec.width * height / spec.height))
+        small = oiio.ImageBufAlgo.resize(buf, roi=oiio.ROI(0, w, 0, height, 0, 1, 0, 3))
+        tiles.append(np.asarray(small.get_pixels(oiio.FLOAT))[..., :3])
+    img = np.concatenate(tiles, axis=1).astype(np.float32)
+    o = oiio.ImageOutput.create(out)
+    o.open(out, oiio.ImageSpec(img.shape[1], img.shape[0], 3, "uint8"))
+    o.write_image(np.ascontiguousarray(img))
+    o.close()
+
+
 def main():
     fab = install()
     from samples import generate
@@ -100,13 +117,47 @@ def main():
         print(f"imported {name}: {tuple(obj.data['fabrica_dims'])}, timings {imp.timings}")
     os.makedirs(GALLERY, exist_ok=True)
     times = {}
-    for name, obj in objs.items():
+
+    def shot(key, obj, setup=None, direction=(0.25, -1.0, 0.3)):
         for o in objs.values():
             o.data.fabrica.enabled = o is obj
-        camera_for(obj)
-        key = name.lower().replace(" ", "_")
+        fs = obj.data.fabrica
+        saved = {k: getattr(fs, k) for k in ("mode", "shading")}
+        dsat = getattr(fs, "dsat", None)
+        saved_dsat = dsat.enabled if dsat is not None else None
+        if setup:
+            setup(fs)
+        obj.data.update_tag()
+        camera_for(obj, direction=direction)
         times[key] = render_still(os.path.join(GALLERY, f"{key}.png"))
         print(f"rendered {key}: {times[key]:.2f} s")
+        for k, v in saved.items():
+            setattr(fs, k, v)
+        if dsat is not None:
+            dsat.enabled = saved_dsat
+        return os.path.join(GALLERY, f"{key}.png")
+
+    def mode(m, **kw):
+        def f(fs):
+            fs.mode = m
+            for k, v in kw.items():
+                setattr(fs, k, v)
+        return f
+
+    def with_dsat(fs):
+        fs.dsat.enabled = True
+
+    head, torso, mri, vessels = (objs[k] for k in ("CT Head Phantom", "Torso", "MRI Head", "Vessels"))
+    strips = {
+        "dvr": [shot("ct_head_phantom", head, direction=(0.35, 1.0, -0.25)), shot("torso", torso),
+                shot("mri_head", mri, direction=(-0.45, -1.0, 0.2))],
+        "mip_family": [shot("vessels_mip", vessels, mode("MIP")), shot("vessels_demip", vessels, mode("DEMIP")),
+                       shot("vessels_demip_sphere", vessels, mode("DEMIP_SPHERE")),
+                       shot("vessels_mida", vessels, mode("MIDA")), shot("vessels_dvr", vessels)],
+        "ambient_occlusion": [shot("torso_phong", torso), shot("torso_dsat", torso, with_dsat)],
+    }
+    for name, paths in strips.items():
+        strip(paths, os.path.join(GALLERY, f"strip_{name}.png"))
     for o in objs.values():
         o.data.fabrica.enabled = True
     camera_for(objs["CT Head Phantom"])

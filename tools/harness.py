@@ -101,6 +101,28 @@ def current_rss_mib():
         return float("nan")
 
 
+def reset_peak_rss():
+    """Reset the kernel's peak-RSS mark (VmHWM) of this process (Linux >= 4.0); False when not possible."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def peak_rss_mib():
+    """VmHWM: the peak resident set since start or the last reset_peak_rss()."""
+    try:
+        with open("/proc/self/status") as f:
+            for ln in f:
+                if ln.startswith("VmHWM:"):
+                    return int(ln.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return float("nan")
+
+
 # ------------------------------------------------------------------------------------------- timing
 def timed(fn, *a, **kw):
     t0 = time.perf_counter()

@@ -59,6 +59,7 @@ class Section:
     data: dict = field(default_factory=dict)    # anything JSON-able for out/bench/report/report.json
 
 
+OTHER_ORDER = 50  # sections with order >= this go into the marked "other techniques" block
 ROW_KEYS = ("technique", "phantom", "size", "spv", "f12_ms", "gpu_ms", "rmse", "max_err")
 SECTIONS = []  # (order, id, title, fn)
 
@@ -271,14 +272,19 @@ def write(results, ctx, meta, seconds, only):
          "`out/bench/report/`.", ""]
     if have_plot:
         L += [f"![error vs time]({png_path.name})", ""]
-    for _, sid, title, s in results:
-        L += [f"<!-- section:{sid} -->", f"## {title}", "", s.text.strip(), f"<!-- /section:{sid} -->", ""]
+    def emit(sel):
+        out = []
+        for order, sid, title, s in results:
+            if sel(order):
+                out += [f"<!-- section:{sid} -->", f"## {title}", "", s.text.strip(), f"<!-- /section:{sid} -->", ""]
+        return out
+    L += emit(lambda o: o < OTHER_ORDER)
     L += ["<!-- BEGIN other techniques -->",
           "## Other techniques (MIP/DeMIP, DSAT/VOM, ...)", "",
-          "Sections for further techniques go here: add one `@section(...)` function at the marked place at the end "
-          "of `tools/report.py` (see its docstring); its rows join the table below and the plot.", ""]
-    if any(sid not in ("dvr", "reference") for _, sid, _, _ in results):
-        L.append("Rows from the added sections are in their own sections above.")
+          "Each technique adds one `@section(id, title, order>=50)` function at the marked place at the end of "
+          "`tools/report.py` (see its docstring); its text appears here and its rows join the table below and "
+          "the plot.", ""]
+    L += emit(lambda o: o >= OTHER_ORDER) or ["_No technique sections registered yet._", ""]
     L += ["<!-- END other techniques -->", "", "## All rows", "", rows_table(rows), ""]
     md_path.write_text("\n".join(L) + "\n")
     (OUT / "report.json").write_text(json.dumps({"meta": meta, "sections": {
@@ -315,7 +321,7 @@ def main():
 
 
 # ===================================================================== add technique sections below this line
-# (one @section function each; keep them self-contained and use ctx.sweep / ctx.scene / ctx.gpu_time)
+# (one @section(id, title, order>=50) function each; self-contained; use ctx.sweep / ctx.scene / ctx.gpu_time)
 
 
 if __name__ == "__main__":

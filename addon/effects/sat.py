@@ -311,13 +311,13 @@ def build_sat3d_gpu(q):
     return tex
 
 
-def _scan_gpu(tex, shape_zyx):
+def _scan_gpu(tex, shape_zyx, axes=(0, 1, 2)):
     import gpu
 
     nz, ny, nx = shape_zyx
     size = (nx, ny, nz)
     sh = _compute_shader("scan")
-    for axis in range(3):
+    for axis in axes:
         sh.bind()
         sh.image("sat_img", tex)
         sh.uniform_int("axis", axis)
@@ -325,6 +325,23 @@ def _scan_gpu(tex, shape_zyx):
         # lines along `axis` are indexed by the two other axes: first over groups of _LOCAL, second as groups
         u, v = [size[a] for a in range(3) if a != axis]
         gpu.compute.dispatch(sh, (u + _LOCAL - 1) // _LOCAL, v, 1)
+
+
+def build_sat2d_layers_gpu(q):
+    """2D tables of a stack of images on the GPU (VOM): ``q`` (L, ny, nx) -> R32UI texture (nx+1, ny+1, L+1).
+
+    Layer 0 is zero and layer ``l + 1`` equals ``sat2d_uint32(q[l])`` bit for bit (the zero-padded convert pass of
+    ``build_sat3d_gpu``, then the x and y scans only). Values < 2^24. GPU context only."""
+    a = np.asarray(q)
+    if a.ndim != 3:
+        raise ValueError(f"expected a stack (L, ny, nx), got shape {a.shape}")
+    if a.size and int(a.max()) >= (1 << MAX_BITS):
+        raise ValueError(f"GPU SAT build needs values < 2^{MAX_BITS}")
+    src = _upload_r32f(a.astype(np.float32))
+    tex = _convert_to_table(src, a.shape, bitpattern=False, pad=1)
+    del src
+    _scan_gpu(tex, tuple(d + 1 for d in a.shape), axes=(0, 1))
+    return tex
 
 
 def upload_uint32_texture_gpu(arr):

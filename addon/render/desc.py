@@ -63,6 +63,7 @@ class SceneDesc:
     background: tuple = (0.0, 0.0, 0.0, 1.0)   # linear RGB + alpha 1
     film_transparent: bool = False
     frame: int = 1
+    effects: dict = field(default_factory=dict)  # scene-scope effect NAME -> plain settings (e.g. VOM)
 
 
 # ----------------------------------------------------------------------------------------------- cameras

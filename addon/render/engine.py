@@ -13,6 +13,8 @@ from .desc import View
 
 last_stats = {}
 last_result = {}  # the arrays of the last final render's passes (bottom row first), for scripts and tests
+last_views = {}   # view name -> Combined of the last render, per multiview eye
+last_views_depth = {}
 
 
 class FabricaRenderEngine(bpy.types.RenderEngine):
@@ -68,6 +70,8 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
                 layer.passes["Depth"].rect = depth.reshape(-1, 1)
             last_result.update({"Combined": rgba, "Depth": depth if "Depth" in layer.passes else None,
                                 "view": name})
+            last_views[name] = rgba
+            last_views_depth[name] = depth
             self.end_result(result)
         last_stats.update(seconds=time.perf_counter() - t0, width=W, height=H, views=len(names))
 

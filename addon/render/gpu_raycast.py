@@ -41,6 +41,7 @@ def release():
     context: freeing them during interpreter shutdown, after Blender's GPU backend is gone, crashes."""
     _tex_cache.clear()
     _batch.clear()
+    _ubo_keep.clear()
     shaders.clear()
     modes.release()
 
@@ -93,13 +94,56 @@ def variant_defines(item, settings):
 
 
 _VERT = "void main() { gl_Position = vec4(pos, 0.0, 1.0); }"
-_PUSH = [("VEC4", n) for n in ("u_O0", "u_Ox", "u_Oy", "u_D0", "u_Dx", "u_Dy")] + [
-    ("MAT4", "u_index_to_world"), ("MAT4", "u_normal_matrix"),
-    ("VEC3", "u_dims"), ("VEC3", "u_inv_dims"), ("VEC2", "u_inv_viewport"), ("VEC2", "u_clip"),
-    ("VEC2", "u_tf"), ("VEC4", "u_light"), ("FLOAT", "u_step"), ("FLOAT", "u_lut_size"),
-    ("FLOAT", "u_opacity_scale"), ("FLOAT", "u_ert"), ("FLOAT", "u_depth_opacity"), ("INT", "u_seed"),
-    ("IVEC3", "u_occ_dims"),
-]
+# The core's uniforms live in one uniform buffer (std140, vec4/mat4 members only): push constants are
+# limited to 128 bytes on some backends. The GLSL keeps its u_* names through the aliases below.
+_CORE_STRUCT = """
+struct FabCore {
+  vec4 O0; vec4 Ox; vec4 Oy; vec4 D0; vec4 Dx; vec4 Dy;
+  mat4 index_to_world; mat4 normal_matrix;
+  vec4 dims;      // xyz: volume dims, w: LUT size
+  vec4 inv_dims;  // xyz: 1 / dims, w: step (voxels)
+  vec4 viewport;  // xy: 1 / viewport size, zw: clip near / far (camera depth)
+  vec4 tf;        // xy: TF scale / offset, z: opacity scale, w: early termination
+  vec4 light;     // ambient, diffuse, specular, shininess
+  vec4 misc;      // x: depth opacity, y: seed
+  vec4 occ;       // xyz: occupancy brick grid dims
+};
+"""
+_CORE_ALIASES = {
+    "u_O0": "(u_core.O0)", "u_Ox": "(u_core.Ox)", "u_Oy": "(u_core.Oy)",
+    "u_D0": "(u_core.D0)", "u_Dx": "(u_core.Dx)", "u_Dy": "(u_core.Dy)",
+    "u_index_to_world": "(u_core.index_to_world)", "u_normal_matrix": "(u_core.normal_matrix)",
+    "u_dims": "(u_core.dims.xyz)", "u_lut_size": "(u_core.dims.w)", "u_inv_dims": "(u_core.inv_dims.xyz)",
+    "u_step": "(u_core.inv_dims.w)", "u_inv_viewport": "(u_core.viewport.xy)", "u_clip": "(u_core.viewport.zw)",
+    "u_tf": "(u_core.tf.xy)", "u_opacity_scale": "(u_core.tf.z)", "u_ert": "(u_core.tf.w)",
+    "u_light": "(u_core.light)", "u_depth_opacity": "(u_core.misc.x)", "u_seed": "int(u_core.misc.y)",
+    "u_occ_dims": "ivec3(u_core.occ.xyz)",
+}
+CORE_UBO_SLOT = 1
+_ubo_keep = []
+
+
+def core_uniforms(item, view, settings, spv, rays, occ_dims=(1, 1, 1)):
+    """The FabCore block as a flat float list (column-major matrices)."""
+    vmin, vmax = derived.value_range(item)
+    nz, ny, nx = item.array.shape
+    tfs, tfo = tf_mapping(vmin, vmax, item.window)
+    g3 = np.asarray(item.index_to_world, dtype=np.float64)[:3, :3]
+    nm = np.eye(4)
+    nm[:3, :3] = np.linalg.inv(g3).T
+    i2w = np.eye(4)
+    i2w[:3, :3] = g3
+    vals = []
+    for n in ("O0", "Ox", "Oy", "D0", "Dx", "Dy"):
+        vals += [*getattr(rays, n), 0.0]
+    vals += list(i2w.T.ravel()) + list(nm.T.ravel())
+    vals += [nx, ny, nz, item.lut.shape[0], 1.0 / nx, 1.0 / ny, 1.0 / nz, 1.0 / spv]
+    vals += [1.0 / view.width, 1.0 / view.height, rays.near, rays.far]
+    vals += [tfs, tfo, item.opacity_scale, settings.early_termination]
+    vals += [settings.ambient, settings.diffuse, settings.specular, settings.shininess]
+    vals += [settings.depth_opacity, float(settings.seed), 0.0, 0.0]
+    vals += [*occ_dims, 0.0]
+    return [float(v) for v in vals]
 
 
 def shader_for(defines: dict):
@@ -110,8 +154,10 @@ def shader_for(defines: dict):
         info = gpu.types.GPUShaderCreateInfo()
         for k, v in sorted(defines.items()):
             info.define(k, v)
-        for t, n in _PUSH:
-            info.push_constant(t, n)
+        for k, v in _CORE_ALIASES.items():
+            info.define(k, v)
+        info.typedef_source(_CORE_STRUCT + ("" if "MODE_DVR" in defines else modes.STRUCT))
+        info.uniform_buf(CORE_UBO_SLOT, "FabCore", "u_core")
         info.sampler(0, "FLOAT_3D", "u_density")
         info.sampler(1, "FLOAT_2D", "u_lut")
         info.sampler(2, "FLOAT_3D", "u_occupancy")
@@ -123,12 +169,19 @@ def shader_for(defines: dict):
         info.vertex_in(0, "VEC2", "pos")
         info.fragment_out(0, "VEC4", "out_color")
         info.fragment_out(1, "FLOAT", "out_depth")
+        for slot, (typ, name, _fmt) in enumerate(_effect_outputs(defines), 2):  # e.g. VOM depth + coverage
+            info.fragment_out(slot, typ, name)
         info.vertex_source(_VERT)
         if "MODE_DVR" not in defines:
             modes.declare(info)
         info.fragment_source(fragment_source(defines))
         return info
     return shaders.get_shader(key, make_info)
+
+
+def _effect_outputs(defines):
+    """Extra fragment outputs [(type, name, texture format)] of the effects compiled into a variant (slots 2...)."""
+    return [o for e in effects.in_defines(defines) for o in getattr(e, "OUTPUTS", ())]
 
 
 def fragment_source(defines: dict) -> str:
@@ -160,8 +213,11 @@ def _set(shader, name, value):
         pass  # optimised out of this variant
 
 
-def render_item(item, view, settings, spv=None):
-    """Ray-march one volume for one view. Returns (premultiplied RGBA (H,W,4) float32, depth (H,W))."""
+def render_item(item, view, settings, spv=None, extras=None):
+    """Ray-march one volume for one view. Returns (premultiplied RGBA (H,W,4) float32, depth (H,W)).
+
+    Effects with extra fragment outputs (``OUTPUTS``, e.g. VOM) write them to more colour targets; they are read
+    back into ``extras[name]`` (float32 (H, W[, C])) when a dict is given."""
     import gpu
     spv = settings.samples_per_voxel if spv is None else spv
     W, H = view.width, view.height
@@ -171,41 +227,24 @@ def render_item(item, view, settings, spv=None):
     lut = lut_texture(item.lut)
     occ = occupancy_texture(item) if "USE_ESS" in defines else dens
     rays = rays_for(view, item.index_to_world)
-    vmin, vmax = derived.value_range(item)
-    nz, ny, nx = item.array.shape
-    tfs, tfo = tf_mapping(vmin, vmax, item.window)
-    g3 = np.asarray(item.index_to_world, dtype=np.float64)[:3, :3]
-    nm = np.eye(4)
-    nm[:3, :3] = np.linalg.inv(g3).T
-    i2w = np.eye(4)
-    i2w[:3, :3] = g3
     col_tex = gpu.types.GPUTexture((W, H), format="RGBA32F")
     dep_tex = gpu.types.GPUTexture((W, H), format="R32F")
-    fb = gpu.types.GPUFrameBuffer(color_slots=(col_tex, dep_tex))
+    outs = _effect_outputs(defines)
+    out_tex = [gpu.types.GPUTexture((W, H), format=fmt) for _t, _n, fmt in outs]
+    fb = gpu.types.GPUFrameBuffer(color_slots=(col_tex, dep_tex, *out_tex))
     with fb.bind():
         fb.clear(color=(0.0, 0.0, 0.0, 0.0))
         gpu.state.blend_set("NONE")
         gpu.state.depth_test_set("NONE")
         sh.bind()
-        for n in ("O0", "Ox", "Oy", "D0", "Dx", "Dy"):
-            _set(sh, "u_" + n, (*getattr(rays, n), 0.0))
-        _set(sh, "u_index_to_world", [float(v) for v in i2w.T.ravel()])
-        _set(sh, "u_normal_matrix", [float(v) for v in nm.T.ravel()])
-        _set(sh, "u_dims", (float(nx), float(ny), float(nz)))
-        _set(sh, "u_inv_dims", (1.0 / nx, 1.0 / ny, 1.0 / nz))
-        _set(sh, "u_inv_viewport", (1.0 / W, 1.0 / H))
-        _set(sh, "u_clip", (rays.near, rays.far))
-        _set(sh, "u_tf", (tfs, tfo))
-        _set(sh, "u_light", (settings.ambient, settings.diffuse, settings.specular, settings.shininess))
-        _set(sh, "u_step", 1.0 / spv)
-        _set(sh, "u_lut_size", float(item.lut.shape[0]))
-        _set(sh, "u_opacity_scale", float(item.opacity_scale))
-        _set(sh, "u_ert", float(settings.early_termination))
-        _set(sh, "u_depth_opacity", float(settings.depth_opacity))
-        _set(sh, "u_seed", int(settings.seed))
+        occ_dims = (1, 1, 1)
         if "USE_ESS" in defines:
             bz, by, bx = derived.occupancy(item, ESS_BRICK).shape
-            sh.uniform_int("u_occ_dims", (bx, by, bz))
+            occ_dims = (bx, by, bz)
+        vals = core_uniforms(item, view, settings, spv, rays, occ_dims)
+        ubo = gpu.types.GPUUniformBuf(gpu.types.Buffer("FLOAT", len(vals), vals))
+        _ubo_keep[:] = [ubo]
+        sh.uniform_block("u_core", ubo)
         if item.mode != "DVR":
             modes.bind(sh, item, view, settings, _set)
         for eff, st in effects.active(item):
@@ -216,6 +255,12 @@ def render_item(item, view, settings, spv=None):
         _fullscreen(sh).draw(sh)
         rgba = fb.read_color(0, 0, W, H, 4, 0, "FLOAT")
         depth = fb.read_color(0, 0, W, H, 1, 1, "FLOAT")
+        for slot, (typ, name, _fmt) in enumerate(outs, 2):
+            nc = {"FLOAT": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4}[typ]
+            buf = fb.read_color(0, 0, W, H, nc, slot, "FLOAT")
+            buf.dimensions = W * H * nc
+            if extras is not None:
+                extras[name] = np.asarray(buf, dtype=np.float32).reshape((H, W, nc) if nc > 1 else (H, W))
     rgba.dimensions = W * H * 4
     depth.dimensions = W * H
     return (np.asarray(rgba, dtype=np.float32).reshape(H, W, 4),

@@ -81,9 +81,11 @@ def params(item) -> dict:
     return p
 
 
+STRUCT = _STRUCT  # gpu_raycast puts every struct into the one typedef_source a create-info takes
+
+
 def declare(info):
     """Add the mode resources to a GPUShaderCreateInfo (called by gpu_raycast.shader_for for non-DVR)."""
-    info.typedef_source(_STRUCT)
     info.uniform_buf(0, "FabModeParams", "u_mode")
 
 

@@ -76,8 +76,11 @@ def ray_geometry(item, view):
     return o, dirn, dlen, t0, t1
 
 
-def render_item(item, view, settings, spv=None):
-    """Returns (premultiplied RGBA (H, W, 4) float64, depth (H, W)); non-DVR modes go to modes.py."""
+def render_item(item, view, settings, spv=None, extras=None):
+    """Returns (premultiplied RGBA (H, W, 4) float64, depth (H, W)); non-DVR modes go to modes.py.
+
+    Effects with extra ray-march outputs (``reference_begin``/``reference_composited``/``reference_end``, e.g.
+    VOM) put them into ``extras`` like the GPU path."""
     if item.mode != "DVR":
         from . import modes
         return modes.reference_item(item, view, settings, spv=spv)
@@ -99,6 +102,8 @@ def render_item(item, view, settings, spv=None):
     active = nsteps > 0
     ka, kd, ks, sh = settings.ambient, settings.diffuse, settings.specular, settings.shininess
     effect_hooks = [(e, st) for e, st in effects.active(item) if hasattr(e, "reference_shade")]
+    trackers = [(e, e.reference_begin(item, st, settings, (H, W))) for e, st in effects.active(item)
+                if hasattr(e, "reference_begin")]
     k = 0
     while active.any():
         ii = np.nonzero(active)
@@ -135,10 +140,15 @@ def render_item(item, view, settings, spv=None):
             acc[hz, hy, 3] = A_new
             first = (depth[hz, hy] == BACKGROUND_DEPTH) & (A_new >= settings.depth_opacity)
             depth[hz[first], hy[first]] = t[hit][first] / dlen[hz[first], hy[first]]
+            for eff, state in trackers:  # the effects' FAB_HOOK_COMPOSITED
+                eff.reference_composited(state, hz, hy, t[hit], A_new, dlen[hz, hy])
             done = A_new > settings.early_termination
             active[hz[done], hy[done]] = False
         k += 1
         active &= nsteps > k
+    for eff, state in trackers:
+        if extras is not None:
+            extras.update(eff.reference_end(state))
     return acc, depth
 
 
@@ -146,6 +156,10 @@ def render(desc, view=None):
     """Reference of a whole SceneDesc view: composited over the background like the engine."""
     from .gpu_raycast import composite
     view = view or desc.views[0]
-    layers = [tuple(np.asarray(x, np.float32) for x in render_item(it, view, desc.settings))
-              for it in desc.volumes]
-    return composite(layers, desc.background, desc.film_transparent)
+    extras = [{} for _ in desc.volumes]
+    layers = [tuple(np.asarray(x, np.float32) for x in render_item(it, view, desc.settings, extras=ex))
+              for it, ex in zip(desc.volumes, extras)]
+    rgba, depth = composite(layers, desc.background, desc.film_transparent)
+    for eff, st in effects.post_passes(desc):  # the same post passes as frame.render_view, in numpy
+        rgba = eff.post_reference(desc, view, st, rgba, depth, extras)
+    return rgba, depth

@@ -19,10 +19,10 @@ def render_settings(scene, viewport=False) -> RenderSettings:
         seed=int(scene.frame_current))
 
 
-def _effect_settings(owner):
+def _effect_settings(owner, scope="volume"):
     out = {}
     for eff in EFFECTS:
-        if getattr(eff, "SCOPE", "volume") != "volume":
+        if getattr(eff, "SCOPE", "volume") != scope:
             continue
         st = getattr(owner, eff.NAME, None)
         if st is not None and eff.enabled(st):
@@ -45,6 +45,8 @@ def _mode_params(fs):
 
 def volume_items(depsgraph):
     items = []
+    # scene-scope effects (VOM) are also given to every item: its ray march compiles their pass-1 part
+    scene_fx = _effect_settings(depsgraph.scene.fabrica, "scene")
     for inst in depsgraph.object_instances:
         obj = inst.object
         if obj.type != "VOLUME":
@@ -64,7 +66,7 @@ def volume_items(depsgraph):
         m = np.array(inst.matrix_world, dtype=np.float64) @ va.grid_affine
         items.append(VolumeItem(key=va.key, array=va.array, index_to_world=m, lut=lut, window=(lo, hi),
                                 opacity_scale=fs.opacity_scale, shading=fs.shading, mode=fs.mode,
-                                name=obj.name, labels=va.labels, effects=_effect_settings(fs),
+                                name=obj.name, labels=va.labels, effects={**_effect_settings(fs), **scene_fx},
                                 mode_params=_mode_params(fs)))
     return items
 
@@ -104,4 +106,4 @@ def snapshot(engine, depsgraph, views=None) -> SceneDesc:
     views = views if views is not None else [camera_view(engine, depsgraph)]
     return SceneDesc(views=views, volumes=volume_items(depsgraph), settings=render_settings(scene),
                      background=background(scene), film_transparent=scene.render.film_transparent,
-                     frame=scene.frame_current)
+                     frame=scene.frame_current, effects=_effect_settings(scene.fabrica, "scene"))
