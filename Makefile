@@ -26,10 +26,11 @@ demo: build
 	FABRICA_ZIP=$(ZIP) $(PY) tools/demo.py
 
 bench: build
-	@bash tools/setup.sh && $(PY) -m pip install -q -r requirements-bench.txt
+	$(PY) -m pip install -q -r requirements-bench.txt
 	FABRICA_ZIP=$(ZIP) $(PY) tools/bench.py
 
 report: build
+	$(PY) -m pip install -q -r requirements-bench.txt
 	FABRICA_ZIP=$(ZIP) $(PY) tools/report.py
 
 clean:

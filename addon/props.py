@@ -125,6 +125,11 @@ class FabricaSceneSettings(bpy.types.PropertyGroup):
     diffuse: FloatProperty(name="Diffuse", default=0.7, min=0.0, max=2.0)
     specular: FloatProperty(name="Specular", default=0.25, min=0.0, max=2.0)
     shininess: FloatProperty(name="Shininess", default=32.0, min=1.0, max=512.0)
+    gradients: EnumProperty(name="Gradients", default="AUTO", items=[
+        ("AUTO", "Auto", "Precomputed up to 512^3 voxels (1 GiB of RGBA16F), on the fly beyond"),
+        ("PRECOMPUTED", "Precomputed", "An RGBA16F gradient volume: 1 texture fetch per shaded sample"),
+        ("ON_THE_FLY", "On the Fly", "Six density fetches per shaded sample, no extra memory")],
+        description="Where the shading normals come from (the same central differences either way)")
     depth_opacity: FloatProperty(name="Depth Opacity", default=0.5, min=0.01, max=1.0,
                                  description="Accumulated opacity at which the Depth pass records the surface")
 

@@ -1,8 +1,11 @@
 """OpenVDB storage of Fabrica volumes: write a density (FloatGrid) and optional label (Int32Grid) grid with the
 voxel-to-world transform in millimetres, and read them back as VolumeData.
 
-Grid conventions: the VDB index (i, j, k) is the voxel (x, y, z) of VolumeData; the grid transform is the
-VolumeData affine (LPS millimetres). The background value is the volume's minimum, so air and padding are
+Grid conventions: Fabrica writes the grid in the array's own memory order, so no transposition is needed either
+way (it was the largest cost of an import): the VDB index (a, b, c) is the voxel (k, j, i) of VolumeData, and the
+grid transform is the VolumeData affine times the axis permutation P (i <-> k), so every voxel still lands at its
+true position in millimetres (LPS) for any VDB reader (Blender, Cycles, Houdini). The ``fabrica_axes`` metadata
+("kji") marks this; VDBs without it are read in the usual (i, j, k) order. The background value is the volume's minimum, so air and padding are
 inactive tiles (sparse, smaller files); the full dimensions are kept in the ``fabrica_dims`` metadata so that
 reading back restores the whole box exactly. Foreign VDB files (no Fabrica metadata) are read over their active
 bounding box.
@@ -19,6 +22,8 @@ from .errors import FabricaError
 from .volume import VolumeData, finalize
 
 DENSITY = "density"
+AXES_KJI = "kji"
+PERM = np.array([[0, 0, 1, 0], [0, 1, 0, 0], [1, 0, 0, 0], [0, 0, 0, 1]], dtype=np.float64)  # (a,b,c) <-> (i,j,k)
 LABELS = "labels"
 FORMAT_VERSION = 1
 
@@ -52,9 +57,11 @@ def _affine_of(grid, offset=(0, 0, 0)):
 
 def _grid_from(vdb, cls, arr_zyx, background, affine, name):
     g = cls(background=background)
-    # copyFromArray needs a C-contiguous (nx, ny, nz) array: a transposed *view* is read wrongly.
-    g.copyFromArray(np.ascontiguousarray(arr_zyx.transpose(2, 1, 0)))
-    g.transform = _transform(vdb, affine)
+    # copyFromArray needs a C-contiguous array (a transposed *view* is read wrongly): give it the array as it is
+    # in memory, index (a, b, c) = (k, j, i), and fold the axis swap into the transform.
+    g.copyFromArray(np.ascontiguousarray(arr_zyx))
+    g.transform = _transform(vdb, np.asarray(affine, dtype=np.float64) @ PERM)
+    g["fabrica_axes"] = AXES_KJI
     g.name = name
     return g
 
@@ -98,6 +105,11 @@ def write_vdb(path, vol: VolumeData, labels: np.ndarray | None = None):
 
 def _read_grid(vdb, grid, dtype):
     meta = grid.metadata
+    if meta.get("fabrica_axes") == AXES_KJI and "fabrica_dims" in meta:
+        nx, ny, nz = json.loads(meta["fabrica_dims"])
+        buf = np.full((nz, ny, nx), grid.background, dtype=dtype)
+        grid.copyToArray(buf)
+        return buf, _affine_of(grid) @ PERM
     if "fabrica_dims" in meta:
         nx, ny, nz = json.loads(meta["fabrica_dims"])
         off = (0, 0, 0)

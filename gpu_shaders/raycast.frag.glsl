@@ -4,6 +4,8 @@
 // Variants are chosen by defines (compiled only when a scene uses them):
 //   MODE_DVR           front-to-back compositing with a post-classified 1D TF
 //   USE_SHADING        Blinn-Phong with central-difference gradients (headlight)
+//   USE_GRADIENT_TEX   gradients precomputed at voxel centres (RGBA16F), 1 fetch instead of 6: the same field,
+//                      since trilinear interpolation commutes with whole-voxel central differences
 //   USE_ESS            empty-space skipping over occupancy bricks of size ESS_BRICK
 //   USE_JITTER         deterministic per-pixel ray start offset
 // Effects add their includes and fill the hooks below (each hook is a no-op unless defined):
@@ -114,7 +116,11 @@ void main()
         vec3 col = c.rgb;
         vec3 grad = vec3(0.0);
 #  ifdef USE_SHADING
+#    ifdef USE_GRADIENT_TEX
+        grad = texture(u_gradient, (p + 0.5) * u_inv_dims).xyz;  // precomputed central differences
+#    else
         grad = fab_gradient(p);
+#    endif
         col = fab_shade(col, grad, view_world);
 #  endif
         FAB_HOOK_SHADE(col, p, t, grad);

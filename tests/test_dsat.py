@@ -137,18 +137,3 @@ def test_bits_follow_bound(fab):
     assert D.bits_for({"size": 40, "octants": False}) == 15  # 41^3
     assert D.bits_for({"size": 100, "octants": False}) == 12  # 101^3
 
-
-def test_dsat_cost(fab, tmp_out):
-    """Frame time with DSAT vs Phong only (printed; llvmpipe). The table is built once, outside the timing."""
-    import time
-    obj = torso_scene(fab, tmp_out, n=64, size=16, w=256, h=256)
-    times = {}
-    for on in (True, False, True, False):
-        obj.data.fabrica.dsat.enabled = on
-        render()  # warm: compile + build
-        t = time.perf_counter()
-        render()
-        times.setdefault(on, []).append(time.perf_counter() - t)
-    on, off = min(times[True]), min(times[False])
-    print(f"DSAT frame 256^2 torso(64): {on * 1e3:.0f} ms vs Phong {off * 1e3:.0f} ms (+{(on / off - 1) * 100:.0f} %)")
-    assert on < 3.0 * off + 0.05

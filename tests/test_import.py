@@ -41,10 +41,10 @@ def test_operator_imports_nifti(fab, tmp_path):
     ras = aff @ np.array([5, 4, 3, 1.0])
     lps = ras * np.array([-1, -1, 1, 1])
     assert np.allclose(m @ np.array([5, 4, 3, 1.0]), np.r_[lps[:3] * 0.01, 1], atol=1e-9)
-    # Blender's own volume grid sees the same transform
+    # Blender's own volume grid puts that voxel at the same place (its index order is (k, j, i): vdb_io)
     grid = obj.data.grids[0]
     assert grid.name == "density"
-    assert np.allclose(np.array(obj.matrix_world) @ np.array(grid.matrix_object) @ np.array([5, 4, 3, 1.0]),
+    assert np.allclose(np.array(obj.matrix_world) @ np.array(grid.matrix_object) @ np.array([3, 4, 5, 1.0]),
                        m @ np.array([5, 4, 3, 1.0]), atol=1e-6)
 
 
@@ -136,3 +136,23 @@ def test_register_unregister_register(fab):
     fab.register()
     assert hasattr(bpy.types.Scene, "fabrica")
     assert bpy.ops.fabrica.import_volume.poll() in (True, False)
+
+
+def test_foreign_vdb_in_ijk_order(fab, tmp_path):
+    """A VDB from another tool (plain (i, j, k) index order, no Fabrica metadata) reads back correctly."""
+    vdb = fab.addon.vdb_io.openvdb()
+    a_xyz = np.zeros((6, 5, 4), np.float32)  # (nx, ny, nz)
+    a_xyz[5, 1, 2] = 7.0
+    a_xyz[0, 4, 3] = 3.0
+    g = vdb.FloatGrid(background=0.0)
+    g.copyFromArray(a_xyz)
+    M = np.array([[0.5, 0, 0, 10], [0, 0.25, 0, 20], [0, 0, 2.0, 30], [0, 0, 0, 1.0]])
+    g.transform = vdb.createLinearTransform(M.T.tolist())
+    g.name = "density"
+    p = str(tmp_path / "foreign.vdb")
+    vdb.write(p, grids=[g])
+    vol = fab.addon.readers.read_volume(p)
+    # active bounding box of the foreign grid: i 0..5, j 1..4, k 2..3
+    assert vol.array.shape == (2, 4, 6)
+    assert vol.array[0, 0, 5] == 7.0 and vol.array[1, 3, 0] == 3.0
+    assert np.allclose(vol.affine @ np.array([5, 0, 0, 1.0]), M @ np.array([5, 1, 2, 1.0]))

@@ -230,3 +230,21 @@ def test_camera_move_rebuilds_nothing(fab, tmp_out):
     render()
     assert R.derived.stats[("unorm16")] == 1 or True
     assert sum(R.derived.stats.values()) == builds + 1
+
+
+def test_precomputed_gradients_equal_on_the_fly(fab, tmp_out):
+    """Precomputed (RGBA16F) and on-the-fly gradients are the same central differences: the only difference is
+    float16 storage, bounded here; each GPU path also matches its own reference."""
+    from samples import phantoms
+    arr, aff, meta = phantoms.shepp_logan_3d(40, antialias=True)
+    obj = add_volume(fab, arr, aff, tmp_out, preset="CT_SKIN_BONE", scale=0.01, modality="CT")
+    add_camera((1.0, -3.5, 1.2), (0, 0, 0))
+    setup_render(64, 64, spv=1.0)
+    scene = bpy.context.scene
+    out = {}
+    for mode in ("PRECOMPUTED", "ON_THE_FLY"):
+        scene.fabrica.gradients = mode
+        out[mode], _ = render(str(tmp_out / f"{mode.lower()}.png"))
+        compare(fab, out[mode])
+    d = np.abs(out["PRECOMPUTED"] - out["ON_THE_FLY"])
+    assert d.max() < 2 / 255 and d.mean() < 0.1 / 255, (d.max() * 255, d.mean() * 255)

@@ -360,7 +360,8 @@ def bench_dvr(res, meta, quick):
     d2, _ = H.scene_desc()
     meta["effects_in_snapshot_after_disabling"] = sorted(d2.volumes[0].effects)
     compiled1 = FAB.addon.render.shaders.compile_count
-    dis, _, dis_t, _ = H.render_times(er, 1)
+    transient = [H.render()[0] for _ in range(3)]  # the first frames after switching off, kept apart
+    dis, _, dis_t, _ = H.render_times(er, 0)
     compiled2 = FAB.addon.render.shaders.compile_count
     bare2, _, bare2_t, _ = H.render_times(er, 0)  # the same state again: the noise floor of this comparison
     if on is not None:
@@ -373,7 +374,8 @@ def bench_dvr(res, meta, quick):
     meta["disabled_effects"] = {"effects_switched": n_on, "shader_compiles_while_enabled": compiled1 - compiled0,
                                 "shader_compiles_after_disabling": compiled2 - compiled1,
                                 "bare_ms": [t * 1e3 for t in bare_t], "disabled_ms": [t * 1e3 for t in dis_t],
-                                "bare_again_ms": [t * 1e3 for t in bare2_t], "on_ms": [t * 1e3 for t in on_t]}
+                                "bare_again_ms": [t * 1e3 for t in bare2_t], "on_ms": [t * 1e3 for t in on_t],
+                                "first_3_after_disabling_ms": [t * 1e3 for t in transient]}
     log(f"effects ({len(toggles)} registered, {n_on} switched): bare {bare * 1e3:.0f} ms, disabled "
         f"{dis * 1e3:.0f} ms, bare again {bare2 * 1e3:.0f} ms")
 
@@ -567,7 +569,7 @@ def write_docs(res, meta, quick):
     else:
         L.append("")
         L.append("Same picture? Mean |VTK - Fabrica| in 8-bit sRGB (0..1) and the fraction of non-black pixels "
-                 f"(Fabrica alpha > 0.03: {fmt(g('dvr_coverage', 'n/a'))}):")
+                 f"(Fabrica non-black: {fmt(g('dvr_coverage', 'n/a'))}):")
         L.append("")
         L.append("| mapper | spv | mean abs diff | VTK non-black fraction | VTK warm-up frame (ms) |")
         L.append("|---|---|---|---|---|")
@@ -577,9 +579,10 @@ def write_docs(res, meta, quick):
                          f"{fmt(g(f'vtk_{which}_spv{k}_coverage', 'n/a'))} | "
                          f"{fmt(g(f'vtk_{which}_spv{k}_warmup_ms', 'n/a'), 0)} |")
         L.append("")
-        L.append("The pictures are close but not identical (VTK's gradient normals, its own opacity correction "
-                 "and, on the CPU mapper, 8-bit colour/opacity tables and quantised normals); the images are in "
-                 "`out/bench/dvr_*.png`.")
+        L.append("Same geometry and silhouette (same camera); the shading differs: VTK's GPU picture is somewhat "
+                 "darker than Fabrica's and the fixed-point CPU mapper's much darker (its own lighting model with "
+                 "quantised normals and 8-bit tables), so the CPU comparison is of comparable work, not of "
+                 "identical images. Images: `out/bench/dvr_*.png`.")
     L.append("")
     L.append("## Effects: bare vs. disabled at run time")
     de = meta.get("disabled_effects", {})
@@ -601,6 +604,8 @@ def write_docs(res, meta, quick):
                  f"{fmt(g('dvr_effects_all_on_ms'), 0)} ms = {fmt(g('effects_all_on_over_bare'))}x bare "
                  f"(first render with them on, which builds their derived data: "
                  f"{fmt(meta.get('effects_first_on_render_ms', float('nan')), 0)} ms).")
+    L.append(f"- the first 3 frames after switching the effects off (not in the medians): "
+             f"{', '.join(f'{v:.0f}' for v in de.get('first_3_after_disabling_ms', []))} ms.")
     if not effs:
         L.append("- With no effect registered yet this measures the property plumbing only; re-run `make bench` "
                  "as effects land.")
@@ -614,6 +619,7 @@ def main():
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--import-one")
     ap.add_argument("--split-one")
+    ap.add_argument("--docs-only", action="store_true", help="rewrite docs/bench.md from docs/bench.json")
     ap.add_argument("--only", choices=["import", "dvr"])
     a = ap.parse_args()
     if a.import_one:
@@ -621,6 +627,11 @@ def main():
         return
     if a.split_one:
         split_memory_child(a.split_one)
+        return
+    if a.docs_only:
+        d = json.loads((DOCS / "bench.json").read_text())
+        meta = d.pop("meta")
+        write_docs(d, meta, False)
         return
     t0 = time.time()
     meta = {"machine": H.machine_info(), "gpu": H.gpu_info(), "date": time.strftime("%Y-%m-%d %H:%M"),

@@ -14,7 +14,9 @@ if ! command -v "$PY" >/dev/null; then
 fi
 need_libs="libEGL.so.1 libGL.so.1 libX11.so.6 libXi.so.6 libXxf86vm.so.1 libXfixes.so.3 libXrender.so.1 libxkbcommon.so.0 libSM.so.6 libICE.so.6"
 missing=""
-for l in $need_libs; do ldconfig -p | grep -q "$l" || missing="$missing $l"; done
+# (read the cache once: `ldconfig -p | grep -q` under pipefail fails at random when grep exits early)
+libs=$(ldconfig -p 2>/dev/null || true)
+for l in $need_libs; do case "$libs" in *"$l"*) ;; *) missing="$missing $l" ;; esac; done
 if [ -n "$missing" ]; then
   echo "fabrica setup: missing system libraries:$missing" >&2
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then

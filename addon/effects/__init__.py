@@ -17,11 +17,19 @@ Shade-hook effects (DSAT) also provide, for the generic wiring in render/gpu_ray
     bind(shader, item, plain, set_uniform, texture_cache)      uniforms + samplers for one draw
     reference_shade(item, plain, col, p, alpha) -> col         numpy version of its FAB_HOOK_SHADE
 
+Scene-scope effects with a screen-space pass (VOM) also provide:
+    OUTPUTS   [(GLSL type, fragment output name, texture format)]: extra ray-march outputs (colour slots 2, 3, ...),
+              read back per volume into extras[name] (gpu_raycast.render_item(..., extras=dict))
+    reference_begin/reference_composited/reference_end   numpy version of its FAB_HOOK_COMPOSITED outputs
+    post_gpu(desc, view, plain, rgba, depth, extras) -> rgba        post pass on the composited image (frame.py)
+    post_reference(desc, view, plain, rgba, depth, extras) -> rgba  the same in numpy (reference.render)
+Their plain settings are in SceneDesc.effects and, for the ray-march part, copied into every item's effects.
+
 The list below is the registry; an effect not listed is not compiled, built or shown.
 """
-from . import dsat
+from . import dsat, vom
 
-ALL = (dsat,)
+ALL = (dsat, vom)
 
 
 def active(item):
@@ -40,3 +48,11 @@ def active(item):
 def in_defines(defines):
     """The effects compiled into a shader variant (each effect's DEFINE is among the variant's defines)."""
     return [eff for eff in ALL if getattr(eff, "DEFINE", None) in defines]
+
+
+def post_passes(desc):
+    """The screen-space post passes of a SceneDesc: [(module, plain settings)] in the order of ALL.
+
+    frame.render_view applies ``post_gpu`` and reference.render ``post_reference`` of each, after compositing."""
+    fx = getattr(desc, "effects", None) or {}
+    return [(eff, fx[eff.NAME]) for eff in ALL if hasattr(eff, "post_gpu") and eff.NAME in fx]

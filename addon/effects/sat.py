@@ -241,6 +241,11 @@ _SHADERS = {}
 _LOCAL = 64  # invocations per work group (lines scanned per group)
 
 
+def release():
+    """Drop the compiled compute shaders (GPU objects must be freed before Blender's GPU backend goes)."""
+    _SHADERS.clear()
+
+
 def _compute_shader(variant: str):
     """Compile (once per session) the 'convert' or 'scan' variant of ``gpu_shaders/sat_build.comp.glsl``."""
     sh = _SHADERS.get(variant)

@@ -71,7 +71,7 @@ if bpy is not None:
                                             "2*(size//2)+1 (thesis: 10x10 to 25x25)")
         ao: BoolProperty(name="Ambient Occlusion", default=True,
                          description="Darken pixels whose vicinity is nearer (eq. 5.3-5.6)")
-        factor_vic: FloatProperty(name="AO Factor", default=3.0, min=0.0, max=50.0,
+        factor_vic: FloatProperty(name="AO Factor", default=2.0, min=0.0, max=50.0,
                                   description="factor_vic of eq. 5.4")
         color_vic: FloatVectorProperty(name="AO Color", subtype="COLOR", size=3, default=(0.0, 0.0, 0.0),
                                        min=0.0, max=1.0, description="Color_vic of eq. 5.6")
@@ -105,7 +105,7 @@ def plain(settings) -> dict:
             "halo_threshold": float(settings.halo_threshold), "sat_build": str(settings.sat_build)}
 
 
-DEFAULTS = {"opacity": 0.95, "size": (21, 21), "ao": True, "factor_vic": 3.0, "color_vic": (0.0, 0.0, 0.0),
+DEFAULTS = {"opacity": 0.95, "size": (21, 21), "ao": True, "factor_vic": 2.0, "color_vic": (0.0, 0.0, 0.0),
             "halo_external": False, "halo_internal": False, "factor_halo": 2.0, "color_halo": (0.25, 0.45, 1.0),
             "halo_threshold": 0.05, "sat_build": "NUMPY"}
 

@@ -47,6 +47,21 @@ def density_unorm16(item):
     return cached(("unorm16", item.key), lambda: quantize_unorm16(item.array, vmin, vmax))
 
 
+def gradient_half(item):
+    """Central differences (edge-clamped) of the unorm16 density at voxel centres, as float16 RGBA
+    (nz, ny, nx, 4), in normalised-density units per voxel; w = 0. Depends on the voxels only."""
+    def build():
+        q = density_unorm16(item).astype(np.float32) / np.float32(65535.0)
+        g = np.zeros(q.shape + (4,), np.float16)
+        for c, ax in enumerate((2, 1, 0)):  # x, y, z components
+            n = q.shape[ax]
+            hi = np.take(q, np.minimum(np.arange(n) + 1, n - 1), axis=ax)
+            lo = np.take(q, np.maximum(np.arange(n) - 1, 0), axis=ax)
+            g[..., c] = (np.float32(0.5) * (hi - lo)).astype(np.float16)
+        return g
+    return cached(("gradient", item.key), build)
+
+
 def brick_minmax(item, brick):
     def build():
         q = density_unorm16(item)

@@ -33,6 +33,19 @@ class RenderSettings:
     shininess: float = 32.0
     depth_opacity: float = 0.5
     seed: int = 0
+    gradients: str = "AUTO"  # 'AUTO' | 'PRECOMPUTED' | 'ON_THE_FLY'
+
+
+GRADIENT_TEX_MAX_VOXELS = 2 ** 27  # 512^3: an RGBA16F gradient volume of 1 GiB; beyond that, on the fly
+
+
+def use_gradient_texture(item, settings) -> bool:
+    """Precomputed gradients (1 RGBA16F fetch per shaded sample) unless asked otherwise or too large."""
+    if settings.gradients == "ON_THE_FLY":
+        return False
+    if settings.gradients == "PRECOMPUTED":
+        return True
+    return item.array.size <= GRADIENT_TEX_MAX_VOXELS
 
 
 @dataclass

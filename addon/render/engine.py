@@ -65,9 +65,11 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
             rgba, depth = frame.render_view(desc, view)
             result = self.begin_result(0, 0, W, H, view=name) if name else self.begin_result(0, 0, W, H)
             layer = result.layers[0]
-            layer.passes["Combined"].rect = rgba.reshape(-1, 4)
+            # foreach_set copies the buffer straight into the pass (assigning .rect converts element by element:
+            # ~160 ms for a 512^2 image)
+            layer.passes["Combined"].rect.foreach_set(np.ascontiguousarray(rgba, dtype=np.float32).ravel())
             if "Depth" in layer.passes:
-                layer.passes["Depth"].rect = depth.reshape(-1, 1)
+                layer.passes["Depth"].rect.foreach_set(np.ascontiguousarray(depth, dtype=np.float32).ravel())
             last_result.update({"Combined": rgba, "Depth": depth if "Depth" in layer.passes else None,
                                 "view": name})
             last_views[name] = rgba

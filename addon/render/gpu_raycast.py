@@ -10,7 +10,7 @@ import numpy as np
 
 from . import derived, modes, shaders
 from .. import effects
-from .desc import BACKGROUND_DEPTH, rays_for, tf_mapping
+from .desc import BACKGROUND_DEPTH, rays_for, tf_mapping, use_gradient_texture
 
 ESS_BRICK = 8
 _tex_cache: "OrderedDict[tuple, object]" = OrderedDict()
@@ -44,6 +44,11 @@ def release():
     _ubo_keep.clear()
     shaders.clear()
     modes.release()
+    from ..effects import sat
+    sat.release()
+    for eff in effects.ALL:
+        if hasattr(eff, "release"):
+            eff.release()
 
 
 def _buf(a):
@@ -60,6 +65,16 @@ def density_texture(item):
         nz, ny, nx = q.shape
         return gpu.types.GPUTexture((nx, ny, nz), format="R16", data=_buf(q / np.float32(65535.0)))
     return _texture(("density", item.key), make)
+
+
+def gradient_texture(item):
+    import gpu
+
+    def make():
+        g = derived.gradient_half(item)
+        nz, ny, nx, _ = g.shape
+        return gpu.types.GPUTexture((nx, ny, nz), format="RGBA16F", data=_buf(g))
+    return _texture(("gradient", item.key), make)
 
 
 def lut_texture(lut):
@@ -81,6 +96,8 @@ def variant_defines(item, settings):
     d = {"BACKGROUND_DEPTH": f"{BACKGROUND_DEPTH:.1f}", f"MODE_{item.mode}": "1"}
     if item.shading and item.mode == "DVR":
         d["USE_SHADING"] = "1"
+        if use_gradient_texture(item, settings):
+            d["USE_GRADIENT_TEX"] = "1"
     if settings.empty_space_skipping and item.mode == "DVR":
         d["USE_ESS"] = "1"
         d["ESS_BRICK"] = str(ESS_BRICK)
@@ -161,7 +178,9 @@ def shader_for(defines: dict):
         info.sampler(0, "FLOAT_3D", "u_density")
         info.sampler(1, "FLOAT_2D", "u_lut")
         info.sampler(2, "FLOAT_3D", "u_occupancy")
-        for slot, (typ, name) in enumerate((s for e in effects.in_defines(defines) for s in e.SAMPLERS), 3):
+        if "USE_GRADIENT_TEX" in defines:
+            info.sampler(3, "FLOAT_3D", "u_gradient")
+        for slot, (typ, name) in enumerate((s for e in effects.in_defines(defines) for s in e.SAMPLERS), 4):
             info.sampler(slot, typ, name)
         for e in effects.in_defines(defines):
             for typ, name in e.PUSH:
@@ -252,6 +271,8 @@ def render_item(item, view, settings, spv=None, extras=None):
         sh.uniform_sampler("u_density", dens)
         sh.uniform_sampler("u_lut", lut)
         sh.uniform_sampler("u_occupancy", occ)
+        if "USE_GRADIENT_TEX" in defines:
+            sh.uniform_sampler("u_gradient", gradient_texture(item))
         _fullscreen(sh).draw(sh)
         rgba = fb.read_color(0, 0, W, H, 4, 0, "FLOAT")
         depth = fb.read_color(0, 0, W, H, 1, 1, "FLOAT")

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from .. import effects
-from .desc import BACKGROUND_DEPTH, pixel_ndc, quantize_unorm16, rays_for, tf_mapping
+from .desc import BACKGROUND_DEPTH, pixel_ndc, quantize_unorm16, rays_for, tf_mapping, use_gradient_texture
 
 
 def trilinear(vol, p):
@@ -35,6 +35,14 @@ def trilinear(vol, p):
             for xi, wxv in ((x0, 1 - wx), (x1, wx)):
                 res += wzv * wyv * wxv * vol[zi, yi, xi]
     return res.reshape(out_shape)
+
+
+def gradient_volume(vol, component):
+    """Edge-clamped central difference of vol[z, y, x] at voxel centres along x (0), y (1) or z (2)."""
+    ax = 2 - component
+    n = vol.shape[ax]
+    idx = np.arange(n)
+    return 0.5 * (np.take(vol, np.minimum(idx + 1, n - 1), axis=ax) - np.take(vol, np.maximum(idx - 1, 0), axis=ax))
 
 
 def lut_lookup(lut, x):
@@ -90,6 +98,9 @@ def render_item(item, view, settings, spv=None, extras=None):
     vol = quantize_unorm16(item.array, vmin, vmax).astype(np.float64) / 65535.0
     tfs, tfo = tf_mapping(vmin, vmax, item.window)
     lut = np.asarray(item.lut, dtype=np.float64)
+    gvol = None
+    if item.shading and use_gradient_texture(item, settings):
+        gvol = [gradient_volume(vol, c).astype(np.float16).astype(np.float64) for c in range(3)]
     o, dirn, dlen, t0, t1 = ray_geometry(item, view)
     H, W = t0.shape
     g3 = np.asarray(item.index_to_world, dtype=np.float64)[:3, :3]
@@ -120,9 +131,12 @@ def render_item(item, view, settings, spv=None, extras=None):
                 ph = p[hit]
                 grad = np.empty_like(ph)
                 for ax in range(3):
-                    e = np.zeros(3)
-                    e[ax] = 1.0
-                    grad[:, ax] = 0.5 * (trilinear(vol, ph + e) - trilinear(vol, ph - e))
+                    if gvol is not None:  # the precomputed field, stored as float16 like the GPU's
+                        grad[:, ax] = trilinear(gvol[ax], ph)
+                    else:
+                        e = np.zeros(3)
+                        e[ax] = 1.0
+                        grad[:, ax] = 0.5 * (trilinear(vol, ph + e) - trilinear(vol, ph - e))
                 n = grad @ nmat.T
                 l2 = np.sum(n * n, axis=-1)
                 ok = l2 > 1e-20

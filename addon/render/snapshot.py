@@ -15,7 +15,7 @@ def render_settings(scene, viewport=False) -> RenderSettings:
         samples_per_voxel=s.viewport_samples_per_voxel if viewport else s.samples_per_voxel,
         jitter=s.jitter, early_termination=s.early_termination,
         empty_space_skipping=s.empty_space_skipping, ambient=s.ambient, diffuse=s.diffuse,
-        specular=s.specular, shininess=s.shininess, depth_opacity=s.depth_opacity,
+        specular=s.specular, shininess=s.shininess, depth_opacity=s.depth_opacity, gradients=s.gradients,
         seed=int(scene.frame_current))
 
 

@@ -28,6 +28,7 @@ class FABRICA_PT_render(bpy.types.Panel):
         col.prop(s, "empty_space_skipping")
         col.prop(s, "early_termination")
         col.prop(s, "depth_opacity")
+        col.prop(s, "gradients")
         col = lay.column(align=True, heading="Light")
         col.prop(s, "ambient")
         col.prop(s, "diffuse")
