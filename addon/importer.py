@@ -43,6 +43,29 @@ def _cache_name(path, name, opts):
     return f"{safe}-{h}.vdb"
 
 
+def frame_camera(context, obj, direction=(0.3, 1.0, -0.2), distance=2.6):
+    """Point the scene camera (created if there is none) at a volume object, from the patient's front
+    (LPS: anterior is -y, so the camera sits at -y looking along +y), a little from the left and above."""
+    import bpy
+    from mathutils import Vector
+    context.view_layer.update()
+    corners = [obj.matrix_world @ Vector(c) for c in obj.bound_box]
+    centre = sum(corners, Vector()) / 8
+    radius = max((c - centre).length for c in corners) or 1.0
+    scene = context.scene
+    cam = scene.camera
+    if cam is None:
+        cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
+        scene.collection.objects.link(cam)
+        scene.camera = cam
+    d = Vector(direction).normalized()
+    cam.location = centre - d * radius * distance
+    cam.rotation_euler = d.to_track_quat("-Z", "Y").to_euler()
+    cam.data.clip_start = radius * 0.01
+    cam.data.clip_end = radius * 50
+    return cam
+
+
 def default_name(path):
     base = os.path.basename(os.path.normpath(path))
     for ext in (".nii.gz", ".nii", ".nrrd", ".nhdr", ".tiff", ".tif", ".npy", ".vdb", ".raw", ".img", ".bin"):
@@ -62,12 +85,17 @@ def import_volume(context, path, *, fmt=None, series_uid=None, frame=None, raw=N
     kw = {}
     if spacing is not None:
         kw["spacing"] = spacing
-    vol = readers.read_volume(path, fmt=fmt, series_uid=series_uid, frame=frame, raw=raw, **kw)
+    labels = None
+    if labels_path is None and (fmt or readers.detect_format(path)) == "vdb":
+        vol, labels = readers.read_vdb_with_labels(path)  # a Fabrica VDB carries its label grid along
+    else:
+        vol = readers.read_volume(path, fmt=fmt, series_uid=series_uid, frame=frame, raw=raw, **kw)
     if modality:
         vol.meta["modality"] = modality
         if modality == "CT":
             vol.meta.setdefault("units", "HU")
-    labels = readers.read_labels(labels_path, like=vol) if labels_path else None
+    if labels_path:
+        labels = readers.read_labels(labels_path, like=vol)
     t1 = time.perf_counter()
     name = name or default_name(path)
     d = directory or cache_dir()

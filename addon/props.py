@@ -104,6 +104,15 @@ class FabricaVolumeSettings(bpy.types.PropertyGroup):
     sphere_object: PointerProperty(name="Sphere", type=bpy.types.Object, update=_update_sphere_colours,
                                    description="Object whose rotation orients the colour sphere "
                                                "(empty: front = towards the camera)")
+    sphere_legend: BoolProperty(name="Legend", default=False,
+                                description="Draw the colour sphere, oriented like the volume's, in a corner of "
+                                            "the image so its colours can be read")
+    sphere_legend_corner: EnumProperty(name="Legend Corner", default="BOTTOM_RIGHT", items=[
+        ("BOTTOM_LEFT", "Bottom Left", ""), ("BOTTOM_RIGHT", "Bottom Right", ""),
+        ("TOP_LEFT", "Top Left", ""), ("TOP_RIGHT", "Top Right", "")],
+        description="Image corner of the legend sphere")
+    sphere_legend_size: FloatProperty(name="Legend Size", default=0.2, min=0.02, max=1.0, subtype="FACTOR",
+                                      description="Legend diameter as a fraction of the image's shorter side")
 
 
 class FabricaSceneSettings(bpy.types.PropertyGroup):

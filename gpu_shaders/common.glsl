@@ -3,7 +3,10 @@
 // Ray / axis-aligned box intersection; returns (t_enter, t_exit), empty when x > y.
 vec2 fab_box_intersect(vec3 o, vec3 dir, vec3 lo, vec3 hi)
 {
-  vec3 inv = 1.0 / dir;  // IEEE: +-inf for zero components, handled by min/max below
+  // Zero direction components would give 0 * inf = NaN for origins on a face plane (an orthographic camera
+  // along an axis): use a tiny finite slope instead, which moves nothing measurable.
+  vec3 safe = mix(dir, mix(vec3(1e-12), vec3(-1e-12), lessThan(dir, vec3(0.0))), lessThan(abs(dir), vec3(1e-12)));
+  vec3 inv = 1.0 / safe;
   vec3 ta = (lo - o) * inv;
   vec3 tb = (hi - o) * inv;
   vec3 tmin = min(ta, tb);

@@ -56,6 +56,9 @@ class FABRICA_OT_import_volume(bpy.types.Operator, ImportHelper):
         (t, t, "") for t in ("uint8", "int8", "uint16", "int16", "uint32", "int32", "float32", "float64")])
     raw_big_endian: BoolProperty(name="Big Endian", default=False)
     raw_header: IntProperty(name="Header Bytes", default=0, min=0)
+    setup_scene: BoolProperty(name="Set Up Scene", default=True,
+                              description="Use the Fabrica render engine and aim the camera at the scan "
+                                          "(a camera is added when the scene has none), so F12 shows it")
 
     def execute(self, context):
         path = self.filepath
@@ -80,6 +83,9 @@ class FABRICA_OT_import_volume(bpy.types.Operator, ImportHelper):
             return {"CANCELLED"}
         for w in warnings:
             self.report({"WARNING"}, w)
+        if self.setup_scene:
+            context.scene.render.engine = "FABRICA"
+            importer.frame_camera(context, obj)
         for o in context.selected_objects:
             o.select_set(False)
         obj.select_set(True)

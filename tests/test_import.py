@@ -156,3 +156,34 @@ def test_foreign_vdb_in_ijk_order(fab, tmp_path):
     assert vol.array.shape == (2, 4, 6)
     assert vol.array[0, 0, 5] == 7.0 and vol.array[1, 3, 0] == 3.0
     assert np.allclose(vol.affine @ np.array([5, 0, 0, 1.0]), M @ np.array([5, 1, 2, 1.0]))
+
+
+def test_first_time_user_import_then_f12(fab, tmp_path, tmp_out):
+    """Import a CT scan into an empty scene with the operator's defaults, press F12: a picture of the scan."""
+    import sys
+    sys.path.insert(0, str(__import__("pathlib").Path(__file__).parents[1]))
+    from samples import phantoms
+    from helpers import render
+    a, aff_lps, meta = phantoms.shepp_logan_3d(48, antialias=True)
+    p = _nifti(tmp_path / "head.nii.gz", a, np.diag([-1.0, -1.0, 1.0, 1.0]) @ aff_lps)
+    assert bpy.context.scene.camera is None
+    assert bpy.ops.fabrica.import_volume(filepath=str(p)) == {"FINISHED"}
+    scene = bpy.context.scene
+    assert scene.render.engine == "FABRICA" and scene.camera is not None
+    scene.render.resolution_x, scene.render.resolution_y, scene.render.resolution_percentage = 96, 96, 100
+    rgba, _ = render(str(tmp_out / "first_f12.png"))
+    lum = rgba[..., :3].mean(axis=-1)
+    covered = np.mean(lum > 0.1)
+    assert 0.15 < covered < 0.9, covered  # the head fills a good part of the frame, not all of it
+
+
+def test_vdb_import_keeps_its_label_grid(fab, tmp_path):
+    V = fab.addon.volume
+    arr = np.arange(60, dtype=np.float32).reshape(3, 4, 5)
+    lab = (np.arange(60).reshape(3, 4, 5) % 3).astype(np.int32)
+    vol = V.finalize(arr, np.eye(4), {"modality": "CT"})
+    p = str(tmp_path / "with_labels.vdb")
+    fab.addon.vdb_io.write_vdb(p, vol, lab)
+    obj, _ = fab.addon.importer.import_volume(bpy.context, p, directory=str(tmp_path))
+    assert obj.data["fabrica_has_labels"]
+    assert np.array_equal(fab.addon.readback.volume_arrays(obj)[3], lab)

@@ -248,3 +248,45 @@ def test_precomputed_gradients_equal_on_the_fly(fab, tmp_out):
         compare(fab, out[mode])
     d = np.abs(out["PRECOMPUTED"] - out["ON_THE_FLY"])
     assert d.max() < 2 / 255 and d.mean() < 0.1 / 255, (d.max() * 255, d.mean() * 255)
+
+
+def test_ortho_rays_exactly_on_face_planes(fab, tmp_out):
+    """Orthographic along z with pixel centres exactly on the box's x and y face planes: zero direction
+    components must not turn 0 * inf into NaN in the slab test."""
+    arr = np.full((16, 16, 16), 800.0, np.float32)
+    arr[0, 0, 0] = 0.0
+    obj, c, ext = _scene(fab, tmp_out, arr=arr, scale=1.0,
+                         ramp=[(0.0, (0, 0, 0, 0)), (1.0, (0.8, 0.7, 0.6, 0.2))])
+    add_camera(tuple(c + np.array([0, 0, 40.0])), tuple(c), ortho_scale=17.0)
+    setup_render(17, 17, transparent=True)
+    rgba, _ = render(str(tmp_out / "faces.png"))
+    assert np.isfinite(rgba).all()
+    ref, _ = fab.addon.render.reference.render(desc_from_scene(fab))
+    assert np.isfinite(ref).all()
+    err = np.abs(rgba - ref).max(axis=-1)
+    # A ray lying in a face plane grazes the box: hit or miss is decided by the last bit of float32 vs float64,
+    # so the first and last rows/columns may differ; every other pixel must agree.
+    inner = err[1:-1, 1:-1]
+    assert inner.max() <= 4 / 255, inner.max() * 255
+    assert np.all(rgba[1:-1, 1:-1, 3] > 0.5)
+
+
+def test_missing_vdb_reports_error_and_keeps_running(fab, tmp_out):
+    """A volume whose .vdb was deleted: F12 reports a clear error through Blender, nothing crashes, and the
+    next render after restoring the file works."""
+    import os
+    import shutil
+    obj, c, ext = _scene(fab, tmp_out)
+    add_camera(tuple(c + np.array([0, -1.0, 0]) * ext * 1.5), tuple(c))
+    setup_render(16, 16)
+    path = fab.addon.readback.vdb_path(obj.data)
+    shutil.move(path, path + ".bak")
+    fab.addon.readback.clear_cache()
+    try:
+        with pytest.raises(RuntimeError) as e:
+            render()
+        assert "cannot be read" in str(e.value) and os.path.basename(path) in str(e.value)
+    finally:
+        shutil.move(path + ".bak", path)
+    rgba, _ = render()
+    assert rgba[..., :3].max() > 0.05

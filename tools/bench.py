@@ -1,4 +1,6 @@
-"""Fabrica benchmark (``make bench``): import speed (issue 2) and DVR speed against VTK 9 (issue 3), one run.
+"""Fabrica benchmark (``make bench``), one run: import speed (issue 2), DVR speed against VTK 9 (issue 3), the render
+modes (MIP, DeMIP, DeMIP + sphere, MIDA, LMIP, DVR) against VTK's GPU MIP (issue 4), and the DSAT table build, the
+DSAT/VOM frame overhead and the GPU memory of Fabrica's textures (issue 5).
 
 Every ratio is measured within this one run on this machine (it is noisy; medians of >= 5 where cheap).
 Writes docs/bench.json (flat keys -> numbers, plus 'meta') and docs/bench.md (table + what each number means).
@@ -6,7 +8,8 @@ Images for eyeballing go to out/bench/.
 
     FABRICA_ZIP=dist/fabrica-0.1.0.zip .venv/bin/python tools/bench.py [--quick]
 
-``--quick`` uses smaller sizes and fewer repetitions (for checking the script, not for numbers).
+``--quick`` uses smaller sizes and fewer repetitions (for checking the script, not for numbers); ``--only
+modes,dsat`` runs a subset (both write to out/bench/ instead of docs/).
 Internal: ``--import-one PATH`` imports one file in a fresh process and prints its timings and memory as JSON.
 """
 from __future__ import annotations
@@ -264,8 +267,10 @@ def dvr_scene(arr, aff, directory, spv, size):
     return obj, caminfo
 
 
-def run_vtk(arr, aff, lut, window, caminfo, size, spvs, reps, settings):
-    """VTK peers in a subprocess. Returns the result dict or {'error': ...}."""
+def run_vtk(arr, aff, lut, window, caminfo, size, spvs, reps, settings, mappers=("gpu", "cpu"),
+            blend="composite", shade=True, prefix="dvr"):
+    """VTK peers in a subprocess. Returns the result dict or {'error': ...}. ``blend`` 'composite' or 'mip';
+    images go to out/bench/<prefix>_vtk_<mapper>_spv<k>.png."""
     work = Path(tempfile.mkdtemp(prefix="fabrica-bench-vtk-"))
     np.save(work / "vol.npy", arr)
     np.save(work / "lut.npy", np.asarray(lut, np.float64))
@@ -276,7 +281,8 @@ def run_vtk(arr, aff, lut, window, caminfo, size, spvs, reps, settings):
            "camera": {"position": [v * mm for v in caminfo["position"]],
                       "focal_point": [v * mm for v in caminfo["target"]],
                       "view_up": caminfo["up"], "view_angle": caminfo["fov_deg"]},
-           "size": [size, size], "spvs": list(spvs), "reps": reps, "mappers": ["gpu", "cpu"],
+           "size": [size, size], "spvs": list(spvs), "reps": reps, "mappers": list(mappers),
+           "blend": blend, "shade": bool(shade), "tag": f"{prefix}_",
            "light": {"ambient": settings.ambient, "diffuse": settings.diffuse, "specular": settings.specular,
                      "specular_power": settings.shininess},
            "out_dir": str(work)}
@@ -300,7 +306,7 @@ def run_vtk(arr, aff, lut, window, caminfo, size, spvs, reps, settings):
                 lin = np.where(img <= 0.04045, img / 12.92, ((img + 0.055) / 1.055) ** 2.4)  # VTK writes sRGB-ish 8 bit
                 d["rgba"] = img
                 d["rgba_linear"] = lin
-                H.save_png(lin[..., :3], OUT / f"dvr_vtk_{which}_spv{spv:g}.png")
+                H.save_png(lin[..., :3], OUT / f"{prefix}_vtk_{which}_spv{spv:g}.png")
     r["work"] = str(work)
     return r
 
@@ -414,11 +420,393 @@ def bench_dvr(res, meta, quick):
             vt = d["rgba"][..., :3]
             fb = H.srgb(fab_imgs[k][..., :3])
             res[f"vtk_{which}_spv{k}_mean_abs_diff_srgb"] = float(np.mean(np.abs(vt - fb)))
+            # VTK puts the colour values into its 8-bit buffer without sRGB encoding (the MIP comparison shows it:
+            # VTK raw = Fabrica linear to ~1/255), so this is the like-for-like difference
+            res[f"vtk_{which}_spv{k}_mean_abs_diff_linear"] = float(
+                np.mean(np.abs(vt - np.clip(fab_imgs[k][..., :3], 0, 1))))
             res[f"vtk_{which}_spv{k}_coverage"] = float(np.mean(vt.max(axis=-1) > 8 / 255))
             log(f"VTK {which} spv {k}: {d['median'] * 1e3:.0f} ms (warm-up {d['warmup'] * 1e3:.0f} ms); "
                 f"speed-up of Fabrica {res[f'dvr_vs_vtk_{which}_speedup{sfx}']:.2f}x (core "
                 f"{res[f'dvr_vs_vtk_{which}_speedup_core{sfx}']:.2f}x)")
     shutil.rmtree(r["work"], ignore_errors=True)
+    shutil.rmtree(work, ignore_errors=True)
+
+
+# ======================================================================================== shared helpers
+def interleaved_f12(configs, apply, reps):
+    """F12 of several configurations of one scene, interleaved: ``apply(c)`` switches to configuration c; each
+    renders once as a warm-up (shader variant, derived data, textures), then ``reps`` rounds in which every
+    configuration renders once, so a burst of load from other jobs hits all of them alike.
+    Returns ({c: [seconds]}, {c: last rgba})."""
+    times = {c: [] for c in configs}
+    imgs = {}
+    for c in configs:
+        apply(c)
+        H.render()
+    for _ in range(reps):
+        for c in configs:
+            apply(c)
+            t, _, rgba = H.render()
+            times[c].append(t)
+            imgs[c] = rgba
+    return times, imgs
+
+
+def interleaved_core(descs, reps, what="item", after=None):
+    """The core alone inside one GPU context, interleaved like ``interleaved_f12``. descs: {c: (desc, view)};
+    what='item': ``gpu_raycast.render_item`` of the first volume (one draw + read-back), 'view': ``frame.render_view``
+    (all volumes, compositing, the effects' post passes). ``after(c)`` is called after each timed run (e.g. to
+    collect a post pass's own timings). Returns {c: [seconds]}."""
+    def fn(_dg):
+        gr, fr = FAB.addon.render.gpu_raycast, FAB.addon.render.frame
+
+        def one(c):
+            desc, view = descs[c]
+            if what == "item":
+                return gr.render_item(desc.volumes[0], view, desc.settings)
+            return fr.render_view(desc, view)
+        out = {c: [] for c in descs}
+        for c in descs:
+            one(c)
+        for _ in range(reps):
+            for c in descs:
+                t, _ = H.timed(one, c)
+                out[c].append(t)
+                if after:
+                    after(c)
+        return out
+    return H.in_gpu_context(fn)
+
+
+def desc_now():
+    """(SceneDesc, View) as the renderer would see them now. Taken from a render depsgraph (inside a GPU-context
+    render): the view layer's evaluated copy does not pick up changed nested effect settings (dsat.enabled)."""
+    return H.in_gpu_context(lambda dg: H.scene_desc(dg))
+
+
+def med_ms(ts):
+    return float(np.median(ts)) * 1e3
+
+
+BYTES_PER_TEXEL = {"R8": 1, "R16": 2, "R32F": 4, "R32UI": 4, "RG32F": 8, "RGBA16F": 8, "RGBA32F": 16}
+
+
+def texture_inventory(item, settings, W, H, dsat_plain=None, vom=False):
+    """Every GPU texture Fabrica allocates to render ``item`` at W x H (from the code paths in render/gpu_raycast.py,
+    effects/dsat.py, effects/sat.py, effects/vom.py): dims x bytes per texel. Returns a list of dict rows."""
+    gr = FAB.addon.render.gpu_raycast
+    derived = FAB.addon.render.derived
+    desc_mod = FAB.addon.render.desc
+    rows = []
+
+    def add(name, fmt, dims, life):
+        rows.append({"texture": name, "format": fmt, "dims": [int(d) for d in dims],
+                     "bytes": int(np.prod([int(d) for d in dims])) * BYTES_PER_TEXEL[fmt], "lifetime": life})
+    nz, ny, nx = item.array.shape
+    add("density", "R16", (nx, ny, nz), "cached per volume")
+    if item.mode == "DVR" and item.shading and desc_mod.use_gradient_texture(item, settings):
+        add("gradients", "RGBA16F", (nx, ny, nz), "cached per volume")
+    if item.mode == "DVR" and settings.empty_space_skipping:
+        bz, by, bx = derived.occupancy(item, gr.ESS_BRICK).shape
+        add(f"occupancy ({gr.ESS_BRICK}^3 bricks)", "R8", (bx, by, bz), "cached per volume + TF")
+    add("LUT", "RGBA32F", (item.lut.shape[0], 1), "cached per TF")
+    if dsat_plain is not None:
+        add("DSAT table (usampler3D)", "R32UI", (nx + 1, ny + 1, nz + 1), "cached per volume + bits")
+        add("DSAT upload staging (bit pattern)", "R32F", (nx + 1, ny + 1, nz + 1), "transient, first frame only")
+    add("colour target", "RGBA32F", (W, H), "per frame")
+    add("depth target", "R32F", (W, H), "per frame")
+    if vom:
+        add("VOM pass-1 target out_vom", "RG32F", (W, H), "per frame")
+        add("VOM table (2 SATs + zero layer)", "R32UI", (W + 1, H + 1, 3), "per frame")
+        add("VOM upload staging (bit pattern)", "R32F", (W + 1, H + 1, 3), "per frame, transient")
+        add("VOM post pass input colour", "RGBA32F", (W, H), "per frame")
+        add("VOM post pass output", "RGBA32F", (W, H), "per frame")
+    return rows
+
+
+def cached_texture_names():
+    return sorted({str(k[0]) for k in FAB.addon.render.gpu_raycast._tex_cache})
+
+
+# ================================================================================== render modes (issue 4)
+MODE_LIST = ("MIP", "DEMIP", "DEMIP_SPHERE", "MIDA", "LMIP", "DVR")
+
+
+def bench_modes(res, meta, quick):
+    import bpy
+    from samples import phantoms
+    n = 128 if quick else 256
+    size = 256 if quick else 512
+    reps = 3 if quick else 5
+    log(f"modes: vessel_tree({n}), CT_ANGIO, {size}^2, modes {', '.join(MODE_LIST)}")
+    arr, aff, _ = phantoms.vessel_tree(n)
+    work = Path(tempfile.mkdtemp(prefix="fabrica-bench-modes-"))
+    H.fresh()
+    obj = H.add_volume(arr, aff, work, name="vessels", preset="CT_ANGIO", scale=0.01, modality="CT")
+    _, caminfo = H.frame_camera(obj, arr.shape, fill=1.25)
+    H.setup_render(size, size, spv=1.0, jitter=False)
+    fs = obj.data.fabrica
+
+    def apply(m):
+        fs.mode = m
+        bpy.context.view_layer.update()
+    descs = {}
+    for m in MODE_LIST:
+        apply(m)
+        descs[m] = desc_now()
+        if descs[m][0].volumes[0].mode != m:
+            raise RuntimeError(f"snapshot has mode {descs[m][0].volumes[0].mode}, expected {m}")
+    d0, _ = descs["DVR"]
+    item = d0.volumes[0]
+    p = FAB.addon.render.modes.params(descs["MIP"][0].volumes[0])
+    meta["modes"] = {"volume": f"vessel_tree({n}) int16 HU {arr.shape[::-1]}", "image": [size, size],
+                     "preset": "CT_ANGIO", "window": list(item.window), "spv": 1.0, "reps": reps,
+                     "dvr_shading": bool(item.shading), "dvr_ess": bool(d0.settings.empty_space_skipping),
+                     "params": {k: p[k] for k in ("lmip_threshold", "mida_gamma", "demip_weight",
+                                                  "demip_material_threshold", "sphere_weight", "colormap")},
+                     "camera_fov_deg": caminfo["fov_deg"]}
+    f12, imgs = interleaved_f12(MODE_LIST, apply, reps)
+    core = interleaved_core(descs, reps, "item")
+    meta["modes"]["f12_ms"] = {m: [t * 1e3 for t in f12[m]] for m in MODE_LIST}
+    meta["modes"]["render_item_ms"] = {m: [t * 1e3 for t in core[m]] for m in MODE_LIST}
+    pre = f"mode_{n}_{size}"
+    for m in MODE_LIST:
+        k = m.lower()
+        res[f"{pre}_{k}_f12_ms"] = med_ms(f12[m])
+        res[f"{pre}_{k}_render_item_ms"] = med_ms(core[m])
+        H.save_png(imgs[m], OUT / f"modes_fabrica_{k}.png")
+        log(f"mode {m}: F12 {res[f'{pre}_{k}_f12_ms']:.0f} ms, render_item {res[f'{pre}_{k}_render_item_ms']:.0f} ms")
+    g = lambda m, w: res[f"{pre}_{m.lower()}_{w}_ms"]  # noqa: E731
+    res["demip_over_mip"] = g("DEMIP", "render_item") / g("MIP", "render_item")
+    res["demip_over_mip_f12"] = g("DEMIP", "f12") / g("MIP", "f12")
+    res["demip_sphere_over_mip"] = g("DEMIP_SPHERE", "render_item") / g("MIP", "render_item")
+    res["demip_sphere_over_mip_f12"] = g("DEMIP_SPHERE", "f12") / g("MIP", "f12")
+    res["mida_over_dvr"] = g("MIDA", "render_item") / g("DVR", "render_item")
+    res["mida_over_dvr_f12"] = g("MIDA", "f12") / g("DVR", "f12")
+    res["lmip_over_mip"] = g("LMIP", "render_item") / g("MIP", "render_item")
+    res["modes_mip_coverage"] = float(np.mean(imgs["MIP"][..., :3].max(axis=-1) > 8 / 255))
+    meta["modes"]["textures"] = {
+        m: texture_inventory(descs[m][0].volumes[0], descs[m][0].settings, size, size) for m in ("MIP", "DVR")}
+    meta["modes"]["cached_textures_seen"] = cached_texture_names()
+
+    # --- VTK's GPU mapper, MIP blend, same voxels / window / step / image / camera
+    try:
+        import vtk  # noqa: F401
+    except ImportError:
+        meta["modes"]["vtk_error"] = "vtk is not installed in this venv"
+        return
+    nl = 256
+    ramp = np.linspace(0.0, 1.0, nl)
+    lut = np.stack([ramp, ramp, ramp, np.ones(nl)], axis=-1)  # grey = intensity over the window, opaque
+    log("VTK GPU MIP peer (subprocess, EGL)")
+    r = run_vtk(arr, aff, lut, item.window, caminfo, size, (1.0,), reps, d0.settings, mappers=("gpu",),
+                blend="mip", shade=False, prefix="modes_mip")
+    if "error" in r:
+        meta["modes"]["vtk_error"] = r["error"]
+        log("VTK MIP failed:", r["error"])
+        return
+    d = r["gpu"]["1"]
+    # VTK ran after Fabrica, not interleaved with it: take Fabrica's MIP again right after VTK and use the median of
+    # both sets, so a change of the machine's load between the two phases does not land on one side only
+    apply("MIP")
+    again = [H.render()[0] for _ in range(reps)]
+    core_again = H.in_gpu_context(lambda dg: H.repeat(
+        lambda: FAB.addon.render.gpu_raycast.render_item(descs["MIP"][0].volumes[0], descs["MIP"][1],
+                                                         descs["MIP"][0].settings), reps, 1)[1])
+    mip_f12_all = list(f12["MIP"]) + again
+    mip_core_all = list(core["MIP"]) + list(core_again)
+    meta["modes"]["vtk"] = {"class": r["gpu"].get("class"), "blend": r["gpu"].get("blend"),
+                            "times_ms": [t * 1e3 for t in d["times"]], "warmup_ms": d["warmup"] * 1e3,
+                            "fabrica_mip_f12_after_vtk_ms": [t * 1e3 for t in again],
+                            "fabrica_mip_render_item_after_vtk_ms": [t * 1e3 for t in core_again]}
+    res[f"{pre}_mip_f12_both_phases_ms"] = med_ms(mip_f12_all)
+    res[f"{pre}_mip_render_item_both_phases_ms"] = med_ms(mip_core_all)
+    res[f"vtk_gpu_mip_{n}_{size}_ms"] = d["median"] * 1e3
+    res["mip_vs_vtk_gpu_speedup"] = d["median"] * 1e3 / res[f"{pre}_mip_f12_both_phases_ms"]
+    res["mip_vs_vtk_gpu_speedup_core"] = d["median"] * 1e3 / res[f"{pre}_mip_render_item_both_phases_ms"]
+    vt = d["rgba"][..., :3]  # VTK's 8-bit values
+    fab = np.clip(imgs["MIP"][..., :3], 0, 1)  # Fabrica: linear intensity I
+    # VTK writes the colour-function value (here I) into the 8-bit buffer as is; Fabrica's result is linear I and
+    # is shown sRGB-encoded. Compare like with like (VTK raw vs Fabrica linear) and the other reading too.
+    res["vtk_mip_mean_abs_diff"] = float(np.mean(np.abs(vt - fab)))
+    res["vtk_mip_mean_abs_diff_vs_srgb"] = float(np.mean(np.abs(vt - H.srgb(fab))))
+    res["vtk_mip_coverage"] = float(np.mean(vt.max(axis=-1) > 8 / 255))
+    H.save_png(vt, OUT / "modes_mip_vtk_gpu_as_linear.png")  # VTK's values shown like Fabrica's linear result
+    log(f"VTK GPU MIP: {d['median'] * 1e3:.0f} ms; Fabrica MIP speed-up {res['mip_vs_vtk_gpu_speedup']:.2f}x "
+        f"(core {res['mip_vs_vtk_gpu_speedup_core']:.2f}x); mean |diff| {res['vtk_mip_mean_abs_diff']:.3f}")
+    shutil.rmtree(r["work"], ignore_errors=True)
+    shutil.rmtree(work, ignore_errors=True)
+
+
+# ============================================================================== DSAT table build (issue 5)
+def gpu_sat_build(a, vmin, vmax, bits, table, reps):
+    """sat.build_sat3d_gpu inside a GPU context: quantise (numpy) + upload + compute passes, synchronised by
+    reading the table's last layer back (it depends on every pass). Checks the last and the middle layer
+    against the numpy ``table``."""
+    sat = FAB.addon.effects.sat
+
+    def fn(_dg):
+        import gpu
+
+        def layer(tex, z, ny1, nx1):
+            fb = gpu.types.GPUFrameBuffer(color_slots={"texture": tex, "layer": int(z)})
+            with fb.bind():
+                buf = fb.read_color(0, 0, nx1, ny1, 1, 0, "UINT")
+            buf.dimensions = nx1 * ny1
+            return np.asarray(buf, dtype=np.uint32).reshape(ny1, nx1)
+        small = np.arange(512, dtype=np.uint32).reshape(8, 8, 8)  # compile the compute shaders first
+        layer(sat.build_sat3d_gpu(small), 8, 9, 9)
+        nz1, ny1, nx1 = (n + 1 for n in a.shape)
+        out = {"total": [], "quantise": [], "build": []}
+        ok = None
+        for i in range(reps):
+            t0 = time.perf_counter()
+            q, _ = sat.quantize_densities(a, vmin, vmax, bits)
+            t1 = time.perf_counter()
+            tex = sat.build_sat3d_gpu(q)
+            top = layer(tex, nz1 - 1, ny1, nx1)
+            t2 = time.perf_counter()
+            del q
+            out["total"].append(t2 - t1 + (t1 - t0))
+            out["quantise"].append(t1 - t0)
+            out["build"].append(t2 - t1)
+            if i == reps - 1:
+                mid = layer(tex, nz1 // 2, ny1, nx1)
+                ok = bool(np.array_equal(top, table[-1]) and np.array_equal(mid, table[nz1 // 2]))
+            del tex
+        # the render path's alternative: the numpy table uploaded bit-exactly (dsat.bind)
+        t0 = time.perf_counter()
+        tex = sat.upload_uint32_texture_gpu(table)
+        layer(tex, nz1 - 1, ny1, nx1)
+        out["upload_numpy_table"] = time.perf_counter() - t0
+        del tex
+        out["equal"] = ok
+        return out
+    return H.in_gpu_context(fn)
+
+
+def bench_dsat_build(res, meta, quick):
+    D = FAB.addon.effects.dsat
+    sat = FAB.addon.effects.sat
+    bits = D.bits_for(D.DEFAULTS)
+    cases = [("256", 128), ("512", 256)] if quick else [("256", 256), ("512", 512)]
+    meta["dsat_build"] = {"bits": bits, "volume": "ct_volume (Shepp-Logan CT resampled + noise), float32 as the "
+                          "importer stores it", "cases": {}}
+    for key, n in cases:
+        arr, _ = ct_volume((n, n, n))
+        a = arr.astype(np.float32)
+        del arr
+        gc.collect()
+        vmin, vmax = float(a.min()), float(a.max())
+        reps = 5 if n <= 256 else 3
+        t_np, t_all, table = H.repeat(lambda: D._build_table(a, vmin, vmax, bits), reps, 1)
+        tq, tsat = [], []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            q, _ = sat.quantize_densities(a, vmin, vmax, bits)
+            t1 = time.perf_counter()
+            S2 = sat.sat3d_uint32(q)
+            t2 = time.perf_counter()
+            del q, S2
+            tq.append(t1 - t0)
+            tsat.append(t2 - t1)
+        info = {"numpy_s": t_all, "numpy_quantise_s": tq, "numpy_sat_s": tsat, "voxels": int(a.size),
+                "table_mib": table.nbytes / 2 ** 20}
+        res[f"dsat_build_numpy_s_{key}"] = t_np
+        res[f"dsat_build_numpy_quantise_s_{key}"] = float(np.median(tq))
+        res[f"dsat_build_numpy_sat_s_{key}"] = float(np.median(tsat))
+        log(f"DSAT build {n}^3 numpy: {t_np:.3f} s (quantise {np.median(tq):.3f}, SAT {np.median(tsat):.3f})")
+        try:
+            gres = gpu_sat_build(a, vmin, vmax, bits, table, 3 if n <= 256 else 2)
+            info["gpu"] = gres
+            res[f"dsat_build_gpu_s_{key}"] = float(np.median(gres["total"]))
+            res[f"dsat_build_gpu_compute_s_{key}"] = float(np.median(gres["build"]))
+            res[f"dsat_upload_numpy_table_s_{key}"] = gres["upload_numpy_table"]
+            res[f"dsat_build_gpu_equal_{key}"] = int(bool(gres["equal"]))
+            log(f"DSAT build {n}^3 GPU: {res[f'dsat_build_gpu_s_{key}']:.3f} s (upload+compute "
+                f"{res[f'dsat_build_gpu_compute_s_{key}']:.3f}), equal to numpy: {gres['equal']}; numpy table "
+                f"upload {gres['upload_numpy_table']:.3f} s")
+        except Exception as e:  # noqa: BLE001 - reported, the numpy path still counts
+            info["gpu_error"] = f"{type(e).__name__}: {e}"
+            log(f"DSAT GPU build {n}^3 failed: {e}")
+        cand = {"numpy": t_np}
+        if f"dsat_build_gpu_s_{key}" in res and res.get(f"dsat_build_gpu_equal_{key}"):
+            cand["gpu"] = res[f"dsat_build_gpu_s_{key}"]
+        best = min(cand, key=cand.get)
+        res[f"dsat_build_s_{key}"] = cand[best]
+        info["faster"] = best
+        info["n"] = n
+        meta["dsat_build"]["cases"][key] = info
+        del a, table
+        gc.collect()
+
+
+# ========================================================================= AO frame overhead (issue 5)
+def bench_ao_overhead(res, meta, quick):
+    import bpy
+    from samples import phantoms
+    n = 128 if quick else 256
+    size = 256 if quick else 512
+    reps = 3 if quick else 7
+    hu, _, aff, _ = phantoms.torso(n)
+    log(f"AO overhead: torso({n}) {hu.shape[::-1]}, CT_SKIN_BONE, {size}^2, Phong vs DSAT vs VOM")
+    work = Path(tempfile.mkdtemp(prefix="fabrica-bench-ao-"))
+    H.fresh()
+    obj = H.add_volume(hu, aff, work, name="torso", preset="CT_SKIN_BONE", scale=0.01, modality="CT")
+    _, caminfo = H.frame_camera(obj, hu.shape, fill=1.25)
+    H.setup_render(size, size, spv=1.0, jitter=False)
+    sc = bpy.context.scene
+    ds = obj.data.fabrica.dsat
+    vo = sc.fabrica.vom
+    vo.ao, vo.halo_external, vo.halo_internal = True, True, True
+    configs = ("phong", "dsat", "vom")
+
+    def apply(c):
+        ds.enabled = c == "dsat"
+        vo.enabled = c == "vom"
+        bpy.context.view_layer.update()
+    descs = {}
+    for c in configs:
+        apply(c)
+        descs[c] = desc_now()
+        fx = set(descs[c][0].volumes[0].effects)
+        if fx != ({c} if c != "phong" else set()):
+            raise RuntimeError(f"snapshot effects {fx} for configuration {c}")
+    vom_t = []
+    vom_mod = FAB.addon.effects.vom
+
+    def after(c):
+        if c == "vom":
+            vom_t.append(dict(vom_mod.last_timing))
+    f12, imgs = interleaved_f12(configs, apply, reps)
+    core = interleaved_core(descs, reps, "view", after=after)
+    for c in configs:
+        res[f"ao_{c}_f12_ms"] = med_ms(f12[c])
+        res[f"ao_{c}_render_view_ms"] = med_ms(core[c])
+        H.save_png(imgs[c], OUT / f"ao_overhead_{c}.png")
+        log(f"AO {c}: F12 {res[f'ao_{c}_f12_ms']:.0f} ms, render_view {res[f'ao_{c}_render_view_ms']:.0f} ms")
+    res["dsat_overhead"] = res["ao_dsat_render_view_ms"] / res["ao_phong_render_view_ms"] - 1.0
+    res["dsat_overhead_f12"] = res["ao_dsat_f12_ms"] / res["ao_phong_f12_ms"] - 1.0
+    res["vom_overhead"] = res["ao_vom_render_view_ms"] / res["ao_phong_render_view_ms"] - 1.0
+    res["vom_overhead_f12"] = res["ao_vom_f12_ms"] / res["ao_phong_f12_ms"] - 1.0
+    if vom_t:
+        for k in ("maps", "table", "shade", "total"):
+            res[f"vom_post_{k}_ms"] = float(np.median([t[k] for t in vom_t])) * 1e3
+    res["dsat_darkening_mean"] = float(np.mean(imgs["phong"][..., :3] - imgs["dsat"][..., :3]))
+    item = descs["dsat"][0].volumes[0]
+    plain = item.effects.get("dsat") or dict(FAB.addon.effects.dsat.DEFAULTS)
+    q = FAB.addon.effects.dsat.quantization(item, plain)
+    meta["ao"] = {"volume": f"torso({n}) int16 HU {hu.shape[::-1]}", "image": [size, size], "preset": "CT_SKIN_BONE",
+                  "reps": reps, "dsat": {k: plain[k] for k in ("size", "octants", "min_opacity", "min_dark")},
+                  "dsat_bits": q["bits"], "vom": {k: v for k, v in FAB.addon.effects.vom.plain(vo).items()},
+                  "f12_ms": {c: [t * 1e3 for t in f12[c]] for c in configs},
+                  "render_view_ms": {c: [t * 1e3 for t in core[c]] for c in configs},
+                  "vom_post_ms": [{k: (v * 1e3 if isinstance(v, float) else v) for k, v in t.items()} for t in vom_t],
+                  "textures": {"phong": texture_inventory(item, descs["phong"][0].settings, size, size),
+                               "dsat": texture_inventory(item, descs["dsat"][0].settings, size, size, dsat_plain=plain),
+                               "vom": texture_inventory(item, descs["vom"][0].settings, size, size, vom=True)},
+                  "cached_textures_seen": cached_texture_names()}
+    apply("phong")
     shutil.rmtree(work, ignore_errors=True)
 
 
@@ -430,6 +818,13 @@ TARGETS = {
     "dvr_vs_vtk_gpu_speedup": (">=", 1.0, "assumed: at least as fast as VTK GPU"),
     "dvr_vs_vtk_cpu_speedup": (">=", 1.0, "assumed: at least as fast as VTK CPU"),
     "disabled_effects_overhead": ("<=", 0.05, "assumed: ~0 within noise"),
+    "demip_over_mip": ("<=", 1.25, "issue 4 (render_item)"),
+    "mida_over_dvr": ("<=", 1.0, "issue 4 (render_item)"),
+    "mip_vs_vtk_gpu_speedup": (">=", 2.0, "issue 4: Fabrica MIP <= 0.5x VTK GPU MIP (F12)"),
+    "dsat_build_s_256": ("<=", 0.3, "issue 5 (s, faster path)"),
+    "dsat_build_s_512": ("<=", 3.0, "issue 5 (s, faster path)"),
+    "dsat_overhead": ("<=", 0.10, "issue 5 (render_view)"),
+    "vom_overhead": ("<=", 0.15, "issue 5 (render_view)"),
 }
 
 
@@ -446,6 +841,229 @@ def fmt(v, nd=2):
     if isinstance(v, float):
         return f"{v:.{nd}f}"
     return str(v)
+
+
+def _ms(v, nd=0):
+    return fmt(v, nd) if isinstance(v, float) else "n/a"
+
+
+def _verdict_line(key, res, what):
+    if key not in res:
+        return f"- `{key}`: not measured."
+    op, tgt, _ = TARGETS[key]
+    return f"- `{key}` = {res[key]:.3f} ({what}; target {op} {tgt:g}): **{verdict(key, res)}**."
+
+
+def docs_modes(res, meta):
+    m = meta.get("modes")
+    if not m:
+        return []
+    g = res.get
+    n = m["volume"].split("(")[1].split(")")[0]
+    size = m["image"][0]
+    pre = f"mode_{n}_{size}"
+    p = m["params"]
+    L = ["## Render modes and VTK's GPU MIP (issue 4)",
+         f"Volume {m['volume']}, preset CT_ANGIO (window {m['window'][0]:.0f} .. {m['window'][1]:.0f} HU), "
+         f"{m['spv']:g} sample/voxel, jitter off, image {size}x{size}, perspective camera (fov "
+         f"{m['camera_fov_deg']:.1f} deg) framing the box. Mode parameters at their defaults: grey MIP "
+         f"(colour map {'on' if p['colormap'] else 'off'}), LMIP threshold {p['lmip_threshold']:g}, MIDA gamma "
+         f"{p['mida_gamma']:g}, DeMIP d_w {p['demip_weight']:g} and material threshold "
+         f"{p['demip_material_threshold']:g}, sphere weight {p['sphere_weight']:g}. DVR: Blinn-Phong shading "
+         f"{'on' if m['dvr_shading'] else 'off'}, empty-space skipping {'on' if m['dvr_ess'] else 'off'}, early "
+         "termination 0.99. Interleaved: every mode renders once as a warm-up, then "
+         f"{m['reps']} rounds in which every mode renders once; medians. **F12** = `bpy.ops.render.render()`; "
+         "**render_item** = `gpu_raycast.render_item` alone (one draw + read-back) in a GPU context.", "",
+         "| mode | Fabrica F12 (ms) | render_item (ms) | render_item / MIP | F12 / MIP |", "|---|---|---|---|---|"]
+    mip_i, mip_f = g(f"{pre}_mip_render_item_ms"), g(f"{pre}_mip_f12_ms")
+    names = {"MIP": "MIP", "DEMIP": "DeMIP", "DEMIP_SPHERE": "DeMIP + colour sphere", "MIDA": "MIDA",
+             "LMIP": "LMIP", "DVR": "DVR (shaded)"}
+    for mode in MODE_LIST:
+        k = mode.lower()
+        fi, ff = g(f"{pre}_{k}_render_item_ms"), g(f"{pre}_{k}_f12_ms")
+        L.append(f"| {names[mode]} | {_ms(ff)} | {_ms(fi)} | {fmt(fi / mip_i) if fi and mip_i else 'n/a'} | "
+                 f"{fmt(ff / mip_f) if ff and mip_f else 'n/a'} |")
+    vk = g(f"vtk_gpu_mip_{n}_{size}_ms")
+    if vk is not None:
+        bf, bi = g(f"{pre}_mip_f12_both_phases_ms"), g(f"{pre}_mip_render_item_both_phases_ms")
+        L.append(f"| MIP again: median over the rounds above + {m['reps']} more right after VTK | {_ms(bf)} | "
+                 f"{_ms(bi)} | | |")
+        L.append(f"| VTK `vtkGPUVolumeRayCastMapper`, `SetBlendModeToMaximumIntensity` | {_ms(vk)} (Render() + "
+                 f"read-back) | | {fmt(vk / bi)} | {fmt(vk / bf)} |")
+    L.append("")
+    L.append(_verdict_line("demip_over_mip", res, "DeMIP render_item / MIP render_item") +
+             f" F12 ratio {fmt(g('demip_over_mip_f12', 'n/a'))}; with the colour sphere "
+             f"{fmt(g('demip_sphere_over_mip', 'n/a'))} (F12 {fmt(g('demip_sphere_over_mip_f12', 'n/a'))}). DeMIP "
+             "does MIP's work plus one TF lookup and a material comparison per sample and a depth per new maximum.")
+    mida = _verdict_line("mida_over_dvr", res, "MIDA render_item / DVR render_item") + \
+        f" F12 ratio {fmt(g('mida_over_dvr_f12', 'n/a'))}."
+    if verdict("mida_over_dvr", res) == "MISSED":
+        mida += (" Why: with gamma > -1 MIDA cannot stop a ray early (a later, higher maximum still rescales what was "
+                 "accumulated) and has no empty-space skipping (the accumulation must see every sample of the "
+                 "running maximum, even where the TF opacity is 0), so it marches every ray through the whole box; "
+                 "DVR on this volume skips the transparent 40 HU background bricks and stops at 0.99 opacity inside "
+                 "the vessels. MIDA costs about what MIP costs plus a TF lookup per sample (see the table).")
+    L.append(mida)
+    vl = _verdict_line("mip_vs_vtk_gpu_speedup", res, "VTK GPU MIP frame / Fabrica MIP F12 (median over both "
+                       "phases); >= 2 means Fabrica takes <= 0.5x VTK's time")
+    if "mip_vs_vtk_gpu_speedup_core" in res:
+        vl += f" Against render_item: {fmt(g('mip_vs_vtk_gpu_speedup_core'))}x."
+    L.append(vl)
+    if "vtk" in m:
+        L.append(f"- VTK: the same int16 voxels, spacing and origin; colour transfer function grey over the same "
+                 "window, scalar opacity 1 (so the pixel is the window-mapped maximum, as Fabrica's grey MIP over "
+                 "black), SampleDistance = 1 voxel, AutoAdjustSampleDistances off, jitter off, linear "
+                 "interpolation, shading off, the same camera, offscreen EGL in a subprocess; warm-up frame "
+                 f"{m['vtk']['warmup_ms']:.0f} ms (not in the median). Same picture: mean |VTK - Fabrica| = "
+                 f"{fmt(g('vtk_mip_mean_abs_diff', float('nan')), 4)} (VTK's raw 8-bit value vs Fabrica's linear "
+                 f"result, 0..1; {fmt(g('vtk_mip_mean_abs_diff', float('nan')) * 255, 1)}/255), non-black "
+                 f"fraction VTK {fmt(g('vtk_mip_coverage', float('nan')))} vs Fabrica "
+                 f"{fmt(g('modes_mip_coverage', float('nan')))}. Images: `out/bench/modes_*.png`.")
+    elif m.get("vtk_error"):
+        L.append(f"- VTK was not measured: {m['vtk_error']}.")
+    L.append("- On llvmpipe both 'GPU' renderers are shader code on the same 2 CPU cores, so this compares the two "
+             "implementations' work per frame, not GPUs.")
+    L.append("")
+    return L
+
+
+def docs_dsat_build(res, meta):
+    d = meta.get("dsat_build")
+    if not d:
+        return []
+    g = res.get
+    L = ["## DSAT table build (issue 5)",
+         f"The exclusive uint32 summed-area table ((n+1)^3) of the densities quantised to {d['bits']} bits over "
+         "the volume's value range, from a float32 CT-like volume (the Shepp-Logan head resampled, 8 HU noise; "
+         "the build does not depend on the content). **numpy** = `dsat._build_table` = `sat.quantize_densities` + "
+         "`sat.sat3d_uint32` (medians of 5 at 256^3, 3 at 512^3, after a warm-up). **GPU** = the same quantisation "
+         "+ `sat.build_sat3d_gpu` (float32 upload as R32F, one convert pass into the zero-padded R32UI image, one "
+         "compute scan per axis) inside a GPU-context RenderEngine, timed until the table's last layer has been "
+         "read back (it depends on every pass), median of 3 (256^3) / 2 (512^3) after compiling the shaders; "
+         "checked bit-equal to numpy on the last and the middle layer. Today's render path (`dsat.bind`) uses "
+         "the numpy table and uploads it bit-exactly (`sat.upload_uint32_texture_gpu`), timed separately.", "",
+         "| size | numpy: quantise (s) | numpy: SAT (s) | **numpy total (s)** | + upload of the numpy table (s) | "
+         "**GPU total (s)** | GPU: upload + compute (s) | GPU = numpy | faster | key (s) | target | verdict |",
+         "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for key in ("256", "512"):
+        c = d["cases"].get(key)
+        if not c:
+            continue
+        n = c["n"]
+        eq = g(f"dsat_build_gpu_equal_{key}")
+        gpu_cell = fmt(g(f"dsat_build_gpu_s_{key}", "failed"), 3) if "gpu_error" not in c else "failed"
+        k = f"dsat_build_s_{key}"
+        L.append(f"| {n}^3 | {fmt(g(f'dsat_build_numpy_quantise_s_{key}', 'n/a'), 3)} | "
+                 f"{fmt(g(f'dsat_build_numpy_sat_s_{key}', 'n/a'), 3)} | {fmt(g(f'dsat_build_numpy_s_{key}', 'n/a'), 3)} | "
+                 f"{fmt(g(f'dsat_upload_numpy_table_s_{key}', 'n/a'), 3)} | {gpu_cell} | "
+                 f"{fmt(g(f'dsat_build_gpu_compute_s_{key}', 'n/a'), 3)} | "
+                 f"{'yes' if eq else ('NO' if eq is not None else 'n/a')} | {c.get('faster', '?')} | "
+                 f"{fmt(g(k, 'n/a'), 3)} | {TARGETS[k][0]} {TARGETS[k][1]:g} | {verdict(k, res)} |")
+        if "gpu_error" in c:
+            L.append(f"| | GPU build failed: {c['gpu_error']} | | | | | | | | | | |")
+    L.append("")
+    L.append("`dsat_build_s_256` / `dsat_build_s_512` = the faster of the two paths (the 'faster' column). On "
+             "llvmpipe the compute build runs on the same CPU cores as numpy, plus an upload of the float32 copy "
+             "and the read-back barrier, so it is not expected to win here; on a real GPU the scans are "
+             "bandwidth-bound and the comparison changes. The numpy table still has to be uploaded for "
+             "rendering (the '+ upload' column), once per volume: a TF, window or opacity change never rebuilds "
+             "it.")
+    L.append("")
+    return L
+
+
+def docs_ao(res, meta):
+    a = meta.get("ao")
+    if not a:
+        return []
+    g = res.get
+    ds, vo = a["dsat"], a["vom"]
+    L = ["## Ambient-occlusion frame overhead (issue 5)",
+         f"Volume {a['volume']} (the torso phantom: ribs, spine, heart, aorta, kidneys), preset CT_SKIN_BONE, "
+         f"image {a['image'][0]}x{a['image'][1]}, 1 sample/voxel, jitter off, shaded DVR. **Phong** = no effect; "
+         f"**DSAT** = defaults (vicinity {ds['size']}, {'8 octants' if ds['octants'] else '1 box'}, "
+         f"{a['dsat_bits']}-bit table, applied where the TF opacity > {ds['min_opacity']:g}); **VOM** = AO + "
+         f"external + internal halos, vicinity {vo['size'][0]}x{vo['size'][1]} px, {vo['sat_build']} table build. "
+         f"Interleaved: one warm-up each (it builds the DSAT table and compiles the variants), then {a['reps']} "
+         "rounds of Phong, DSAT, VOM; medians. **render_view** = `frame.render_view` (ray march + read-back + "
+         "compositing + the effects' post passes, i.e. VOM's maps, tables and screen-space pass) in a GPU context; "
+         "the overhead keys use it (the F12 time adds Blender's fixed per-render cost to both sides, which would "
+         "make the ratio look smaller).", "",
+         "| configuration | F12 (ms) | render_view (ms) | overhead, render_view | overhead, F12 |",
+         "|---|---|---|---|---|"]
+    for c, label in (("phong", "Phong (no effect)"), ("dsat", "DSAT AO"), ("vom", "VOM AO + halos")):
+        ov = f"{g(f'{c}_overhead'):+.1%}" if c != "phong" and f"{c}_overhead" in res else ""
+        ovf = f"{g(f'{c}_overhead_f12'):+.1%}" if c != "phong" and f"{c}_overhead_f12" in res else ""
+        L.append(f"| {label} | {_ms(g(f'ao_{c}_f12_ms'))} | {_ms(g(f'ao_{c}_render_view_ms'))} | {ov} | {ovf} |")
+    L.append("")
+    dl = _verdict_line("dsat_overhead", res, "t_DSAT / t_Phong - 1, render_view")
+    if verdict("dsat_overhead", res) == "MISSED":
+        dl += (" Why: DSAT adds, at every opaque shaded sample, 8 octant box sums (8 `texelFetch`es of the R32UI "
+               "table each, 64 in all) and 8 TF lookups; on llvmpipe texel fetches are CPU loads, so this is paid in "
+               "full on 2 cores (the thesis's <= 8 % was on a GPU, where the fetches hit the texture cache). "
+               "The table itself is built once per volume and is not in these frame times.")
+    L.append(dl)
+    vl = _verdict_line("vom_overhead", res, "t_VOM / t_Phong - 1, render_view")
+    if "vom_post_total_ms" in res:
+        vl += (f" The post pass (median): maps {g('vom_post_maps_ms'):.1f} ms + tables {g('vom_post_table_ms'):.1f} ms"
+               f" + screen-space shade incl. upload and read-back {g('vom_post_shade_ms'):.1f} ms = "
+               f"{g('vom_post_total_ms'):.1f} ms; the rest is pass 1's extra RG32F target and its read-back.")
+    L.append(vl)
+    L.append(f"- DSAT's mean darkening of the image (linear RGB): {fmt(g('dsat_darkening_mean', float('nan')), 4)} "
+             "(it is on). Images: `out/bench/ao_overhead_*.png`.")
+    L.append("")
+    return L
+
+
+def _mib(b):
+    return b / 2 ** 20
+
+
+def docs_memory(res, meta):
+    scenes = []
+    mo, ao, db = meta.get("modes"), meta.get("ao"), meta.get("dsat_build")
+    if mo and "textures" in mo:
+        vol = mo["volume"]
+        scenes.append((f"vessels, MIP family ({vol}, {mo['image'][0]}^2)", mo["textures"]["MIP"]))
+        scenes.append((f"vessels, DVR ({vol}, {mo['image'][0]}^2)", mo["textures"]["DVR"]))
+    if ao and "textures" in ao:
+        for c, label in (("phong", "Phong"), ("dsat", "DSAT"), ("vom", "VOM AO + halos")):
+            scenes.append((f"torso, {label} ({ao['volume']}, {ao['image'][0]}^2)", ao["textures"][c]))
+    if db:
+        for key, c in db["cases"].items():
+            n = c["n"]
+            rows = [{"texture": "GPU build: source (quantised values as float)", "format": "R32F", "dims": [n] * 3,
+                     "bytes": n ** 3 * 4, "lifetime": "transient, during the build"},
+                    {"texture": "GPU build: DSAT table", "format": "R32UI", "dims": [n + 1] * 3,
+                     "bytes": (n + 1) ** 3 * 4, "lifetime": "cached per volume + bits"}]
+            scenes.append((f"DSAT table of a {n}^3 volume, GPU build", rows))
+    if not scenes:
+        return []
+    L = ["## GPU memory of Fabrica's textures (issue 5)",
+         "Every texture Fabrica allocates for the scenes above, from the allocation sites (`render/gpu_raycast.py`, "
+         "`effects/dsat.py`, `effects/sat.py`, `effects/vom.py`): dims x bytes per texel (R8 1, R16 2, R32F/R32UI 4, "
+         "RG32F/RGBA16F 8, RGBA32F 16). 'cached' textures live in the texture cache (at most 8 entries) until the "
+         "volume, TF or session changes; 'per frame' ones exist during one `render_item`/post pass; 'transient' "
+         "ones only during an upload or build (the peak includes them). Uniform buffers (core ~0.3 KiB, mode "
+         "0.1 KiB) are left out. On llvmpipe all of this is ordinary RAM.", ""]
+    for title, rows in scenes:
+        L.append(f"**{title}**")
+        L.append("")
+        L.append("| texture | format | dims | MiB | lifetime |")
+        L.append("|---|---|---|---|---|")
+        for r in rows:
+            L.append(f"| {r['texture']} | {r['format']} | {' x '.join(str(d) for d in r['dims'])} | "
+                     f"{_mib(r['bytes']):.2f} | {r['lifetime']} |")
+        cached = sum(r["bytes"] for r in rows if r["lifetime"].startswith("cached"))
+        peak = sum(r["bytes"] for r in rows)
+        L.append(f"| **total** | | | cached {_mib(cached):.1f}, peak {_mib(peak):.1f} | |")
+        L.append("")
+    seen = sorted(set((mo or {}).get("cached_textures_seen", [])) | set((ao or {}).get("cached_textures_seen", [])))
+    if seen:
+        L.append(f"Cross-check: the keys found in the texture cache after these renders were {', '.join(seen)} "
+                 "(gradient = the RGBA16F gradients, occ = occupancy), the cached rows above.")
+        L.append("")
+    return L
 
 
 def write_docs(res, meta, quick):
@@ -571,18 +1189,23 @@ def write_docs(res, meta, quick):
         L.append("Same picture? Mean |VTK - Fabrica| in 8-bit sRGB (0..1) and the fraction of non-black pixels "
                  f"(Fabrica non-black: {fmt(g('dvr_coverage', 'n/a'))}):")
         L.append("")
-        L.append("| mapper | spv | mean abs diff | VTK non-black fraction | VTK warm-up frame (ms) |")
-        L.append("|---|---|---|---|---|")
+        L.append("| mapper | spv | mean abs diff, VTK raw vs Fabrica linear | VTK raw vs Fabrica sRGB | "
+                 "VTK non-black fraction | VTK warm-up frame (ms) |")
+        L.append("|---|---|---|---|---|---|")
         for which in ("gpu", "cpu"):
             for k in ("1", "2"):
-                L.append(f"| {which} | {k} | {fmt(g(f'vtk_{which}_spv{k}_mean_abs_diff_srgb', 'n/a'), 3)} | "
+                L.append(f"| {which} | {k} | {fmt(g(f'vtk_{which}_spv{k}_mean_abs_diff_linear', 'n/a'), 3)} | "
+                         f"{fmt(g(f'vtk_{which}_spv{k}_mean_abs_diff_srgb', 'n/a'), 3)} | "
                          f"{fmt(g(f'vtk_{which}_spv{k}_coverage', 'n/a'))} | "
                          f"{fmt(g(f'vtk_{which}_spv{k}_warmup_ms', 'n/a'), 0)} |")
         L.append("")
-        L.append("Same geometry and silhouette (same camera); the shading differs: VTK's GPU picture is somewhat "
-                 "darker than Fabrica's and the fixed-point CPU mapper's much darker (its own lighting model with "
-                 "quantised normals and 8-bit tables), so the CPU comparison is of comparable work, not of "
-                 "identical images. Images: `out/bench/dvr_*.png`.")
+        L.append("VTK writes its colour values into the 8-bit buffer without sRGB encoding (the MIP comparison "
+                 "below shows it: VTK's raw MIP equals Fabrica's linear MIP to ~1/255), so the like-for-like "
+                 "column is 'VTK raw vs Fabrica linear'; the sRGB column is kept for comparison with earlier runs "
+                 "(it made VTK's picture look darker than it is). Same geometry and silhouette (same camera); "
+                 "the fixed-point CPU mapper shades differently (its own lighting model with quantised normals and "
+                 "8-bit tables), so the CPU comparison is of comparable work, not of identical images. "
+                 "Images: `out/bench/dvr_*.png`.")
     L.append("")
     L.append("## Effects: bare vs. disabled at run time")
     de = meta.get("disabled_effects", {})
@@ -610,6 +1233,10 @@ def write_docs(res, meta, quick):
         L.append("- With no effect registered yet this measures the property plumbing only; re-run `make bench` "
                  "as effects land.")
     L.append("")
+    L += docs_modes(res, meta)
+    L += docs_dsat_build(res, meta)
+    L += docs_ao(res, meta)
+    L += docs_memory(res, meta)
     path_md.write_text("\n".join(L) + "\n")
     log(f"wrote {path_md} and {path_json}")
 
@@ -620,7 +1247,7 @@ def main():
     ap.add_argument("--import-one")
     ap.add_argument("--split-one")
     ap.add_argument("--docs-only", action="store_true", help="rewrite docs/bench.md from docs/bench.json")
-    ap.add_argument("--only", choices=["import", "dvr"])
+    ap.add_argument("--only", help="comma-separated subset of import,dvr,modes,dsat,ao (writes to out/bench/)")
     a = ap.parse_args()
     if a.import_one:
         import_memory_child(a.import_one)
@@ -638,16 +1265,25 @@ def main():
             "quick": a.quick,
             "import_over_read_512_definition": "importer total / nib.load(p, mmap=False).get_fdata(dtype=np.float32)"}
     res = {}
-    if a.only in (None, "import"):
-        bench_import(res, a.quick)
-    if a.only in (None, "dvr"):
-        bench_dvr(res, meta, a.quick)
+    only = set(a.only.split(",")) if a.only else None
+    steps = [("import", lambda: bench_import(res, a.quick)), ("dvr", lambda: bench_dvr(res, meta, a.quick)),
+             ("modes", lambda: bench_modes(res, meta, a.quick)),
+             ("dsat", lambda: bench_dsat_build(res, meta, a.quick)),
+             ("ao", lambda: bench_ao_overhead(res, meta, a.quick))]
+    meta["section_seconds"] = {}
+    for name, fn in steps:
+        if only and name not in only:
+            continue
+        ts = time.time()
+        fn()
+        meta["section_seconds"][name] = round(time.time() - ts, 1)
+        log(f"section {name}: {meta['section_seconds'][name]:.0f} s")
     meta["seconds"] = round(time.time() - t0, 1)
     try:
         meta["load_avg_1min_at_end"] = os.getloadavg()[0]
     except OSError:
         pass
-    write_docs(res, meta, a.quick)
+    write_docs(res, meta, a.quick or bool(only))
     log(f"done in {meta['seconds']:.0f} s")
 
 

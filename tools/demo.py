@@ -34,23 +34,10 @@ def install():
     return importlib.import_module("bl_ext.user_default.fabrica")
 
 
-def camera_for(obj, direction=(0.25, -1.0, 0.3), distance=2.6, lens=50):
-    bpy.context.view_layer.update()
-    corners = [obj.matrix_world @ Vector(c) for c in obj.bound_box]
-    centre = sum(corners, Vector()) / 8
-    radius = max((c - centre).length for c in corners)
-    d = Vector(direction).normalized()
-    scene = bpy.context.scene
-    cam = scene.camera
-    if cam is None:
-        cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
-        scene.collection.objects.link(cam)
-        scene.camera = cam
-    cam.data.lens = lens
-    cam.location = centre - d * radius * distance
-    cam.rotation_euler = d.to_track_quat("-Z", "Z").to_euler()
-    cam.data.clip_start, cam.data.clip_end = radius * 0.05, radius * 20
-    return cam
+def camera_for(obj, direction=(0.25, -1.0, 0.3), distance=2.6):
+    import importlib
+    imp = importlib.import_module("bl_ext.user_default.fabrica.addon.importer")
+    return imp.frame_camera(bpy.context, obj, direction=direction, distance=distance)
 
 
 def render_still(path):
@@ -62,6 +49,30 @@ def render_still(path):
     t = time.perf_counter()
     bpy.ops.render.render(write_still=True)
     return time.perf_counter() - t
+
+
+TORSO_DIR = (-0.35, 1.0, -0.15)  # from the front (patient anterior is -y in LPS), slightly from the left
+MIPW = {"window_center": 300.0, "window_width": 400.0}
+TORSO_RAMP = [  # window -200 .. 1200 HU
+    (0.00, (0.0, 0.0, 0.0, 0.0)), (0.20, (0.6, 0.3, 0.25, 0.0)), (0.235, (0.85, 0.45, 0.40, 0.25)),
+    (0.27, (0.85, 0.45, 0.40, 0.25)), (0.30, (0.80, 0.08, 0.06, 0.7)), (0.40, (0.85, 0.10, 0.08, 0.8)),
+    (0.45, (0.9, 0.8, 0.65, 0.0)), (0.55, (0.95, 0.90, 0.80, 0.8)), (1.00, (1.0, 1.0, 0.95, 1.0))]
+HEAD_RAMP = [  # window -60 .. 140 HU: ventricles (5 HU) blue, brain (35) clear, lesions (70) orange, skull faint
+    (0.00, (0.0, 0.0, 0.0, 0.0)), (0.22, (0.2, 0.4, 0.9, 0.0)), (0.32, (0.25, 0.45, 1.0, 0.35)),
+    (0.40, (0.3, 0.5, 1.0, 0.0)), (0.55, (0.9, 0.5, 0.1, 0.0)), (0.65, (1.0, 0.55, 0.1, 0.6)),
+    (0.75, (1.0, 0.6, 0.2, 0.0)), (0.95, (0.95, 0.92, 0.85, 0.0)), (1.00, (0.95, 0.92, 0.85, 0.05))]
+
+
+def set_ramp(obj, stops, window):
+    ramp = obj.data.materials[0].node_tree.nodes["Fabrica TF"].color_ramp
+    els = ramp.elements
+    while len(els) > 1:
+        els.remove(els[-1])
+    els[0].position, els[0].color = stops[0]
+    for p, c in stops[1:]:
+        els.new(p).color = c
+    fs = obj.data.fabrica
+    fs.window_center, fs.window_width = 0.5 * (window[0] + window[1]), window[1] - window[0]
 
 
 def strip(paths, out, height=256):
@@ -122,7 +133,7 @@ def main():
         for o in objs.values():
             o.data.fabrica.enabled = o is obj
         fs = obj.data.fabrica
-        saved = {k: getattr(fs, k) for k in ("mode", "shading")}
+        saved = {k: getattr(fs, k) for k in ("mode", "shading", "window_center", "window_width")}
         dsat = getattr(fs, "dsat", None)
         saved_dsat = dsat.enabled if dsat is not None else None
         if setup:
@@ -147,15 +158,37 @@ def main():
     def with_dsat(fs):
         fs.dsat.enabled = True
 
+    def vom(ao=True, halo=False):
+        def f(fs):
+            v = scene.fabrica.vom
+            v.enabled, v.ao, v.halo_external = True, ao, halo
+            v.factor_vic, v.size = 6.0, (31, 31)  # thin bones: a stronger, wider vicinity than the default
+        return f
+
+    def vom_off():
+        scene.fabrica.vom.enabled = False
+
     head, torso, mri, vessels = (objs[k] for k in ("CT Head Phantom", "Torso", "MRI Head", "Vessels"))
+    # The torso as an anatomy plate: contrast-filled heart and aorta red, kidneys pink, bone ivory
+    set_ramp(torso, TORSO_RAMP, (-200.0, 1200.0))
+    # The head phantom with a translucent skull: ventricles blue, lesions orange inside
+    head_ramp = (head.data.materials[0], list(HEAD_RAMP), (-60.0, 140.0))
     strips = {
-        "dvr": [shot("ct_head_phantom", head, direction=(0.35, 1.0, -0.25)), shot("torso", torso),
-                shot("mri_head", mri, direction=(-0.45, -1.0, 0.2))],
-        "mip_family": [shot("vessels_mip", vessels, mode("MIP")), shot("vessels_demip", vessels, mode("DEMIP")),
-                       shot("vessels_demip_sphere", vessels, mode("DEMIP_SPHERE")),
-                       shot("vessels_mida", vessels, mode("MIDA")), shot("vessels_dvr", vessels)],
-        "ambient_occlusion": [shot("torso_phong", torso), shot("torso_dsat", torso, with_dsat)],
+        "dvr": [shot("ct_head_phantom", head, lambda fs: set_ramp(head, *head_ramp[1:]),
+                     direction=(0.35, 1.0, -0.25)),
+                shot("torso", torso, direction=TORSO_DIR), shot("mri_head", mri, direction=(-0.45, -1.0, 0.2))],
+        # the MIP family reads the window as grey levels: 100 .. 500 HU puts the 40 HU background at black
+        "mip_family": [shot("vessels_mip", vessels, mode("MIP", **MIPW)),
+                       shot("vessels_demip", vessels, mode("DEMIP", **MIPW)),
+                       shot("vessels_demip_sphere", vessels, mode("DEMIP_SPHERE", **MIPW)),
+                       shot("vessels_mida", vessels, mode("MIDA", **MIPW)), shot("vessels_dvr", vessels)],
     }
+    ao = [shot("torso_phong", torso, direction=TORSO_DIR)]
+    ao.append(shot("torso_vom_ao", torso, vom(True, False), direction=TORSO_DIR))
+    ao.append(shot("torso_vom_ao_halo", torso, vom(True, True), direction=TORSO_DIR))
+    vom_off()
+    ao.append(shot("torso_dsat", torso, with_dsat, direction=TORSO_DIR))
+    strips["ambient_occlusion"] = ao
     for name, paths in strips.items():
         strip(paths, os.path.join(GALLERY, f"strip_{name}.png"))
     for o in objs.values():

@@ -84,6 +84,7 @@ class Ctx:
         self.spvs = SPVS
         self.ref_spv = REF_SPV
         self.n = 64 if quick else PHANTOM_N
+        self.only = False
         self.work = Path(tempfile.mkdtemp(prefix="fabrica-report-"))
         self._phantoms = {}
 
@@ -140,11 +141,13 @@ class Ctx:
                 f12, _, _, rgba = H.render_times(self.reps, 1)
                 gpu = self.gpu_time()
                 rmse, mx = H.rmse_max(rgba, ref)
+                dd = np.abs(np.asarray(rgba, np.float64)[..., :3] - np.asarray(ref, np.float64)[..., :3])
                 if save_images:
                     H.save_png(rgba, OUT / f"{technique}_{phantom}_{size}_spv{spv:g}.png")
                 rows.append({"technique": technique, "phantom": f"{phantom}({n or self.n})", "size": size,
                              "spv": spv, "f12_ms": f12 * 1e3, "gpu_ms": gpu * 1e3, "rmse": rmse, "max_err": mx,
-                             "ref_spv": ref_spv, "ref_ms": t_ref * 1e3})
+                             "ref_spv": ref_spv, "ref_ms": t_ref * 1e3, "mean_abs": float(dd.mean()),
+                             "frac_over_1_255": float(np.mean(dd.max(axis=-1) > 1 / 255))})
                 log(f"{technique} {phantom} {size}^2 spv {spv:g}: F12 {f12 * 1e3:.0f} ms, core {gpu * 1e3:.0f} ms,"
                     f" RMSE {rmse:.4f}, max {mx:.3f}")
         return rows
@@ -303,6 +306,7 @@ def main():
             "quick": a.quick, "ref_spv": ctx.ref_spv, "spvs": list(ctx.spvs), "sizes": list(ctx.sizes),
             "phantom_n": ctx.n}
     only = set(a.only.split(",")) if a.only else None
+    ctx.only = bool(only)
     results = []
     for order, sid, title, fn in sorted(SECTIONS, key=lambda s: (s[0], s[1])):
         if only and sid not in only:
@@ -322,6 +326,264 @@ def main():
 
 # ===================================================================== add technique sections below this line
 # (one @section(id, title, order>=50) function each; self-contained; use ctx.sweep / ctx.scene / ctx.gpu_time)
+
+
+def set_ramp(obj, stops, window):
+    """Replace the volume's colour ramp with linear stops [(pos, (r, g, b, a))] and set the window (lo, hi)."""
+    mat = obj.data.materials[0]
+    ramp = mat.node_tree.nodes[FAB.addon.tf.RAMP_NODE].color_ramp
+    els = ramp.elements
+    while len(els) > 1:
+        els.remove(els[-1])
+    els[0].position, els[0].color = stops[0][0], stops[0][1]
+    for p, c in stops[1:]:
+        e = els.new(p)
+        e.color = c
+    ramp.interpolation = "LINEAR"
+    fs = obj.data.fabrica
+    fs.window_center = 0.5 * (window[0] + window[1])
+    fs.window_width = window[1] - window[0]
+
+
+def _desc_in_gpu():
+    return H.in_gpu_context(lambda dg: H.scene_desc(dg))
+
+
+@section("mip", "MIP and DeMIP: error vs. time; does MIP converge at 1 sample/voxel?", order=50)
+def mip_section(ctx):
+    def setup_mode(mode):
+        def setup(obj, scene):
+            obj.data.fabrica.mode = mode
+        return setup
+    rows = []
+    rows += ctx.sweep("vessel_tree", technique="MIP", preset="CT_ANGIO", setup=setup_mode("MIP"))
+    rows += ctx.sweep("vessel_tree", technique="DeMIP", preset="CT_ANGIO", setup=setup_mode("DEMIP"))
+    big = ctx.sizes[-1]
+    dvr = ctx.sweep("vessel_tree", technique="DVR", preset="CT_ANGIO", sizes=(big,))  # same volume, for comparison
+    rows += dvr
+    n = ctx.n
+    text = (f"The vessel phantom `vessel_tree({n})` (two interleaved Gaussian-profile vessel trees, thinnest "
+            f"branches ~1-2 voxels across at this size, 40 HU tissue with 8 HU noise), preset CT Angiography "
+            f"(window -100 .. 800 HU), grey MIP and DeMIP (d_w 0.15, material threshold 0.1) with jitter off, and "
+            f"for comparison shaded DVR of the same volume and TF at {big}^2. Reference: the same scene at "
+            f"{ctx.ref_spv:g} samples/voxel. Columns as in the DVR section, plus the mean |error| and the fraction "
+            f"of pixels whose largest channel error exceeds 1/255 (one 8-bit step).\n\n")
+    L = ["| technique | image | samples/voxel | GPU core (ms) | F12 (ms) | RMSE | RMSE x 255 | max | mean abs | "
+         "pixels > 1/255 |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        L.append(f"| {r['technique']} | {r['size']}^2 | {r['spv']:g} | {r['gpu_ms']:.0f} | {r['f12_ms']:.0f} | "
+                 f"{r['rmse']:.5f} | {r['rmse'] * 255:.2f} | {r['max_err']:.4f} | {r['mean_abs']:.5f} | "
+                 f"{100 * r['frac_over_1_255']:.2f} % |")
+    text += "\n".join(L)
+
+    def get(tech, size, spv):
+        return next((r for r in rows if r["technique"] == tech and r["size"] == size and r["spv"] == spv), None)
+    m1, m2, m4 = get("MIP", big, 1.0), get("MIP", big, 2.0), get("MIP", big, 4.0)
+    d1, e1 = get("DVR", big, 1.0), get("DeMIP", big, 1.0)
+    verdict = {}
+    if m1 and d1:
+        conv = m1["rmse"] * 255 <= 1.0 and m1["frac_over_1_255"] <= 0.01
+        verdict = {"mip_converged_at_1spv": bool(conv), "mip_rmse_1spv": m1["rmse"], "dvr_rmse_1spv": d1["rmse"],
+                   "mip_frac_over_1_255_1spv": m1["frac_over_1_255"], "dvr_frac_over_1_255_1spv": d1["frac_over_1_255"]}
+        ans = "**Yes**" if conv else "**No, not by this measure**"
+        text += (f"\n\n**Does MIP converge at 1 sample/voxel (the thesis's claim)?** {ans}. Criterion used here: "
+                 f"against the {ctx.ref_spv:g} spv reference, RMSE <= 1/255 and at most 1 % of the pixels off by more "
+                 f"than one 8-bit step. At {big}^2 and 1 spv MIP has RMSE {m1['rmse']:.5f} ({m1['rmse'] * 255:.2f}/255), "
+                 f"max {m1['max_err']:.3f}, {100 * m1['frac_over_1_255']:.2f} % of the pixels off by > 1/255; shaded DVR "
+                 f"of the same volume and TF at 1 spv: RMSE {d1['rmse']:.5f} ({d1['rmse'] * 255:.2f}/255), max "
+                 f"{d1['max_err']:.3f}, {100 * d1['frac_over_1_255']:.2f} % of the pixels "
+                 f"(MIP's RMSE is {d1['rmse'] / max(m1['rmse'], 1e-12):.1f}x smaller)")
+        if e1:
+            text += (f"; DeMIP at 1 spv: RMSE {e1['rmse']:.5f}, {100 * e1['frac_over_1_255']:.2f} % of the pixels "
+                     "(its stored depth is quantised to the sample positions, so it converges like MIP plus a depth "
+                     "term)")
+        text += "."
+        if m2 and m4:
+            text += (f" MIP's RMSE from 1 to 2 to 4 spv: {m1['rmse']:.5f} -> {m2['rmse']:.5f} -> {m4['rmse']:.5f} "
+                     f"({m1['rmse'] / max(m2['rmse'], 1e-12):.1f}x and {m2['rmse'] / max(m4['rmse'], 1e-12):.1f}x per "
+                     "doubling). ")
+        text += ("Why MIP converges early: its result is one sample's value (the maximum), not a sum over the ray, "
+                 "so undersampling only costs the difference between the true maximum of the trilinear signal along "
+                 "the ray and the largest sample taken; for structures wider than a voxel that difference is second "
+                 "order in the step, while DVR's opacity-corrected sum also misses thin opaque shells and "
+                 "shading/gradient detail between samples. The residual MIP error is at the thinnest branches and the "
+                 "vessel edges (max error column), where the maximum is narrower than a sample spacing.")
+    return Section(text=text, rows=rows, data={"mip_convergence": verdict})
+
+
+def _surface_pixels(cov, count, seed=0):
+    idx = np.argwhere(cov > 0)
+    rng = np.random.default_rng(seed)
+    if len(idx) > count:
+        idx = idx[rng.choice(len(idx), count, replace=False)]
+    return idx
+
+
+def _pearson(a, b):
+    return float(np.corrcoef(a, b)[0, 1]) if np.std(a) > 0 and np.std(b) > 0 else float("nan")
+
+
+@section("ao", "Ambient occlusion against Monte-Carlo ground truth: DSAT and VOM", order=60)
+def ao_section(ctx):
+    import bpy
+    D = FAB.addon.effects.dsat
+    V = FAB.addon.effects.vom
+    gr = FAB.addon.render.gpu_raycast
+    ref = FAB.addon.render.reference
+    n = ctx.n
+    size = 256 if ctx.quick else 512
+    sizes = (5, 10, 20, 40)
+    points, rays = (600, 32) if ctx.quick else (1500, 64)
+
+    def setup(obj, scene):
+        set_ramp(obj, D.REPORT_RAMP, D.REPORT_WINDOW)
+    obj = ctx.scene("torso", preset="CT_SKIN_BONE", setup=setup, size=size, spv=1.0)
+    scene = bpy.context.scene
+    ds, vo = obj.data.fabrica.dsat, scene.fabrica.vom
+
+    # ---------- DSAT: error at surface voxels (numpy model, exactly what the GPU computes) + GPU frame time
+    desc, view = _desc_in_gpu()
+    item = desc.volumes[0]
+    t = time.perf_counter()
+    drows = D.ao_report(item, sizes=sizes, points=points, rays=rays)
+    t_report = time.perf_counter() - t
+    base_ms = ctx.gpu_time() * 1e3
+    for r in drows:
+        ds.enabled = True
+        ds.size = r["size"]
+        ds.vicinity = "OCTANTS" if r["boxes"] == 8 else "BOX"
+        r["gpu_ms"] = ctx.gpu_time() * 1e3
+        r["overhead"] = r["gpu_ms"] / base_ms - 1.0
+        log(f"DSAT {r['size']} {r['boxes']} box(es): MAE vs mean-opacity {r['mae_mean_opacity']:.3f}, vs sphere AO "
+            f"{r['mae_sphere']:.3f} (r {r['r_sphere']:.2f}); frame {r['gpu_ms']:.0f} ms")
+    ds.enabled = False
+    base2_ms = ctx.gpu_time() * 1e3
+
+    # ---------- VOM: per-pixel darkening (numpy reference) vs Monte-Carlo AO of the pixel's first-hit point
+    vo.enabled, vo.ao, vo.halo_external, vo.halo_internal = True, True, False, False
+    vo.color_vic = (0.0, 0.0, 0.0)
+
+    def pass1(dg):
+        d, v = H.scene_desc(dg)
+        ex = {}
+        gr.render_item(d.volumes[0], v, d.settings, extras=ex)
+        return d, v, ex
+    vdesc, vview, ex = H.in_gpu_context(pass1)
+    vitem = vdesc.volumes[0]
+    maps = V.vom_maps(vdesc, vview, [ex])
+    pix = _surface_pixels(maps["cov"], points)
+    o, dirn, dlen, _, _ = ref.ray_geometry(vitem, vview)
+    z = maps["z"][pix[:, 0], pix[:, 1]]
+    P = o[pix[:, 0], pix[:, 1]] + (z * dlen[pix[:, 0], pix[:, 1]])[:, None] * dirn[pix[:, 0], pix[:, 1]]  # x y z
+    rays_ = FAB.addon.render.desc.rays_for(vview, vitem.index_to_world)
+    # index-space size of one pixel at each point's depth (perspective: z * |D_x| * 2 / W)
+    px_vox = z * np.linalg.norm(np.asarray(rays_.Dx)) * 2.0 / vview.width if not rays_.ortho else \
+        np.full(len(z), np.linalg.norm(np.asarray(rays_.Ox)) * 2.0 / vview.width)
+    white = np.ones(maps["dq"].shape + (4,))
+    vrows = []
+    for s in sizes:
+        plain = dict(V.DEFAULTS, size=(s, s), ao=True, halo_external=False, halo_internal=False,
+                     color_vic=(0.0, 0.0, 0.0))
+        t = time.perf_counter()
+        out = V.apply_numpy(white, maps["dq"], maps["cov"], plain)
+        t_np = time.perf_counter() - t
+        dark = 1.0 - out[pix[:, 0], pix[:, 1], 0]
+        radius = max(1.0, float(np.median(px_vox)) * (s // 2))
+        t = time.perf_counter()
+        truth = D.sphere_ao_truth(vitem, P[:, ::-1], radius, rays=rays, hemisphere=True)
+        t_mc = time.perf_counter() - t
+        vo.size = (s, s)
+        gpu_ms = ctx.gpu_time() * 1e3
+        vrows.append({"size": s, "half_size": s // 2, "radius_vox": radius, "points": len(pix),
+                      "mae": float(np.abs(dark - truth).mean()), "max": float(np.abs(dark - truth).max()),
+                      "r": _pearson(dark, truth), "mean_dark": float(dark.mean()), "mean_truth": float(truth.mean()),
+                      "numpy_ms": t_np * 1e3, "mc_ms_per_1k": t_mc * 1e3 / len(pix) * 1000, "gpu_ms": gpu_ms,
+                      "overhead": gpu_ms / base2_ms - 1.0, "post_ms": float(V.last_timing.get("total", float("nan"))) * 1e3})
+        log(f"VOM {s}px (~{radius:.1f} voxels): MAE {vrows[-1]['mae']:.3f}, r {vrows[-1]['r']:.2f}; frame {gpu_ms:.0f} ms")
+    vo.enabled = False
+    a_lo, a_hi = D.REPORT_WINDOW
+
+    L = [f"Torso phantom `torso({n})` {item.array.shape[::-1]}, the DSAT report ramp over {a_lo:g} .. {a_hi:g} HU "
+         "(soft tissue transparent, contrast blood translucent, bone opaque), "
+         f"{size}x{size}, 1 sample/voxel, jitter off. Ground truth (`addon.effects.dsat`, seeded): "
+         f"`sphere_ao_truth`, Monte-Carlo ambient occlusion = 1 - mean transmittance of {rays} rays marched through "
+         "the trilinear density with the ray caster's TF and opacity correction (full sphere of radius s around a "
+         "surface voxel for DSAT, which is what its box measures; cosine-weighted outward hemisphere for the VOM "
+         "comparison), and `mean_opacity_truth`, the exact mean of the voxels' own TF opacities over DSAT's box "
+         "(what averaging densities approximates). **frame** = `frame.render_view` (GPU core) with the effect, "
+         f"median of {ctx.reps}; **overhead** against the same scene without it ({base_ms:.0f} ms; again after the "
+         f"DSAT runs: {base2_ms:.0f} ms).", "",
+         f"### DSAT (8 octant sub-boxes vs 1 box), {drows[0]['points']} random surface voxels", "",
+         "| vicinity | s | boxes | bits | MAE vs mean-opacity truth | max | MAE vs MC sphere AO | r vs MC sphere | "
+         "r vs MC hemisphere | DSAT numpy ms / 1k pts | table build (s) | MC truth ms / 1k pts | frame (ms) | overhead |",
+         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in drows:
+        L.append(f"| {r['size']}^3 | {r['half_size']} | {r['boxes']} | {r['bits']} | {r['mae_mean_opacity']:.4f} | "
+                 f"{r['max_mean_opacity']:.3f} | {r['mae_sphere']:.4f} | {r['r_sphere']:.3f} | "
+                 f"{r['r_hemisphere']:.3f} | {r['ms_dsat_per_1k']:.1f} | {r['s_build']:.3f} | "
+                 f"{r['ms_truth_sphere_per_1k']:.0f} | {r['gpu_ms']:.0f} | {r['overhead']:+.0%} |")
+    best = min(drows, key=lambda r: r["mae_mean_opacity"])
+    oct_win = [r["size"] for r in drows if r["boxes"] == 8 and
+               r["mae_mean_opacity"] < next(q["mae_mean_opacity"] for q in drows if q["size"] == r["size"] and q["boxes"] == 1)]
+    L += ["", f"Reading: the lowest error against the mean-opacity truth is vicinity {best['size']}^3 with "
+          f"{best['boxes']} box(es) (MAE {best['mae_mean_opacity']:.3f}); 8 sub-boxes beat 1 box at "
+          f"{', '.join(f'{s}^3' for s in oct_win) or 'no size'}. 'r' = Pearson correlation over the points (nan: DSAT "
+          "is constant there, e.g. 0 everywhere). DSAT takes the TF opacity of the *mean density* of a box; with a "
+          "bone TF the mean density of a large box is soft tissue, whose opacity is 0, so large vicinities report "
+          "almost no occlusion although the Monte-Carlo rays do hit bone: that model error, not quantisation "
+          "(exact 16-bit sums, step in the 'bits' column's data units), dominates the large-vicinity rows. The "
+          "numpy DSAT time is per 1000 points; on the GPU DSAT runs at every opaque sample of every ray, hence the "
+          "frame overhead.", "",
+          f"### VOM (screen space), {vrows[0]['points']} random covered pixels", "",
+          "VOM darkens a pixel by how much nearer its screen-space vicinity is (`dark = smoothstep(0, 0.99, "
+          "(avg - d) x factor_vic)`, factor_vic = 2). The per-pixel darkening is taken from VOM's numpy reference "
+          "(`vom.apply_numpy` on a white image with AO colour black, from the maps of a real GPU pass 1) and compared "
+          "with the Monte-Carlo hemisphere AO of the point that pixel's VOM depth refers to (the first sample where "
+          "the accumulated opacity reaches 0.95), with the radius = the vicinity half-size in pixels converted to "
+          "voxels at the points' depth (median). VOM is not calibrated to AO, so read both MAE (calibration) and "
+          "r (does it darken the right pixels).", "",
+          "| vicinity (px) | half-size | ~ radius (voxels) | MAE vs MC hemisphere AO | max | r | mean VOM dark | "
+          "mean MC AO | VOM numpy (ms, whole image) | MC truth ms / 1k pts | frame (ms) | overhead | post pass (ms) |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in vrows:
+        L.append(f"| {r['size']} x {r['size']} | {r['half_size']} | {r['radius_vox']:.1f} | {r['mae']:.4f} | "
+                 f"{r['max']:.3f} | {r['r']:.3f} | {r['mean_dark']:.3f} | {r['mean_truth']:.3f} | {r['numpy_ms']:.0f} | "
+                 f"{r['mc_ms_per_1k']:.0f} | {r['gpu_ms']:.0f} | {r['overhead']:+.0%} | {r['post_ms']:.0f} |")
+    L += ["", "Plot: `ao-error-vs-time.png` (MAE against the Monte-Carlo truth vs frame time; DSAT against the full-"
+          "sphere AO, VOM against the hemisphere AO), next to this file.", "",
+          "![AO error vs time](ao-error-vs-time.png)"]
+    data = {"dsat": drows, "vom": vrows, "base_ms": base_ms, "base2_ms": base2_ms, "dsat_report_s": t_report}
+    ao_plot(drows, vrows, (OUT if (ctx.quick or ctx.only) else DOCS) / "ao-error-vs-time.png")
+    return Section(text="\n".join(L), data=data)
+
+
+def ao_plot(drows, vrows, path):
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError as e:
+        log(f"no AO plot: {e}")
+        return
+    fig, ax = plt.subplots(figsize=(7.5, 5), dpi=120)
+    for boxes, mk in ((1, "s"), (8, "o")):
+        rs = [r for r in drows if r["boxes"] == boxes]
+        ax.plot([r["gpu_ms"] for r in rs], [r["mae_sphere"] for r in rs], marker=mk,
+                label=f"DSAT {boxes} box{'es' if boxes > 1 else ''} vs MC sphere AO")
+        for r in rs:
+            ax.annotate(f"{r['size']}", (r["gpu_ms"], r["mae_sphere"]), textcoords="offset points", xytext=(4, 4),
+                        fontsize=7)
+    ax.plot([r["gpu_ms"] for r in vrows], [r["mae"] for r in vrows], marker="D", label="VOM vs MC hemisphere AO")
+    for r in vrows:
+        ax.annotate(f"{r['size']}px", (r["gpu_ms"], r["mae"]), textcoords="offset points", xytext=(4, -10), fontsize=7)
+    ax.set_xlabel("frame time with the effect, frame.render_view (ms, llvmpipe)")
+    ax.set_ylabel("MAE vs Monte-Carlo AO (0..1)")
+    ax.set_title("Ambient occlusion: error vs. time (labels = vicinity)")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
 
 
 if __name__ == "__main__":

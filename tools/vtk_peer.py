@@ -6,7 +6,9 @@ config.json: {"volume": "vol.npy" (int16/float (nz, ny, nx)), "spacing": [sx, sy
               "lut": "lut.npy" ((N, 4) linear RGBA, alpha = opacity per voxel length), "window": [lo, hi],
               "camera": {"position", "focal_point", "view_up", "view_angle" (deg, vertical), "parallel_scale"?},
               "size": [W, H], "spvs": [1, 2], "reps": 5, "mappers": ["gpu", "cpu"],
-              "light": {"ambient", "diffuse", "specular", "specular_power"}, "out_dir": "..."}
+              "light": {"ambient", "diffuse", "specular", "specular_power"}, "out_dir": "...",
+              "blend": "composite" (default) | "mip" (SetBlendModeToMaximumIntensity), "shade": true (default),
+              "tag": "" (prefix of the saved image names)}
 result.json: {"vtk_version", "window_class", "gpu": {"1": {"times": [...], "median": s, "warmup": s,
               "coverage": fraction of pixels with alpha-ish content}, ...}, "cpu": {...}}
 
@@ -58,7 +60,10 @@ def main(cfg_path, out_path):
     prop.SetScalarOpacity(otf)
     prop.SetInterpolationTypeToLinear()
     prop.SetScalarOpacityUnitDistance(float(min(cfg["spacing"])))  # opacity per voxel length, like Fabrica
-    prop.ShadeOn()
+    if cfg.get("shade", True):
+        prop.ShadeOn()
+    else:
+        prop.ShadeOff()
     prop.SetAmbient(light["ambient"])
     prop.SetDiffuse(light["diffuse"])
     prop.SetSpecular(light["specular"])
@@ -97,10 +102,16 @@ def main(cfg_path, out_path):
             m.SetLockSampleDistanceToInputSpacing(0)
             m.SetNumberOfThreads(os.cpu_count() or 1)
         m.SetInputData(img)
-        m.SetBlendModeToComposite()
+        blend = cfg.get("blend", "composite")
+        if blend == "mip":
+            m.SetBlendModeToMaximumIntensity()
+        elif blend == "composite":
+            m.SetBlendModeToComposite()
+        else:
+            raise ValueError(f"unknown blend mode {blend!r}")
         m.SetAutoAdjustSampleDistances(0)
         volume.SetMapper(m)
-        res = {"class": m.GetClassName()}
+        res = {"class": m.GetClassName(), "blend": blend}
         for spv in cfg["spvs"]:
             m.SetSampleDistance(spacing / float(spv))
             if which == "cpu":
@@ -120,7 +131,7 @@ def main(cfg_path, out_path):
                  "coverage": float(np.mean(rgba[..., :3].max(axis=-1) > 8))}
             od = cfg.get("out_dir")
             if od:
-                p = os.path.join(od, f"vtk_{which}_spv{spv:g}.npy")
+                p = os.path.join(od, f"vtk_{cfg.get('tag', '')}{which}_spv{spv:g}.npy")
                 np.save(p, rgba)
                 d["image"] = p
             res[f"{spv:g}"] = d

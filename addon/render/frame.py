@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import gpu_raycast
+from . import gpu_raycast, modes
 from .. import effects
 from .desc import BACKGROUND_DEPTH
 
@@ -19,4 +19,7 @@ def render_view(desc, view, spv=None):
     # Post passes: screen-space effects on the composited image, in the order of effects.ALL
     for eff, st in effects.post_passes(desc):
         rgba = eff.post_gpu(desc, view, st, rgba, depth, extras)
+    for it in desc.volumes:  # per-volume post passes (the DeMIP colour-sphere legend), in volume order
+        for gpu_fn, _ref in modes.post_passes(it):
+            rgba = gpu_fn(it, view, rgba)
     return rgba, depth

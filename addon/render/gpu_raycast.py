@@ -180,10 +180,11 @@ def shader_for(defines: dict):
         info.sampler(2, "FLOAT_3D", "u_occupancy")
         if "USE_GRADIENT_TEX" in defines:
             info.sampler(3, "FLOAT_3D", "u_gradient")
-        for slot, (typ, name) in enumerate((s for e in effects.in_defines(defines) for s in e.SAMPLERS), 4):
+        for slot, (typ, name) in enumerate((s for e in effects.in_defines(defines)
+                                            for s in _variant_list(e, "SAMPLERS", defines)), 4):
             info.sampler(slot, typ, name)
         for e in effects.in_defines(defines):
-            for typ, name in e.PUSH:
+            for typ, name in _variant_list(e, "PUSH", defines):
                 info.push_constant(typ, name)
         info.vertex_in(0, "VEC2", "pos")
         info.fragment_out(0, "VEC4", "out_color")
@@ -198,9 +199,16 @@ def shader_for(defines: dict):
     return shaders.get_shader(key, make_info)
 
 
+def _variant_list(eff, attr, defines):
+    """An effect's SAMPLERS / PUSH / OUTPUTS for one variant: ``eff.variant_resources(attr, defines)`` when the
+    effect has it (resources that only some of its variants use, e.g. VOM's label texture), else the constant."""
+    f = getattr(eff, "variant_resources", None)
+    return list(f(attr, defines)) if f is not None else list(getattr(eff, attr, ()))
+
+
 def _effect_outputs(defines):
     """Extra fragment outputs [(type, name, texture format)] of the effects compiled into a variant (slots 2...)."""
-    return [o for e in effects.in_defines(defines) for o in getattr(e, "OUTPUTS", ())]
+    return [o for e in effects.in_defines(defines) for o in _variant_list(e, "OUTPUTS", defines)]
 
 
 def fragment_source(defines: dict) -> str:

@@ -32,6 +32,13 @@ Conventions shared by the GPU and the reference (both compute exactly this):
 - Colour sphere (eq. 6.2): u = R^T G (p_stored - box centre) (G = index -> world, R = the sphere's rotation,
   local +z = 'front'); s = u.z / |u| (0 at the centre); colour = mix(back, front, (s + 1) / 2);
   C = DeMIP (1 - sph_w) + colour sph_w. Default R = the camera's rotation, so front = towards the camera.
+- Legend (DEMIP_SPHERE, ``legend`` on): a per-volume post pass after the scene's post passes draws a shaded
+  sphere of radius r = legend_size * min(W, H) / 2 px in the chosen image corner (margin max(2, 0.03 min(W, H))
+  px; centre snapped to a pixel centre). Pixel centre q = (pixel + 0.5 - centre) / r; inside, the view-space
+  normal is n = (q, sqrt(1 - |q|^2)) (seen orthographically, +z towards the viewer); its colour is the same map,
+  u = R^T C n (C = the camera's rotation, camera -> world), f = (u.z + 1) / 2, colour = mix(back, front, f),
+  shaded colour * (LEGEND_AMBIENT + (1 - LEGEND_AMBIENT) n.z); coverage = clamp((1 - |q|) r + 0.5) (anti-aliased
+  rim; |q| > 1 uses q / |q|); premultiplied blend C = (1 - cov) C + cov (colour, 1). GPU: legend.frag.glsl.
 """
 from __future__ import annotations
 
@@ -60,7 +67,12 @@ DEFAULTS = {
     "sphere_front": SPHERE_PRESETS["RED_BLUE"][0],
     "sphere_back": SPHERE_PRESETS["RED_BLUE"][1],
     "sphere_rotation": None,         # 3x3 local -> world rotation (nested lists); None = the camera's
+    "legend": False,                 # DEMIP_SPHERE: draw the colour sphere as a legend in a corner
+    "legend_corner": "BOTTOM_RIGHT",  # BOTTOM_LEFT | BOTTOM_RIGHT | TOP_LEFT | TOP_RIGHT
+    "legend_size": 0.2,              # legend diameter as a fraction of the image's shorter side
 }
+LEGEND_AMBIENT = 0.35
+LEGEND_CORNERS = ("BOTTOM_LEFT", "BOTTOM_RIGHT", "TOP_LEFT", "TOP_RIGHT")
 
 _STRUCT = """
 struct FabModeParams {
@@ -124,16 +136,26 @@ def depth_range(item, view):
     return max(dc - R, 0.0), dc + R
 
 
-def sphere_matrix(item, view):
-    """R^T G: index-space offsets -> the colour sphere's local frame (local +z = front)."""
+def _camera_rotation(view):
+    """Camera -> world rotation (columns = the camera's axes in world, scale dropped)."""
+    C = np.linalg.inv(np.asarray(view.view_matrix, dtype=np.float64))[:3, :3]
+    return C / np.linalg.norm(C, axis=0, keepdims=True)
+
+
+def sphere_rotation(item, view):
+    """R: the colour sphere's local frame -> world (columns = local axes in world; default the camera's)."""
     p = params(item)
     if p.get("sphere_rotation") is not None:
         Rm = np.asarray(p["sphere_rotation"], dtype=np.float64).reshape(3, 3)
     else:
         Rm = np.linalg.inv(np.asarray(view.view_matrix, dtype=np.float64))[:3, :3]
-    Rm = Rm / np.linalg.norm(Rm, axis=0, keepdims=True)  # drop scale; columns = local axes in world
+    return Rm / np.linalg.norm(Rm, axis=0, keepdims=True)  # drop scale; columns = local axes in world
+
+
+def sphere_matrix(item, view):
+    """R^T G: index-space offsets -> the colour sphere's local frame (local +z = front)."""
     G = np.asarray(item.index_to_world, dtype=np.float64)[:3, :3]
-    return Rm.T @ G
+    return sphere_rotation(item, view).T @ G
 
 
 def _tf(item):
@@ -180,7 +202,7 @@ def bind(shader, item, view, settings, set_uniform):
 # ------------------------------------------------------------------------------------------ reference
 def reference_item(item, view, settings, spv=None):
     """Numpy float64 reference for item.mode; returns (premultiplied RGBA (H, W, 4), depth (H, W))."""
-    from .reference import lut_lookup, opacity_correct, ray_geometry, trilinear
+    from .reference import lut_lookup, opacity_correct, ray_geometry, ray_steps, trilinear
     mode = item.mode
     if mode not in MODES:
         raise NotImplementedError(f"no reference for mode {mode}")
@@ -193,8 +215,7 @@ def reference_item(item, view, settings, spv=None):
     o, dirn, dlen, t0, t1 = ray_geometry(item, view)
     H, W = t0.shape
     G = np.asarray(item.index_to_world, dtype=np.float64)[:3, :3]
-    with np.errstate(over="ignore", invalid="ignore"):  # rays that miss the box: t0 = +inf, t1 = -inf
-        nsteps = np.where(t0 <= t1, np.floor((t1 - t0) / step) + 1, 0).astype(np.int64)
+    nsteps = ray_steps(t0, t1, step)
     hit_box = nsteps > 0
 
     def classify(v):
@@ -313,3 +334,102 @@ def reference_item(item, view, settings, spv=None):
     depth[dset] = (td / dlen)[dset]
     acc[~hit_box] = 0.0
     return acc, depth
+
+
+# ------------------------------------------------------------------------------ colour-sphere legend
+def legend_enabled(item) -> bool:
+    return item.mode == "DEMIP_SPHERE" and bool(params(item).get("legend"))
+
+
+def post_passes(item):
+    """Per-volume post passes of an item: [(gpu_fn, reference_fn)], each fn(item, view, rgba) -> rgba. Applied
+    by frame.render_view / reference.render after the scene's effect post passes, in the order of the volumes."""
+    return [(legend_gpu, legend_reference)] if legend_enabled(item) else []
+
+
+def legend_geometry(item, width, height):
+    """(cx, cy, r) of the legend disc in pixels (row 0 = bottom, centre on a pixel centre)."""
+    p = params(item)
+    s = float(min(width, height))
+    r = max(0.5 * float(p.get("legend_size", 0.2)) * s, 1.0)
+    m = max(2.0, 0.03 * s)
+    corner = str(p.get("legend_corner", "BOTTOM_RIGHT"))
+    cx = width - m - r if corner.endswith("RIGHT") else m + r
+    cy = height - m - r if corner.startswith("TOP") else m + r
+    return float(np.floor(cx) + 0.5), float(np.floor(cy) + 0.5), float(r)
+
+
+def legend_matrix(item, view):
+    """R^T C: view-space normals of the legend disc -> the colour sphere's local frame."""
+    return sphere_rotation(item, view).T @ _camera_rotation(view)
+
+
+def legend_reference(item, view, rgba):
+    """The legend in numpy float64 over the premultiplied ``rgba`` (H, W, 4)."""
+    p = params(item)
+    H, W = rgba.shape[:2]
+    cx, cy, r = legend_geometry(item, W, H)
+    X, Y = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    qx, qy = (X - cx) / r, (Y - cy) / r
+    rho = np.sqrt(qx * qx + qy * qy)
+    cov = np.clip((1.0 - rho) * r + 0.5, 0.0, 1.0)
+    sc = np.where(rho > 1.0, 1.0 / np.where(rho > 0, rho, 1.0), 1.0)
+    qx, qy = qx * sc, qy * sc
+    nz = np.sqrt(np.maximum(1.0 - qx * qx - qy * qy, 0.0))
+    n = np.stack([qx, qy, nz], axis=-1)
+    u = n @ legend_matrix(item, view).T
+    f = (0.5 * (u[..., 2] + 1.0))[..., None]
+    col = (1.0 - f) * np.asarray(p["sphere_back"], float) + f * np.asarray(p["sphere_front"], float)
+    col = col * (LEGEND_AMBIENT + (1.0 - LEGEND_AMBIENT) * nz)[..., None]
+    C = np.array(rgba, np.float64, copy=True)
+    c = cov[..., None]
+    C = (1.0 - c) * C + c * np.concatenate([col, np.ones((H, W, 1))], axis=-1)
+    return C.astype(np.float32)
+
+
+_PUSH_LEGEND = [("MAT4", "u_leg_rot"), ("VEC4", "u_leg"), ("VEC4", "u_leg_front"), ("VEC4", "u_leg_back")]
+
+
+def legend_shader():
+    import gpu
+    from . import gpu_raycast, shaders
+
+    def make_info():
+        info = gpu.types.GPUShaderCreateInfo()
+        for t, n in _PUSH_LEGEND:
+            info.push_constant(t, n)
+        info.sampler(0, "FLOAT_2D", "u_color")
+        info.vertex_in(0, "VEC2", "pos")
+        info.fragment_out(0, "VEC4", "out_color")
+        info.vertex_source(gpu_raycast._VERT)
+        info.fragment_source(shaders.load_source("legend.frag.glsl"))
+        return info
+    return shaders.get_shader(("legend",), make_info)
+
+
+def legend_gpu(item, view, rgba):
+    """The legend on the GPU (inside the render's GPU context): a full-screen pass over the composited image."""
+    import gpu
+    from . import gpu_raycast
+    p = params(item)
+    H, W = rgba.shape[:2]
+    cx, cy, r = legend_geometry(item, W, H)
+    M = np.eye(4)
+    M[:3, :3] = legend_matrix(item, view)
+    col = gpu.types.GPUTexture((W, H), format="RGBA32F", data=gpu_raycast._buf(rgba))
+    out = gpu.types.GPUTexture((W, H), format="RGBA32F")
+    fb = gpu.types.GPUFrameBuffer(color_slots=(out,))
+    sh = legend_shader()
+    with fb.bind():
+        gpu.state.blend_set("NONE")
+        gpu.state.depth_test_set("NONE")
+        sh.bind()
+        sh.uniform_float("u_leg_rot", [float(v) for v in M.T.ravel()])  # column-major
+        sh.uniform_float("u_leg", (cx, cy, r, LEGEND_AMBIENT))
+        sh.uniform_float("u_leg_front", (*map(float, p["sphere_front"]), 0.0))
+        sh.uniform_float("u_leg_back", (*map(float, p["sphere_back"]), 0.0))
+        sh.uniform_sampler("u_color", col)
+        gpu_raycast._fullscreen(sh).draw(sh)
+        buf = fb.read_color(0, 0, W, H, 4, 0, "FLOAT")
+    buf.dimensions = W * H * 4
+    return np.asarray(buf, dtype=np.float32).reshape(H, W, 4)

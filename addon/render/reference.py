@@ -59,12 +59,10 @@ def opacity_correct(a, step):
 
 
 def box_intersect(o, d, lo, hi):
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = 1.0 / d
-        ta = (lo - o) * inv
-        tb = (hi - o) * inv
-    ta = np.nan_to_num(ta, nan=-np.inf)
-    tb = np.nan_to_num(tb, nan=np.inf)
+    safe = np.where(np.abs(d) < 1e-12, np.where(d < 0, -1e-12, 1e-12), d)  # as the GLSL: no 0 * inf
+    inv = 1.0 / safe
+    ta = (lo - o) * inv
+    tb = (hi - o) * inv
     tmin = np.minimum(ta, tb).max(axis=-1)
     tmax = np.maximum(ta, tb).min(axis=-1)
     return tmin, tmax
@@ -82,6 +80,13 @@ def ray_geometry(item, view):
     t0 = np.maximum(t0, rays.near * dlen)
     t1 = np.minimum(t1, rays.far * dlen)
     return o, dirn, dlen, t0, t1
+
+
+def ray_steps(t0, t1, step):
+    """Samples per ray, t_k = t0 + k*step <= t1 (the GLSL's nsteps); 0 for rays that miss the box."""
+    hit = np.isfinite(t0) & np.isfinite(t1) & (t0 <= t1)
+    span = np.where(hit, t1, 0.0) - np.where(hit, t0, 0.0)
+    return np.where(hit, np.floor(span / step) + 1, 0).astype(np.int64)
 
 
 def render_item(item, view, settings, spv=None, extras=None):
@@ -109,11 +114,14 @@ def render_item(item, view, settings, spv=None, extras=None):
     view_world /= np.linalg.norm(view_world, axis=-1, keepdims=True)
     acc = np.zeros((H, W, 4))
     depth = np.full((H, W), BACKGROUND_DEPTH)
-    nsteps = np.where(t0 <= t1, np.floor((t1 - t0) / step) + 1, 0).astype(np.int64)
+    nsteps = ray_steps(t0, t1, step)
     active = nsteps > 0
     ka, kd, ks, sh = settings.ambient, settings.diffuse, settings.specular, settings.shininess
     effect_hooks = [(e, st) for e, st in effects.active(item) if hasattr(e, "reference_shade")]
-    trackers = [(e, e.reference_begin(item, st, settings, (H, W))) for e, st in effects.active(item)
+    # what a tracker needs to march on after early termination (VOM's per-label depth)
+    geometry = {"o": o, "dirn": dirn, "dlen": dlen, "t0": t0, "nsteps": nsteps, "step": step, "vol": vol,
+                "alpha": lambda v: np.clip(lut_lookup(lut, v * tfs + tfo)[..., 3] * item.opacity_scale, 0.0, 1.0)}
+    trackers = [(e, e.reference_begin(item, st, settings, (H, W), geometry)) for e, st in effects.active(item)
                 if hasattr(e, "reference_begin")]
     k = 0
     while active.any():
@@ -155,7 +163,7 @@ def render_item(item, view, settings, spv=None, extras=None):
             first = (depth[hz, hy] == BACKGROUND_DEPTH) & (A_new >= settings.depth_opacity)
             depth[hz[first], hy[first]] = t[hit][first] / dlen[hz[first], hy[first]]
             for eff, state in trackers:  # the effects' FAB_HOOK_COMPOSITED
-                eff.reference_composited(state, hz, hy, t[hit], A_new, dlen[hz, hy])
+                eff.reference_composited(state, hz, hy, t[hit], A_new, dlen[hz, hy], p[hit], a)
             done = A_new > settings.early_termination
             active[hz[done], hy[done]] = False
         k += 1
@@ -176,4 +184,8 @@ def render(desc, view=None):
     rgba, depth = composite(layers, desc.background, desc.film_transparent)
     for eff, st in effects.post_passes(desc):  # the same post passes as frame.render_view, in numpy
         rgba = eff.post_reference(desc, view, st, rgba, depth, extras)
+    from . import modes
+    for it in desc.volumes:  # per-volume post passes (frame.render_view), in numpy
+        for _gpu, ref_fn in modes.post_passes(it):
+            rgba = ref_fn(it, view, rgba)
     return rgba, depth

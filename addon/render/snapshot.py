@@ -40,7 +40,9 @@ def _mode_params(fs):
             "mida_gamma": float(fs.mida_gamma), "demip_weight": float(fs.demip_weight),
             "demip_material_threshold": float(fs.demip_material_threshold),
             "sphere_weight": float(fs.sphere_weight), "sphere_front": tuple(map(float, fs.sphere_front)),
-            "sphere_back": tuple(map(float, fs.sphere_back)), "sphere_rotation": rot}
+            "sphere_back": tuple(map(float, fs.sphere_back)), "sphere_rotation": rot,
+            "legend": bool(fs.sphere_legend), "legend_corner": str(fs.sphere_legend_corner),
+            "legend_size": float(fs.sphere_legend_size)}
 
 
 def volume_items(depsgraph):

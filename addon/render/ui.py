@@ -84,6 +84,12 @@ class FABRICA_PT_volume(bpy.types.Panel):
                 row = lay.row(align=True)
                 row.prop(fs, "sphere_object")
                 row.operator("fabrica.add_color_sphere", text="", icon="ADD")
+                col = lay.column(align=True)
+                col.prop(fs, "sphere_legend")
+                sub = col.column(align=True)
+                sub.active = fs.sphere_legend
+                sub.prop(fs, "sphere_legend_corner")
+                sub.prop(fs, "sphere_legend_size")
         from .. import tf
         mat = vol.materials[0] if len(vol.materials) else None
         if mat and mat.node_tree and tf.RAMP_NODE in mat.node_tree.nodes:

@@ -5,7 +5,8 @@
  * image (the mean is over the pixels inside). uint sums are exact (box <= 65537 pixels, checked in Python).
  * Each modification is a premultiplied blend towards an opaque colour: C = (1 - w) C + w (colour, 1), so film
  * transparency gives the same picture once composited over any background.
- * Defines: VOM_AO (5.3-5.6), VOM_HALO_EXT (5.7-5.9, over background pixels), VOM_HALO_INT (5.10). */
+ * Defines: VOM_AO (5.3-5.6), VOM_HALO_EXT (5.7-5.9, over background pixels), VOM_HALO_INT (5.10),
+ * VOM_LABEL (both halo kinds replaced by the halo of one label, occluded by nearer structures; u_vom has 5 layers). */
 
 uint vom_fetch(int layer, ivec2 p)
 {
@@ -40,7 +41,20 @@ void main()
     C = (1.0 - dark) * C + dark * vec4(u_vom_color_vic, 1.0); /* (5.6) */
   }
 #endif
-#if defined(VOM_HALO_EXT) || defined(VOM_HALO_INT)
+#if defined(VOM_LABEL)
+  /* Halo around one label only: layers 3 / 4 = SATs of that label's first-hit depth / coverage. Drawn where the
+   * label does not cover the pixel, unless a structure nearer than the label's mean depth in the box covers it:
+   * cov && dq * sum(cov_l) > sum(dq_l), exact in uint (<= 65535 * 65537 < 2^32). */
+  uint SL = vom_box(3, lo, hi);
+  uint NL = vom_box(4, lo, hi);
+  uint covl = vom_box(4, p, p + 1);
+  float w = 0.0;
+  if (covl == 0u && !(cov != 0u && dq * NL > SL)) {
+    w = float(SL) / (65535.0 * float(N)) * u_vom_factor_halo;
+  }
+  w = clamp(w, 0.0, 1.0);
+  C = (1.0 - w) * C + w * vec4(u_vom_color_halo, 1.0);
+#elif defined(VOM_HALO_EXT) || defined(VOM_HALO_INT)
   float avg_all = float(S) / (65535.0 * float(N)); /* (5.7) */
   float w = 0.0;
 #  ifdef VOM_HALO_EXT

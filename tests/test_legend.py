@@ -1,0 +1,180 @@
+"""DeMIP colour-sphere legend (thesis 6.2, issue 4): a shaded sphere in an image corner coloured by the same
+spherical map as the ray caster. GPU == numpy reference, orientation (camera / sphere object), off = no change."""
+import bpy
+import numpy as np
+import pytest
+from mathutils import Quaternion
+
+from helpers import add_camera, add_volume, desc_from_scene, render, save_png, set_ramp, setup_render
+
+GREY = [(0.0, (0, 0, 0, 0)), (1.0, (1, 1, 1, 1))]
+N = 32
+
+
+def _blobs(n=N):
+    """Two blobs, one in front of (+z, towards a camera above) and one behind the volume centre."""
+    z, y, x = np.mgrid[:n, :n, :n].astype(np.float64)
+    c = (n - 1) / 2
+    arr = np.zeros((n, n, n))
+    for bx, bz in ((c - 7, c + 9), (c + 7, c - 9)):
+        d = np.sqrt((x - bx) ** 2 + (y - c) ** 2 + (z - bz) ** 2)
+        arr = np.maximum(arr, 100 * np.clip(1.5 - d / 3.0, 0, 1))
+    return arr.astype(np.float32)
+
+
+def _scene(fab, tmp_out, w=96, h=64, mode="DEMIP_SPHERE", oblique=False, **params):
+    obj = add_volume(fab, _blobs(), np.eye(4), tmp_out)
+    set_ramp(obj, GREY, (0, 100))
+    fs = obj.data.fabrica
+    fs.mode = mode
+    fs.sphere_weight = 1.0
+    for k, v in params.items():
+        setattr(fs, k, v)
+    obj.data.update_tag()
+    bpy.context.view_layer.update()
+    M = fab.addon.render.snapshot.volume_items(bpy.context.evaluated_depsgraph_get())[0].index_to_world
+    cw = M[:3, :3] @ np.full(3, (N - 1) / 2) + M[:3, 3]
+    if oblique:
+        add_camera(tuple(cw + [45.0, -55.0, 40.0]), tuple(cw))
+    else:
+        add_camera(tuple(cw + [0, 0, 100.0]), tuple(cw), ortho_scale=40.0)
+    setup_render(w, h, spv=1.0)
+    return obj
+
+
+def _set(obj, **params):
+    fs = obj.data.fabrica
+    for k, v in params.items():
+        setattr(fs, k, v)
+    obj.data.update_tag()
+    bpy.context.view_layer.update()
+
+
+def _centre_px(fab, desc):
+    it = desc.volumes[0]
+    v = desc.views[0]
+    cx, cy, r = fab.addon.render.modes.legend_geometry(it, v.width, v.height)
+    return int(cy), int(cx), r
+
+
+def _legend_box(fab, desc, pad=2):
+    it, v = desc.volumes[0], desc.views[0]
+    cx, cy, r = fab.addon.render.modes.legend_geometry(it, v.width, v.height)
+    m = np.zeros((v.height, v.width), bool)
+    m[max(0, int(cy - r) - pad):int(cy + r) + pad + 1, max(0, int(cx - r) - pad):int(cx + r) + pad + 1] = True
+    return m
+
+
+@pytest.mark.parametrize("corner,size,oblique", [("BOTTOM_RIGHT", 0.3, False), ("TOP_LEFT", 0.45, True),
+                                                 ("TOP_RIGHT", 0.2, True), ("BOTTOM_LEFT", 0.6, False)])
+def test_legend_matches_reference(fab, tmp_out, corner, size, oblique):
+    _scene(fab, tmp_out, sphere_legend=True, sphere_legend_corner=corner, sphere_legend_size=size,
+           oblique=oblique)
+    rgba, _ = render(str(tmp_out / f"legend_{corner.lower()}.png"))
+    desc = desc_from_scene(fab)
+    ref, _ = fab.addon.render.reference.render(desc)
+    save_png(ref, str(tmp_out / f"legend_{corner.lower()}_ref.png"))
+    err = np.abs(rgba - ref)
+    box = _legend_box(fab, desc)
+    print(f"legend {corner} {size}: image mean {err.mean() * 255:.4f}/255 max {err.max() * 255:.4f}/255; "
+          f"legend box mean {err[box].mean() * 255:.4f}/255 max {err[box].max() * 255:.4f}/255")
+    assert err.mean() <= 1 / 255 and err.max() <= 4 / 255, (err.mean() * 255, err.max() * 255)
+    # the legend is really there: its disc is opaque and coloured
+    r, c, rad = _centre_px(fab, desc)
+    assert rgba[r, c, 3] == pytest.approx(1.0)
+    assert rgba[r, c, :3].max() > 0.5
+    assert rad == pytest.approx(0.5 * size * 64, abs=1e-6)
+
+
+def test_legend_pass_equals_reference_on_noise(fab):
+    """The legend pass alone, GPU vs numpy, over a random premultiplied image (any rotation, size, corner)."""
+    from test_vom import _call_in_gpu_context
+    M = fab.addon.render.modes
+    D = fab.addon.render.desc
+    rng = np.random.default_rng(3)
+    H, W = 57, 83
+    a = rng.random((H, W, 1))
+    base = (rng.random((H, W, 4)) * a).astype(np.float32)
+    base[..., 3] = a[..., 0]
+    view = D.View("", D.look_at((3, -4, 2), (0, 0, 0)), D.perspective(0.7, W / H, 0.1, 100), W, H)
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    rot = np.array(Quaternion(q).to_matrix())
+    items = []
+    for corner, size, R in (("BOTTOM_LEFT", 0.5, None), ("TOP_RIGHT", 0.9, rot), ("TOP_LEFT", 0.13, rot)):
+        it = D.VolumeItem(key=("legend", corner), array=np.zeros((4, 4, 4), np.float32), index_to_world=np.eye(4),
+                          lut=np.zeros((2, 4)), window=(0, 1), mode="DEMIP_SPHERE",
+                          mode_params={"legend": True, "legend_corner": corner, "legend_size": size,
+                                       "sphere_rotation": None if R is None else R.tolist(),
+                                       "sphere_front": (0.9, 0.2, 0.1), "sphere_back": (0.1, 0.3, 0.95)})
+        items.append(it)
+    outs = _call_in_gpu_context(lambda: [M.legend_gpu(it, view, base) for it in items])
+    for it, g in zip(items, outs):
+        ref = M.legend_reference(it, view, base)
+        err = np.abs(g - ref)
+        print(f"legend pass {it.mode_params['legend_corner']}: mean {err.mean() * 255:.5f}/255 "
+              f"max {err.max() * 255:.4f}/255")
+        assert err.mean() <= 1 / 255 and err.max() <= 4 / 255
+        assert np.abs(g - base).max() > 0.1  # drawn
+
+
+def test_legend_centre_front_and_flipped_by_sphere_object(fab, tmp_out):
+    obj = _scene(fab, tmp_out, sphere_legend=True, sphere_legend_corner="TOP_RIGHT", sphere_legend_size=0.35)
+    fs = obj.data.fabrica
+    front, back = np.array(fs.sphere_front), np.array(fs.sphere_back)
+    # default orientation (the camera's): the sphere axis points at the camera
+    rgba, _ = render(str(tmp_out / "legend_camera.png"))
+    desc = desc_from_scene(fab)
+    r, c, _ = _centre_px(fab, desc)
+    print("centre (camera-aligned)", rgba[r, c, :3], "front", front)
+    assert np.abs(rgba[r, c, :3] - front).max() < 1e-3
+    # a sphere object aligned to the camera: the same
+    assert bpy.ops.fabrica.add_color_sphere() == {"FINISHED"}
+    sph = fs.sphere_object
+    rgba2, _ = render(str(tmp_out / "legend_object.png"))
+    assert np.abs(rgba2[r, c, :3] - front).max() < 1e-3
+    assert np.abs(rgba2 - rgba).max() < 2 / 255
+    # turned by 180 degrees: the back colour faces the camera (and the blobs swap colours too)
+    sph.rotation_quaternion = sph.rotation_quaternion @ Quaternion((1, 0, 0), np.pi)
+    bpy.context.view_layer.update()
+    rgba3, _ = render(str(tmp_out / "legend_flipped.png"))
+    print("centre (flipped)", rgba3[r, c, :3], "back", back)
+    assert np.abs(rgba3[r, c, :3] - back).max() < 1e-3
+    ref3, _ = fab.addon.render.reference.render(desc_from_scene(fab))
+    err = np.abs(rgba3 - ref3)
+    assert err.mean() <= 1 / 255 and err.max() <= 4 / 255
+    # a net quarter turn about the camera x axis: the axis lies in the image plane, the centre shows the mid colour
+    sph.rotation_quaternion = sph.rotation_quaternion @ Quaternion((1, 0, 0), -np.pi / 2)
+    bpy.context.view_layer.update()
+    rgba4, _ = render(str(tmp_out / "legend_quarter.png"))
+    mid = 0.5 * (front + back) * 1.0
+    print("centre (quarter turn)", rgba4[r, c, :3], "mid", mid)
+    assert np.abs(rgba4[r, c, :3] - mid).max() < 0.02
+
+
+def test_legend_off_draws_nothing(fab, tmp_out):
+    obj = _scene(fab, tmp_out, sphere_legend=False, sphere_legend_corner="BOTTOM_LEFT", sphere_legend_size=0.4)
+    off, _ = render(str(tmp_out / "legend_off.png"))
+    desc = desc_from_scene(fab)
+    assert fab.addon.render.modes.post_passes(desc.volumes[0]) == []
+    # the reference without the option is exactly composite(render_item) (no post pass)
+    R = fab.addon.render
+    layer = tuple(np.asarray(x, np.float32) for x in R.reference.render_item(desc.volumes[0], desc.views[0],
+                                                                             desc.settings))
+    plain, _ = R.gpu_raycast.composite([layer], desc.background, desc.film_transparent)
+    assert np.array_equal(R.reference.render(desc)[0], plain)
+    _set(obj, sphere_legend=True)
+    on, _ = render(str(tmp_out / "legend_on.png"))
+    box = _legend_box(fab, desc_from_scene(fab))
+    assert np.abs(on - off)[box].max() > 0.2  # drawn, inside its box only
+    assert np.array_equal(on[~box], off[~box])
+    _set(obj, sphere_legend=False)
+    off2, _ = render()
+    assert np.array_equal(off2, off)
+    # other modes ignore the option
+    _set(obj, mode="DEMIP", sphere_legend=False)
+    demip, _ = render()
+    _set(obj, sphere_legend=True)
+    demip_l, _ = render()
+    assert np.array_equal(demip, demip_l)
+    assert fab.addon.render.modes.post_passes(desc_from_scene(fab).volumes[0]) == []
