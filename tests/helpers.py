@@ -131,3 +131,48 @@ def desc_from_scene(fab):
     snap = fab.addon.render.snapshot
     view = snap.camera_view(None, dg)
     return snap.snapshot(None, dg, views=[view])
+
+
+def in_gpu_context(fn):
+    """Run fn(depsgraph) where the gpu module may draw and compute: inside the render() of a small engine with
+    bl_use_gpu_context, triggered by bpy.ops.render.render() (GPU calls are refused at top level in background
+    mode). Returns fn's result; an exception inside is re-raised here with its traceback text."""
+    import traceback
+    out = {}
+
+    class _GpuContextProbe(bpy.types.RenderEngine):
+        bl_idname = "FABRICA_TEST_GPU_CONTEXT"
+        bl_label = "Fabrica test GPU context"
+        bl_use_gpu_context = True
+
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+
+        def render(self, depsgraph):
+            try:
+                out["result"] = fn(depsgraph)
+            except Exception:  # noqa: BLE001 - reported to the caller below
+                out["error"] = traceback.format_exc()
+            r = self.begin_result(0, 0, 4, 4)
+            self.end_result(r)
+
+    scene = bpy.context.scene
+    saved = (scene.render.engine, scene.render.resolution_x, scene.render.resolution_y,
+             scene.render.resolution_percentage, scene.camera)
+    bpy.utils.register_class(_GpuContextProbe)
+    try:
+        if scene.camera is None:
+            cam = bpy.data.objects.new("GpuProbeCamera", bpy.data.cameras.new("GpuProbeCamera"))
+            scene.collection.objects.link(cam)
+            scene.camera = cam
+        scene.render.engine = _GpuContextProbe.bl_idname
+        scene.render.resolution_x = scene.render.resolution_y = 4
+        scene.render.resolution_percentage = 100
+        bpy.ops.render.render()
+    finally:
+        bpy.utils.unregister_class(_GpuContextProbe)
+        (scene.render.engine, scene.render.resolution_x, scene.render.resolution_y,
+         scene.render.resolution_percentage) = saved[:4]
+    if "error" in out:
+        raise AssertionError("inside the GPU context:\n" + out["error"])
+    return out.get("result")

@@ -1,7 +1,6 @@
 """Exact uint32 summed-area tables (addon/effects/sat.py, gpu_shaders/sat*.glsl): bounds, exactness, GPU build."""
 import importlib
 import time
-import traceback
 
 import numpy as np
 import pytest
@@ -293,37 +292,9 @@ def _uint_texture_2d(sat, arr2d):
 
 
 def test_gpu_build_and_glsl_queries_match_numpy(sat):
+    from helpers import in_gpu_context
     out = {}
-
-    class SatTestEngine(bpy.types.RenderEngine):
-        bl_idname = "FABRICA_SAT_TEST"
-        bl_label = "Fabrica SAT test"
-        bl_use_gpu_context = True
-
-        def __init__(self, *args, **kwargs):
-            super().__init__(*args, **kwargs)
-
-        def render(self, depsgraph):
-            try:
-                _gpu_checks(sat, out)
-            except Exception:
-                out["error"] = traceback.format_exc()
-            r = self.begin_result(0, 0, 4, 4)
-            self.end_result(r)
-
-    bpy.utils.register_class(SatTestEngine)
-    try:
-        scene = bpy.context.scene
-        cam = bpy.data.objects.new("SatTestCamera", bpy.data.cameras.new("SatTestCamera"))
-        scene.collection.objects.link(cam)
-        scene.camera = cam
-        scene.render.engine = SatTestEngine.bl_idname
-        scene.render.resolution_x = scene.render.resolution_y = 4
-        scene.render.resolution_percentage = 100
-        bpy.ops.render.render()
-    finally:
-        bpy.utils.unregister_class(SatTestEngine)
-    assert "error" not in out, out.get("error")
+    in_gpu_context(lambda depsgraph: _gpu_checks(sat, out))
     print(f"GPU SAT build 29x41x37: {out['gpu_build_s'] * 1e3:.1f} ms")
     assert out["build_equal"] and out["build24_equal"] and out["upload_equal"]
     assert out["glsl3_equal"] and out["glsl2_equal"] and out["glsl_nonempty"] > 500

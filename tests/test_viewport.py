@@ -3,26 +3,7 @@ here, so a small engine calls the same draw code inside a real render() (where t
 import bpy
 import numpy as np
 
-from helpers import add_camera, add_volume, set_ramp, setup_render
-
-_got = {}
-
-
-class _ViewportProbe(bpy.types.RenderEngine):
-    bl_idname = "FABRICA_TEST_VIEWPORT"
-    bl_label = "viewport probe"
-    bl_use_gpu_context = True
-
-    def __init__(self, *a, **k):
-        super().__init__(*a, **k)
-
-    def render(self, depsgraph):
-        from bl_ext.user_default.fabrica.addon.render import engine
-        a = _got["args"]
-        _got["full"] = engine.draw_viewport_image(depsgraph, a["vm"], a["pm"], a["w"], a["h"], coarse=False)
-        _got["coarse"] = engine.draw_viewport_image(depsgraph, a["vm"], a["pm"], a["w"], a["h"], coarse=True)
-        r = self.begin_result(0, 0, 4, 4)
-        self.end_result(r)
+from helpers import add_camera, add_volume, in_gpu_context, set_ramp, setup_render
 
 
 def test_viewport_image_matches_reference(fab, tmp_out):
@@ -39,14 +20,10 @@ def test_viewport_image_matches_reference(fab, tmp_out):
     scene.fabrica.viewport_samples_per_voxel = 1.0
     vm = R.desc.look_at((-3.0, -5.0, 4.0), (1.15, 1.15, 1.15))
     pm = R.desc.perspective(0.8, 64 / 48, 0.1, 100.0)
-    _got["args"] = dict(vm=vm, pm=pm, w=64, h=48)
-    bpy.utils.register_class(_ViewportProbe)
-    try:
-        scene.render.engine = _ViewportProbe.bl_idname
-        bpy.ops.render.render()
-    finally:
-        scene.render.engine = "FABRICA"
-        bpy.utils.unregister_class(_ViewportProbe)
+    engine = R.engine
+    _got = in_gpu_context(lambda dg: {
+        "full": engine.draw_viewport_image(dg, vm, pm, 64, 48, coarse=False),
+        "coarse": engine.draw_viewport_image(dg, vm, pm, 64, 48, coarse=True)})
     full = _got["full"]
     save_png(full, str(tmp_out / "viewport.png"))
     save_png(_got["coarse"], str(tmp_out / "viewport_coarse.png"))

@@ -1,12 +1,11 @@
 """VOM screen-space ambient occlusion and halos (thesis 5.2): GPU vs numpy reference, variants, SAT exactness."""
 import time
-import traceback
 
 import bpy
 import numpy as np
 import pytest
 
-from helpers import add_camera, add_volume, desc_from_scene, render, set_ramp, setup_render
+from helpers import add_camera, add_volume, desc_from_scene, in_gpu_context, render, set_ramp, setup_render
 
 # CT-like ramp over [-1000, 1500] HU: soft tissue transparent, contrast/bone opaque (as test_dsat)
 RAMP = [(0.0, (0, 0, 0, 0)), (0.44, (0.9, 0.3, 0.25, 0.0)), (0.5, (0.9, 0.35, 0.3, 0.4)),
@@ -190,43 +189,7 @@ def test_disabled_vom_compiles_and_costs_nothing(fab, tmp_out):
 
 
 def _call_in_gpu_context(fn):
-    out = {}
-
-    class VomTestEngine(bpy.types.RenderEngine):
-        bl_idname = "FABRICA_VOM_TEST"
-        bl_label = "Fabrica VOM test"
-        bl_use_gpu_context = True
-
-        def __init__(self, *args, **kwargs):
-            super().__init__(*args, **kwargs)
-
-        def render(self, depsgraph):
-            try:
-                out["result"] = fn()
-            except Exception:
-                out["error"] = traceback.format_exc()
-            r = self.begin_result(0, 0, 4, 4)
-            self.end_result(r)
-
-    scene = bpy.context.scene
-    engine, (rx, ry, rp) = scene.render.engine, (scene.render.resolution_x, scene.render.resolution_y,
-                                                 scene.render.resolution_percentage)
-    bpy.utils.register_class(VomTestEngine)
-    try:
-        if scene.camera is None:
-            cam = bpy.data.objects.new("VomTestCamera", bpy.data.cameras.new("VomTestCamera"))
-            scene.collection.objects.link(cam)
-            scene.camera = cam
-        scene.render.engine = VomTestEngine.bl_idname
-        scene.render.resolution_x = scene.render.resolution_y = 4
-        scene.render.resolution_percentage = 100
-        bpy.ops.render.render()
-    finally:
-        bpy.utils.unregister_class(VomTestEngine)
-        scene.render.engine = engine
-        scene.render.resolution_x, scene.render.resolution_y, scene.render.resolution_percentage = rx, ry, rp
-    assert "error" not in out, out["error"]
-    return out.get("result")
+    return in_gpu_context(lambda depsgraph: fn())
 
 
 def test_gpu_vom_build_equals_numpy(fab):

@@ -4,12 +4,22 @@ import bpy
 from ..effects import ALL as EFFECTS
 
 
-class FABRICA_PT_render(bpy.types.Panel):
-    bl_label = "Fabrica"
+def draw_effects(layout, owner, scope):
+    """Each registered effect of this scope draws its own section (effect.draw(layout, settings))."""
+    for eff in EFFECTS:
+        if getattr(eff, "SCOPE", "volume") == scope and hasattr(eff, "draw"):
+            eff.draw(layout, getattr(owner, eff.NAME))
+
+
+class _FabricaPanel:
     bl_space_type = "PROPERTIES"
     bl_region_type = "WINDOW"
-    bl_context = "render"
     COMPAT_ENGINES = {"FABRICA"}
+
+
+class FABRICA_PT_render(_FabricaPanel, bpy.types.Panel):
+    bl_label = "Fabrica"
+    bl_context = "render"
 
     @classmethod
     def poll(cls, context):
@@ -34,17 +44,12 @@ class FABRICA_PT_render(bpy.types.Panel):
         col.prop(s, "diffuse")
         col.prop(s, "specular")
         col.prop(s, "shininess")
-        for eff in EFFECTS:
-            if getattr(eff, "SCOPE", "volume") == "scene" and hasattr(eff, "draw"):
-                eff.draw(lay, getattr(s, eff.NAME))
+        draw_effects(lay, s, "scene")
 
 
-class FABRICA_PT_volume(bpy.types.Panel):
+class FABRICA_PT_volume(_FabricaPanel, bpy.types.Panel):
     bl_label = "Fabrica Volume"
-    bl_space_type = "PROPERTIES"
-    bl_region_type = "WINDOW"
     bl_context = "data"
-    COMPAT_ENGINES = {"FABRICA"}
 
     @classmethod
     def poll(cls, context):
@@ -95,19 +100,14 @@ class FABRICA_PT_volume(bpy.types.Panel):
         if mat and mat.node_tree and tf.RAMP_NODE in mat.node_tree.nodes:
             lay.label(text="Transfer Function (colour and opacity):")
             lay.template_color_ramp(mat.node_tree.nodes[tf.RAMP_NODE], "color_ramp", expand=True)
-        for eff in EFFECTS:
-            if getattr(eff, "SCOPE", "volume") == "volume" and hasattr(eff, "draw"):
-                eff.draw(lay, getattr(fs, eff.NAME))
+        draw_effects(lay, fs, "volume")
 
 
-class FABRICA_PT_volume_info(bpy.types.Panel):
+class FABRICA_PT_volume_info(_FabricaPanel, bpy.types.Panel):
     bl_label = "Scan Info"
-    bl_space_type = "PROPERTIES"
-    bl_region_type = "WINDOW"
     bl_context = "data"
     bl_parent_id = "FABRICA_PT_volume"
     bl_options = {"DEFAULT_CLOSED"}
-    COMPAT_ENGINES = {"FABRICA"}
 
     @classmethod
     def poll(cls, context):

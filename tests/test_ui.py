@@ -1,0 +1,47 @@
+"""UI panels cannot be drawn headless (no window, no UILayout), so check what a draw call would need:
+every property a panel shows exists on the settings it is read from, and the panels are registered for
+the Fabrica engine only."""
+import ast
+import inspect
+
+import bpy
+import pytest
+
+
+def _props_used(fn):
+    """(owner variable, property name) of every `x.prop(owner, "name")` call in fn's source."""
+    tree = ast.parse(inspect.getsource(fn).strip() if not inspect.getsource(fn).startswith(" ")
+                     else "if True:\n" + inspect.getsource(fn))
+    out = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Call) and getattr(node.func, "attr", "") == "prop" and len(node.args) >= 2:
+            owner, name = node.args[0], node.args[1]
+            if isinstance(owner, ast.Name) and isinstance(name, ast.Constant):
+                out.append((owner.id, name.value))
+    return out
+
+
+def test_panel_properties_exist(fab):
+    R = fab.addon.render
+    scene_rna = bpy.types.Scene.bl_rna.properties["fabrica"].fixed_type.bl_rna.properties
+    vol_rna = bpy.types.Volume.bl_rna.properties["fabrica"].fixed_type.bl_rna.properties
+    used = _props_used(R.ui.FABRICA_PT_render.draw) + _props_used(R.ui.FABRICA_PT_volume.draw)
+    assert len(used) > 20
+    for owner, name in used:
+        rna = scene_rna if owner == "s" else vol_rna
+        assert name in rna, f"panel shows {owner}.{name}, which does not exist"
+    for eff in fab.addon.effects.ALL:
+        parent = scene_rna if getattr(eff, "SCOPE", "volume") == "scene" else vol_rna
+        eff_rna = parent[eff.NAME].fixed_type.bl_rna.properties
+        for owner, name in _props_used(eff.draw):
+            assert name in eff_rna, f"{eff.NAME} panel shows {name}, which does not exist"
+
+
+@pytest.mark.parametrize("panel", ["FABRICA_PT_render", "FABRICA_PT_volume", "FABRICA_PT_volume_info"])
+def test_panels_registered_for_fabrica(fab, panel):
+    cls = getattr(bpy.types, panel)
+    assert cls.COMPAT_ENGINES == {"FABRICA"}
+
+
+def test_import_menu_entry(fab):
+    assert fab.operators.import_volume.menu_import in bpy.types.TOPBAR_MT_file_import._dyn_ui_initialize()
