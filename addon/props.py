@@ -146,13 +146,42 @@ class FabricaSceneSettings(bpy.types.PropertyGroup):
 _classes = (FabricaVolumeSettings, FabricaSceneSettings)
 
 
+def _tag(self, context):
+    """Mark the owning datablock changed, so the depsgraph re-evaluates it: without this a property set from a
+    script stays invisible to the evaluated copy that renders and the viewport read."""
+    self.id_data.update_tag()
+
+
+_tag.tags = True
+
+
+def tag_on_update(cls):
+    """Give every property of a PropertyGroup class an update callback that tags its datablock (keeping any
+    update callback it already has). Called before registering the class."""
+    for name, prop in list(cls.__annotations__.items()):
+        fn, kw = getattr(prop, "function", None), getattr(prop, "keywords", None)
+        if fn is None or kw is None or fn is PointerProperty or getattr(kw.get("update"), "tags", False):
+            continue
+        own = kw.get("update")
+        cls.__annotations__[name] = fn(**dict(kw, update=_tag if own is None else _chain(own)))
+    return cls
+
+
+def _chain(own):
+    def update(self, context):  # Blender requires exactly (self, context)
+        own(self, context)
+        _tag(self, context)
+    update.tags = True
+    return update
+
+
 def register():
     for eff in _effects.ALL:
-        bpy.utils.register_class(eff.Settings)
+        bpy.utils.register_class(tag_on_update(eff.Settings))
         target = FabricaSceneSettings if getattr(eff, "SCOPE", "volume") == "scene" else FabricaVolumeSettings
         target.__annotations__[eff.NAME] = PointerProperty(type=eff.Settings)
     for c in _classes:
-        bpy.utils.register_class(c)
+        bpy.utils.register_class(tag_on_update(c))
     bpy.types.Volume.fabrica = PointerProperty(type=FabricaVolumeSettings)
     bpy.types.Scene.fabrica = PointerProperty(type=FabricaSceneSettings)
 

@@ -10,7 +10,7 @@
 //   USE_JITTER         deterministic per-pixel ray start offset
 // Effects add their includes and fill the hooks below (each hook is a no-op unless defined):
 //   FAB_HOOK_DECL      declarations at file scope
-//   FAB_HOOK_SHADE(col, p, t, grad)   modify the shaded colour of a sample
+//   FAB_HOOK_SHADE(col, p, t, grad, alpha)   modify the shaded colour of a sample (alpha: its TF opacity)
 //   FAB_HOOK_COMPOSITED(acc, t, dlen) after a DVR sample was composited into acc (e.g. VOM depth)
 //   FAB_HOOK_END(acc)  after the march, before writing
 
@@ -62,7 +62,7 @@ vec3 fab_shade(vec3 col, vec3 grad, vec3 view_world)
 //@FAB_EFFECTS
 
 #ifndef FAB_HOOK_SHADE
-#  define FAB_HOOK_SHADE(col, p, t, grad)
+#  define FAB_HOOK_SHADE(col, p, t, grad, alpha)
 #endif
 #ifndef FAB_HOOK_COMPOSITED
 #  define FAB_HOOK_COMPOSITED(acc, t, dlen)
@@ -123,7 +123,7 @@ void main()
 #    endif
         col = fab_shade(col, grad, view_world);
 #  endif
-        FAB_HOOK_SHADE(col, p, t, grad);
+        FAB_HOOK_SHADE(col, p, t, grad, c.a);
         acc.rgb += (1.0 - acc.a) * a * col;
         acc.a += (1.0 - acc.a) * a;
         if (depth == BACKGROUND_DEPTH && acc.a >= u_depth_opacity) {

@@ -11,7 +11,8 @@ RAMP = [(0.0, (0, 0, 0, 0)), (0.44, (0.9, 0.3, 0.25, 0.0)), (0.5, (0.9, 0.35, 0.
 WINDOW = (-1000.0, 1500.0)
 
 
-def torso_scene(fab, tmp_out, n=40, size=16, vicinity="OCTANTS", all_samples=False, enabled=True, w=64, h=64):
+def torso_scene(fab, tmp_out, n=40, size=16, vicinity="OCTANTS", all_samples=False, enabled=True, w=64, h=64,
+                evaluation="VOLUME"):
     from samples import phantoms
     hu, labels, aff, meta = phantoms.torso(n)
     obj = add_volume(fab, hu.astype(np.float32), aff, tmp_out, name="torso", scale=0.01, modality="CT")
@@ -21,6 +22,7 @@ def torso_scene(fab, tmp_out, n=40, size=16, vicinity="OCTANTS", all_samples=Fal
     d.size = size
     d.vicinity = vicinity
     d.all_samples = all_samples
+    d.evaluation = evaluation
     d.color = (0.7, 0.7, 0.7)
     c = np.array(obj.matrix_world) @ aff @ np.array([*(np.array(hu.shape[::-1]) / 2 - 0.5), 1.0])
     add_camera(tuple(c[:3] + np.array([2.4, -6.0, 2.0])), tuple(c[:3]))
@@ -37,11 +39,13 @@ def compare(fab, rgba, mean=1 / 255, mx=4 / 255):
     return ref, err
 
 
-@pytest.mark.parametrize("vicinity,all_samples,size", [("OCTANTS", False, 8), ("OCTANTS", True, 6),
-                                                       ("BOX", False, 4), ("OCTANTS", False, 40)])
-def test_dsat_matches_reference(fab, tmp_out, vicinity, all_samples, size):
-    obj = torso_scene(fab, tmp_out, size=size, vicinity=vicinity, all_samples=all_samples)
-    rgba, _ = render(str(tmp_out / f"dsat_{vicinity}_{int(all_samples)}_{size}.png"))
+@pytest.mark.parametrize("vicinity,all_samples,size,evaluation", [
+    ("OCTANTS", False, 8, "VOLUME"), ("OCTANTS", False, 8, "PER_SAMPLE"), ("OCTANTS", True, 6, "VOLUME"),
+    ("OCTANTS", True, 6, "PER_SAMPLE"), ("BOX", False, 4, "VOLUME"), ("BOX", False, 4, "PER_SAMPLE"),
+    ("OCTANTS", False, 40, "PER_SAMPLE")])
+def test_dsat_matches_reference(fab, tmp_out, vicinity, all_samples, size, evaluation):
+    obj = torso_scene(fab, tmp_out, size=size, vicinity=vicinity, all_samples=all_samples, evaluation=evaluation)
+    rgba, _ = render(str(tmp_out / f"dsat_{vicinity}_{int(all_samples)}_{size}_{evaluation}.png"))
     assert rgba[..., 3].max() > 0.5, "nothing visible"
     compare(fab, rgba)
     if size < 40:  # the effect is really there (at 40^3 the vicinity means are mostly transparent tissue)
@@ -60,9 +64,48 @@ def test_dsat_darkens(fab, tmp_out):
     assert diff.mean() > 0.005 and diff.max() > 0.05, (diff.mean(), diff.max())
 
 
+def test_occlusion_volume_equals_per_sample(fab, tmp_out):
+    """The occlusion volume holds exactly the per-sample occlusion at every corner a shaded sample can use:
+    the two GPU paths give the same picture, and a TF change rebuilds the volume but never the table."""
+    R = fab.addon.render
+    obj = torso_scene(fab, tmp_out, size=10, evaluation="PER_SAMPLE")
+    a, _ = render()
+    obj.data.fabrica.dsat.evaluation = "VOLUME"
+    obj.data.update_tag()
+    b, _ = render()
+    assert np.abs(a - b).max() < 1e-5
+    builds = R.derived.stats["dsat"]
+    occ_builds = R.derived.stats["dsat_occ"]
+    set_ramp(obj, [(p, (c[0], c[1], c[2], min(1.0, c[3] * 1.3))) for p, c in RAMP], WINDOW)
+    render()
+    assert R.derived.stats["dsat"] == builds and R.derived.stats["dsat_occ"] == occ_builds + 1
+
+
+def test_candidate_corners_cover_every_shaded_sample(fab, tmp_out):
+    """The occlusion volume's mask is conservative: every sample with TF opacity above the threshold has its
+    split corner in it (random samples, brute force through the reference's classification)."""
+    R = fab.addon.render
+    D = fab.addon.effects.dsat
+    torso_scene(fab, tmp_out)
+    item = desc_from_scene(fab).volumes[0]
+    plain = item.effects["dsat"]
+    mask = D._candidate_corners(item, plain)
+    rng = np.random.default_rng(5)
+    nz, ny, nx = item.array.shape
+    p = rng.uniform(-0.5, np.array([nx, ny, nz]) - 0.5, (200000, 3))
+    vmin, vmax = float(item.array.min()), float(item.array.max())
+    vol = R.desc.quantize_unorm16(item.array, vmin, vmax) / 65535.0
+    a = D.opacity_of(item, R.reference.trilinear(vol, p))
+    shaded = a > plain["min_opacity"]
+    assert shaded.sum() > 1000
+    c = D.split_corner(p[shaded])
+    assert mask[tuple(c.T)].all()
+    assert mask.mean() < 0.6  # and it is a real restriction, not everything
+
+
 def test_tf_change_does_not_rebuild_table(fab, tmp_out):
     R = fab.addon.render
-    obj = torso_scene(fab, tmp_out)
+    obj = torso_scene(fab, tmp_out, evaluation="PER_SAMPLE")
     R.derived.clear()
     a, _ = render()
     assert R.derived.stats["dsat"] == 1
@@ -75,11 +118,11 @@ def test_tf_change_does_not_rebuild_table(fab, tmp_out):
     assert R.gpu_raycast.tex_uploads - uploads <= 1  # only the new LUT, never the table again
     compare(fab, b)
     # a larger vicinity that needs fewer bits builds a new table; the same bits reuse it
-    obj.data.fabrica.dsat.size = 20  # octants 11^3, still 16 bits
+    obj.data.fabrica.dsat.size = 20  # octants 10^3, still 16 bits
     render()
     assert R.derived.stats["dsat"] == 1
     obj.data.fabrica.dsat.vicinity = "BOX"
-    obj.data.fabrica.dsat.size = 40  # whole box 41^3 > 65537: 15 bits
+    obj.data.fabrica.dsat.size = 42  # whole box 42^3 > 65537: 15 bits
     render()
     assert R.derived.stats["dsat"] == 2
 
@@ -126,14 +169,16 @@ def test_reference_box_sums_equal_bruteforce(fab):
         sums, counts = S_.box_sum3d(S, lo, hi, bits=bits)
         bs, bc = S_.box_sum_bruteforce(q, lo, hi)
         assert np.array_equal(sums, bs) and np.array_equal(counts, bc)
-        # octants cover the vicinity: each has (s+1)^3 voxels when inside
+        # octants tile the vicinity: each has s^3 voxels when inside
         assert lo.shape[1] == (8 if octants else 1)
 
 
 def test_bits_follow_bound(fab):
     D = fab.addon.effects.dsat
     assert D.bits_for({"size": 16, "octants": True}) == 16
-    assert D.bits_for({"size": 78, "octants": True}) == 16  # octants 40^3 = 64000 <= 65537
-    assert D.bits_for({"size": 40, "octants": False}) == 15  # 41^3
-    assert D.bits_for({"size": 100, "octants": False}) == 12  # 101^3
+    assert D.bits_for({"size": 80, "octants": True}) == 16  # octants 40^3 = 64000 <= 65537
+    assert D.bits_for({"size": 82, "octants": True}) == 15  # octants 41^3 = 68921 > 65537
+    assert D.bits_for({"size": 40, "octants": False}) == 16  # 40^3
+    assert D.bits_for({"size": 42, "octants": False}) == 15  # 42^3
+    assert D.bits_for({"size": 100, "octants": False}) == 12  # 100^3 <= 1048832
 

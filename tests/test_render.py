@@ -290,3 +290,28 @@ def test_missing_vdb_reports_error_and_keeps_running(fab, tmp_out):
         shutil.move(path + ".bak", path)
     rgba, _ = render()
     assert rgba[..., :3].max() > 0.05
+
+
+def test_settings_reach_the_depsgraph_without_manual_tags(fab, tmp_out):
+    """A script (or the UI) sets a Fabrica property: the next snapshot sees it, with no update_tag() call;
+    animated settings follow the frame (the render depsgraph evaluates them)."""
+    obj, c, ext = _scene(fab, tmp_out)
+    add_camera(tuple(c + np.array([0, -1.0, 0]) * ext * 1.5), tuple(c))
+    setup_render(16, 16)
+    fs = obj.data.fabrica
+    fs.mode = "MIP"
+    bpy.context.scene.fabrica.samples_per_voxel = 3.0
+    bpy.context.view_layer.update()
+    desc = desc_from_scene(fab)
+    assert desc.volumes[0].mode == "MIP" and desc.settings.samples_per_voxel == 3.0
+    fs.mode = "DVR"
+    fs.window_center = 100.0
+    fs.keyframe_insert("window_center", frame=1)
+    fs.window_center = 700.0
+    fs.keyframe_insert("window_center", frame=3)
+    bpy.context.scene.frame_set(3)
+    lo, hi = desc_from_scene(fab).volumes[0].window
+    assert abs(0.5 * (lo + hi) - 700.0) < 1e-3
+    bpy.context.scene.frame_set(1)
+    lo, hi = desc_from_scene(fab).volumes[0].window
+    assert abs(0.5 * (lo + hi) - 100.0) < 1e-3

@@ -894,7 +894,12 @@ def docs_modes(res, meta):
     L.append(_verdict_line("demip_over_mip", res, "DeMIP render_item / MIP render_item") +
              f" F12 ratio {fmt(g('demip_over_mip_f12', 'n/a'))}; with the colour sphere "
              f"{fmt(g('demip_sphere_over_mip', 'n/a'))} (F12 {fmt(g('demip_sphere_over_mip_f12', 'n/a'))}). DeMIP "
-             "does MIP's work plus one TF lookup and a material comparison per sample and a depth per new maximum.")
+             "does MIP's work plus, at every new running maximum, one TF lookup and a material comparison (and the "
+             "depth/sphere colour once per ray). "
+             + ("Likely why it costs more than 1.25x here: on llvmpipe a branch taken by any lane of a SIMD group of "
+                "pixels is executed by the whole group, and with 8 HU noise the running maximum rises often in the "
+                "first part of every ray, so the 'new maximum' branch is nearly always taken by some lane (not "
+                "profiled further)." if verdict("demip_over_mip", res) == "MISSED" else ""))
     mida = _verdict_line("mida_over_dvr", res, "MIDA render_item / DVR render_item") + \
         f" F12 ratio {fmt(g('mida_over_dvr_f12', 'n/a'))}."
     if verdict("mida_over_dvr", res) == "MISSED":
@@ -902,7 +907,9 @@ def docs_modes(res, meta):
                  "accumulated) and has no empty-space skipping (the accumulation must see every sample of the "
                  "running maximum, even where the TF opacity is 0), so it marches every ray through the whole box; "
                  "DVR on this volume skips the transparent 40 HU background bricks and stops at 0.99 opacity inside "
-                 "the vessels. MIDA costs about what MIP costs plus a TF lookup per sample (see the table).")
+                 f"the vessels. Here MIDA costs {fmt(g(f'{pre}_mida_render_item_ms', float('nan')) / mip_i)}x MIP "
+                 "(MIP's full traversal plus a TF lookup, opacity correction and the accumulation at every sample), "
+                 "while DVR's dearer per-sample shading is applied to far fewer samples.")
     L.append(mida)
     vl = _verdict_line("mip_vs_vtk_gpu_speedup", res, "VTK GPU MIP frame / Fabrica MIP F12 (median over both "
                        "phases); >= 2 means Fabrica takes <= 0.5x VTK's time")
@@ -1186,7 +1193,8 @@ def write_docs(res, meta, quick):
         L.append(f"VTK was not measured: {vtk['error']}.")
     else:
         L.append("")
-        L.append("Same picture? Mean |VTK - Fabrica| in 8-bit sRGB (0..1) and the fraction of non-black pixels "
+        L.append("Same picture? Mean |VTK - Fabrica| (0..1; VTK's 8-bit values / 255) and the fraction of non-black "
+                 "pixels "
                  f"(Fabrica non-black: {fmt(g('dvr_coverage', 'n/a'))}):")
         L.append("")
         L.append("| mapper | spv | mean abs diff, VTK raw vs Fabrica linear | VTK raw vs Fabrica sRGB | "

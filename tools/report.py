@@ -147,10 +147,23 @@ class Ctx:
                 rows.append({"technique": technique, "phantom": f"{phantom}({n or self.n})", "size": size,
                              "spv": spv, "f12_ms": f12 * 1e3, "gpu_ms": gpu * 1e3, "rmse": rmse, "max_err": mx,
                              "ref_spv": ref_spv, "ref_ms": t_ref * 1e3, "mean_abs": float(dd.mean()),
-                             "frac_over_1_255": float(np.mean(dd.max(axis=-1) > 1 / 255))})
+                             "frac_over_1_255": float(np.mean(dd.max(axis=-1) > 1 / 255)),
+                             **_bright_stats(dd, ref)})
                 log(f"{technique} {phantom} {size}^2 spv {spv:g}: F12 {f12 * 1e3:.0f} ms, core {gpu * 1e3:.0f} ms,"
                     f" RMSE {rmse:.4f}, max {mx:.3f}")
         return rows
+
+
+BRIGHT = 0.3  # 'structure' pixels: the reference's largest channel above this (vessels, bone; not the background)
+
+
+def _bright_stats(dd, ref):
+    m = np.asarray(ref, np.float64)[..., :3].max(axis=-1) > BRIGHT
+    if not m.any():
+        return {"rmse_bright": float("nan"), "frac_over_1_255_bright": float("nan"), "bright_frac": 0.0}
+    e = dd[m]
+    return {"rmse_bright": float(np.sqrt(np.mean(e * e))), "frac_over_1_255_bright": float(np.mean(e.max(axis=-1) > 1 / 255)),
+            "bright_frac": float(m.mean())}
 
 
 def rows_table(rows):
@@ -246,6 +259,10 @@ def plot(rows, path):
         for r in rs:
             ax.annotate(f"{r['spv']:g}", (r["gpu_ms"], r["rmse"]), textcoords="offset points", xytext=(4, 4),
                         fontsize=7)
+    from matplotlib.ticker import LogLocator, NullFormatter, ScalarFormatter
+    ax.xaxis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+    ax.xaxis.set_major_formatter(ScalarFormatter())
+    ax.xaxis.set_minor_formatter(NullFormatter())
     ax.set_xlabel("GPU core time per frame (ms, llvmpipe)")
     ax.set_ylabel("RMSE vs. converged reference (linear RGB)")
     ax.set_title("Fabrica: error vs. time (labels = samples per voxel)")
@@ -367,13 +384,17 @@ def mip_section(ctx):
             f"(window -100 .. 800 HU), grey MIP and DeMIP (d_w 0.15, material threshold 0.1) with jitter off, and "
             f"for comparison shaded DVR of the same volume and TF at {big}^2. Reference: the same scene at "
             f"{ctx.ref_spv:g} samples/voxel. Columns as in the DVR section, plus the mean |error| and the fraction "
-            f"of pixels whose largest channel error exceeds 1/255 (one 8-bit step).\n\n")
+            f"of pixels whose largest channel error exceeds 1/255 (one 8-bit step); 'structure pixels' = where the "
+            f"reference's largest channel exceeds {BRIGHT:g} (the vessels; MIP's grey background box of noisy 40 HU "
+            "tissue is excluded there).\n\n")
     L = ["| technique | image | samples/voxel | GPU core (ms) | F12 (ms) | RMSE | RMSE x 255 | max | mean abs | "
-         "pixels > 1/255 |", "|---|---|---|---|---|---|---|---|---|---|"]
+         f"pixels > 1/255 | RMSE x 255, structure pixels | structure pixels > 1/255 |",
+         "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         L.append(f"| {r['technique']} | {r['size']}^2 | {r['spv']:g} | {r['gpu_ms']:.0f} | {r['f12_ms']:.0f} | "
                  f"{r['rmse']:.5f} | {r['rmse'] * 255:.2f} | {r['max_err']:.4f} | {r['mean_abs']:.5f} | "
-                 f"{100 * r['frac_over_1_255']:.2f} % |")
+                 f"{100 * r['frac_over_1_255']:.2f} % | {r['rmse_bright'] * 255:.2f} | "
+                 f"{100 * r['frac_over_1_255_bright']:.2f} % |")
     text += "\n".join(L)
 
     def get(tech, size, spv):
@@ -392,7 +413,7 @@ def mip_section(ctx):
                  f"max {m1['max_err']:.3f}, {100 * m1['frac_over_1_255']:.2f} % of the pixels off by > 1/255; shaded DVR "
                  f"of the same volume and TF at 1 spv: RMSE {d1['rmse']:.5f} ({d1['rmse'] * 255:.2f}/255), max "
                  f"{d1['max_err']:.3f}, {100 * d1['frac_over_1_255']:.2f} % of the pixels "
-                 f"(MIP's RMSE is {d1['rmse'] / max(m1['rmse'], 1e-12):.1f}x smaller)")
+                 f"(ratio DVR / MIP RMSE {d1['rmse'] / max(m1['rmse'], 1e-12):.2f})")
         if e1:
             text += (f"; DeMIP at 1 spv: RMSE {e1['rmse']:.5f}, {100 * e1['frac_over_1_255']:.2f} % of the pixels "
                      "(its stored depth is quantised to the sample positions, so it converges like MIP plus a depth "
@@ -402,12 +423,20 @@ def mip_section(ctx):
             text += (f" MIP's RMSE from 1 to 2 to 4 spv: {m1['rmse']:.5f} -> {m2['rmse']:.5f} -> {m4['rmse']:.5f} "
                      f"({m1['rmse'] / max(m2['rmse'], 1e-12):.1f}x and {m2['rmse'] / max(m4['rmse'], 1e-12):.1f}x per "
                      "doubling). ")
-        text += ("Why MIP converges early: its result is one sample's value (the maximum), not a sum over the ray, "
-                 "so undersampling only costs the difference between the true maximum of the trilinear signal along "
-                 "the ray and the largest sample taken; for structures wider than a voxel that difference is second "
-                 "order in the step, while DVR's opacity-corrected sum also misses thin opaque shells and "
-                 "shading/gradient detail between samples. The residual MIP error is at the thinnest branches and the "
-                 "vessel edges (max error column), where the maximum is narrower than a sample spacing.")
+        text += (f"On the structure pixels alone (the vessels) MIP at 1 spv has RMSE {m1['rmse_bright'] * 255:.2f}/255 "
+                 f"and {100 * m1['frac_over_1_255_bright']:.2f} % of them off by > 1/255 (DVR: "
+                 f"{d1['rmse_bright'] * 255:.2f}/255, {100 * d1['frac_over_1_255_bright']:.2f} %). "
+                 "What limits MIP: its result is one sample (the maximum), so undersampling costs the gap between the "
+                 "true maximum of the trilinear signal along the ray and the largest sample taken. "
+                 + ("Here that error sits on the vessels (structure-pixel RMSE above the whole-image RMSE): the "
+                    "thinnest branches are only about a voxel wide, so their peak often falls between samples."
+                    if m1["rmse_bright"] > m1["rmse"] else
+                    "Here most of the error is outside the vessels: over noisy tissue the maximum of the noise grows "
+                    "with the number of samples per ray, so the grey background keeps changing as the step shrinks.")
+                 + f" Conclusion: on this phantom MIP at 1 spv is about as far from its converged image as DVR at 1 spv "
+                 f"(RMSE ratio {d1['rmse'] / max(m1['rmse'], 1e-12):.2f}); it falls below 1 % of the pixels off by "
+                 "> 1/255 only at " + (next((f"{r['spv']:g}" for r in rows if r["technique"] == "MIP" and r["size"] == big
+                                             and r["frac_over_1_255"] <= 0.01), "more than 4") + " spv."))
     return Section(text=text, rows=rows, data={"mip_convergence": verdict})
 
 
@@ -480,6 +509,12 @@ def ao_section(ctx):
     px_vox = z * np.linalg.norm(np.asarray(rays_.Dx)) * 2.0 / vview.width if not rays_.ortho else \
         np.full(len(z), np.linalg.norm(np.asarray(rays_.Ox)) * 2.0 / vview.width)
     white = np.ones(maps["dq"].shape + (4,))
+    # a second truth without VOM's implicit depth limit: hemisphere AO with rays out to the volume's extent (VOM
+    # compares depths in screen space, so an occluder far in front still darkens; a radius-limited AO misses it)
+    far_r = float(max(vitem.array.shape))
+    t = time.perf_counter()
+    truth_far = D.sphere_ao_truth(vitem, P[:, ::-1], far_r, rays=rays, step=1.0, hemisphere=True)
+    t_far = time.perf_counter() - t
     vrows = []
     for s in sizes:
         plain = dict(V.DEFAULTS, size=(s, s), ao=True, halo_external=False, halo_internal=False,
@@ -497,6 +532,7 @@ def ao_section(ctx):
         vrows.append({"size": s, "half_size": s // 2, "radius_vox": radius, "points": len(pix),
                       "mae": float(np.abs(dark - truth).mean()), "max": float(np.abs(dark - truth).max()),
                       "r": _pearson(dark, truth), "mean_dark": float(dark.mean()), "mean_truth": float(truth.mean()),
+                      "mae_far": float(np.abs(dark - truth_far).mean()), "r_far": _pearson(dark, truth_far),
                       "numpy_ms": t_np * 1e3, "mc_ms_per_1k": t_mc * 1e3 / len(pix) * 1000, "gpu_ms": gpu_ms,
                       "overhead": gpu_ms / base2_ms - 1.0, "post_ms": float(V.last_timing.get("total", float("nan"))) * 1e3})
         log(f"VOM {s}px (~{radius:.1f} voxels): MAE {vrows[-1]['mae']:.3f}, r {vrows[-1]['r']:.2f}; frame {gpu_ms:.0f} ms")
@@ -512,7 +548,9 @@ def ao_section(ctx):
          "comparison), and `mean_opacity_truth`, the exact mean of the voxels' own TF opacities over DSAT's box "
          "(what averaging densities approximates). **frame** = `frame.render_view` (GPU core) with the effect, "
          f"median of {ctx.reps}; **overhead** against the same scene without it ({base_ms:.0f} ms; again after the "
-         f"DSAT runs: {base2_ms:.0f} ms).", "",
+         f"DSAT runs: {base2_ms:.0f} ms). These overheads are single medians per row, not interleaved, so on this shared "
+         "machine they carry the noise of minutes apart (a negative overhead is noise); the interleaved frame-overhead "
+         "measurement is in `docs/bench.md` (`dsat_overhead`, `vom_overhead`).", "",
          f"### DSAT (8 octant sub-boxes vs 1 box), {drows[0]['points']} random surface voxels", "",
          "| vicinity | s | boxes | bits | MAE vs mean-opacity truth | max | MAE vs MC sphere AO | r vs MC sphere | "
          "r vs MC hemisphere | DSAT numpy ms / 1k pts | table build (s) | MC truth ms / 1k pts | frame (ms) | overhead |",
@@ -542,13 +580,25 @@ def ao_section(ctx):
           "the accumulated opacity reaches 0.95), with the radius = the vicinity half-size in pixels converted to "
           "voxels at the points' depth (median). VOM is not calibrated to AO, so read both MAE (calibration) and "
           "r (does it darken the right pixels).", "",
-          "| vicinity (px) | half-size | ~ radius (voxels) | MAE vs MC hemisphere AO | max | r | mean VOM dark | "
-          "mean MC AO | VOM numpy (ms, whole image) | MC truth ms / 1k pts | frame (ms) | overhead | post pass (ms) |",
-          "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+          "| vicinity (px) | half-size | ~ radius (voxels) | MAE vs MC hemisphere AO (that radius) | max | r | "
+          f"MAE vs MC hemisphere AO, radius {far_r:.0f} | r | mean VOM dark | mean MC AO (radius / {far_r:.0f}) | "
+          "VOM numpy (ms, whole image) | MC truth ms / 1k pts | frame (ms) | overhead | post pass (ms) |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in vrows:
         L.append(f"| {r['size']} x {r['size']} | {r['half_size']} | {r['radius_vox']:.1f} | {r['mae']:.4f} | "
-                 f"{r['max']:.3f} | {r['r']:.3f} | {r['mean_dark']:.3f} | {r['mean_truth']:.3f} | {r['numpy_ms']:.0f} | "
+                 f"{r['max']:.3f} | {r['r']:.3f} | {r['mae_far']:.4f} | {r['r_far']:.3f} | {r['mean_dark']:.3f} | "
+                 f"{r['mean_truth']:.3f} / {float(truth_far.mean()):.3f} | {r['numpy_ms']:.0f} | "
                  f"{r['mc_ms_per_1k']:.0f} | {r['gpu_ms']:.0f} | {r['overhead']:+.0%} | {r['post_ms']:.0f} |")
+    rs = [r["r"] for r in vrows if np.isfinite(r["r"])]
+    L += ["", f"Reading: VOM's darkening {'correlates' if rs and max(rs) > 0.3 else 'does not correlate well'} with "
+          f"the radius-limited Monte-Carlo AO (r {min(rs) if rs else float('nan'):.2f} .. "
+          f"{max(rs) if rs else float('nan'):.2f}) and r {min(r['r_far'] for r in vrows):.2f} .. "
+          f"{max(r['r_far'] for r in vrows):.2f} with the long-radius AO. VOM compares depths only: a pixel is darkened "
+          "when its screen-space neighbours are nearer, however far in front they are (here: spine and organs seen "
+          "between ribs), and a convex front surface is never darkened, while 3D AO measures the occluding "
+          "material around the point within the radius. So VOM is a depth-discontinuity cue, not an estimate of "
+          f"AO; the MAE rows show it is also not calibrated to AO's scale. MC truth with radius {far_r:.0f}: "
+          f"{t_far * 1e3 / len(pix) * 1000:.0f} ms / 1k pts."]
     L += ["", "Plot: `ao-error-vs-time.png` (MAE against the Monte-Carlo truth vs frame time; DSAT against the full-"
           "sphere AO, VOM against the hemisphere AO), next to this file.", "",
           "![AO error vs time](ao-error-vs-time.png)"]

@@ -2,9 +2,10 @@
 
 A 3D SAT of the quantised *densities* (not opacities) is built once per volume and cached (derived data keyed by
 the volume key and the bit depth only: a TF, window or opacity change never rebuilds it). At a shaded sample ``p``
-(index space) with nearest voxel ``v = floor(p + 0.5)`` and half-size ``s``:
+(index space) with split corner ``c = floor(p) + 1`` (the lattice corner at the middle of the voxel cell that
+holds p) and half-size ``s``:
 
-    octant i (bits bx, by, bz):  per axis [v - s, v + 1) if bit = 0, [v, v + s + 1) if bit = 1   ((s+1)^3 voxels)
+    octant i (bits bx, by, bz):  per axis [c - s, c) if bit = 0, [c, c + s) if bit = 1          (s^3 voxels)
     avg_i = mean density of octant i (the part inside the volume; an empty box counts as opacity 0)
     occ   = sqrt( sum_i Opacity(avg_i) / 8 )                                            (5.13)
     dark  = smoothstep(min_dark, 0.99, occ)                                              (5.14)
@@ -12,16 +13,20 @@ the volume key and the bit depth only: a TF, window or opacity change never rebu
 
 ``Opacity()`` is the TF alpha of the mean density through the same window mapping and LUT as the ray caster
 (post-classification, times the volume's opacity scale, clamped to [0, 1]; not opacity-corrected: it is a
-per-voxel-length opacity). The '1 box' variant uses the single vicinity box ``[v - s, v + s + 1)``:
+per-voxel-length opacity). The '1 box' variant uses the single vicinity box ``[c - s, c + s)``:
 ``occ = sqrt(Opacity(avg))``. The effect is applied at samples whose TF opacity exceeds ``min_opacity`` (the
 thesis's "opaque structures"), or at every sample.
 
 Exactness: box sums are exact uint32 (docs/sat.md). The bit depth is chosen from the largest box actually queried
-(octants: ``(s+1)^3``, 1 box: ``(2s+1)^3``) with ``sat.choose_bits``; ``quantization(item, plain)`` reports the
+(octants: ``s^3``, 1 box: ``(2s)^3``) with ``sat.choose_bits``; ``quantization(item, plain)`` reports the
 resulting step in data units. GPU: the numpy table is uploaded bit-exactly as R32UI (``usampler3D u_dsat``).
 
 The vicinity size parameter is the edge of the whole vicinity in voxels (the thesis's "40 x 40 x 40"):
-``s = size // 2``, so size 16 -> s = 8, octants 9^3, whole box 17^3.
+``s = size // 2``, so size 16 -> s = 8, octants 8^3, whole box 16^3.
+
+Cost: the 8 octants touch without overlapping, so their corners are one 3x3x3 lattice around c: 27 table fetches
+per shaded sample instead of 64 (the earlier octants overlapped at the centre voxel and needed 4 corners per
+axis), and the split sits within half a voxel of the sample in every direction.
 """
 from __future__ import annotations
 
@@ -42,6 +47,8 @@ SCOPE = "volume"
 DEFINE = "USE_DSAT"
 MODES = ("DVR",)
 SAMPLERS = [("UINT_3D", "u_dsat")]
+OCC_SAMPLERS = [("FLOAT_3D", "u_dsat_occ")]
+OCC_DEFINE = "DSAT_OCC_VOLUME"
 PUSH = [("INT", "u_dsat_half"), ("FLOAT", "u_dsat_inv_levels"), ("FLOAT", "u_dsat_min_opacity"),
         ("FLOAT", "u_dsat_min_dark"), ("VEC3", "u_dsat_color")]
 
@@ -65,6 +72,15 @@ if bpy is not None:
                                 description="Occlusion below this gives no darkening (smoothstep edge, eq. 5.14)")
         color: FloatVectorProperty(name="Color", subtype="COLOR", size=3, default=(0.6, 0.6, 0.6),
                                    min=0.0, max=2.0, description="Colour subtracted where fully occluded")
+        evaluation: EnumProperty(
+            name="Evaluate", default="VOLUME",
+            items=[("VOLUME", "Occlusion Volume",
+                    "Occlusion at every voxel corner near an opaque structure, rebuilt when the transfer "
+                    "function changes: one fetch per shaded sample (fast frames, best for final renders)"),
+                   ("PER_SAMPLE", "Per Sample",
+                    "27 table fetches per shaded sample, nothing rebuilt on a TF change (best while editing "
+                    "the transfer function)")],
+            description="The same occlusion either way; where it is computed")
 
 
 def enabled(settings) -> bool:
@@ -74,11 +90,12 @@ def enabled(settings) -> bool:
 def plain(settings) -> dict:
     return {"size": int(settings.size), "octants": settings.vicinity == "OCTANTS",
             "all_samples": bool(settings.all_samples), "min_opacity": float(settings.min_opacity),
-            "min_dark": float(settings.min_dark), "color": tuple(float(c) for c in settings.color)}
+            "min_dark": float(settings.min_dark), "color": tuple(float(c) for c in settings.color),
+            "volume": settings.evaluation == "VOLUME"}
 
 
 DEFAULTS = {"size": 16, "octants": True, "all_samples": False, "min_opacity": 0.1, "min_dark": 0.1,
-            "color": (0.6, 0.6, 0.6)}
+            "color": (0.6, 0.6, 0.6), "volume": True}
 
 
 def draw(layout, settings):
@@ -96,6 +113,7 @@ def draw(layout, settings):
     sub.prop(settings, "min_opacity")
     box.prop(settings, "min_dark")
     box.prop(settings, "color")
+    box.prop(settings, "evaluation")
     s = half_size(settings.size)
     try:
         bits = bits_for({"size": settings.size, "octants": settings.vicinity == "OCTANTS"})
@@ -110,7 +128,16 @@ def defines(plain) -> dict:
         d["DSAT_ONE_BOX"] = "1"
     if plain.get("all_samples", False):
         d["DSAT_ALL_SAMPLES"] = "1"
+    if plain.get("volume", False):
+        d[OCC_DEFINE] = "1"
     return d
+
+
+def variant_resources(attr, defines):
+    """The occlusion-volume variant samples u_dsat_occ instead of the table."""
+    if attr == "SAMPLERS":
+        return OCC_SAMPLERS if OCC_DEFINE in defines else SAMPLERS
+    return {"PUSH": PUSH, "OUTPUTS": []}[attr]
 
 
 # ----------------------------------------------------------------------------------------------- table
@@ -119,9 +146,9 @@ def half_size(size) -> int:
 
 
 def largest_box(size, octants=True) -> int:
-    """Edge of the largest box queried: octants (s+1), whole box (2s+1)."""
+    """Edge of the largest box queried: octants s, whole box 2s."""
     s = half_size(size)
-    return s + 1 if octants else 2 * s + 1
+    return s if octants else 2 * s
 
 
 def bits_for(plain) -> int:
@@ -156,13 +183,13 @@ def table(item, bits):
 
 
 # ----------------------------------------------------------------------------------------------- numpy model
-def boxes(v_zyx, s, octants=True):
-    """Half-open boxes (lo, hi) of shape (N, nb, 3), (z, y, x) order, around integer voxels v (N, 3)."""
-    v = np.asarray(v_zyx, np.int64)[:, None, :]
+def boxes(c_zyx, s, octants=True):
+    """Half-open boxes (lo, hi) of shape (N, nb, 3), (z, y, x) order, around integer split corners c (N, 3)."""
+    c = np.asarray(c_zyx, np.int64)[:, None, :]
     if not octants:
-        return v - s, v + s + 1
+        return c - s, c + s
     bits = np.array([[(i >> a) & 1 for a in range(3)] for i in range(8)], np.int64)[None]  # (1, 8, 3)
-    return v - s * (1 - bits), v + 1 + s * bits
+    return c - s * (1 - bits), c + s * bits
 
 
 def opacity_of(item, vn):
@@ -178,7 +205,8 @@ def opacity_of(item, vn):
 
 
 def occlusion_at_voxels(item, plain, v_zyx, S=None, bits=None):
-    """occ (eq. 5.13, or the 1-box variant) at integer voxels v (N, 3) in (z, y, x) order."""
+    """occ (eq. 5.13, or the 1-box variant) at integer split corners (N, 3) in (z, y, x) order (a sample p
+    has its corner at split_corner(p); a voxel centre v has v + 1)."""
     bits = bits_for(plain) if bits is None else bits
     S = table(item, bits) if S is None else S
     s = half_size(plain["size"])
@@ -190,10 +218,10 @@ def occlusion_at_voxels(item, plain, v_zyx, S=None, bits=None):
     return np.sqrt(a.mean(axis=-1))
 
 
-def nearest_voxel(p_xyz):
-    """Integer voxel (z, y, x) of index-space points p (..., (x, y, z)): floor(p + 0.5), as the GLSL."""
-    v = np.floor(np.asarray(p_xyz, np.float64) + 0.5).astype(np.int64)
-    return v[..., ::-1]
+def split_corner(p_xyz):
+    """Split corner (z, y, x) of index-space points p (..., (x, y, z)): floor(p) + 1, as the GLSL."""
+    c = np.floor(np.asarray(p_xyz, np.float64)).astype(np.int64) + 1
+    return c[..., ::-1]
 
 
 def smoothstep(e0, e1, x):
@@ -209,16 +237,82 @@ def reference_shade(item, plain, col, p, alpha):
     mask = np.ones(len(col), bool) if plain.get("all_samples") else (np.asarray(alpha) > plain["min_opacity"])
     if not mask.any():
         return col
-    occ = occlusion_at_voxels(item, plain, nearest_voxel(p[mask]))
+    occ = occlusion_at_voxels(item, plain, split_corner(p[mask]))
     dark = smoothstep(plain["min_dark"], 0.99, occ)
     col[mask] = np.maximum(col[mask] - dark[:, None] * np.asarray(plain["color"], np.float64)[None], 0.0)
     return col
 
 
+# ----------------------------------------------------------------------------------------------- occlusion volume
+def _candidate_corners(item, plain):
+    """Split corners c (0..n per axis) that a sample with TF opacity > min_opacity can have (conservative):
+    a sample in the cell below corner c interpolates the voxels {c-1, c}^3, so its density lies in their
+    [min, max]; the corner is kept when some LUT entry over that range (with LUT interpolation) is opaque."""
+    from ..render import derived
+    from ..render.desc import tf_mapping
+    q = derived.density_unorm16(item)
+    if plain.get("all_samples"):
+        return np.ones(tuple(n + 1 for n in q.shape), bool)
+    lo = hi = np.pad(q, 1, mode="edge")
+    for ax in range(3):  # pairwise min/max along each axis: padded index i and i+1 = voxels c-1 and c
+        n = lo.shape[ax]
+        a0 = [slice(None)] * 3
+        a1 = [slice(None)] * 3
+        a0[ax], a1[ax] = slice(0, n - 1), slice(1, n)
+        lo = np.minimum(lo[tuple(a0)], lo[tuple(a1)])
+        hi = np.maximum(hi[tuple(a0)], hi[tuple(a1)])
+    vmin, vmax = derived.value_range(item)
+    s_, o_ = tf_mapping(vmin, vmax, item.window)
+    lut_a = np.clip(np.asarray(item.lut[:, 3], np.float64) * item.opacity_scale, 0, 1)
+    n = len(lut_a)
+    # LUT entry range per unorm16 value, as 65536-entry tables (the mapping is monotonic, either direction)
+    x = np.clip(np.arange(65536) / 65535.0 * s_ + o_, 0, 1) * (n - 1)
+    f_lo = np.clip(np.floor(x) - 1, 0, n - 1).astype(np.int32)
+    f_hi = np.clip(np.ceil(x) + 1, 0, n - 1).astype(np.int32)
+    i0 = np.minimum(f_lo[lo], f_lo[hi])
+    i1 = np.maximum(f_hi[lo], f_hi[hi])
+    cnt = np.concatenate([[0], np.cumsum(lut_a > plain["min_opacity"])]).astype(np.int32)
+    return (cnt[i1 + 1] - cnt[i0]) > 0
+
+
+def occlusion_volume(item, plain, chunk=1 << 20):
+    """occ (eq. 5.13) at every split corner a shaded sample can have, float32 (nz+1, ny+1, nx+1); 0 elsewhere.
+    Exactly the per-sample value (the same boxes around the same corner), so the picture does not change; it
+    depends on the voxels, bits, vicinity and the TF (LUT alpha, window, opacity scale, threshold)."""
+    from ..render import derived
+    lut_a = np.asarray(item.lut[:, 3], np.float64)
+    key = ("dsat_occ", item.key, bits_for(plain), half_size(plain["size"]), bool(plain.get("octants", True)),
+           bool(plain.get("all_samples")), float(plain["min_opacity"]), hash(lut_a.tobytes()),
+           tuple(item.window), float(item.opacity_scale))
+
+    def build():
+        mask = _candidate_corners(item, plain)
+        occ = np.zeros(mask.shape, np.float32)
+        idx = np.argwhere(mask)
+        bits = bits_for(plain)
+        S = table(item, bits)
+        for a in range(0, len(idx), chunk):
+            c = idx[a:a + chunk]
+            occ[tuple(c.T)] = occlusion_at_voxels(item, plain, c, S=S, bits=bits)
+        return occ
+    return key, derived.cached(key, build)
+
+
 # ----------------------------------------------------------------------------------------------- GPU
 def bind(shader, item, plain, set_uniform, texture_cache):
-    """Uniforms and the R32UI table for one draw (inside the render's GPU context)."""
+    """Uniforms and the R32UI table (or the R32F occlusion volume) for one draw (inside the GPU context)."""
     bits = bits_for(plain)
+    if plain.get("volume"):
+        import gpu
+        key, occ = occlusion_volume(item, plain)
+        nz, ny, nx = occ.shape
+        tex = texture_cache(key, lambda: gpu.types.GPUTexture(
+            (nx, ny, nz), format="R32F", data=gpu.types.Buffer("FLOAT", occ.size, occ.ravel())))
+        set_uniform(shader, "u_dsat_min_opacity", float(plain["min_opacity"]))
+        set_uniform(shader, "u_dsat_min_dark", float(plain["min_dark"]))
+        set_uniform(shader, "u_dsat_color", tuple(float(c) for c in plain["color"]))
+        shader.uniform_sampler("u_dsat_occ", tex)
+        return
     S = table(item, bits)
     tex = texture_cache(("dsat", item.key, bits), lambda: sat.upload_uint32_texture_gpu(S))
     set_uniform(shader, "u_dsat_half", int(half_size(plain["size"])))
@@ -358,7 +452,7 @@ def ao_report(item=None, sizes=(5, 10, 20, 40), points=1500, rays=64, seed=0):
             S = table(item, bits)
             t_build = time.perf_counter() - t
             t = time.perf_counter()
-            occ = occlusion_at_voxels(item, plain, v, S=S, bits=bits)
+            occ = occlusion_at_voxels(item, plain, v + 1, S=S, bits=bits)  # corners of the voxel centres
             t_dsat = time.perf_counter() - t
             e = np.abs(occ - gt_mean)
             q = quantization(item, plain)

@@ -3,6 +3,7 @@
  * (R32UI, (n+1) texels per axis); u_dsat_inv_levels = 1 / (2^bits - 1) maps a box mean back to the
  * normalised density that fab_classify() takes (the same TF window/LUT as the ray caster).
  * Box sums are exact: the bit depth is chosen on the Python side for the largest box queried. */
+#ifndef DSAT_OCC_VOLUME
 #include "sat.glsl"
 
 /* TF opacity of the mean density of the box [lo, hi) (x, y, z texels; clamped to the volume); empty -> 0. */
@@ -15,23 +16,46 @@ float dsat_box_opacity(ivec3 lo, ivec3 hi)
   }
   return fab_classify(float(s) / float(n) * u_dsat_inv_levels).a;
 }
+#endif
 
-vec3 dsat_shade(vec3 col, vec3 p)
+vec3 dsat_shade(vec3 col, vec3 p, float alpha)
 {
 #ifndef DSAT_ALL_SAMPLES
-  if (!(fab_classify(fab_density(p)).a > u_dsat_min_opacity)) {
+  if (!(alpha > u_dsat_min_opacity)) { /* the sample's TF opacity, from the ray caster */
     return col;
   }
 #endif
-  ivec3 v = ivec3(floor(p + 0.5));
+  ivec3 c = ivec3(floor(p)) + 1; /* split corner: octants [c - s, c) and [c, c + s) per axis */
+#if defined(DSAT_OCC_VOLUME)
+  /* occ precomputed at every split corner a shaded sample can have (dsat.occlusion_volume) */
+  float occ = texelFetch(u_dsat_occ, clamp(c, ivec3(0), textureSize(u_dsat_occ, 0) - 1), 0).r;
+#elif defined(DSAT_ONE_BOX)
   int s = u_dsat_half;
-#ifdef DSAT_ONE_BOX
-  float occ = sqrt(dsat_box_opacity(v - s, v + s + 1));
+  float occ = sqrt(dsat_box_opacity(c - s, c + s));
 #else
+  int s = u_dsat_half;
+  /* The 8 octants share one 3x3x3 lattice of corners (clamped to the table): 27 fetches, not 64. */
+  ivec3 n = textureSize(u_dsat, 0) - 1;
+  ivec3 g[3] = ivec3[3](clamp(c - s, ivec3(0), n), clamp(c, ivec3(0), n), clamp(c + s, ivec3(0), n));
+  uint S[27];
+  for (int k = 0; k < 3; k++) {
+    for (int j = 0; j < 3; j++) {
+      for (int i = 0; i < 3; i++) {
+        S[i + 3 * j + 9 * k] = texelFetch(u_dsat, ivec3(g[i].x, g[j].y, g[k].z), 0).r;
+      }
+    }
+  }
   float sum = 0.0;
-  for (int i = 0; i < 8; i++) {
-    ivec3 b = ivec3(i & 1, (i >> 1) & 1, (i >> 2) & 1); /* 0: [v - s, v + 1), 1: [v, v + s + 1) */
-    sum += dsat_box_opacity(v - s * (1 - b), v + 1 + s * b);
+  for (int o = 0; o < 8; o++) {
+    int bx = o & 1, by = (o >> 1) & 1, bz = (o >> 2) & 1;
+    ivec3 ext = ivec3(g[bx + 1].x - g[bx].x, g[by + 1].y - g[by].y, g[bz + 1].z - g[bz].z);
+    int cnt = ext.x * ext.y * ext.z;
+    if (cnt > 0) {
+      int i0 = bx + 3 * by + 9 * bz;
+      /* inclusion-exclusion over the octant's 8 lattice corners; uint arithmetic wraps mod 2^32 (exact) */
+      uint box = S[i0 + 13] - S[i0 + 12] - S[i0 + 10] - S[i0 + 4] + S[i0 + 9] + S[i0 + 3] + S[i0 + 1] - S[i0];
+      sum += fab_classify(float(box) / float(cnt) * u_dsat_inv_levels).a;
+    }
   }
   float occ = sqrt(sum / 8.0); /* (5.13) */
 #endif
@@ -39,4 +63,4 @@ vec3 dsat_shade(vec3 col, vec3 p)
   return max(col - dark * u_dsat_color, vec3(0.0));     /* (5.15) */
 }
 
-#define FAB_HOOK_SHADE(col, p, t, grad) col = dsat_shade(col, p)
+#define FAB_HOOK_SHADE(col, p, t, grad, alpha) col = dsat_shade(col, p, alpha)
