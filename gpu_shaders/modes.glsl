@@ -15,6 +15,7 @@ struct FabModeState {
   float td;    // DeMIP: stored first same-material sample; MIDA: depth-pass crossing (-1 = none)
   vec3 pd;     // DeMIP: position of the stored sample (index space)
   vec4 matd;   // DeMIP: material (TF RGBA) at the stored sample
+  float vd;    // DeMIP: density at the stored sample
   vec4 acc;    // MIDA: accumulated premultiplied colour
   float imax;  // MIDA: running maximum intensity
 };
@@ -30,6 +31,7 @@ void fab_mode_init(inout FabModeState s)
   s.td = -1.0;
   s.pd = vec3(0.0);
   s.matd = vec4(-1e6);
+  s.vd = -1e6;
   s.acc = vec4(0.0);
   s.imax = 0.0;
 }
@@ -74,13 +76,16 @@ bool fab_mode_sample(inout FabModeState s, float v, vec3 p, float t, float dlen)
     s.tm = t;
   }
 #  ifdef MODE_DEMIP
-  if (is_new) {
+  // The LUT lookup is needed only when the material can have changed: |mat(v) - mat(vd)| <= L |v - vd|
+  // (u_mode.p1.w = L), so a new maximum within threshold / L of the stored density keeps the stored depth.
+  if (is_new && (s.vd < -1e5 || abs(v - s.vd) * u_mode.p1.w > u_mode.p0.w)) {  // (the first sample: always)
     vec4 mat = fab_classify(v);
     vec4 dm = abs(mat - s.matd);
     if (max(max(dm.x, dm.y), max(dm.z, dm.w)) > u_mode.p0.w) {
       s.td = t;
       s.pd = p;
       s.matd = mat;
+      s.vd = v;
     }
   }
 #  endif

@@ -249,3 +249,23 @@ def test_lmip_shows_lower_front_peak(fab, tmp_out):
     assert np.allclose(out["lmip_high"][0][centre, centre, 0], 1.0, atol=0.02)
     # and it is the front peak: nearer in the depth pass
     assert (out["lmip"][1][centre, centre] < out["mip"][1][centre, centre] - 10).all()
+
+
+def test_demip_lut_skip_is_exact_for_a_constant_lut(fab, tmp_out):
+    """DeMIP skips LUT lookups when the material cannot have changed (Lipschitz bound); a constant LUT has
+    bound 0, and the first sample must still set the stored depth (GPU equals the numpy reference)."""
+    from helpers import add_camera, add_volume, desc_from_scene, render, set_ramp, setup_render
+    n = 24
+    z, y, x = np.mgrid[:n, :n, :n]
+    arr = (np.clip(1 - np.sqrt((x - 11.5) ** 2 + (y - 11.5) ** 2 + (z - 11.5) ** 2) / 10, 0, 1) * 1000)
+    obj = add_volume(fab, arr.astype(np.float32), np.eye(4), tmp_out, scale=0.1)
+    set_ramp(obj, [(0.0, (0.5, 0.5, 0.5, 0.5)), (1.0, (0.5, 0.5, 0.5, 0.5))], (0, 1000))
+    obj.data.fabrica.mode = "DEMIP"
+    obj.data.fabrica.demip_weight = 0.4
+    add_camera((1.15, -4.0, 1.15), (1.15, 1.15, 1.15))
+    setup_render(32, 32)
+    rgba, depth = render(str(tmp_out / "demip_const.png"))
+    ref, ref_depth = fab.addon.render.reference.render(desc_from_scene(fab))
+    err = np.abs(rgba - ref)
+    assert err.mean() <= 1 / 255 and err.max() <= 4 / 255, (err.mean() * 255, err.max() * 255)
+    assert fab.addon.render.modes.material_lipschitz(desc_from_scene(fab).volumes[0]) < 1e-9

@@ -81,7 +81,7 @@ struct FabModeParams {
   vec4 front;    // rgb: front colour
   vec4 back;     // rgb: back colour
   vec4 p0;       // x: LMIP threshold (raw density), y: MIDA gamma, z: DeMIP d_w, w: material threshold
-  vec4 p1;       // x: sphere weight, y: depth near, z: 1 / (far - near), w: unused
+  vec4 p1;       // x: sphere weight, y: depth near, z: 1 / (far - near), w: material Lipschitz bound
 };
 """
 _ubo_keep = []  # keep the last uniform buffer alive until the draw has been issued
@@ -169,6 +169,19 @@ def lmip_raw_threshold(item):
     return (T - tfo) / tfs if abs(tfs) > 1e-30 else 0.0
 
 
+def material_lipschitz(item):
+    """An upper bound L on |material(v) - material(w)| / |v - w| over normalised densities (max over the RGBA
+    channels of the LUT's steepest segment, through the window mapping and the opacity scale). DeMIP uses it
+    to skip the LUT lookup of a new maximum whose material cannot differ from the stored one by more than the
+    threshold: L * |v - w| <= threshold implies the original test would not fire (exact, not an estimate)."""
+    _, _, (tfs, _tfo) = _tf(item)
+    lut = np.asarray(item.lut, np.float64).copy()
+    lut[:, 3] = np.clip(lut[:, 3] * item.opacity_scale, 0.0, 1.0)
+    n = lut.shape[0]
+    steep = float(np.abs(np.diff(lut, axis=0)).max()) * (n - 1) if n > 1 else 0.0
+    return steep * abs(tfs) * (1.0 + 1e-6) + 1e-12  # a hair above, so rounding never makes it too small
+
+
 def _uniform_values(item, view):
     p = params(item)
     near, far = depth_range(item, view)
@@ -181,7 +194,7 @@ def _uniform_values(item, view):
     vals += [*map(float, p["sphere_back"]), 0.0]
     vals += [lmip_raw_threshold(item), float(p["mida_gamma"]), float(p["demip_weight"]),
              float(p["demip_material_threshold"])]
-    vals += [float(p["sphere_weight"]), near, 1.0 / max(far - near, 1e-12), 0.0]
+    vals += [float(p["sphere_weight"]), near, 1.0 / max(far - near, 1e-12), material_lipschitz(item)]
     return vals
 
 
