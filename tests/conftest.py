@@ -3,10 +3,7 @@
 Every test starts from a fresh empty file (autouse fixture ``fresh_file``). The installed package is the
 ``fab`` fixture (``bl_ext.user_default.fabrica``); tests never import the source tree directly.
 """
-import glob
 import os
-import subprocess
-import sys
 import tempfile
 from pathlib import Path
 
@@ -23,24 +20,9 @@ import bpy  # noqa: E402  (after BLENDER_USER_RESOURCES)
 
 bpy.utils.expose_bundled_modules()
 
+from helpers import install_extension  # noqa: E402
 
-def _zip_path():
-    z = os.environ.get("FABRICA_ZIP")
-    if z and Path(z).exists():
-        return Path(z)
-    subprocess.run(["make", "-s", "build"], cwd=ROOT, check=True)
-    return Path(sorted(glob.glob(str(ROOT / "dist" / "fabrica-*.zip")))[-1])
-
-
-def _install():
-    z = _zip_path()
-    r = bpy.ops.extensions.package_install_files(filepath=str(z), repo="user_default", enable_on_install=True)
-    assert r == {"FINISHED"}, r
-    import importlib
-    return importlib.import_module("bl_ext.user_default.fabrica")
-
-
-FAB = _install()
+FAB, _ZIP = install_extension(ROOT)
 
 
 @pytest.fixture(scope="session")

@@ -7,6 +7,23 @@ import numpy as np
 from mathutils import Matrix, Vector
 
 
+def install_extension(root):
+    """Build the zip if FABRICA_ZIP does not name one, install it headless into the user repository and enable
+    it (BLENDER_USER_RESOURCES must already point at a scratch folder). Returns (package module, zip path)."""
+    import glob
+    import importlib
+    import subprocess
+    from pathlib import Path
+    z = os.environ.get("FABRICA_ZIP")
+    if not (z and Path(z).exists()):
+        subprocess.run(["make", "-s", "build"], cwd=root, check=True)
+        z = sorted(glob.glob(str(Path(root) / "dist" / "fabrica-*.zip")))[-1]
+    r = bpy.ops.extensions.package_install_files(filepath=str(z), repo="user_default", enable_on_install=True)
+    if r != {"FINISHED"}:
+        raise RuntimeError(f"installing {z} failed: {r}")
+    return importlib.import_module("bl_ext.user_default.fabrica"), Path(z)
+
+
 def add_volume(fab, array, affine, tmpdir, name="vol", preset="LINEAR_GREY", scale=1.0, labels=None,
                modality="OT"):
     """Write `array` (nz, ny, nx) with `affine` (index -> mm) as a VDB and import it like a user would."""
@@ -113,12 +130,17 @@ def srgb(x):
     return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
 
 
-def save_png(rgba, path):
-    """Write linear RGBA (bottom row first) as an sRGB PNG with OpenImageIO."""
+def save_png(rgba, path, bottom_first=True):
+    """Write linear RGB(A) (bottom row first, as render results are) as an sRGB PNG with OpenImageIO."""
     import OpenImageIO as oiio
-    img = np.ascontiguousarray(srgb(np.asarray(rgba, np.float64))[::-1].astype(np.float32))
-    img[..., 3] = np.clip(rgba[::-1, :, 3], 0, 1)
+    a = np.asarray(rgba, np.float64)
+    if bottom_first:
+        a = a[::-1]
+    img = np.ascontiguousarray(srgb(a).astype(np.float32))
+    if img.shape[-1] == 4:
+        img[..., 3] = np.clip(a[..., 3], 0, 1)
     h, w, c = img.shape
+    path = str(path)
     out = oiio.ImageOutput.create(path)
     out.open(path, oiio.ImageSpec(w, h, c, "uint8"))
     out.write_image(img)
@@ -157,22 +179,18 @@ def in_gpu_context(fn):
             self.end_result(r)
 
     scene = bpy.context.scene
-    saved = (scene.render.engine, scene.render.resolution_x, scene.render.resolution_y,
-             scene.render.resolution_percentage, scene.camera)
+    engine = scene.render.engine  # the resolution stays: fn may build views from the scene's camera
     bpy.utils.register_class(_GpuContextProbe)
     try:
-        if scene.camera is None:
+        if scene.camera is None:  # render() needs a camera even though this engine ignores it
             cam = bpy.data.objects.new("GpuProbeCamera", bpy.data.cameras.new("GpuProbeCamera"))
             scene.collection.objects.link(cam)
             scene.camera = cam
         scene.render.engine = _GpuContextProbe.bl_idname
-        scene.render.resolution_x = scene.render.resolution_y = 4
-        scene.render.resolution_percentage = 100
         bpy.ops.render.render()
     finally:
         bpy.utils.unregister_class(_GpuContextProbe)
-        (scene.render.engine, scene.render.resolution_x, scene.render.resolution_y,
-         scene.render.resolution_percentage) = saved[:4]
+        scene.render.engine = engine
     if "error" in out:
         raise AssertionError("inside the GPU context:\n" + out["error"])
     return out.get("result")

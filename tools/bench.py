@@ -1005,10 +1005,12 @@ def docs_ao(res, meta):
     L.append("")
     dl = _verdict_line("dsat_overhead", res, "t_DSAT / t_Phong - 1, render_view")
     if verdict("dsat_overhead", res) == "MISSED":
-        dl += (" Why: DSAT adds, at every opaque shaded sample, 8 octant box sums (8 `texelFetch`es of the R32UI "
-               "table each, 64 in all) and 8 TF lookups; on llvmpipe texel fetches are CPU loads, so this is paid in "
-               "full on 2 cores (the thesis's <= 8 % was on a GPU, where the fetches hit the texture cache). "
-               "The table itself is built once per volume and is not in these frame times.")
+        dl += (" Why: with the default occlusion volume DSAT adds one R32F `texelFetch` and a smoothstep per shaded "
+               "sample (the 8-octant occlusion is precomputed at every corner a shaded sample can use, rebuilt "
+               "only on a TF change, not in these frame times); on llvmpipe a branch's code runs for every lane of "
+               "a SIMD group, so the 'opaque samples only' test saves nothing and the fetch is paid at every "
+               "shaded sample on 2 CPU cores (the thesis's <= 8 % was on a GPU). The per-sample evaluation "
+               "(27 table fetches + 8 TF lookups, setting 'Per Sample') costs about 1.8x Phong here.")
     L.append(dl)
     vl = _verdict_line("vom_overhead", res, "t_VOM / t_Phong - 1, render_view")
     if "vom_post_total_ms" in res:

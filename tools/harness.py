@@ -10,12 +10,10 @@ inside a RenderEngine with a GPU context (a tiny engine registered here) for tim
 """
 from __future__ import annotations
 
-import glob
 import math
 import os
 import platform
 import resource
-import subprocess
 import sys
 import tempfile
 import time
@@ -36,24 +34,11 @@ import numpy as np  # noqa: E402
 bpy.utils.expose_bundled_modules()
 
 
-def _zip_path():
-    z = os.environ.get("FABRICA_ZIP")
-    if z and Path(z).exists():
-        return Path(z)
-    subprocess.run(["make", "-s", "build"], cwd=ROOT, check=True)
-    return Path(sorted(glob.glob(str(ROOT / "dist" / "fabrica-*.zip")))[-1])
+sys.path.insert(0, str(ROOT / "tests"))
+import helpers  # noqa: E402  (the tests' scene helpers: one implementation for tests and tools)
+from helpers import add_camera, in_gpu_context, save_png, setup_render, srgb  # noqa: E402,F401
 
-
-def _install():
-    z = _zip_path()
-    r = bpy.ops.extensions.package_install_files(filepath=str(z), repo="user_default", enable_on_install=True)
-    if r != {"FINISHED"}:
-        raise RuntimeError(f"installing {z} failed: {r}")
-    import importlib
-    return importlib.import_module("bl_ext.user_default.fabrica"), z
-
-
-FAB, ZIP = _install()
+FAB, ZIP = helpers.install_extension(ROOT)
 
 
 # ------------------------------------------------------------------------------------------- machine
@@ -152,14 +137,8 @@ def fresh():
 def add_volume(array, affine, directory, name="vol", preset="CT_SKIN_BONE", scale=0.01, labels=None,
                modality="CT"):
     """Write (nz, ny, nx) ``array`` with ``affine`` (index -> mm) as a VDB and import it like a user would."""
-    V = FAB.addon.volume
-    vol = V.finalize(np.asarray(array), np.asarray(affine, float), {"modality": modality, "format": "bench"})
-    path = os.path.join(str(directory), f"{name}.vdb")
-    FAB.addon.vdb_io.write_vdb(path, vol, labels)
-    obj, _ = FAB.addon.importer.import_volume(bpy.context, path, fmt="vdb", scale=scale, name=name,
-                                              preset=preset, directory=str(directory))
-    bpy.context.view_layer.update()
-    return obj
+    return helpers.add_volume(FAB, array, affine, directory, name=name, preset=preset, scale=scale, labels=labels,
+                              modality=modality)
 
 
 def volume_box_world(obj, shape):
@@ -171,22 +150,6 @@ def volume_box_world(obj, shape):
     w = (M @ corners.T).T[:, :3]
     c = w.mean(axis=0)
     return c, float(np.linalg.norm(w - c, axis=1).max())
-
-
-def add_camera(location, target, lens=50.0, clip=(0.01, 1000.0)):
-    from mathutils import Vector
-    scene = bpy.context.scene
-    cam_data = bpy.data.cameras.new("cam")
-    cam = bpy.data.objects.new("cam", cam_data)
-    scene.collection.objects.link(cam)
-    cam.location = location
-    d = Vector(target) - Vector(location)
-    cam.rotation_euler = d.to_track_quat("-Z", "Y").to_euler()
-    cam_data.clip_start, cam_data.clip_end = clip
-    cam_data.lens = lens
-    scene.camera = cam
-    bpy.context.view_layer.update()
-    return cam
 
 
 def frame_camera(obj, shape, direction=(0.45, -1.0, 0.35), fill=0.95, lens=50.0):
@@ -202,21 +165,6 @@ def frame_camera(obj, shape, direction=(0.45, -1.0, 0.35), fill=0.95, lens=50.0)
     up = np.array(cam.matrix_world)[:3, 1]
     return cam, {"position": loc.tolist(), "target": c.tolist(), "up": up.tolist(), "fov_deg": math.degrees(fov),
                  "distance": dist, "radius": r}
-
-
-def setup_render(width=512, height=512, spv=1.0, jitter=False, transparent=False, world=(0.0, 0.0, 0.0)):
-    scene = bpy.context.scene
-    scene.render.engine = "FABRICA"
-    scene.render.resolution_x, scene.render.resolution_y = width, height
-    scene.render.resolution_percentage = 100
-    scene.render.film_transparent = transparent
-    scene.view_settings.view_transform = "Standard"
-    scene.fabrica.samples_per_voxel = spv
-    scene.fabrica.jitter = jitter
-    if scene.world is None:
-        scene.world = bpy.data.worlds.new("World")
-    scene.world.color = world
-    scene.view_layers[0].use_pass_z = True
 
 
 def render():
@@ -245,48 +193,6 @@ def render_times(reps=5, warmup=1):
 
 
 # ------------------------------------------------------------------------------- GPU context for the core
-_gpu_job = {}
-
-
-class BenchGPUEngine(bpy.types.RenderEngine):
-    """Runs one Python callable inside render() (where the gpu module may draw); writes no image."""
-    bl_idname = "FABRICA_BENCH_GPU"
-    bl_label = "Fabrica bench GPU context"
-    bl_use_gpu_context = True
-    bl_use_preview = False
-
-    def __init__(self, *args, **kwargs):
-        super().__init__(*args, **kwargs)
-
-    def render(self, depsgraph):
-        fn = _gpu_job.get("fn")
-        try:
-            _gpu_job["result"] = fn(depsgraph)
-        except BaseException as e:  # noqa: BLE001 - re-raised outside the render call
-            _gpu_job["error"] = e
-
-
-bpy.utils.register_class(BenchGPUEngine)
-
-
-def in_gpu_context(fn):
-    """Run fn(depsgraph) inside a GPU-context RenderEngine.render(); return its result (or raise its error)."""
-    scene = bpy.context.scene
-    old = scene.render.engine
-    if scene.camera is None:  # render() needs a camera even though this engine ignores it
-        add_camera((0, -5, 0), (0, 0, 0))
-    _gpu_job.clear()
-    _gpu_job["fn"] = fn
-    scene.render.engine = BenchGPUEngine.bl_idname
-    try:
-        bpy.ops.render.render()
-    finally:
-        scene.render.engine = old
-    if "error" in _gpu_job:
-        raise _gpu_job["error"]
-    return _gpu_job.get("result")
-
-
 def scene_desc(depsgraph=None):
     """The SceneDesc and the camera View the engine would build for the active camera."""
     dg = depsgraph or bpy.context.evaluated_depsgraph_get()
@@ -309,27 +215,6 @@ def core_times(spv, reps=5, warmup=1):
 
 
 # ------------------------------------------------------------------------------------------- images
-def srgb(x):
-    x = np.clip(x, 0, 1)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
-
-
-def save_png(rgba, path, bottom_first=True):
-    """Linear RGBA -> sRGB PNG with the bundled OpenImageIO."""
-    import OpenImageIO as oiio
-    a = np.asarray(rgba, np.float64)
-    if bottom_first:
-        a = a[::-1]
-    img = np.ascontiguousarray(srgb(a).astype(np.float32))
-    if img.shape[-1] == 4:
-        img[..., 3] = np.clip(a[..., 3], 0, 1)
-    h, w, c = img.shape
-    out = oiio.ImageOutput.create(str(path))
-    out.open(str(path), oiio.ImageSpec(w, h, c, "uint8"))
-    out.write_image(img)
-    out.close()
-
-
 def rmse_max(a, b):
     d = np.asarray(a, np.float64)[..., :3] - np.asarray(b, np.float64)[..., :3]
     return float(np.sqrt(np.mean(d * d))), float(np.abs(d).max())
