@@ -117,7 +117,9 @@ void main()
         vec3 grad = vec3(0.0);
 #  ifdef USE_SHADING
 #    ifdef USE_GRADIENT_TEX
-        grad = texture(u_gradient, (p + 0.5) * u_inv_dims).xyz;  // precomputed central differences
+        vec4 g4 = texture(u_gradient, (p + 0.5) * u_inv_dims);  // precomputed central differences
+        grad = g4.xyz;
+#      define FAB_GRADIENT_W g4.w  // the gradient texture's w: one interpolated scalar an effect may supply
 #    else
         grad = fab_gradient(p);
 #    endif

@@ -64,21 +64,54 @@ def test_dsat_darkens(fab, tmp_out):
     assert diff.mean() > 0.005 and diff.max() > 0.05, (diff.mean(), diff.max())
 
 
-def test_occlusion_volume_equals_per_sample(fab, tmp_out):
-    """The occlusion volume holds exactly the per-sample occlusion at every corner a shaded sample can use:
-    the two GPU paths give the same picture, and a TF change rebuilds the volume but never the table."""
+def test_occlusion_volume_close_to_per_sample(fab, tmp_out):
+    """The occlusion volume (voxel-centred octants, read trilinearly) approximates the per-sample evaluation
+    (octants split at the sample's cell, constant per cell): bounded difference in the picture; a TF change
+    rebuilds the volume but never the density table."""
     R = fab.addon.render
-    obj = torso_scene(fab, tmp_out, size=10, evaluation="PER_SAMPLE")
-    a, _ = render()
+    obj = torso_scene(fab, tmp_out, size=10, evaluation="PER_SAMPLE", w=96, h=96)
+    a, _ = render(str(tmp_out / "per_sample.png"))
     obj.data.fabrica.dsat.evaluation = "VOLUME"
-    obj.data.update_tag()
-    b, _ = render()
-    assert np.abs(a - b).max() < 1e-5
+    b, _ = render(str(tmp_out / "volume.png"))
+    obj.data.fabrica.dsat.enabled = False
+    off, _ = render()
+    d = np.abs(a - b)[..., :3]
+    effect = np.abs(off - a)[..., :3]
+    print(f"volume vs per-sample: mean {d.mean() * 255:.3f}/255, p99 {np.percentile(d, 99) * 255:.2f}/255, "
+          f"max {d.max() * 255:.1f}/255; the effect itself: mean {effect.mean() * 255:.2f}/255")
+    # the two place their boxes differently (octants tiling the sample's cell vs overlapping at the voxel
+    # centre), which at a small vicinity (s = 5 on thin ribs) moves a third of the effect around
+    assert d.mean() < 0.5 * effect.mean() and d.mean() < 1 / 255
+    assert np.percentile(d, 99) < 12 / 255
+    obj.data.fabrica.dsat.enabled = True
     builds = R.derived.stats["dsat"]
     occ_builds = R.derived.stats["dsat_occ"]
     set_ramp(obj, [(p, (c[0], c[1], c[2], min(1.0, c[3] * 1.3))) for p, c in RAMP], WINDOW)
     render()
     assert R.derived.stats["dsat"] == builds and R.derived.stats["dsat_occ"] == occ_builds + 1
+
+
+def test_occlusion_voxels_cover_every_voxel_a_shaded_sample_reads(fab, tmp_out):
+    """Every voxel that a shaded sample's trilinear read of the occlusion volume touches holds its exact value
+    (brute force with voxel_boxes), so the mask never drops a value the GPU interpolates."""
+    D = fab.addon.effects.dsat
+    R = fab.addon.render
+    torso_scene(fab, tmp_out, size=8)
+    item = desc_from_scene(fab).volumes[0]
+    plain = item.effects["dsat"]
+    _key, occ = D.occlusion_voxels(item, plain)
+    rng = np.random.default_rng(9)
+    nz, ny, nx = item.array.shape
+    p = rng.uniform(-0.5, np.array([nx, ny, nz]) - 0.5, (100000, 3))
+    vmin, vmax = float(item.array.min()), float(item.array.max())
+    vol = R.desc.quantize_unorm16(item.array, vmin, vmax) / 65535.0
+    shaded = D.opacity_of(item, R.reference.trilinear(vol, p)) > plain["min_opacity"]
+    ps = p[shaded][:2000]
+    f = np.floor(np.clip(ps, 0, np.array([nx, ny, nz]) - 1)).astype(int)
+    corners = np.concatenate([f + np.array([dx, dy, dz]) for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)])
+    corners = np.minimum(corners, np.array([nx, ny, nz]) - 1)[:, ::-1]  # (z, y, x)
+    want = D.occlusion_at_voxels(item, plain, corners, centred=True).astype(np.float16).astype(np.float32)
+    assert np.array_equal(occ[tuple(corners.T)], want)
 
 
 def test_candidate_corners_cover_every_shaded_sample(fab, tmp_out):

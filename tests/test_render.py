@@ -315,3 +315,28 @@ def test_settings_reach_the_depsgraph_without_manual_tags(fab, tmp_out):
     bpy.context.scene.frame_set(1)
     lo, hi = desc_from_scene(fab).volumes[0].window
     assert abs(0.5 * (lo + hi) - 100.0) < 1e-3
+
+
+def test_shader_compile_error_says_what_is_wrong(fab):
+    """A GLSL error surfaces as a FabricaError carrying the compiler's message (Blender itself only says
+    'see console')."""
+    import gpu
+    from helpers import in_gpu_context
+    S = fab.addon.render.shaders
+
+    def make_info():
+        info = gpu.types.GPUShaderCreateInfo()
+        info.vertex_in(0, "VEC2", "pos")
+        info.fragment_out(0, "VEC4", "out_color")
+        info.vertex_source("void main() { gl_Position = vec4(pos, 0.0, 1.0); }")
+        info.fragment_source("void main() { out_color = vec4(undefined_thing, 1.0); }")
+        return info
+
+    def run(dg):
+        try:
+            S.get_shader(("test-broken",), make_info)
+        except fab.addon.errors.FabricaError as e:
+            return str(e)
+        return None
+    msg = in_gpu_context(run)
+    assert msg is not None and "undefined_thing" in msg, msg

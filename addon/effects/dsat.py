@@ -134,9 +134,12 @@ def defines(plain) -> dict:
 
 
 def variant_resources(attr, defines):
-    """The occlusion-volume variant samples u_dsat_occ instead of the table."""
+    """The occlusion-volume variant reads the gradient texture's w (shaded with precomputed gradients) or its own
+    R16F volume u_dsat_occ, never the table."""
     if attr == "SAMPLERS":
-        return OCC_SAMPLERS if OCC_DEFINE in defines else SAMPLERS
+        if OCC_DEFINE in defines:
+            return [] if "USE_GRADIENT_TEX" in defines else OCC_SAMPLERS
+        return SAMPLERS
     return {"PUSH": PUSH, "OUTPUTS": []}[attr]
 
 
@@ -145,15 +148,18 @@ def half_size(size) -> int:
     return max(1, int(size) // 2)
 
 
-def largest_box(size, octants=True) -> int:
-    """Edge of the largest box queried: octants s, whole box 2s."""
+def largest_box(size, octants=True, volume=False) -> int:
+    """Edge of the largest box queried: per sample, octants s / whole box 2s (tiling the sample's cell); in the
+    occlusion volume (voxel-centred, octants overlapping at the voxel) s + 1 / 2s + 1."""
     s = half_size(size)
+    if volume:
+        return s + 1 if octants else 2 * s + 1
     return s if octants else 2 * s
 
 
 def bits_for(plain) -> int:
     """Bit depth of the density table for these settings (exact sums for the largest box queried)."""
-    e = largest_box(plain["size"], plain.get("octants", True))
+    e = largest_box(plain["size"], plain.get("octants", True), plain.get("volume", False))
     return sat.choose_bits((e, e, e))
 
 
@@ -162,7 +168,7 @@ def quantization(item, plain) -> dict:
     from ..render import derived
     bits = bits_for(plain)
     vmin, vmax = derived.value_range(item)
-    e = largest_box(plain["size"], plain.get("octants", True))
+    e = largest_box(plain["size"], plain.get("octants", True), plain.get("volume", False))
     return {"bits": bits, "step": sat.quantization_step(vmin, vmax, bits) if vmax > vmin else 0.0,
             "largest_box": e ** 3, "max_box_voxels": sat.max_box_voxels(bits), "half_size": half_size(plain["size"])}
 
@@ -192,6 +198,16 @@ def boxes(c_zyx, s, octants=True):
     return c - s * (1 - bits), c + s * bits
 
 
+def voxel_boxes(v_zyx, s, octants=True):
+    """Boxes centred on voxels v (N, 3; z, y, x): octants [v-s, v+1) / [v, v+s+1) per axis ((s+1)^3 voxels,
+    overlapping at v, symmetric about the voxel centre), or the whole box [v-s, v+s+1)."""
+    v = np.asarray(v_zyx, np.int64)[:, None, :]
+    if not octants:
+        return v - s, v + s + 1
+    bits = np.array([[(i >> a) & 1 for a in range(3)] for i in range(8)], np.int64)[None]
+    return v - s * (1 - bits), v + 1 + s * bits
+
+
 def opacity_of(item, vn):
     """TF opacity (post-classification, as the ray caster) of normalised densities vn in [0, 1]."""
     from ..render import derived
@@ -204,13 +220,13 @@ def opacity_of(item, vn):
     return np.clip(np.interp(u, np.arange(n, dtype=np.float64), lut_a) * item.opacity_scale, 0.0, 1.0)
 
 
-def occlusion_at_voxels(item, plain, v_zyx, S=None, bits=None):
+def occlusion_at_voxels(item, plain, v_zyx, S=None, bits=None, centred=False):
     """occ (eq. 5.13, or the 1-box variant) at integer split corners (N, 3) in (z, y, x) order (a sample p
-    has its corner at split_corner(p); a voxel centre v has v + 1)."""
+    has its corner at split_corner(p)); with ``centred``, at voxel centres with voxel_boxes."""
     bits = bits_for(plain) if bits is None else bits
     S = table(item, bits) if S is None else S
     s = half_size(plain["size"])
-    lo, hi = boxes(v_zyx, s, plain.get("octants", True))
+    lo, hi = (voxel_boxes if centred else boxes)(v_zyx, s, plain.get("octants", True))
     sums, counts = sat.box_sum3d(S, lo, hi)
     with np.errstate(invalid="ignore", divide="ignore"):
         vn = np.where(counts > 0, sums / np.maximum(counts, 1), 0.0) / float((1 << bits) - 1)
@@ -237,7 +253,12 @@ def reference_shade(item, plain, col, p, alpha):
     mask = np.ones(len(col), bool) if plain.get("all_samples") else (np.asarray(alpha) > plain["min_opacity"])
     if not mask.any():
         return col
-    occ = occlusion_at_voxels(item, plain, split_corner(p[mask]))
+    if plain.get("volume"):
+        from ..render.reference import trilinear
+        _key, occ_vox = occlusion_voxels(item, plain)
+        occ = trilinear(occ_vox.astype(np.float64), p[mask])
+    else:
+        occ = occlusion_at_voxels(item, plain, split_corner(p[mask]))
     dark = smoothstep(plain["min_dark"], 0.99, occ)
     col[mask] = np.maximum(col[mask] - dark[:, None] * np.asarray(plain["color"], np.float64)[None], 0.0)
     return col
@@ -275,10 +296,12 @@ def _candidate_corners(item, plain):
     return (cnt[i1 + 1] - cnt[i0]) > 0
 
 
-def occlusion_volume(item, plain, chunk=1 << 20):
-    """occ (eq. 5.13) at every split corner a shaded sample can have, float32 (nz+1, ny+1, nx+1); 0 elsewhere.
-    Exactly the per-sample value (the same boxes around the same corner), so the picture does not change; it
-    depends on the voxels, bits, vicinity and the TF (LUT alpha, window, opacity scale, threshold)."""
+def occlusion_voxels(item, plain, chunk=1 << 20):
+    """occ (eq. 5.13 with voxel_boxes) at every voxel a shaded sample interpolates from, float16 values in a
+    float32 array (nz, ny, nx); 0 elsewhere. Shaded samples read it trilinearly (from the gradient texture's w,
+    or its own R16F texture), so it is smooth where the per-sample lookup is constant per voxel cell. Depends on
+    the voxels, bits, vicinity and the TF (LUT alpha, window, opacity scale, threshold): rebuilt on TF changes,
+    the density table never."""
     from ..render import derived
     lut_a = np.asarray(item.lut[:, 3], np.float64)
     key = ("dsat_occ", item.key, bits_for(plain), half_size(plain["size"]), bool(plain.get("octants", True)),
@@ -286,16 +309,27 @@ def occlusion_volume(item, plain, chunk=1 << 20):
            tuple(item.window), float(item.opacity_scale))
 
     def build():
-        mask = _candidate_corners(item, plain)
-        occ = np.zeros(mask.shape, np.float32)
-        idx = np.argwhere(mask)
+        cells = _candidate_corners(item, plain)  # cell c holds voxels {c-1, c}^3 per axis
+        nz, ny, nx = item.array.shape
+        need = np.zeros((nz, ny, nx), bool)      # voxel v is read by cells c in {v, v+1}^3
+        for dz in (0, 1):
+            for dy in (0, 1):
+                for dx in (0, 1):
+                    need |= cells[dz:dz + nz, dy:dy + ny, dx:dx + nx]
+        occ = np.zeros((nz, ny, nx), np.float32)
+        idx = np.argwhere(need)
         bits = bits_for(plain)
         S = table(item, bits)
         for a in range(0, len(idx), chunk):
-            c = idx[a:a + chunk]
-            occ[tuple(c.T)] = occlusion_at_voxels(item, plain, c, S=S, bits=bits)
-        return occ
+            v = idx[a:a + chunk]
+            occ[tuple(v.T)] = occlusion_at_voxels(item, plain, v, S=S, bits=bits, centred=True)
+        return occ.astype(np.float16).astype(np.float32)  # as the GPU stores it
     return key, derived.cached(key, build)
+
+
+def gradient_w(item, plain):
+    """The occlusion volume rides in the gradient texture's w channel (gpu_raycast.gradient_texture)."""
+    return occlusion_voxels(item, plain) if plain.get("volume") else None
 
 
 # ----------------------------------------------------------------------------------------------- GPU
@@ -304,13 +338,17 @@ def bind(shader, item, plain, set_uniform, texture_cache):
     bits = bits_for(plain)
     if plain.get("volume"):
         import gpu
-        key, occ = occlusion_volume(item, plain)
-        nz, ny, nx = occ.shape
-        tex = texture_cache(key, lambda: gpu.types.GPUTexture(
-            (nx, ny, nz), format="R32F", data=gpu.types.Buffer("FLOAT", occ.size, occ.ravel())))
         set_uniform(shader, "u_dsat_min_opacity", float(plain["min_opacity"]))
         set_uniform(shader, "u_dsat_min_dark", float(plain["min_dark"]))
         set_uniform(shader, "u_dsat_color", tuple(float(c) for c in plain["color"]))
+        try:  # the variant without precomputed gradients reads its own R16F copy
+            shader.uniform_from_name("u_dsat_occ")
+        except ValueError:
+            return  # in the gradient texture's w (bound by the core)
+        key, occ = occlusion_voxels(item, plain)
+        nz, ny, nx = occ.shape
+        tex = texture_cache(key, lambda: gpu.types.GPUTexture(
+            (nx, ny, nz), format="R16F", data=gpu.types.Buffer("FLOAT", occ.size, occ.ravel())))
         shader.uniform_sampler("u_dsat_occ", tex)
         return
     S = table(item, bits)

@@ -67,14 +67,20 @@ def density_texture(item):
     return _texture(("density", item.key), make)
 
 
-def gradient_texture(item):
+def gradient_texture(item, w_source=None):
+    """RGBA16F central differences; w = 0, or an effect's voxel-centred scalar (``w_source = (key, array)``,
+    e.g. DSAT's occlusion volume) that then costs no fetch of its own."""
     import gpu
+    wkey = None if w_source is None else w_source[0]
 
     def make():
         g = derived.gradient_half(item)
+        if w_source is not None:
+            g = g.copy()
+            g[..., 3] = np.asarray(w_source[1], np.float16)
         nz, ny, nx, _ = g.shape
         return gpu.types.GPUTexture((nx, ny, nz), format="RGBA16F", data=_buf(g))
-    return _texture(("gradient", item.key), make)
+    return _texture(("gradient", item.key, wkey), make)
 
 
 def lut_texture(lut):
@@ -280,7 +286,9 @@ def render_item(item, view, settings, spv=None, extras=None):
         sh.uniform_sampler("u_lut", lut)
         sh.uniform_sampler("u_occupancy", occ)
         if "USE_GRADIENT_TEX" in defines:
-            sh.uniform_sampler("u_gradient", gradient_texture(item))
+            w_src = next((w for w in (e.gradient_w(item, st) for e, st in effects.active(item)
+                                      if hasattr(e, "gradient_w")) if w is not None), None)
+            sh.uniform_sampler("u_gradient", gradient_texture(item, w_src))
         _fullscreen(sh).draw(sh)
         rgba = fb.read_color(0, 0, W, H, 4, 0, "FLOAT")
         depth = fb.read_color(0, 0, W, H, 1, 1, "FLOAT")

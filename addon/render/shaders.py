@@ -31,20 +31,30 @@ def load_source(name, _seen=None):
 
 
 def _capture_stderr(fn):
-    """Run fn() with the C-level stderr redirected into a temp file; return (result, captured text)."""
-    fd = 2
-    saved = os.dup(fd)
+    """Run fn() with the C-level stdout and stderr redirected into a temp file (Blender logs the GLSL compiler's
+    messages there); return (result, exception or None, captured text). The text is echoed back afterwards."""
+    import sys
+    for s in (sys.stdout, sys.stderr):
+        try:
+            s.flush()
+        except Exception:  # noqa: BLE001
+            pass
+    saved = {fd: os.dup(fd) for fd in (1, 2)}
     with tempfile.TemporaryFile(mode="w+b") as tmp:
-        os.dup2(tmp.fileno(), fd)
+        for fd in saved:
+            os.dup2(tmp.fileno(), fd)
         try:
             res, err = fn(), None
         except Exception as e:  # noqa: BLE001 - re-raised below with the log
             res, err = None, e
         finally:
-            os.dup2(saved, fd)
-            os.close(saved)
+            for fd, keep in saved.items():
+                os.dup2(keep, fd)
+                os.close(keep)
         tmp.seek(0)
         log = tmp.read().decode("utf-8", "replace")
+    if log:
+        os.write(2, log.encode())
     return res, err, log
 
 
@@ -58,7 +68,8 @@ def get_shader(key, make_info):
     info = make_info()
     sh, err, log = _capture_stderr(lambda: gpu.shader.create_from_info(info))
     if err is not None:
-        lines = [ln for ln in log.splitlines() if "error" in ln.lower() or "ERROR" in ln]
+        lines = [ln.split("|")[-1].strip() for ln in log.splitlines() if "error" in ln.lower()]
+        lines = [ln for ln in lines if ln and not ln.startswith("ERROR pyGPU_Shader")]
         raise FabricaError("Fabrica shader failed to compile: " + ("; ".join(lines[:6]) or str(err)))
     _cache[key] = sh
     compile_count += 1

@@ -18,7 +18,7 @@ float dsat_box_opacity(ivec3 lo, ivec3 hi)
 }
 #endif
 
-vec3 dsat_shade(vec3 col, vec3 p, float alpha)
+vec3 dsat_shade(vec3 col, vec3 p, float alpha, float gw)
 {
 #ifndef DSAT_ALL_SAMPLES
   if (!(alpha > u_dsat_min_opacity)) { /* the sample's TF opacity, from the ray caster */
@@ -26,9 +26,11 @@ vec3 dsat_shade(vec3 col, vec3 p, float alpha)
   }
 #endif
   ivec3 c = ivec3(floor(p)) + 1; /* split corner: octants [c - s, c) and [c, c + s) per axis */
-#if defined(DSAT_OCC_VOLUME)
-  /* occ precomputed at every split corner a shaded sample can have (dsat.occlusion_volume) */
-  float occ = texelFetch(u_dsat_occ, clamp(c, ivec3(0), textureSize(u_dsat_occ, 0) - 1), 0).r;
+#if defined(DSAT_OCC_VOLUME) && defined(USE_GRADIENT_TEX)
+  /* occ precomputed at the voxel centres (dsat.occlusion_voxels), interpolated with the gradient: no fetch */
+  float occ = gw; /* FAB_GRADIENT_W at the hook site */
+#elif defined(DSAT_OCC_VOLUME)
+  float occ = texture(u_dsat_occ, (p + 0.5) * u_inv_dims).r; /* the same volume in its own R16F texture */
 #elif defined(DSAT_ONE_BOX)
   int s = u_dsat_half;
   float occ = sqrt(dsat_box_opacity(c - s, c + s));
@@ -63,4 +65,8 @@ vec3 dsat_shade(vec3 col, vec3 p, float alpha)
   return max(col - dark * u_dsat_color, vec3(0.0));     /* (5.15) */
 }
 
-#define FAB_HOOK_SHADE(col, p, t, grad, alpha) col = dsat_shade(col, p, alpha)
+#if defined(DSAT_OCC_VOLUME) && defined(USE_GRADIENT_TEX)
+#  define FAB_HOOK_SHADE(col, p, t, grad, alpha) col = dsat_shade(col, p, alpha, FAB_GRADIENT_W)
+#else
+#  define FAB_HOOK_SHADE(col, p, t, grad, alpha) col = dsat_shade(col, p, alpha, 0.0)
+#endif
