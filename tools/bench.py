@@ -815,9 +815,9 @@ TARGETS = {
     # key: (comparison, target, source)
     "import_over_read_512": ("<=", 3.0, "issue 2"),
     "import_over_read_512_dataobj": ("<=", 3.0, "issue 2 (stricter denominator)"),
-    "dvr_vs_vtk_gpu_speedup": (">=", 1.0, "assumed: at least as fast as VTK GPU"),
-    "dvr_vs_vtk_cpu_speedup": (">=", 1.0, "assumed: at least as fast as VTK CPU"),
-    "disabled_effects_overhead": ("<=", 0.05, "assumed: ~0 within noise"),
+    "dvr_vs_vtk_gpu_speedup": (">=", 3.0, "issue 3: >= 3x faster than VTK's GPU mapper"),
+    "dvr_vs_vtk_cpu_speedup": (">=", 1.0, "issue 3: faster than VTK's CPU mapper"),
+    "disabled_effects_overhead": ("<=", 0.03, "issue 3: disabled effects cost <= 3 %"),
     "demip_over_mip": ("<=", 1.25, "issue 4 (render_item)"),
     "mida_over_dvr": ("<=", 1.0, "issue 4 (render_item)"),
     "mip_vs_vtk_gpu_speedup": (">=", 2.0, "issue 4: Fabrica MIP <= 0.5x VTK GPU MIP (F12)"),
