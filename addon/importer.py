@@ -81,6 +81,8 @@ def import_volume(context, path, *, fmt=None, series_uid=None, frame=None, raw=N
     import bpy
     if not (np.isfinite(scale) and 1e-9 < scale < 1e9):
         raise FabricaError(f"the unit scale {scale} is not usable: give a positive Blender-units-per-mm factor")
+    if preset not in ("AUTO", "", None) and preset not in tf.PRESETS:
+        raise FabricaError(f"unknown transfer-function preset '{preset}' (choose from AUTO, {', '.join(tf.PRESETS)})")
     t0 = time.perf_counter()
     kw = {}
     if spacing is not None:
@@ -102,6 +104,7 @@ def import_volume(context, path, *, fmt=None, series_uid=None, frame=None, raw=N
     vdb_file = os.path.join(d, _cache_name(path, name, {"fmt": fmt, "series": series_uid, "frame": frame,
                                                         "labels": labels_path, "t": time.time_ns()}))
     created = []
+    materials_before = set(bpy.data.materials)
     try:
         vdb_io.write_vdb(vdb_file, vol, labels)
         t2 = time.perf_counter()
@@ -126,13 +129,13 @@ def import_volume(context, path, *, fmt=None, series_uid=None, frame=None, raw=N
                 obj["fabrica_" + k] = str(meta[k])
         obj.scale = (scale, scale, scale)
         key = preset if preset not in ("AUTO", "", None) else tf.preset_for_modality(meta.get("modality"))
-        mat = tf.ensure_material(vd, key, meta["value_min"], meta["value_max"])
-        created.append(mat)
+        tf.ensure_material(vd, key, meta["value_min"], meta["value_max"])
         vd.fabrica.preset = key  # sets the ramp and the window through the update callback
         coll = collection or context.collection or context.scene.collection
         coll.objects.link(obj)
         t3 = time.perf_counter()
     except BaseException:
+        created += [m for m in bpy.data.materials if m not in materials_before]  # the TF material(s) made here
         for idb in created:
             try:
                 if isinstance(idb, bpy.types.Object):
@@ -143,8 +146,11 @@ def import_volume(context, path, *, fmt=None, series_uid=None, frame=None, raw=N
                     bpy.data.materials.remove(idb)
             except ReferenceError:
                 pass
-        if os.path.exists(vdb_file):
-            os.unlink(vdb_file)
+        try:
+            if os.path.exists(vdb_file):
+                os.unlink(vdb_file)
+        except OSError:  # never let the clean-up hide the real error
+            pass
         raise
     timings.update(read=t1 - t0, write_vdb=t2 - t1, create_object=t3 - t2, total=t3 - t0)
     return obj, list(vol.warnings)

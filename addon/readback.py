@@ -15,7 +15,7 @@ from .errors import FabricaError
 from . import vdb_io
 
 _CACHE: "OrderedDict[tuple, VolumeArrays]" = OrderedDict()
-_CACHE_MAX = 4
+_CACHE_MAX = 16  # files; a scene's volumes must all fit, or every frame re-reads them
 
 
 @dataclass(frozen=True)

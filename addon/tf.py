@@ -77,8 +77,11 @@ def preset_window(key, vmin, vmax):
 def ensure_material(vol_data, preset_key, vmin, vmax):
     """Create (or reset) the TF material of a Volume datablock. Returns the material."""
     import bpy
-    name = f"Fabrica TF {vol_data.name}"
-    mat = bpy.data.materials.get(name) or bpy.data.materials.new(name)
+    if preset_key not in PRESETS:
+        from .errors import FabricaError
+        raise FabricaError(f"unknown transfer-function preset '{preset_key}' (choose from {', '.join(PRESETS)})")
+    # always a new material: one of the same name may belong to something else (Blender renames it .001)
+    mat = bpy.data.materials.new(f"Fabrica TF {vol_data.name}")
     nt = mat.node_tree
     if nt is None:
         mat.use_nodes = True

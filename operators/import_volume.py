@@ -81,6 +81,10 @@ class FABRICA_OT_import_volume(bpy.types.Operator, ImportHelper):
         except FabricaError as e:
             self.report({"ERROR"}, str(e))
             return {"CANCELLED"}
+        except OSError as e:  # disk full, permissions, a cache folder that cannot be made
+            self.report({"ERROR"}, f"Fabrica could not write the volume cache: {e.strerror or e} "
+                                   f"({e.filename or importer.cache_dir()})")
+            return {"CANCELLED"}
         for w in warnings:
             self.report({"WARNING"}, w)
         if self.setup_scene:

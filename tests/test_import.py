@@ -187,3 +187,31 @@ def test_vdb_import_keeps_its_label_grid(fab, tmp_path):
     obj, _ = fab.addon.importer.import_volume(bpy.context, p, directory=str(tmp_path))
     assert obj.data["fabrica_has_labels"]
     assert np.array_equal(fab.addon.readback.volume_arrays(obj)[3], lab)
+
+
+def test_failed_import_keeps_users_materials(fab, tmp_path, monkeypatch):
+    """A failure after the TF material was made removes that material, never one the user already had under the
+    same name (it is not reused either)."""
+    p = tmp_path / "v.npy"
+    np.save(p, np.ones((3, 3, 3), np.float32))
+    mine = bpy.data.materials.new("Fabrica TF v")
+    imp = fab.addon.importer
+
+    def boom(*a, **k):
+        raise fab.addon.errors.FabricaError("simulated failure after the material")
+    monkeypatch.setattr(imp.tf, "apply_preset", boom)
+    with pytest.raises(fab.addon.errors.FabricaError):
+        imp.import_volume(bpy.context, str(p), name="v")
+    assert list(bpy.data.materials) == [mine] and len(bpy.data.volumes) == 0
+    monkeypatch.undo()
+    obj, _ = imp.import_volume(bpy.context, str(p), name="v")
+    assert obj.data.materials[0] != mine and mine.name == "Fabrica TF v"
+
+
+def test_unknown_preset_is_refused_before_anything_is_written(fab, tmp_path):
+    p = tmp_path / "v.npy"
+    np.save(p, np.ones((3, 3, 3), np.float32))
+    files = _cache_files(fab)
+    with pytest.raises(fab.addon.errors.FabricaError, match="unknown transfer-function preset"):
+        fab.addon.importer.import_volume(bpy.context, str(p), preset="NOPE")
+    assert _cache_files(fab) == files and len(bpy.data.objects) == 0

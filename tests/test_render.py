@@ -226,9 +226,10 @@ def test_camera_move_rebuilds_nothing(fab, tmp_out):
     assert R.gpu_raycast.tex_uploads == uploads
     assert R.shaders.compile_count == compiles
     # a TF change rebuilds only what depends on the TF (the occupancy bricks), never the density
+    dens_builds = R.derived.stats["unorm16"]
     set_ramp(obj, [(0.0, (0, 0, 0, 0)), (1.0, (1, 0, 0, 0.5))], (0, 1000))
     render()
-    assert R.derived.stats[("unorm16")] == 1 or True
+    assert R.derived.stats["unorm16"] == dens_builds  # the density is never rebuilt for a TF change
     assert sum(R.derived.stats.values()) == builds + 1
 
 
@@ -340,3 +341,58 @@ def test_shader_compile_error_says_what_is_wrong(fab):
         return None
     msg = in_gpu_context(run)
     assert msg is not None and "undefined_thing" in msg, msg
+
+
+def test_two_volumes_composite_front_to_back(fab, tmp_out):
+    """A faint translucent volume in front of an opaque one is drawn in front (its accumulated opacity never
+    reaches the Depth pass's threshold, so per-pixel depth would have put it behind); an empty scene renders the
+    background."""
+    cube = np.full((12, 12, 12), 1000.0, np.float32)
+    cube[0, 0, 0] = 0.0
+    back = add_volume(fab, cube, np.eye(4), tmp_out, name="back", scale=0.1)
+    set_ramp(back, [(0.0, (0, 0, 0, 0)), (0.5, (0.1, 0.9, 0.1, 1.0)), (1.0, (0.1, 0.9, 0.1, 1.0))], (0, 1000))
+    front = add_volume(fab, cube, np.eye(4), tmp_out, name="front", scale=0.1)
+    set_ramp(front, [(0.0, (0, 0, 0, 0)), (0.5, (0.9, 0.1, 0.1, 0.02)), (1.0, (0.9, 0.1, 0.1, 0.02))], (0, 1000))
+    for o in (back, front):
+        o.data.fabrica.shading = False
+    front.location = (0.0, -3.0, 0.0)  # nearer the camera at -y
+    bpy.context.view_layer.update()
+    add_camera((0.55, -8.0, 0.55), (0.55, 0.0, 0.55))
+    setup_render(24, 24)
+    rgba, _ = render(str(tmp_out / "two.png"))
+    ref, _ = fab.addon.render.reference.render(desc_from_scene(fab))
+    c = rgba[12, 12]
+    assert abs(rgba - ref).max() < 4 / 255
+    # front (red, ~0.2 opacity in total) over back (green, opaque): red added, green attenuated
+    assert c[0] > 0.1 and 0.4 < c[1] < 0.85, c
+    for o in (back, front):
+        o.data.fabrica.enabled = False
+    empty, _ = render()
+    assert np.allclose(empty[..., :3], 0.0) and np.allclose(empty[..., 3], 1.0)
+
+
+def test_jitter_is_deterministic_unbiased_and_keeps_ess_exact(fab, tmp_out):
+    """Jitter on: no NaN, the same picture twice (deterministic per frame), empty-space skipping still changes
+    nothing, and the picture stays close to the unjittered one while differing from it (it is applied)."""
+    obj, c, ext = _scene(fab, tmp_out)
+    add_camera(tuple(c + np.array([0.4, -1.0, 0.3]) * ext * 1.5), tuple(c))
+    setup_render(48, 48, spv=1.0, jitter=True)
+    a, _ = render(str(tmp_out / "jitter.png"))
+    b, _ = render()
+    assert np.isfinite(a).all() and np.array_equal(a, b)
+    bpy.context.scene.fabrica.empty_space_skipping = False
+    assert np.abs(render()[0] - a).max() < 1e-5
+    bpy.context.scene.fabrica.jitter = False
+    plain, _ = render()
+    d = np.abs(plain - a)
+    assert d.max() > 1e-3 and d.mean() < 4 / 255
+
+
+def test_zero_scale_object_is_skipped(fab, tmp_out):
+    obj, c, ext = _scene(fab, tmp_out)
+    add_camera(tuple(c + np.array([0, -1.0, 0]) * ext * 1.5), tuple(c))
+    setup_render(16, 16)
+    obj.scale = (0.0, 0.0, 0.0)
+    bpy.context.view_layer.update()
+    rgba, _ = render()
+    assert np.allclose(rgba[..., :3], 0.0)

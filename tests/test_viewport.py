@@ -35,6 +35,7 @@ def test_viewport_image_matches_reference(fab, tmp_out):
     err = np.abs(full - ref)
     assert full[..., :3].max() > 0.2
     assert err.mean() <= 1 / 255 and err.max() <= 4 / 255, (err.mean() * 255, err.max() * 255)
-    # navigating: half resolution, nearest-upscaled, still the same picture roughly
-    assert _got["coarse"].shape == full.shape
-    assert np.abs(_got["coarse"] - full).mean() < 0.05
+    # navigating: half the resolution (the viewport scales it up when drawing), still the same picture
+    coarse = _got["coarse"]
+    assert coarse.shape == (24, 32, 4)
+    assert np.abs(coarse - full.reshape(24, 2, 32, 2, 4).mean(axis=(1, 3))).mean() < 0.05

@@ -309,6 +309,8 @@ def occlusion_voxels(item, plain, chunk=1 << 20):
            tuple(item.window), float(item.opacity_scale))
 
     def build():
+        for k in [k for k in derived._cache if k[:2] == ("dsat_occ", item.key)]:
+            del derived._cache[k]  # a TF edit supersedes the volume of the previous TF
         cells = _candidate_corners(item, plain)  # cell c holds voxels {c-1, c}^3 per axis
         nz, ny, nx = item.array.shape
         need = np.zeros((nz, ny, nx), bool)      # voxel v is read by cells c in {v, v+1}^3
@@ -348,11 +350,12 @@ def bind(shader, item, plain, set_uniform, texture_cache):
         key, occ = occlusion_voxels(item, plain)
         nz, ny, nx = occ.shape
         tex = texture_cache(key, lambda: gpu.types.GPUTexture(
-            (nx, ny, nz), format="R16F", data=gpu.types.Buffer("FLOAT", occ.size, occ.ravel())))
+            (nx, ny, nz), format="R16F", data=gpu.types.Buffer("FLOAT", occ.size, occ.ravel())), depth=nz,
+            replaces=lambda k: k[:2] == ("dsat_occ", item.key) and k != key)
         shader.uniform_sampler("u_dsat_occ", tex)
         return
     S = table(item, bits)
-    tex = texture_cache(("dsat", item.key, bits), lambda: sat.upload_uint32_texture_gpu(S))
+    tex = texture_cache(("dsat", item.key, bits), lambda: sat.upload_uint32_texture_gpu(S), depth=S.shape[0])
     set_uniform(shader, "u_dsat_half", int(half_size(plain["size"])))
     set_uniform(shader, "u_dsat_inv_levels", 1.0 / float((1 << bits) - 1))
     set_uniform(shader, "u_dsat_min_opacity", float(plain["min_opacity"]))

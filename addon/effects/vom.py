@@ -218,7 +218,7 @@ def labels_texture(item, texture_cache):
             raise FabricaError(f"label ids must lie in 0..{MAX_LABEL} for the VOM label halo")
         nz, ny, nx = lab.shape
         return gpu.types.GPUTexture((nx, ny, nz), format="R16", data=_buf(lab / np.float32(MAX_LABEL)))
-    return texture_cache(("vom_labels", item.key), make)
+    return texture_cache(("vom_labels", item.key), make, depth=lab.shape[0])
 
 
 def bind(shader, item, plain, set_uniform, texture_cache):

@@ -16,8 +16,16 @@ import numpy as np
 from .desc import quantize_unorm16, tf_mapping
 
 _cache: "OrderedDict[tuple, object]" = OrderedDict()
-_MAX_ENTRIES = 24
+BUDGET = 8 << 30  # bytes of derived arrays kept before the least recently used go (several volumes fit)
 stats = Counter()
+
+
+def _nbytes(v):
+    if isinstance(v, np.ndarray):
+        return v.nbytes
+    if isinstance(v, (tuple, list)):
+        return sum(_nbytes(x) for x in v)
+    return 64
 
 
 def cached(key, build):
@@ -28,8 +36,10 @@ def cached(key, build):
     val = build()
     stats[key[0]] += 1
     _cache[key] = val
-    while len(_cache) > _MAX_ENTRIES:
-        _cache.popitem(last=False)
+    total = sum(_nbytes(v) for v in _cache.values())
+    while total > BUDGET and len(_cache) > 1:
+        _k, old = _cache.popitem(last=False)
+        total -= _nbytes(old)
     return val
 
 

@@ -188,4 +188,5 @@ def tf_mapping(vmin, vmax, window):
     if not np.isfinite(w) or abs(w) < 1e-12:
         w = 1e-12
     span = vmax - vmin if vmax > vmin else 0.0
-    return span / w, (vmin - lo) / w
+    lim = 1e30  # stays finite in the float32 uniform buffer (0 * inf would be NaN on the GPU)
+    return float(np.clip(span / w, -lim, lim)), float(np.clip((vmin - lo) / w, -lim, lim))

@@ -27,10 +27,10 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
-        self._view_key = None
-        self._view_tex = None
-        self._last_move = 0.0
-        self._refined = False
+        self._view_key = self._drawn_key = self._drawn = None
+        self._settled = False
+        self._data_version = 0
+        self._refine_cb = self._refine_later  # one bound method, so is_registered() recognises it
 
     # ------------------------------------------------------------------ final render
     def update_render_passes(self, scene=None, renderlayer=None):
@@ -78,8 +78,11 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
         last_stats.update(seconds=time.perf_counter() - t0, width=W, height=H, views=len(names))
 
     # ------------------------------------------------------------------ viewport
+    # A drawn image is kept with the key it was drawn for (view matrices, region size, data version, quality);
+    # a redraw with the same key (a gizmo hover, an overlay change) just draws it again. A view change draws a
+    # coarse image at once and one debounced timer asks for the refined one when the view has settled.
     def view_update(self, context, depsgraph):
-        self._view_key = None  # data or settings changed: redraw at full quality next
+        self._data_version = getattr(self, "_data_version", 0) + 1  # data or settings changed
 
     def view_draw(self, context, depsgraph):
         try:
@@ -90,6 +93,7 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
 
     def _refine_later(self):
         try:
+            self._settled = True
             self.tag_redraw()
         except ReferenceError:  # the engine was freed (viewport closed) before the timer fired
             pass
@@ -98,28 +102,27 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
     def _view_draw(self, context, depsgraph):
         import gpu
         region, rv3d = context.region, context.region_data
-        scene = depsgraph.scene
         W, H = region.width, region.height
+        if W < 1 or H < 1:
+            return
         vm = np.array(rv3d.view_matrix, dtype=np.float64)
         pm = np.array(rv3d.window_matrix, dtype=np.float64)
-        key = (vm.tobytes(), pm.tobytes(), W, H)
-        now = time.monotonic()
-        moving = key != self._view_key
-        if moving:
-            self._last_move = now
-            self._view_key = key
-            self._refined = False
-        rgba = draw_viewport_image(depsgraph, vm, pm, W, H, coarse=moving)
-        if moving:
-            bpy.app.timers.register(self._refine_later, first_interval=0.25)
-        else:
-            self._refined = True
-        tex = gpu.types.GPUTexture((rgba.shape[1], rgba.shape[0]), format="RGBA16F",
-                                   data=gpu.types.Buffer("FLOAT", rgba.size, rgba.ravel()))
+        view_key = (vm.tobytes(), pm.tobytes(), W, H, getattr(self, "_data_version", 0))
+        if view_key != getattr(self, "_view_key", None):
+            self._view_key, self._settled = view_key, False
+            if not bpy.app.timers.is_registered(self._refine_cb):
+                bpy.app.timers.register(self._refine_cb, first_interval=0.25)
+        coarse = not getattr(self, "_settled", False)
+        key = (view_key, coarse)
+        if key != getattr(self, "_drawn_key", None):
+            rgba = draw_viewport_image(depsgraph, vm, pm, W, H, coarse=coarse)
+            self._drawn = gpu.types.GPUTexture((rgba.shape[1], rgba.shape[0]), format="RGBA16F",
+                                               data=gpu.types.Buffer("FLOAT", rgba.size, rgba.ravel()))
+            self._drawn_key = key
         gpu.state.blend_set("ALPHA_PREMULT")
-        self.bind_display_space_shader(scene)
+        self.bind_display_space_shader(depsgraph.scene)
         from gpu_extras.presets import draw_texture_2d
-        draw_texture_2d(tex, (0, 0), W, H)
+        draw_texture_2d(self._drawn, (0, 0), W, H)  # a coarse image is scaled up to the region here
         self.unbind_display_space_shader()
         gpu.state.blend_set("NONE")
 
@@ -127,7 +130,8 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
 def draw_viewport_image(depsgraph, view_matrix, window_matrix, width, height, coarse=False):
     """The viewport's image for given view matrices (also used by tests, into an offscreen).
 
-    While navigating (coarse) it renders at 1/divider resolution with half the viewport samples."""
+    While navigating (coarse) it renders at 1/divider of the region's size (the caller scales it up when it
+    draws) with half the viewport samples per voxel."""
     scene = depsgraph.scene
     s = scene.fabrica
     div = s.viewport_divider if coarse else 1
@@ -137,11 +141,6 @@ def draw_viewport_image(depsgraph, view_matrix, window_matrix, width, height, co
     desc.settings = snapshot.render_settings(scene, viewport=True)
     spv = desc.settings.samples_per_voxel * (0.5 if coarse else 1.0)
     rgba, _ = frame.render_view(desc, view, spv=spv)
-    if div > 1:
-        rgba = np.repeat(np.repeat(rgba, div, axis=0), div, axis=1)
-        out = np.zeros((height, width, 4), np.float32)
-        out[: rgba.shape[0], : rgba.shape[1]] = rgba[:height, :width]
-        rgba = out
     return np.ascontiguousarray(rgba, dtype=np.float32)
 
 

@@ -8,32 +8,49 @@ from collections import OrderedDict
 
 import numpy as np
 
+from ..errors import FabricaError
 from . import derived, modes, shaders
 from .. import effects
 from .desc import BACKGROUND_DEPTH, rays_for, tf_mapping, use_gradient_texture
 
 ESS_BRICK = 8
-_tex_cache: "OrderedDict[tuple, object]" = OrderedDict()
-_TEX_MAX = 8
+_tex_cache: "OrderedDict[tuple, tuple]" = OrderedDict()  # key -> (texture, bytes)
+TEX_BUDGET = 6 << 30  # bytes of cached textures before the least recently used go (several volumes fit)
 tex_uploads = 0
+_BPP = {"R8": 1, "R16": 2, "R16F": 2, "R32F": 4, "R32UI": 4, "RG32F": 8, "RGBA16F": 8, "RGBA32F": 16}
 
 
-def _texture(key, make):
+def _tex_bytes(t, depth=1):
+    return int(t.width) * int(t.height) * depth * _BPP.get(str(t.format), 4)
+
+
+def _texture(key, make, depth=1, replaces=None):
+    """Cached GPU texture. ``depth`` (slices) sizes it for the byte budget; ``replaces(k)`` marks older entries
+    that the new one supersedes (e.g. the same volume's gradient texture under an old TF), dropped at once."""
     global tex_uploads
-    t = _tex_cache.get(key)
-    if t is None:
-        t = make()
-        tex_uploads += 1
-        _tex_cache[key] = t
-        while len(_tex_cache) > _TEX_MAX:
-            _tex_cache.popitem(last=False)
-    else:
+    hit = _tex_cache.get(key)
+    if hit is not None:
         _tex_cache.move_to_end(key)
+        return hit[0]
+    if replaces is not None:
+        for k in [k for k in _tex_cache if replaces(k)]:
+            del _tex_cache[k]
+    t = make()
+    tex_uploads += 1
+    _tex_cache[key] = (t, _tex_bytes(t, depth))
+    total = sum(b for _t, b in _tex_cache.values())
+    while total > TEX_BUDGET and len(_tex_cache) > 1:
+        _k, (_t, b) = _tex_cache.popitem(last=False)
+        total -= b
     return t
 
 
 def clear():
     _tex_cache.clear()
+
+
+def cached_texture_bytes():
+    return sum(b for _t, b in _tex_cache.values())
 
 
 def release():
@@ -57,14 +74,29 @@ def _buf(a):
     return gpu.types.Buffer("FLOAT", a.size, a)
 
 
+def check_texture_size(shape_zyx, what="the volume"):
+    """3D textures are limited per axis (GL_MAX_3D_TEXTURE_SIZE, typically 2048): say so instead of failing in
+    the driver."""
+    import gpu
+    try:
+        limit = int(gpu.capabilities.max_texture_size_3d_get())
+    except AttributeError:  # not exposed in this Blender: the common minimum of current GPUs
+        limit = 2048
+    if max(shape_zyx) > limit:
+        nz, ny, nx = shape_zyx
+        raise FabricaError(f"{what} is {nx} x {ny} x {nz} voxels; this GPU takes at most {limit} per axis "
+                           "for a 3D texture: crop or downsample the scan")
+
+
 def density_texture(item):
     import gpu
 
     def make():
         q = derived.density_unorm16(item)
+        check_texture_size(q.shape)
         nz, ny, nx = q.shape
         return gpu.types.GPUTexture((nx, ny, nz), format="R16", data=_buf(q / np.float32(65535.0)))
-    return _texture(("density", item.key), make)
+    return _texture(("density", item.key), make, depth=item.array.shape[0])
 
 
 def gradient_texture(item, w_source=None):
@@ -80,7 +112,8 @@ def gradient_texture(item, w_source=None):
             g[..., 3] = np.asarray(w_source[1], np.float16)
         nz, ny, nx, _ = g.shape
         return gpu.types.GPUTexture((nx, ny, nz), format="RGBA16F", data=_buf(g))
-    return _texture(("gradient", item.key, wkey), make)
+    return _texture(("gradient", item.key, wkey), make, depth=item.array.shape[0],
+                    replaces=lambda k: k[:2] == ("gradient", item.key) and k[2] != wkey)
 
 
 def lut_texture(lut):
@@ -95,7 +128,8 @@ def occupancy_texture(item):
     occ = derived.occupancy(item, ESS_BRICK)
     bz, by, bx = occ.shape
     return _texture(("occ", item.key, hash(occ.tobytes())),
-                    lambda: gpu.types.GPUTexture((bx, by, bz), format="R8", data=_buf(occ)))
+                    lambda: gpu.types.GPUTexture((bx, by, bz), format="R8", data=_buf(occ)), depth=bz,
+                    replaces=lambda k: k[:2] == ("occ", item.key))
 
 
 def variant_defines(item, settings):
@@ -304,21 +338,26 @@ def render_item(item, view, settings, spv=None, extras=None):
             np.asarray(depth, dtype=np.float32).reshape(H, W))
 
 
-def composite(layers, background, film_transparent):
-    """Composite per-volume layers (rgba premultiplied, depth) front to back by their depth, then the
-    background. Volumes are sorted per pixel by their recorded depth (exact for non-overlapping volumes)."""
-    if not layers:
-        H, W = 1, 1
-    H, W = layers[0][0].shape[:2]
-    order = np.argsort(np.stack([d for _, d in layers]), axis=0)
+def volume_order(items, view):
+    """Front-to-back order of the volumes for a view: by the camera depth of each bounding-box centre.
+    (Per-pixel depth is no key: a translucent volume never reaching the Depth pass's opacity would go behind
+    everything.) Exact for volumes that do not overlap in depth; intersecting volumes are not interleaved."""
+    depths = []
+    for it in items:
+        nz, ny, nx = it.array.shape
+        c = np.asarray(it.index_to_world, np.float64) @ np.array([(nx - 1) / 2, (ny - 1) / 2, (nz - 1) / 2, 1.0])
+        depths.append(-(np.asarray(view.view_matrix, np.float64) @ c)[2])
+    return list(np.argsort(depths, kind="stable"))
+
+
+def composite(layers, background, film_transparent, order=None, size=None):
+    """Composite per-volume layers (rgba premultiplied, depth) front to back in ``order`` (default: as given),
+    then the background. ``size`` (H, W) is needed when there are no layers."""
+    H, W = layers[0][0].shape[:2] if layers else size
     rgba = np.zeros((H, W, 4), np.float32)
     depth = np.full((H, W), BACKGROUND_DEPTH, np.float32)
-    stack_c = np.stack([c for c, _ in layers])
-    stack_d = np.stack([d for _, d in layers])
-    for r in range(len(layers)):
-        idx = order[r]
-        c = np.take_along_axis(stack_c, idx[None, :, :, None], axis=0)[0]
-        d = np.take_along_axis(stack_d, idx[None], axis=0)[0]
+    for i in (order if order is not None else range(len(layers))):
+        c, d = layers[i]
         rgba += (1.0 - rgba[..., 3:4]) * c
         depth = np.minimum(depth, d)
     if not film_transparent:

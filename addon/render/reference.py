@@ -176,12 +176,13 @@ def render_item(item, view, settings, spv=None, extras=None):
 
 def render(desc, view=None):
     """Reference of a whole SceneDesc view: composited over the background like the engine."""
-    from .gpu_raycast import composite
+    from .gpu_raycast import composite, volume_order
     view = view or desc.views[0]
     extras = [{} for _ in desc.volumes]
     layers = [tuple(np.asarray(x, np.float32) for x in render_item(it, view, desc.settings, extras=ex))
               for it, ex in zip(desc.volumes, extras)]
-    rgba, depth = composite(layers, desc.background, desc.film_transparent)
+    rgba, depth = composite(layers, desc.background, desc.film_transparent, order=volume_order(desc.volumes, view),
+                            size=(view.height, view.width))
     for eff, st in effects.post_passes(desc):  # the same post passes as frame.render_view, in numpy
         rgba = eff.post_reference(desc, view, st, rgba, depth, extras)
     from . import modes

@@ -62,6 +62,8 @@ def get_shader(key, make_info):
     """Cached compile. ``key`` identifies the variant; ``make_info()`` returns the GPUShaderCreateInfo."""
     global compile_count
     sh = _cache.get(key)
+    if isinstance(sh, FabricaError):
+        raise sh  # a variant that failed once fails again: do not recompile it at every viewport redraw
     if sh is not None:
         return sh
     import gpu
@@ -70,7 +72,8 @@ def get_shader(key, make_info):
     if err is not None:
         lines = [ln.split("|")[-1].strip() for ln in log.splitlines() if "error" in ln.lower()]
         lines = [ln for ln in lines if ln and not ln.startswith("ERROR pyGPU_Shader")]
-        raise FabricaError("Fabrica shader failed to compile: " + ("; ".join(lines[:6]) or str(err)))
+        _cache[key] = FabricaError("Fabrica shader failed to compile: " + ("; ".join(lines[:6]) or str(err)))
+        raise _cache[key]
     _cache[key] = sh
     compile_count += 1
     return sh

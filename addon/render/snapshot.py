@@ -66,6 +66,8 @@ def volume_items(depsgraph):
         lo = fs.window_center - 0.5 * fs.window_width
         hi = fs.window_center + 0.5 * fs.window_width
         m = np.array(inst.matrix_world, dtype=np.float64) @ va.grid_affine
+        if not np.isfinite(m).all() or abs(np.linalg.det(m[:3, :3])) < 1e-30:
+            continue  # scaled to nothing (or not finite): there is nothing to draw
         items.append(VolumeItem(key=va.key, array=va.array, index_to_world=m, lut=lut, window=(lo, hi),
                                 opacity_scale=fs.opacity_scale, shading=fs.shading, mode=fs.mode,
                                 name=obj.name, labels=va.labels, effects={**_effect_settings(fs), **scene_fx},
