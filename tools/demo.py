@@ -26,12 +26,9 @@ RES = int(os.environ.get("FABRICA_DEMO_RES", "512"))
 
 
 def install():
-    import glob
-    z = os.environ.get("FABRICA_ZIP") or sorted(glob.glob(os.path.join(ROOT, "dist", "fabrica-*.zip")))[-1]
-    r = bpy.ops.extensions.package_install_files(filepath=z, repo="user_default", enable_on_install=True)
-    assert r == {"FINISHED"}, r
-    import importlib
-    return importlib.import_module("bl_ext.user_default.fabrica")
+    sys.path.insert(0, os.path.join(ROOT, "tests"))
+    import helpers  # one install / ramp implementation for tests, tools and the demo
+    return helpers.install_extension(ROOT)[0]
 
 
 def camera_for(obj, direction=(0.25, -1.0, 0.3), distance=2.6):
@@ -64,15 +61,8 @@ HEAD_RAMP = [  # window -60 .. 140 HU: ventricles (5 HU) blue, brain (35) clear,
 
 
 def set_ramp(obj, stops, window):
-    ramp = obj.data.materials[0].node_tree.nodes["Fabrica TF"].color_ramp
-    els = ramp.elements
-    while len(els) > 1:
-        els.remove(els[-1])
-    els[0].position, els[0].color = stops[0]
-    for p, c in stops[1:]:
-        els.new(p).color = c
-    fs = obj.data.fabrica
-    fs.window_center, fs.window_width = 0.5 * (window[0] + window[1]), window[1] - window[0]
+    import helpers
+    helpers.set_ramp(obj, stops, window)
 
 
 def strip(paths, out, height=256):
@@ -105,6 +95,11 @@ def main():
     scene.render.resolution_x = scene.render.resolution_y = RES
     scene.render.resolution_percentage = 100
     scene.view_settings.view_transform = "Standard"
+    r = scene.render  # no date / render-time metadata in the PNGs: the gallery files change only with pixels
+    for attr in ("use_stamp_date", "use_stamp_time", "use_stamp_render_time", "use_stamp_frame", "use_stamp_camera",
+                 "use_stamp_scene", "use_stamp_filename", "use_stamp_memory", "use_stamp_hostname"):
+        if hasattr(r, attr):
+            setattr(r, attr, False)
     scene.world = bpy.data.worlds.new("World")
     scene.world.color = (0.02, 0.022, 0.028)
     scene.fabrica.samples_per_voxel = 2.0

@@ -345,21 +345,7 @@ def main():
 # (one @section(id, title, order>=50) function each; self-contained; use ctx.sweep / ctx.scene / ctx.gpu_time)
 
 
-def set_ramp(obj, stops, window):
-    """Replace the volume's colour ramp with linear stops [(pos, (r, g, b, a))] and set the window (lo, hi)."""
-    mat = obj.data.materials[0]
-    ramp = mat.node_tree.nodes[FAB.addon.tf.RAMP_NODE].color_ramp
-    els = ramp.elements
-    while len(els) > 1:
-        els.remove(els[-1])
-    els[0].position, els[0].color = stops[0][0], stops[0][1]
-    for p, c in stops[1:]:
-        e = els.new(p)
-        e.color = c
-    ramp.interpolation = "LINEAR"
-    fs = obj.data.fabrica
-    fs.window_center = 0.5 * (window[0] + window[1])
-    fs.window_width = window[1] - window[0]
+set_ramp = H.helpers.set_ramp  # the tests' implementation
 
 
 def _desc_in_gpu():
