@@ -215,3 +215,19 @@ def test_bits_follow_bound(fab):
     assert D.bits_for({"size": 42, "octants": False}) == 15  # 42^3
     assert D.bits_for({"size": 100, "octants": False}) == 12  # 100^3 <= 1048832
 
+
+
+def test_toggling_dsat_reuploads_nothing(fab, tmp_out):
+    """Switching DSAT off and on again draws from the cached textures (the plain gradients and the ones
+    carrying the occlusion both stay): a toggle is a uniform change, not an upload."""
+    R = fab.addon.render
+    obj = torso_scene(fab, tmp_out)
+    d = obj.data.fabrica.dsat
+    render()
+    d.enabled = False
+    render()
+    uploads = R.gpu_raycast.tex_uploads
+    for on in (True, False, True, False):
+        d.enabled = on
+        render()
+    assert R.gpu_raycast.tex_uploads == uploads

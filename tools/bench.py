@@ -146,11 +146,14 @@ def import_memory_child(path):
     gc.collect()
     rss0 = H.current_rss_mib()
     maxrss0 = H.maxrss_mib()
+    # ru_maxrss survives fork + exec: a child of a big parent starts with the parent's peak. The kernel's
+    # VmHWM can be reset: measure the peak of this import alone.
+    hwm = H.reset_peak_rss()
     tracemalloc.start()
     t = import_once(path, d)
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
-    maxrss1 = H.maxrss_mib()
+    maxrss1 = H.peak_rss_mib() if hwm else H.maxrss_mib()
     shutil.rmtree(d, ignore_errors=True)
     print("RESULT " + json.dumps({"tracemalloc_peak_mib": peak / 2 ** 20, "rss_before_mib": rss0,
                                   "maxrss_before_mib": maxrss0, "maxrss_after_mib": maxrss1,
@@ -1148,7 +1151,8 @@ def write_docs(res, meta, quick):
              "ratio). `mmap=False` in both: with nibabel's default memory map `asarray(dataobj)` returns without "
              "reading the voxels, and Fabrica's reader loads with `mmap=False` too. Memory: tracemalloc sees numpy's allocations (and "
              "Python's); the RSS figure also counts OpenVDB's C++ grid and Blender's own load of the grid, measured "
-             "in a fresh process (ru_maxrss after the import minus RSS before it).")
+             "in a fresh process (the kernel's peak-RSS mark, reset just before the import, minus the RSS before it; "
+             "ru_maxrss is no measure there: it survives fork + exec, so a child starts with its parent's peak).")
     L.append("")
     d = meta.get("dvr", {})
     n, size = (d.get("volume", "?"), d.get("image", ["?"])[0])

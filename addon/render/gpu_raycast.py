@@ -113,7 +113,10 @@ def gradient_texture(item, w_source=None):
         nz, ny, nx, _ = g.shape
         return gpu.types.GPUTexture((nx, ny, nz), format="RGBA16F", data=_buf(g))
     return _texture(("gradient", item.key, wkey), make, depth=item.array.shape[0],
-                    replaces=lambda k: k[:2] == ("gradient", item.key) and k[2] != wkey)
+                    # a new occlusion (TF edit) supersedes the old one; the plain gradients stay for when the
+                    # effect is switched off again (toggling must not re-upload)
+                    replaces=None if wkey is None else
+                    (lambda k: k[:2] == ("gradient", item.key) and k[2] is not None and k[2] != wkey))
 
 
 def lut_texture(lut):
