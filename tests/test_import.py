@@ -215,3 +215,24 @@ def test_unknown_preset_is_refused_before_anything_is_written(fab, tmp_path):
     with pytest.raises(fab.addon.errors.FabricaError, match="unknown transfer-function preset"):
         fab.addon.importer.import_volume(bpy.context, str(p), preset="NOPE")
     assert _cache_files(fab) == files and len(bpy.data.objects) == 0
+
+
+def test_operator_dicom_folder_with_two_series(fab, tmp_path):
+    """File > Import on a folder of two DICOM series: an error report that lists them (nothing created), then the
+    operator's series choice imports the chosen one in HU."""
+    from pydicom.uid import generate_uid
+    from test_readers import phantom, write_series
+    d = tmp_path / "two"
+    u1, u2 = generate_uid(), generate_uid()
+    write_series(d / "s1", phantom(np.int16, seed=1), uid=u1, desc="first series")
+    write_series(d / "s2", phantom(np.int16, seed=2, nz=4), uid=u2, desc="second series")
+    before = _datablocks()
+    with pytest.raises(RuntimeError) as e:
+        bpy.ops.fabrica.import_volume(filepath=str(d) + "/", directory=str(d) + "/")
+    assert "first series" in str(e.value) and "second series" in str(e.value)
+    assert _datablocks() == before
+    r = bpy.ops.fabrica.import_volume(filepath=str(d) + "/", directory=str(d) + "/", series=u2)
+    assert r == {"FINISHED"}
+    obj = bpy.context.view_layer.objects.active
+    assert tuple(obj.data["fabrica_dims"])[2] == 4 and obj.data["fabrica_modality"] == "CT"
+    assert obj.data["fabrica_units"] == "HU"
