@@ -66,6 +66,23 @@ def frame_camera(context, obj, direction=(0.3, 1.0, -0.2), distance=2.6):
     return cam
 
 
+def fill_label_list(vol_data, labels):
+    """One entry per label id present (0 = no structure is left out) in the volume's label list."""
+    lab = np.asarray(labels)
+    if lab.size == 0:
+        return
+    if int(lab.min()) < 0 or int(lab.max()) > readers.MAX_LABEL_ID:
+        raise FabricaError(f"label ids must lie in 0 .. {readers.MAX_LABEL_ID} (found {int(lab.min())} .. "
+                           f"{int(lab.max())})")
+    present = np.nonzero(np.bincount(lab.ravel().astype(np.int64), minlength=1))[0]
+    lst = vol_data.fabrica.labels
+    lst.clear()
+    for i in present[present > 0]:
+        e = lst.add()
+        e.label_id = int(i)
+        e.name = f"Label {int(i)}"
+
+
 def default_name(path):
     base = os.path.basename(os.path.normpath(path))
     for ext in (".nii.gz", ".nii", ".nrrd", ".nhdr", ".tiff", ".tif", ".npy", ".vdb", ".raw", ".img", ".bin"):
@@ -131,6 +148,8 @@ def import_volume(context, path, *, fmt=None, series_uid=None, frame=None, raw=N
         key = preset if preset not in ("AUTO", "", None) else tf.preset_for_modality(meta.get("modality"))
         tf.ensure_material(vd, key, meta["value_min"], meta["value_max"])
         vd.fabrica.preset = key  # sets the ramp and the window through the update callback
+        if labels is not None:
+            fill_label_list(vd, labels)
         coll = collection or context.collection or context.scene.collection
         coll.objects.link(obj)
         t3 = time.perf_counter()

@@ -4,8 +4,8 @@ Effects add their own property groups (see addon/effects/__init__.py): each is r
 to FabricaVolumeSettings / FabricaSceneSettings as a PointerProperty named after the effect.
 """
 import bpy
-from bpy.props import (BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty,
-                       PointerProperty)
+from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, FloatVectorProperty,
+                       IntProperty, PointerProperty, StringProperty)
 
 from . import tf
 from . import effects as _effects
@@ -39,7 +39,7 @@ def _update_sphere_preset(self, context):
 def _update_sphere_colours(self, context):
     obj = self.sphere_object
     if obj is not None and obj.type == "MESH":
-        from ..operators.color_sphere import paint_sphere
+        from .sphere import paint_sphere
         paint_sphere(obj, self.sphere_front, self.sphere_back)
 
 
@@ -66,9 +66,29 @@ def _update_window(self, context):
             tf.set_window(mat, lo, hi)
 
 
+class FabricaLabel(bpy.types.PropertyGroup):
+    """One structure of the volume's label (segmentation) volume: the core's per-label table row source."""
+    label_id: IntProperty(name="Id", default=0, min=0, max=65535, description="Label id in the label volume")
+    name: StringProperty(name="Name", default="", description="Name of the structure")
+    visible: BoolProperty(name="Visible", default=True, description="Draw this structure (every render mode)")
+    use_color: BoolProperty(name="Own Colour", default=False,
+                            description="Replace the transfer function's colour on this structure (DVR)")
+    color: FloatVectorProperty(name="Colour", subtype="COLOR", size=3, default=(0.8, 0.8, 0.8), min=0.0,
+                               soft_max=1.0, description="The structure's colour")
+    color_weight: FloatProperty(name="Weight", default=1.0, min=0.0, max=1.0, subtype="FACTOR",
+                                description="How much of the TF colour the structure's colour replaces")
+
+
 class FabricaVolumeSettings(bpy.types.PropertyGroup):
     enabled: BoolProperty(name="Render with Fabrica", default=True,
                           description="Draw this volume in the Fabrica render engine")
+    opacity_reference: FloatProperty(
+        name="Opacity per", default=0.0, min=0.0, soft_max=10.0, precision=3,
+        description="Length of tissue (mm) that the ramp's opacity is for; 0 = the scan's smallest voxel spacing. "
+                    "Opacity is corrected for the physical length of every ray step, so anisotropic scans look "
+                    "the same from every direction")
+    labels: CollectionProperty(type=FabricaLabel, description="Structures of the label volume")
+    labels_index: IntProperty(default=0)
     mode: EnumProperty(name="Mode", items=MODES, default="DVR", description="How rays combine the samples")
     preset: EnumProperty(name="Preset", items=tf.preset_items(), default="LINEAR_GREY", update=_update_preset,
                          description="Reset the transfer function ramp and window to a preset")
@@ -77,7 +97,7 @@ class FabricaVolumeSettings(bpy.types.PropertyGroup):
     window_width: FloatProperty(name="Window", default=1.0, min=1e-6, update=_update_window,
                                 description="Range of data values (e.g. HU) that the colour ramp spans")
     opacity_scale: FloatProperty(name="Opacity", default=1.0, min=0.0, soft_max=4.0,
-                                 description="Multiplies the ramp's alpha (opacity per voxel length)")
+                                 description="Multiplies the ramp's alpha (opacity per 'Opacity per' length)")
     shading: BoolProperty(name="Shading", default=True,
                           description="Blinn-Phong lighting with gradient normals (off: emission only)")
     mip_colormap: BoolProperty(name="Colour Map", default=False,
@@ -143,7 +163,7 @@ class FabricaSceneSettings(bpy.types.PropertyGroup):
                                  description="Accumulated opacity at which the Depth pass records the surface")
 
 
-_classes = (FabricaVolumeSettings, FabricaSceneSettings)
+_classes = (FabricaLabel, FabricaVolumeSettings, FabricaSceneSettings)
 
 
 def _tag(self, context):
@@ -160,7 +180,8 @@ def tag_on_update(cls):
     update callback it already has). Called before registering the class."""
     for name, prop in list(cls.__annotations__.items()):
         fn, kw = getattr(prop, "function", None), getattr(prop, "keywords", None)
-        if fn is None or kw is None or fn is PointerProperty or getattr(kw.get("update"), "tags", False):
+        if (fn is None or kw is None or fn in (PointerProperty, CollectionProperty)
+                or getattr(kw.get("update"), "tags", False)):
             continue
         own = kw.get("update")
         cls.__annotations__[name] = fn(**dict(kw, update=_tag if own is None else _chain(own)))

@@ -1,4 +1,29 @@
-// Shared helpers for the Fabrica ray caster. Included by raycast.frag.glsl.
+// Shared types and helpers of the Fabrica ray caster. Included once by raycast.frag.glsl.
+
+// One ray through one volume, in the volume's voxel index space (voxel centres at integers).
+// Hooks receive it by value; only the interval hook changes t0 / t1 (through its own inout arguments).
+struct FabRay {
+  vec3 o;           // origin
+  vec3 dir;         // unit direction
+  float dlen;       // length of the unnormalised direction: t / dlen = camera depth (the Depth pass's units)
+  float t0;         // first and last ray parameter where something can be drawn (after the interval hooks)
+  float t1;
+  float jit;        // jitter, in steps: sample k sits at t0 + (k + jit) * u_step
+  float oc;         // opacity-correction exponent of one step: its physical length / the reference length
+  vec3 view_world;  // unit vector towards the eye, world space (shading)
+};
+
+// One sample along a ray. Built by the core before the shade / composited hooks.
+struct FabSample {
+  vec3 p;      // index-space position
+  float t;     // ray parameter
+  int k;       // step index
+  float v;     // normalised density (0..1 over the volume's value range)
+  vec4 tf;     // TF colour and opacity per reference length (before opacity correction)
+  vec3 grad;   // central-difference gradient in index space (0 when unshaded)
+  float gw;    // the gradient texture's w: one voxel-centred scalar an effect may supply (0 otherwise)
+  int label;   // label id of the nearest voxel (0 without a label volume in this variant)
+};
 
 // Ray / axis-aligned box intersection; returns (t_enter, t_exit), empty when x > y.
 vec2 fab_box_intersect(vec3 o, vec3 dir, vec3 lo, vec3 hi)
@@ -23,11 +48,12 @@ float fab_expm1(float y)
 {
   return abs(y) < 1e-3 ? y * (1.0 + y * (0.5 + y / 6.0)) : exp(y) - 1.0;
 }
-// Opacity correction a' = 1 - (1 - a)^(step / 1 voxel), stable for tiny steps and a -> 1.
-float fab_opacity_correct(float a, float step_vox)
+// Opacity correction a' = 1 - (1 - a)^e for a step whose physical length is e reference lengths; stable for
+// tiny steps and a -> 1.
+float fab_opacity_correct(float a, float e)
 {
   a = clamp(a, 0.0, 1.0 - 1e-6);
-  return -fab_expm1(step_vox * fab_log1p(-a));
+  return -fab_expm1(e * fab_log1p(-a));
 }
 
 // Deterministic per-pixel jitter in [0, 1) (PCG hash).

@@ -1,9 +1,7 @@
 // Non-compositing render modes: MIP, MinIP, LMIP, MIDA, DeMIP (+ colour sphere).
-// Included by raycast.frag.glsl when MODE_DVR is not defined. Parameters: uniform buffer u_mode (FabModeParams,
+// Included by raycast.frag.glsl when MODE_DVR is not defined (after the core functions and the hook chains). Parameters: uniform buffer u_mode (FabModeParams,
 // declared in addon/render/modes.py, which also documents the conventions and holds the numpy reference).
 // Defines: MODE_MIP | MODE_MINIP | MODE_LMIP | MODE_MIDA | MODE_DEMIP (+ USE_COLOR_SPHERE), USE_MODE_LUT.
-
-vec4 fab_classify(float v);  // defined in raycast.frag.glsl after this include
 
 #if defined(MODE_DEMIP_SPHERE) && !defined(MODE_DEMIP)
 #  define MODE_DEMIP 1
@@ -56,7 +54,7 @@ vec4 fab_mode_output(vec3 c)
   return vec4(c, max(max(c.r, c.g), c.b));
 }
 
-bool fab_mode_sample(inout FabModeState s, float v, vec3 p, float t, float dlen)
+bool fab_mode_sample(inout FabModeState s, float v, vec3 p, float t, FabRay ray)
 {
 #ifdef MODE_MINIP
   if (v < s.m) {
@@ -91,7 +89,7 @@ bool fab_mode_sample(inout FabModeState s, float v, vec3 p, float t, float dlen)
 #  endif
 #  ifdef MODE_MIDA
   vec4 c = fab_classify(v);
-  float a = fab_opacity_correct(c.a, u_step);
+  float a = fab_opacity_correct(c.a, ray.oc);  // per reference length, like DVR
   float I = fab_mode_intensity(v);
   float gamma = u_mode.p0.y;
   float delta = max(I - s.imax, 0.0);
@@ -111,7 +109,20 @@ bool fab_mode_sample(inout FabModeState s, float v, vec3 p, float t, float dlen)
 #endif
 }
 
-void fab_mode_finish(FabModeState s, vec3 o, vec3 dir, float dlen, out vec4 acc, out float depth)
+// The ray parameter of the sample that gave the pixel (the selection buffer's sample): the maximum / minimum;
+// DeMIP: the stored first same-material sample; MIDA: the depth-pass crossing, else the maximum.
+float fab_mode_selected(FabModeState s)
+{
+#if defined(MODE_DEMIP)
+  return s.td;
+#elif defined(MODE_MIDA)
+  return s.td >= 0.0 ? s.td : s.tm;
+#else
+  return s.tm;
+#endif
+}
+
+void fab_mode_finish(FabModeState s, FabRay ray, out vec4 acc, out float depth)
 {
   acc = vec4(0.0);
   depth = BACKGROUND_DEPTH;
@@ -127,14 +138,14 @@ void fab_mode_finish(FabModeState s, vec3 o, vec3 dir, float dlen, out vec4 acc,
 #if defined(MODE_MIP) || defined(MODE_MINIP) || defined(MODE_LMIP)
   acc = fab_mode_output(fab_mode_colour(I));
   if (acc.a > 0.0) {
-    depth = s.tm / dlen;
+    depth = s.tm / ray.dlen;
   }
 #elif defined(MODE_DEMIP)
   if (!(I > 0.0)) {
     return;
   }
   float dw = u_mode.p0.z;
-  float dist = s.td * length(mat3(u_index_to_world) * dir);
+  float dist = s.td * length(mat3(u_index_to_world) * ray.dir);
   float dn = clamp((dist - u_mode.p1.y) * u_mode.p1.z, 0.0, 1.0);
   float g = clamp(I * (1.0 - dw) + 2.0 * dw * (1.0 - dn), 0.0, 1.0);
   vec3 C = fab_mode_colour(g);
@@ -152,7 +163,7 @@ void fab_mode_finish(FabModeState s, vec3 o, vec3 dir, float dlen, out vec4 acc,
   vec3 Cm = fab_mode_colour(I);
   C = Cm + k * (C - Cm);
   acc = fab_mode_output(C);
-  depth = s.td / dlen;
+  depth = s.td / ray.dlen;
 #elif defined(MODE_MIDA)
   float gamma = u_mode.p0.y;
   acc = s.acc;
@@ -160,11 +171,11 @@ void fab_mode_finish(FabModeState s, vec3 o, vec3 dir, float dlen, out vec4 acc,
     vec4 mip = fab_mode_output(fab_mode_colour(I));
     acc = (1.0 - gamma) * acc + gamma * mip;
     if (s.td < 0.0 && mip.a > 0.0) {
-      depth = s.tm / dlen;
+      depth = s.tm / ray.dlen;
     }
   }
   if (s.td >= 0.0) {
-    depth = s.td / dlen;
+    depth = s.td / ray.dlen;
   }
 #endif
 }

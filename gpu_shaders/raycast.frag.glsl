@@ -1,27 +1,24 @@
 // Fabrica ray-march template. One fragment per pixel of a full-screen triangle.
 // Everything is in the volume's voxel index space: voxel centres at integer (i, j, k), the box spans
-// [-0.5, dims - 0.5]. Samples sit at t_k = t_enter + (k + jitter) * u_step along the normalised ray.
+// [-0.5, dims - 0.5]. Samples sit at t_k = t0 + (k + jitter) * u_step along the normalised ray.
 // Variants are chosen by defines (compiled only when a scene uses them):
-//   MODE_DVR           front-to-back compositing with a post-classified 1D TF
+//   MODE_DVR           front-to-back compositing with a post-classified 1D TF; other modes: modes.glsl
 //   USE_SHADING        Blinn-Phong with central-difference gradients (headlight)
 //   USE_GRADIENT_TEX   gradients precomputed at voxel centres (RGBA16F), 1 fetch instead of 6: the same field,
 //                      since trilinear interpolation commutes with whole-voxel central differences
 //   USE_ESS            empty-space skipping over occupancy bricks of size ESS_BRICK
 //   USE_JITTER         deterministic per-pixel ray start offset
-// Effects add their includes and fill the hooks below (each hook is a no-op unless defined):
-//   FAB_HOOK_DECL      declarations at file scope
-//   FAB_HOOK_SHADE(col, p, t, grad, alpha)   modify the shaded colour of a sample (alpha: its TF opacity)
-//   FAB_HOOK_COMPOSITED(acc, t, dlen) after a DVR sample was composited into acc (e.g. VOM depth)
-//   FAB_HOOK_END(acc)  after the march, before writing
+//   USE_LABELS         the label volume (R16 unorm ids, nearest voxel): FabSample.label, the hooks' label
+//   USE_LABEL_TABLE    per-label table rows (fab_label_row): LABEL_ROW_COLOR, LABEL_ROW_VISIBLE, effects' rows
+//   USE_LABEL_COLOR    per-label colour override of the TF colour (row LABEL_ROW_COLOR: rgb, weight)
+//   USE_LABEL_HIDE     per-label visibility (row LABEL_ROW_VISIBLE: x < 0.5 = hidden), every mode
+//   USE_SELECTION      selection buffer: out_sel_pos = (index-space position, camera depth) and
+//                      out_sel_label = label id (-1: no sample) of the first visible sample
+// Hooks (addon/render/hooks.py has the table): the generated chains fab_hook_<name> call every enabled
+// effect's implementor in registry order; their prototypes, the effects' sources and the chains replace the
+// //@FAB_* lines below.
 
 #include "common.glsl"
-#ifndef MODE_DVR
-// Non-compositing modes (MIP family, DeMIP...) live in modes.glsl: it defines
-//   struct FabModeState; void fab_mode_init(inout FabModeState s);
-//   bool fab_mode_sample(inout FabModeState s, float v, vec3 p, float t, float dlen)  (true = stop the ray)
-//   void fab_mode_finish(FabModeState s, vec3 o, vec3 dir, float dlen, out vec4 acc, out float depth)
-#  include "modes.glsl"
-#endif
 
 float fab_density(vec3 p)
 {
@@ -58,17 +55,31 @@ vec3 fab_shade(vec3 col, vec3 grad, vec3 view_world)
   return col * (u_light.x + u_light.y * ndl) + u_light.z * spec;
 }
 
-// The enabled effects' sources (gpu_shaders/effects/<NAME>.glsl) replace the next line (gpu_raycast.py).
-//@FAB_EFFECTS
+#ifdef USE_LABELS
+// Label id of the nearest voxel (R16 unorm holds id / 65535 exactly; ids <= 65535).
+int fab_label(vec3 p)
+{
+  ivec3 q = clamp(ivec3(floor(p + 0.5)), ivec3(0), ivec3(u_dims) - 1);
+  return int(texelFetch(u_labels, q, 0).r * 65535.0 + 0.5);
+}
+#endif
+#ifdef USE_LABEL_TABLE
+// Row `row` of the per-label table (RGBA32F, 256 ids per texture row, u_label_rows texture rows per table row).
+vec4 fab_label_row(int label, int row)
+{
+  int id = clamp(label, 0, u_label_max);
+  return texelFetch(u_label_table, ivec2(id & 255, (id >> 8) + row * u_label_rows), 0);
+}
+#endif
 
-#ifndef FAB_HOOK_SHADE
-#  define FAB_HOOK_SHADE(col, p, t, grad, alpha)
-#endif
-#ifndef FAB_HOOK_COMPOSITED
-#  define FAB_HOOK_COMPOSITED(acc, t, dlen)
-#endif
-#ifndef FAB_HOOK_END
-#  define FAB_HOOK_END(acc)
+//@FAB_PROTOTYPES
+//@FAB_EFFECTS
+//@FAB_CHAINS
+
+#ifndef MODE_DVR
+// Non-compositing modes (MIP family, MIDA, DeMIP...): struct FabModeState, fab_mode_init, fab_mode_sample
+// (true = stop the ray), fab_mode_finish, fab_mode_selected (the ray parameter of the selected sample).
+#  include "modes.glsl"
 #endif
 
 void main()
@@ -76,77 +87,135 @@ void main()
   vec2 ndc = gl_FragCoord.xy * u_inv_viewport * 2.0 - 1.0;
   vec3 o = u_O0.xyz + ndc.x * u_Ox.xyz + ndc.y * u_Oy.xyz;
   vec3 d = u_D0.xyz + ndc.x * u_Dx.xyz + ndc.y * u_Dy.xyz;
-  float dlen = length(d);
-  vec3 dir = d / dlen;
-  vec2 tb = fab_box_intersect(o, dir, vec3(-0.5), u_dims - 0.5);
-  float t0 = max(tb.x, u_clip.x * dlen);
-  float t1 = min(tb.y, u_clip.y * dlen);
+  FabRay ray;
+  ray.o = o;
+  ray.dlen = length(d);
+  ray.dir = d / ray.dlen;
+  vec2 tb = fab_box_intersect(o, ray.dir, vec3(-0.5), u_dims - 0.5);
+  float t0 = max(tb.x, u_clip.x * ray.dlen);
+  float t1 = min(tb.y, u_clip.y * ray.dlen);
+#ifdef USE_JITTER
+  ray.jit = fab_hash(uvec2(gl_FragCoord.xy), uint(u_seed));
+#else
+  ray.jit = 0.0;
+#endif
+  ray.oc = u_oc_scale * length(mat3(u_index_to_mm) * ray.dir);  // step length in reference lengths
+  ray.view_world = normalize(-(mat3(u_index_to_world) * ray.dir));
+  ray.t0 = t0;
+  ray.t1 = t1;
+  fab_hook_interval(ray, t0, t1);
+  ray.t0 = t0;
+  ray.t1 = t1;
   vec4 acc = vec4(0.0);
   float depth = BACKGROUND_DEPTH;
+#ifdef USE_SELECTION
+  vec4 sel_pos = vec4(0.0, 0.0, 0.0, BACKGROUND_DEPTH);
+  float sel_label = -1.0;
+#endif
 #ifndef MODE_DVR
   FabModeState ms;
   fab_mode_init(ms);
 #endif
   if (t0 <= t1) {
-#ifdef USE_JITTER
-    float jit = fab_hash(uvec2(gl_FragCoord.xy), uint(u_seed));
-#else
-    float jit = 0.0;
-#endif
-    vec3 view_world = normalize(-(mat3(u_index_to_world) * dir));
-    int nsteps = int(floor((t1 - t0) / u_step - jit)) + 1;
+    int nsteps = int(floor((t1 - t0) / u_step - ray.jit)) + 1;
     for (int k = 0; k < nsteps; k++) {
-      float t = t0 + (float(k) + jit) * u_step;
-      vec3 p = o + t * dir;
+      float t = t0 + (float(k) + ray.jit) * u_step;
+      vec3 p = o + t * ray.dir;
 #ifdef USE_ESS
       ivec3 b = ivec3(floor((p + 0.5) / float(ESS_BRICK)));
       if (texelFetch(u_occupancy, clamp(b, ivec3(0), u_occ_dims - 1), 0).r < 0.5) {
         vec3 blo = vec3(b * ESS_BRICK) - 0.5;
-        float texit = fab_box_intersect(o, dir, blo, blo + float(ESS_BRICK)).y;
-        int knext = int(ceil((texit - t0) / u_step - jit));
+        float texit = fab_box_intersect(o, ray.dir, blo, blo + float(ESS_BRICK)).y;
+        int knext = int(ceil((texit - t0) / u_step - ray.jit));
         k = max(k, knext - 1);
         continue;
       }
 #endif
+      int label = 0;
+#ifdef USE_LABELS
+      label = fab_label(p);
+#endif
+#ifdef USE_LABEL_HIDE
+      if (fab_label_row(label, LABEL_ROW_VISIBLE).x < 0.5) {
+        continue;
+      }
+#endif
+      if (!fab_hook_visible(ray, p, t, label)) {
+        continue;
+      }
       float v = fab_density(p);
 #ifdef MODE_DVR
       vec4 c = fab_classify(v);
+#  ifdef USE_LABEL_COLOR
+      vec4 lc = fab_label_row(label, LABEL_ROW_COLOR);
+      c.rgb = mix(c.rgb, lc.rgb, lc.w);
+#  endif
       if (c.a > 0.0) {
-        float a = fab_opacity_correct(c.a, u_step);
+        FabSample s;
+        s.p = p;
+        s.t = t;
+        s.k = k;
+        s.v = v;
+        s.tf = c;
+        s.grad = vec3(0.0);
+        s.gw = 0.0;
+        s.label = label;
+        float a = fab_opacity_correct(c.a, ray.oc);
         vec3 col = c.rgb;
-        vec3 grad = vec3(0.0);
 #  ifdef USE_SHADING
 #    ifdef USE_GRADIENT_TEX
-        vec4 g4 = texture(u_gradient, (p + 0.5) * u_inv_dims);  // precomputed central differences
-        grad = g4.xyz;
-#      define FAB_GRADIENT_W g4.w  // the gradient texture's w: one interpolated scalar an effect may supply
+        vec4 g4 = texture(u_gradient, (p + 0.5) * u_inv_dims);  // precomputed central differences (+ w)
+        s.grad = g4.xyz;
+        s.gw = g4.w;
 #    else
-        grad = fab_gradient(p);
+        s.grad = fab_gradient(p);
 #    endif
-        col = fab_shade(col, grad, view_world);
+        col = fab_shade(col, s.grad, ray.view_world);
 #  endif
-        FAB_HOOK_SHADE(col, p, t, grad, c.a);
+        col = fab_hook_shade(col, s, ray);
         acc.rgb += (1.0 - acc.a) * a * col;
         acc.a += (1.0 - acc.a) * a;
         if (depth == BACKGROUND_DEPTH && acc.a >= u_depth_opacity) {
-          depth = t / dlen;
+          depth = t / ray.dlen;
         }
-        FAB_HOOK_COMPOSITED(acc, t, dlen);
+#  ifdef USE_SELECTION
+        if (sel_label < 0.0) {
+          sel_pos = vec4(p, t / ray.dlen);
+          sel_label = float(label);
+        }
+#  endif
+        fab_hook_composited(s, a, acc, ray);
         if (acc.a > u_ert) {
           break;
         }
       }
 #else
-      if (fab_mode_sample(ms, v, p, t, dlen)) {
+      if (fab_mode_sample(ms, v, p, t, ray)) {
         break;
       }
 #endif
     }
   }
 #ifndef MODE_DVR
-  fab_mode_finish(ms, o, dir, dlen, acc, depth);
+  fab_mode_finish(ms, ray, acc, depth);
+#  ifdef USE_SELECTION
+  if (acc.a > 0.0) {
+    float ts = fab_mode_selected(ms);
+    vec3 ps = o + ts * ray.dir;
+    sel_pos = vec4(ps, ts / ray.dlen);
+#    ifdef USE_LABELS
+    sel_label = float(fab_label(ps));
+#    else
+    sel_label = 0.0;
+#    endif
+  }
+#  endif
 #endif
-  FAB_HOOK_END(acc);
+  fab_hook_end(ray, acc, depth);
   out_color = acc;
   out_depth = depth;
+#ifdef USE_SELECTION
+  out_sel_pos = sel_pos;
+  out_sel_label = sel_label;
+#endif
 }

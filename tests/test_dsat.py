@@ -142,13 +142,13 @@ def test_tf_change_does_not_rebuild_table(fab, tmp_out):
     R.derived.clear()
     a, _ = render()
     assert R.derived.stats["dsat"] == 1
-    uploads = R.gpu_raycast.tex_uploads
+    uploads = R.gpu_util.tex_uploads
     ramp2 = [(p, (c[0], c[1] * 0.5, c[2], min(1.0, c[3] * 1.5))) for p, c in RAMP]
     set_ramp(obj, ramp2, (-900.0, 1400.0))
     b, _ = render()
     assert np.abs(a - b).max() > 0.01  # the picture (and the occlusion) changed
     assert R.derived.stats["dsat"] == 1  # ... without rebuilding the density table
-    assert R.gpu_raycast.tex_uploads - uploads <= 1  # only the new LUT, never the table again
+    assert R.gpu_util.tex_uploads - uploads <= 1  # only the new LUT, never the table again
     compare(fab, b)
     # a larger vicinity that needs fewer bits builds a new table; the same bits reuse it
     obj.data.fabrica.dsat.size = 20  # octants 10^3, still 16 bits
@@ -226,8 +226,8 @@ def test_toggling_dsat_reuploads_nothing(fab, tmp_out):
     render()
     d.enabled = False
     render()
-    uploads = R.gpu_raycast.tex_uploads
+    uploads = R.gpu_util.tex_uploads
     for on in (True, False, True, False):
         d.enabled = on
         render()
-    assert R.gpu_raycast.tex_uploads == uploads
+    assert R.gpu_util.tex_uploads == uploads

@@ -218,12 +218,12 @@ def test_camera_move_rebuilds_nothing(fab, tmp_out):
     setup_render(32, 32)
     render()
     builds = sum(R.derived.stats.values())
-    uploads = R.gpu_raycast.tex_uploads
+    uploads = R.gpu_util.tex_uploads
     compiles = R.shaders.compile_count
     cam.location.x += ext * 0.3
     render()
     assert sum(R.derived.stats.values()) == builds
-    assert R.gpu_raycast.tex_uploads == uploads
+    assert R.gpu_util.tex_uploads == uploads
     assert R.shaders.compile_count == compiles
     # a TF change rebuilds only what depends on the TF (the occupancy bricks), never the density
     dens_builds = R.derived.stats["unorm16"]

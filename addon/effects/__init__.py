@@ -1,42 +1,53 @@
-"""Effects that plug into the ray-march core. Each effect module has the same small shape:
+"""Effects that plug into the ray-march core and the frame. Each effect module has the same small shape:
 
-    NAME      short identifier (also the property name and the GLSL include gpu_shaders/effects/<NAME>.glsl)
+    NAME      short identifier (also the property name and the GLSL file gpu_shaders/effects/<NAME>.glsl)
     SCOPE     'volume' or 'scene': where its Settings PropertyGroup is attached (props.py)
-    Settings  bpy PropertyGroup with its user controls (thesis values as defaults)
+    Settings  bpy PropertyGroup with its user controls (thesis values as defaults); DEFAULTS: its plain defaults
     enabled(settings) -> bool, plain(settings) -> dict   read by render/snapshot.py into the SceneDesc
     draw(layout, settings)                               its panel section (render/ui.py)
-    release()                                            optional: drop GPU objects it keeps (at exit)
 
-Ray-march effects (DSAT, VOM pass 1), wired generically by render/gpu_raycast.py and render/reference.py:
-    DEFINE    the define that marks the effect as compiled into a variant (e.g. "USE_DSAT"); defines(plain)
-    MODES     render modes it applies to (default ("DVR",): the hooks exist only there)
-    SAMPLERS  [(sampler type, name)], given slots 4, 5, ... (0-3 are the core's) in the order of ALL
-    PUSH      [(type, name)] its push constants (keep them small; the core's uniforms are a UBO)
-    OUTPUTS   [(GLSL type, fragment output name, texture format)]: extra ray-march outputs (colour slots 2, 3,
-              ...), read back per volume into extras[name] (gpu_raycast.render_item(..., extras=dict))
-    variant_resources(attr, defines)   optional: SAMPLERS/PUSH/OUTPUTS that only some variants use
-    bind(shader, item, plain, set_uniform, texture_cache)      uniforms + samplers for one draw
-    reference_shade(item, plain, col, p, alpha) -> col         numpy version of its FAB_HOOK_SHADE
-    reference_begin(..., geometry) / reference_composited(..., p, a) / reference_end
-                                        numpy version of its FAB_HOOK_COMPOSITED outputs
-Screen-space effects (VOM) also provide:
-    post_gpu(desc, view, plain, rgba, depth, extras) -> rgba        post pass on the composited image (frame.py)
-    post_reference(desc, view, plain, rgba, depth, extras) -> rgba  the same in numpy (reference.render)
-Their plain settings are in SceneDesc.effects and, for the ray-march part, copied into every item's effects.
-Per-volume post passes of render modes (the colour-sphere legend) come from render/modes.post_passes(item).
+Ray-march part (render/gpu_raycast.py compiles it; render/reference.py walks the same hooks in numpy):
+    DEFINE    the define that marks the effect as compiled into a variant; defines(plain) -> dict (has DEFINE)
+    MODES     render modes it applies to (default ("DVR",))
+    HOOKS     {hook: GLSL function} (or hooks(defines) -> dict) -- the hook table is render/hooks.py
+    GLSL      optional source text (default: the file gpu_shaders/effects/<NAME>.glsl)
+    SAMPLERS  [(sampler type, name)]; PUSH [(type, name)]; OUTPUTS [(GLSL type, output name, texture format)]
+    variant_resources(attr, defines)   optional: SAMPLERS/PUSH/OUTPUTS that only some of its variants use
+    needs(plain) -> set                optional core features: {"labels"} (the label volume in FabSample.label)
+    LABEL_ROWS, label_row(item, plain, name, n_ids)   optional per-label table rows (render/labels.py)
+    gradient_w(item, plain) -> (key, make) | None      optional: a voxel-centred scalar in the gradient's w
+    bind(shader, item, plain, view)    its push constants and samplers for one draw (GPU context)
+    reference_<hook>(...)              the numpy implementor of every hook in HOOKS (signatures: hooks.py)
+Frame part (render/frame.py, render/reference.py):
+    reference_background / a 'background' entry in HOOKS: the composite pass's background chain
+    post_gpu(frame, plain) / post_reference(frame, plain): a screen-space pass on the composited frame
 
-The list below is the registry; an effect not listed is not compiled, built or shown.
+Scene-scope plain settings are in SceneDesc.effects and, for the ray-march part, copied into every item.
+The list ALL is the registry, in chain order; an effect not listed is not compiled, built or shown.
+``register(module)`` adds one at run time (tests add dummy effects that way) and ``unregister`` removes it.
 """
+from __future__ import annotations
+
+import os
+
 from . import dsat, vom
 
-ALL = (dsat, vom)
+ALL = [dsat, vom]
+
+
+def register(module, index=None):
+    if module not in ALL:
+        ALL.insert(len(ALL) if index is None else index, module)
+
+
+def unregister(module):
+    if module in ALL:
+        ALL.remove(module)
 
 
 def active(item):
-    """The effects enabled on a VolumeItem that apply to its render mode: [(module, plain settings)].
-
-    Both the GPU path (variant defines, samplers, binding) and the numpy reference iterate this list, in the
-    order of ALL."""
+    """The effects enabled on a VolumeItem that apply to its render mode: [(module, plain settings)] in the
+    order of ALL (the chain order on both paths)."""
     out = []
     for eff in ALL:
         st = item.effects.get(eff.NAME) if item.effects else None
@@ -50,9 +61,31 @@ def in_defines(defines):
     return [eff for eff in ALL if getattr(eff, "DEFINE", None) in defines]
 
 
-def post_passes(desc):
-    """The screen-space post passes of a SceneDesc: [(module, plain settings)] in the order of ALL.
+def hooks_of(eff, defines=None):
+    f = getattr(eff, "hooks", None)
+    return dict(f(defines or {}) if f is not None else getattr(eff, "HOOKS", {}))
 
-    frame.render_view applies ``post_gpu`` and reference.render ``post_reference`` of each, after compositing."""
+
+def glsl_source(eff, seen=None):
+    """The GLSL of an effect's ray-march part (its GLSL attribute or gpu_shaders/effects/<NAME>.glsl)."""
+    from ..render import shaders
+    src = getattr(eff, "GLSL", None)
+    if src is not None:
+        return shaders.resolve_includes(src, seen)
+    return shaders.load_source(os.path.join("effects", f"{eff.NAME}.glsl"), seen)
+
+
+def scene_parts(desc, attr):
+    """Scene-scope parts of a SceneDesc having ``attr``: [(module, plain settings)] in the order of ALL."""
     fx = getattr(desc, "effects", None) or {}
-    return [(eff, fx[eff.NAME]) for eff in ALL if hasattr(eff, "post_gpu") and eff.NAME in fx]
+    return [(eff, fx[eff.NAME]) for eff in ALL if hasattr(eff, attr) and eff.NAME in fx]
+
+
+def post_passes(desc):
+    """The screen-space post passes of a SceneDesc: [(module, plain settings)] in the order of ALL."""
+    return scene_parts(desc, "post_gpu")
+
+
+def background_parts(desc):
+    """Scene-scope parts implementing the background hook: [(module, plain)] in the order of ALL."""
+    return [(e, st) for e, st in scene_parts(desc, "reference_background") if "background" in hooks_of(e)]

@@ -21,6 +21,20 @@ Exactness: box sums are exact uint32 (docs/sat.md). The bit depth is chosen from
 (octants: ``s^3``, 1 box: ``(2s)^3``) with ``sat.choose_bits``; ``quantization(item, plain)`` reports the
 resulting step in data units. GPU: the numpy table is uploaded bit-exactly as R32UI (``usampler3D u_dsat``).
 
+Two evaluations (setting ``evaluation``):
+- **Occlusion volume** (default): occ at every voxel centre ``v`` with voxel-centred octants ``[v - s, v + 1)`` /
+  ``[v, v + s + 1)`` per axis (``voxel_boxes``: (s+1)^3 voxels, overlapping at v), computed **on the GPU** by a
+  compute pass (``gpu_shaders/effects/dsat_occ.comp.glsl``) from the table, only in bricks a shaded sample can
+  read (the occupancy bricks dilated by one brick), written into the gradient texture's w in place (or its own
+  R16F volume without precomputed gradients); shaded samples read it trilinearly (no fetch of its own with the
+  gradient texture). A TF edit re-runs the pass; nothing is uploaded.
+- **Per sample**: the 27-fetch octant lookup at the sample's split corner.
+
+Reference (numpy, ``reference_shade``): its own float64 summed-area table of the same quantised densities
+(exact for these integers), the boxes clamped to the volume, eq. 5.13 at the voxels the sample interpolates
+(occlusion volume, rounded to float16 as stored) or at the split corner (per sample). No array is shared with
+the GPU path.
+
 The vicinity size parameter is the edge of the whole vicinity in voxels (the thesis's "40 x 40 x 40"):
 ``s = size // 2``, so size 16 -> s = 8, octants 8^3, whole box 16^3.
 
@@ -30,22 +44,22 @@ axis), and the split sits within half a voxel of the sample in every direction.
 """
 from __future__ import annotations
 
-import time
-
 import numpy as np
 
-try:  # the reference/report functions are pure numpy; only the UI needs bpy
+try:  # the reference functions are pure numpy; only the UI needs bpy
     import bpy
     from bpy.props import BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty
 except ImportError:  # pragma: no cover
     bpy = None
 
 from . import sat
+from ..render import gpu_util
 
 NAME = "dsat"
 SCOPE = "volume"
 DEFINE = "USE_DSAT"
 MODES = ("DVR",)
+HOOKS = {"shade": "dsat_shade"}
 SAMPLERS = [("UINT_3D", "u_dsat")]
 OCC_SAMPLERS = [("FLOAT_3D", "u_dsat_occ")]
 OCC_DEFINE = "DSAT_OCC_VOLUME"
@@ -116,8 +130,10 @@ def draw(layout, settings):
     box.prop(settings, "evaluation")
     s = half_size(settings.size)
     try:
-        bits = bits_for({"size": settings.size, "octants": settings.vicinity == "OCTANTS"})
-        box.label(text=f"Exact {bits}-bit density table (largest box {largest_box(settings.size, settings.vicinity == 'OCTANTS')}^3, s = {s})")
+        vol, octs = settings.evaluation == "VOLUME", settings.vicinity == "OCTANTS"
+        bits = bits_for({"size": settings.size, "octants": octs, "volume": vol})
+        box.label(text=f"Exact {bits}-bit density table (largest box {largest_box(settings.size, octs, vol)}^3, "
+                       f"s = {s})")
     except Exception as e:  # noqa: BLE001 - shown to the user
         box.label(text=str(e), icon="ERROR")
 
@@ -173,19 +189,22 @@ def quantization(item, plain) -> dict:
             "largest_box": e ** 3, "max_box_voxels": sat.max_box_voxels(bits), "half_size": half_size(plain["size"])}
 
 
-def _build_table(array, vmin, vmax, bits):
-    if not vmax > vmin:
-        q = np.zeros(array.shape, np.uint32)
-    else:
-        q, _ = sat.quantize_densities(array, vmin, vmax, bits)
-    return sat.sat3d_uint32(q)
+def quantized(item, bits):
+    """The densities quantised to ``bits`` bits (uint32; zeros for a constant volume), cached per volume."""
+    from ..render import derived
+    vmin, vmax = derived.value_range(item)
+
+    def build():
+        if not vmax > vmin:
+            return np.zeros(item.array.shape, np.uint32)
+        return sat.quantize_densities(item.array, vmin, vmax, bits)[0]
+    return derived.cached(("dsat_q", item.key, int(bits)), build)
 
 
 def table(item, bits):
-    """The exclusive uint32 density SAT (nz+1, ny+1, nx+1), cached by (volume key, bits) only."""
+    """The exclusive uint32 density SAT (nz+1, ny+1, nx+1) the GPU reads, cached by (volume key, bits) only."""
     from ..render import derived
-    vmin, vmax = derived.value_range(item)
-    return derived.cached(("dsat", item.key, int(bits)), lambda: _build_table(item.array, vmin, vmax, bits))
+    return derived.cached(("dsat", item.key, int(bits)), lambda: sat.sat3d_uint32(quantized(item, bits)))
 
 
 # ----------------------------------------------------------------------------------------------- numpy model
@@ -220,10 +239,54 @@ def opacity_of(item, vn):
     return np.clip(np.interp(u, np.arange(n, dtype=np.float64), lut_a) * item.opacity_scale, 0.0, 1.0)
 
 
+def reference_table(item, bits):
+    """The reference's own float64 SAT of the quantised densities (exact: integers < 2^53), (n+1)^3."""
+    from ..render import derived
+
+    def build():
+        q = quantized(item, bits).astype(np.float64)
+        S = np.zeros(tuple(n + 1 for n in q.shape))
+        S[1:, 1:, 1:] = q.cumsum(0).cumsum(1).cumsum(2)
+        return S
+    return derived.cached(("dsat_ref", item.key, int(bits)), build)
+
+
+def _box_means(S, lo, hi):
+    """Mean of the quantised densities over half-open boxes (clamped to the volume) from a float64 SAT;
+    count 0 -> mean 0 (and the count is returned)."""
+    n = np.array(S.shape) - 1
+    lo = np.clip(lo, 0, n)
+    hi = np.clip(hi, lo, n)
+    tot = np.zeros(lo.shape[:-1])
+    for corner in range(8):
+        idx, sign = [], 1.0
+        for ax in range(3):
+            if corner >> ax & 1:
+                idx.append(hi[..., ax])
+            else:
+                idx.append(lo[..., ax])
+                sign = -sign
+        tot += sign * S[tuple(idx)]
+    cnt = np.prod(hi - lo, axis=-1)
+    return np.where(cnt > 0, tot / np.maximum(cnt, 1), 0.0), cnt
+
+
+def occlusion(item, plain, v_zyx, centred):
+    """occ (eq. 5.13, or the 1-box variant) at integer points (N, 3; z, y, x): voxel centres with voxel_boxes
+    (``centred``) or split corners with boxes. Reference arithmetic (float64 SAT)."""
+    bits = bits_for(dict(plain, volume=centred))
+    S = reference_table(item, bits)
+    s = half_size(plain["size"])
+    lo, hi = (voxel_boxes if centred else boxes)(v_zyx, s, plain.get("octants", True))
+    mean, cnt = _box_means(S, lo, hi)
+    a = np.where(cnt > 0, opacity_of(item, mean / float((1 << bits) - 1)), 0.0)
+    return np.sqrt(a.mean(axis=-1))
+
+
 def occlusion_at_voxels(item, plain, v_zyx, S=None, bits=None, centred=False):
-    """occ (eq. 5.13, or the 1-box variant) at integer split corners (N, 3) in (z, y, x) order (a sample p
-    has its corner at split_corner(p)); with ``centred``, at voxel centres with voxel_boxes."""
-    bits = bits_for(plain) if bits is None else bits
+    """occ from the uint32 table the GPU reads (``sat.box_sum3d``): the report's and tests' check of the table
+    against ``occlusion``'s float64 arithmetic."""
+    bits = bits_for(dict(plain, volume=centred)) if bits is None else bits
     S = table(item, bits) if S is None else S
     s = half_size(plain["size"])
     lo, hi = (voxel_boxes if centred else boxes)(v_zyx, s, plain.get("octants", True))
@@ -245,278 +308,179 @@ def smoothstep(e0, e1, x):
     return t * t * (3.0 - 2.0 * t)
 
 
-def reference_shade(item, plain, col, p, alpha):
-    """numpy FAB_HOOK_SHADE: col (N, 3) shaded colours at points p (N, 3, x y z) with TF opacities alpha (N,)."""
+def _trilinear_corners(p_xyz, dims_xyz):
+    """The 8 voxels (z, y, x) and weights a clamp-to-edge trilinear read at p uses: (idx (N, 8, 3), w (N, 8))."""
+    p = np.asarray(p_xyz, np.float64)
+    n = np.asarray(dims_xyz)
+    f = np.clip(p, 0.0, n - 1.0)
+    i0 = np.minimum(np.floor(f).astype(np.int64), np.maximum(n - 2, 0))
+    w1 = np.where(n > 1, f - i0, 0.0)
+    i0 = np.where(n > 1, i0, 0)
+    idx, wts = [], []
+    for dz in (0, 1):
+        for dy in (0, 1):
+            for dx in (0, 1):
+                d = np.array([dx, dy, dz])
+                q = np.minimum(i0 + d, n - 1)
+                w = np.prod(np.where(d == 1, w1, 1.0 - w1), axis=-1)
+                idx.append(q[:, ::-1])
+                wts.append(w)
+    return np.stack(idx, axis=1), np.stack(wts, axis=1)
+
+
+def reference_shade(item, plain, col, s):
+    """numpy shade hook: col (N, 3) shaded colours at samples s (RefSample)."""
     col = np.array(col, np.float64, copy=True)
     if len(col) == 0:
         return col
-    mask = np.ones(len(col), bool) if plain.get("all_samples") else (np.asarray(alpha) > plain["min_opacity"])
+    alpha = s.tf[:, 3]
+    mask = np.ones(len(col), bool) if plain.get("all_samples") else (alpha > plain["min_opacity"])
     if not mask.any():
         return col
-    if plain.get("volume"):
-        from ..render.reference import trilinear
-        _key, occ_vox = occlusion_voxels(item, plain)
-        occ = trilinear(occ_vox.astype(np.float64), p[mask])
+    if plain.get("volume"):  # the occlusion volume: exact occ at the 8 voxels read, float16 as stored, trilinear
+        nz, ny, nx = item.array.shape
+        idx, w = _trilinear_corners(s.p[mask], (nx, ny, nz))
+        occ_v = occlusion(item, plain, idx.reshape(-1, 3), centred=True).reshape(idx.shape[:2])
+        occ = np.sum(w * occ_v.astype(np.float16).astype(np.float64), axis=1)
     else:
-        occ = occlusion_at_voxels(item, plain, split_corner(p[mask]))
+        occ = occlusion(item, plain, split_corner(s.p[mask]), centred=False)
     dark = smoothstep(plain["min_dark"], 0.99, occ)
     col[mask] = np.maximum(col[mask] - dark[:, None] * np.asarray(plain["color"], np.float64)[None], 0.0)
     return col
 
 
-# ----------------------------------------------------------------------------------------------- occlusion volume
-def _candidate_corners(item, plain):
-    """Split corners c (0..n per axis) that a sample with TF opacity > min_opacity can have (conservative):
-    a sample in the cell below corner c interpolates the voxels {c-1, c}^3, so its density lies in their
-    [min, max]; the corner is kept when some LUT entry over that range (with LUT interpolation) is opaque."""
-    from ..render import derived
-    from ..render.desc import tf_mapping
-    q = derived.density_unorm16(item)
-    if plain.get("all_samples"):
-        return np.ones(tuple(n + 1 for n in q.shape), bool)
-    lo = hi = np.pad(q, 1, mode="edge")
-    for ax in range(3):  # pairwise min/max along each axis: padded index i and i+1 = voxels c-1 and c
-        n = lo.shape[ax]
-        a0 = [slice(None)] * 3
-        a1 = [slice(None)] * 3
-        a0[ax], a1[ax] = slice(0, n - 1), slice(1, n)
-        lo = np.minimum(lo[tuple(a0)], lo[tuple(a1)])
-        hi = np.maximum(hi[tuple(a0)], hi[tuple(a1)])
-    vmin, vmax = derived.value_range(item)
-    s_, o_ = tf_mapping(vmin, vmax, item.window)
-    lut_a = np.clip(np.asarray(item.lut[:, 3], np.float64) * item.opacity_scale, 0, 1)
-    n = len(lut_a)
-    # LUT entry range per unorm16 value, as 65536-entry tables (the mapping is monotonic, either direction)
-    x = np.clip(np.arange(65536) / 65535.0 * s_ + o_, 0, 1) * (n - 1)
-    f_lo = np.clip(np.floor(x) - 1, 0, n - 1).astype(np.int32)
-    f_hi = np.clip(np.ceil(x) + 1, 0, n - 1).astype(np.int32)
-    i0 = np.minimum(f_lo[lo], f_lo[hi])
-    i1 = np.maximum(f_hi[lo], f_hi[hi])
-    cnt = np.concatenate([[0], np.cumsum(lut_a > plain["min_opacity"])]).astype(np.int32)
-    return (cnt[i1 + 1] - cnt[i0]) > 0
+# ----------------------------------------------------------------------------------------------- GPU
+OCC_BRICK = 8  # the compute pass's work group: one occupancy brick (render/derived.ESS_BRICK)
+stats = {"occ_passes": 0}
 
 
-def occlusion_voxels(item, plain, chunk=1 << 20):
-    """occ (eq. 5.13 with voxel_boxes) at every voxel a shaded sample interpolates from, float16 values in a
-    float32 array (nz, ny, nx); 0 elsewhere. Shaded samples read it trilinearly (from the gradient texture's w,
-    or its own R16F texture), so it is smooth where the per-sample lookup is constant per voxel cell. Depends on
-    the voxels, bits, vicinity and the TF (LUT alpha, window, opacity scale, threshold): rebuilt on TF changes,
-    the density table never."""
-    from ..render import derived
+def occlusion_key(item, plain):
+    """What the occlusion volume depends on: the voxels, bits, vicinity and the TF (LUT alpha, window, opacity)."""
     lut_a = np.asarray(item.lut[:, 3], np.float64)
-    key = ("dsat_occ", item.key, bits_for(plain), half_size(plain["size"]), bool(plain.get("octants", True)),
-           bool(plain.get("all_samples")), float(plain["min_opacity"]), hash(lut_a.tobytes()),
-           tuple(item.window), float(item.opacity_scale))
+    return ("dsat_occ", item.key, bits_for(dict(plain, volume=True)), half_size(plain["size"]),
+            bool(plain.get("octants", True)), hash(lut_a.tobytes()), tuple(item.window), float(item.opacity_scale))
 
-    def build():
-        for k in [k for k in derived._cache if k[:2] == ("dsat_occ", item.key)]:
-            del derived._cache[k]  # a TF edit supersedes the volume of the previous TF
-        cells = _candidate_corners(item, plain)  # cell c holds voxels {c-1, c}^3 per axis
-        nz, ny, nx = item.array.shape
-        need = np.zeros((nz, ny, nx), bool)      # voxel v is read by cells c in {v, v+1}^3
-        for dz in (0, 1):
-            for dy in (0, 1):
-                for dx in (0, 1):
-                    need |= cells[dz:dz + nz, dy:dy + ny, dx:dx + nx]
-        occ = np.zeros((nz, ny, nx), np.float32)
-        idx = np.argwhere(need)
-        bits = bits_for(plain)
-        S = table(item, bits)
-        for a in range(0, len(idx), chunk):
-            v = idx[a:a + chunk]
-            occ[tuple(v.T)] = occlusion_at_voxels(item, plain, v, S=S, bits=bits, centred=True)
-        return occ.astype(np.float16).astype(np.float32)  # as the GPU stores it
-    return key, derived.cached(key, build)
+
+def needed_bricks(item):
+    """Occupancy bricks dilated by one brick: a voxel a shaded sample interpolates from lies in one of them
+    (a sample reads voxels within one voxel of it; its brick is occupied). uint8 (bz, by, bx)."""
+    from ..render import derived
+    occ = derived.occupancy(item, derived.ESS_BRICK) > 0
+    p = np.pad(occ, 1)
+    out = np.zeros_like(occ)
+    bz, by, bx = occ.shape
+    for dz in range(3):
+        for dy in range(3):
+            for dx in range(3):
+                out |= p[dz:dz + bz, dy:dy + by, dx:dx + bx]
+    return out.astype(np.uint8)
+
+
+def _occ_shader(target_fmt, octants):
+    import gpu
+    from ..render import shaders
+    key = ("dsat_occ_comp", target_fmt, bool(octants))
+    cache = _occ_shaders
+    sh = cache.get(key)
+    if sh is not None:
+        return sh
+    info = gpu.types.GPUShaderCreateInfo()
+    info.local_group_size(OCC_BRICK, OCC_BRICK, OCC_BRICK)
+    if not octants:
+        info.define("DSAT_ONE_BOX", "1")
+    info.define("GRADIENT_W" if target_fmt == "RGBA16F" else "OWN_VOLUME", "1")
+    info.sampler(0, "UINT_3D", "u_dsat")
+    info.sampler(1, "FLOAT_2D", "u_lut")
+    info.sampler(2, "FLOAT_3D", "u_needed")
+    info.image(0, target_fmt, "FLOAT_3D", "occ_img", qualifiers={"READ", "WRITE"})
+    info.push_constant("IVEC3", "u_dims")
+    info.push_constant("INT", "u_half")
+    info.push_constant("FLOAT", "u_inv_levels")
+    info.push_constant("VEC4", "u_tf")  # scale, offset, opacity scale, LUT size
+    info.compute_source(shaders.load_source("effects/dsat_occ.comp.glsl"))
+    sh, err, log = shaders._capture_stderr(lambda: gpu.shader.create_from_info(info))
+    if err is not None:
+        raise RuntimeError(f"DSAT occlusion pass failed to compile: {log[-2000:]}")
+    cache[key] = sh
+    return sh
+
+
+_occ_shaders = {}
+
+
+def release():
+    _occ_shaders.clear()
+
+
+gpu_util.on_release(release)
+
+
+def fill_occlusion(item, plain, target):
+    """Run the compute pass: occ at every voxel of the needed bricks into ``target`` (the RGBA16F gradient
+    texture's w, in place, or an R16F volume)."""
+    import gpu
+    from ..render import derived, gpu_util
+    from ..render.desc import tf_mapping
+    bits = bits_for(dict(plain, volume=True))
+    S = table(item, bits)
+    tab = gpu_util.texture(("dsat", item.key, bits), lambda: sat.upload_uint32_texture_gpu(S), depth=S.shape[0])
+    need = needed_bricks(item)
+    need_tex = gpu_util.texture(("dsat_need", item.key, hash(need.tobytes())), lambda: gpu_util.texture_3d(need, "R8"),
+                                depth=need.shape[0], replaces=lambda k: k[:2] == ("dsat_need", item.key))
+    vmin, vmax = derived.value_range(item)
+    tfs, tfo = tf_mapping(vmin, vmax, item.window)
+    sh = _occ_shader(str(target.format), plain.get("octants", True))
+    nz, ny, nx = item.array.shape
+    sh.bind()
+    sh.uniform_sampler("u_dsat", tab)
+    sh.uniform_sampler("u_lut", gpu_util.lut_texture(item.lut))
+    sh.uniform_sampler("u_needed", need_tex)
+    sh.image("occ_img", target)
+    sh.uniform_int("u_dims", (nx, ny, nz))
+    sh.uniform_int("u_half", half_size(plain["size"]))
+    sh.uniform_float("u_inv_levels", 1.0 / float((1 << bits) - 1))
+    sh.uniform_float("u_tf", (tfs, tfo, float(item.opacity_scale), float(item.lut.shape[0])))
+    bz, by, bx = need.shape
+    gpu.compute.dispatch(sh, bx, by, bz)
+    stats["occ_passes"] += 1
 
 
 def gradient_w(item, plain):
-    """The occlusion volume rides in the gradient texture's w channel (gpu_raycast.gradient_texture)."""
-    return occlusion_voxels(item, plain) if plain.get("volume") else None
+    """The occlusion volume rides in the gradient texture's w: (key, fill(texture)) for gpu_raycast."""
+    if not plain.get("volume"):
+        return None
+    return occlusion_key(item, plain), lambda tex: fill_occlusion(item, plain, tex)
 
 
-# ----------------------------------------------------------------------------------------------- GPU
-def bind(shader, item, plain, set_uniform, texture_cache):
-    """Uniforms and the R32UI table (or the R32F occlusion volume) for one draw (inside the GPU context)."""
-    bits = bits_for(plain)
+def occlusion_texture(item, plain):
+    """The R16F occlusion volume of the variant without precomputed gradients (filled by the compute pass)."""
+    from ..render import gpu_util
+    key = occlusion_key(item, plain)
+    nz, ny, nx = item.array.shape
+
+    def make():
+        tex = gpu_util.texture_3d(np.zeros((nz, ny, nx), np.float32), "R16F")
+        fill_occlusion(item, plain, tex)
+        return tex
+    return gpu_util.texture(key, make, depth=nz, replaces=lambda k: k[:2] == ("dsat_occ", item.key) and k != key)
+
+
+def bind(shader, item, plain, view):
+    """Uniforms and the R32UI table (or the R16F occlusion volume) for one draw (inside the GPU context)."""
+    from ..render import gpu_util
+    bits = bits_for(plain)  # per-sample table (plain has volume False here)
+    gpu_util.set_uniform(shader, "u_dsat_min_opacity", float(plain["min_opacity"]))
+    gpu_util.set_uniform(shader, "u_dsat_min_dark", float(plain["min_dark"]))
+    gpu_util.set_uniform(shader, "u_dsat_color", tuple(float(c) for c in plain["color"]))
     if plain.get("volume"):
-        import gpu
-        set_uniform(shader, "u_dsat_min_opacity", float(plain["min_opacity"]))
-        set_uniform(shader, "u_dsat_min_dark", float(plain["min_dark"]))
-        set_uniform(shader, "u_dsat_color", tuple(float(c) for c in plain["color"]))
-        try:  # the variant without precomputed gradients reads its own R16F copy
+        try:  # the variant without precomputed gradients reads its own R16F volume
             shader.uniform_from_name("u_dsat_occ")
         except ValueError:
-            return  # in the gradient texture's w (bound by the core)
-        key, occ = occlusion_voxels(item, plain)
-        nz, ny, nx = occ.shape
-        tex = texture_cache(key, lambda: gpu.types.GPUTexture(
-            (nx, ny, nz), format="R16F", data=gpu.types.Buffer("FLOAT", occ.size, occ.ravel())), depth=nz,
-            replaces=lambda k: k[:2] == ("dsat_occ", item.key) and k != key)
-        shader.uniform_sampler("u_dsat_occ", tex)
+            return  # in the gradient texture's w (filled by the core through gradient_w)
+        shader.uniform_sampler("u_dsat_occ", occlusion_texture(item, plain))
         return
     S = table(item, bits)
-    tex = texture_cache(("dsat", item.key, bits), lambda: sat.upload_uint32_texture_gpu(S), depth=S.shape[0])
-    set_uniform(shader, "u_dsat_half", int(half_size(plain["size"])))
-    set_uniform(shader, "u_dsat_inv_levels", 1.0 / float((1 << bits) - 1))
-    set_uniform(shader, "u_dsat_min_opacity", float(plain["min_opacity"]))
-    set_uniform(shader, "u_dsat_min_dark", float(plain["min_dark"]))
-    set_uniform(shader, "u_dsat_color", tuple(float(c) for c in plain["color"]))
+    tex = gpu_util.texture(("dsat", item.key, bits), lambda: sat.upload_uint32_texture_gpu(S), depth=S.shape[0])
+    gpu_util.set_uniform(shader, "u_dsat_half", int(half_size(plain["size"])))
+    gpu_util.set_uniform(shader, "u_dsat_inv_levels", 1.0 / float((1 << bits) - 1))
     shader.uniform_sampler("u_dsat", tex)
-
-
-# ----------------------------------------------------------------------------------------------- ground truth
-# CT ramp over [-1000, 1500] HU used by the error report (and tests/test_dsat.py): soft tissue transparent,
-# contrast blood translucent, bone opaque.
-REPORT_RAMP = [(0.0, (0, 0, 0, 0)), (0.44, (0.9, 0.3, 0.25, 0.0)), (0.5, (0.9, 0.35, 0.3, 0.4)),
-               (0.56, (1.0, 0.9, 0.8, 0.7)), (0.7, (1.0, 0.95, 0.85, 1.0)), (1.0, (1, 1, 1, 1.0))]
-REPORT_WINDOW = (-1000.0, 1500.0)
-
-
-def _voxel_opacity(item):
-    """TF opacity of every voxel (its unorm16 density, as the ray caster classifies it): float64 (nz, ny, nx)."""
-    from ..render import derived
-    vn = derived.density_unorm16(item).astype(np.float64) / 65535.0
-    return opacity_of(item, vn)
-
-
-def surface_voxels(item, count, seed=0, min_opacity=0.1):
-    """Random (seeded) voxels (N, 3; z, y, x) on the boundary of the opaque structures: opacity > min_opacity
-    with at least one 6-neighbour at or below it."""
-    a = _voxel_opacity(item) > min_opacity
-    p = np.pad(a, 1, constant_values=False)
-    inner = np.ones_like(a)
-    for ax in range(3):
-        for d in (-1, 1):
-            inner &= np.roll(p, d, axis=ax)[1:-1, 1:-1, 1:-1]
-    idx = np.argwhere(a & ~inner)
-    rng = np.random.default_rng(seed)
-    if len(idx) > count:
-        idx = idx[rng.choice(len(idx), count, replace=False)]
-    return idx
-
-
-def mean_opacity_truth(item, v_zyx, s):
-    """Exact occlusion of the DSAT model's intent: occ = sqrt(mean over the vicinity box [v-s, v+s+1) of the
-    voxels' own TF opacities) -- opacity averaged, not density (float64 SAT of the opacities)."""
-    A = _voxel_opacity(item)
-    S = np.zeros(tuple(n + 1 for n in A.shape))
-    S[1:, 1:, 1:] = A.cumsum(0).cumsum(1).cumsum(2)
-    lo, hi = sat._clamp_boxes(A.shape, np.asarray(v_zyx) - s, np.asarray(v_zyx) + s + 1)
-    acc = np.zeros(len(lo))
-    for corner in range(8):
-        idx, sign = [], 1
-        for ax in range(3):
-            if corner >> ax & 1:
-                idx.append(hi[:, ax])
-            else:
-                idx.append(lo[:, ax])
-                sign = -sign
-        acc += sign * S[tuple(idx)]
-    n = np.prod(hi - lo, axis=-1)
-    return np.sqrt(np.clip(acc / np.maximum(n, 1), 0.0, 1.0))
-
-
-def _fibonacci_dirs(n, rng):
-    """n roughly uniform unit directions (spherical Fibonacci) under a random rotation; (n, 3) x y z."""
-    k = np.arange(n) + 0.5
-    phi = np.arccos(1 - 2 * k / n)
-    th = np.pi * (1 + 5 ** 0.5) * k
-    d = np.stack([np.cos(th) * np.sin(phi), np.sin(th) * np.sin(phi), np.cos(phi)], axis=-1)
-    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
-    return d @ q.T
-
-
-def sphere_ao_truth(item, v_zyx, radius, rays=64, step=0.5, seed=0, hemisphere=False):
-    """Monte-Carlo ambient occlusion (seeded): 1 - mean transmittance of ``rays`` rays from the voxel centre out to
-    ``radius`` voxels, marching the trilinear density with the ray caster's TF and opacity correction.
-
-    Full sphere by default (what DSAT's box measures: the structure itself occludes half of it). ``hemisphere``:
-    cosine-weighted over the outward hemisphere around -gradient (classic surface AO), starting 1 voxel out."""
-    from ..render import derived
-    from ..render.reference import opacity_correct, trilinear
-    rng = np.random.default_rng(seed)
-    vol = derived.density_unorm16(item).astype(np.float64) / 65535.0
-    P = np.asarray(v_zyx, np.float64)[:, ::-1]  # x y z
-    dirs = _fibonacci_dirs(rays, rng)
-    D = np.broadcast_to(dirs, (len(P), rays, 3)).copy()
-    w = np.ones((len(P), rays))
-    if hemisphere:
-        g = np.stack([trilinear(vol, P + e) - trilinear(vol, P - e) for e in np.eye(3)], axis=-1)
-        nrm = -g / np.maximum(np.linalg.norm(g, axis=-1, keepdims=True), 1e-12)
-        cos = np.einsum("prc,pc->pr", D, nrm)
-        D = np.where(cos[..., None] < 0, -D, D)  # fold onto the hemisphere
-        w = np.abs(cos)  # cosine weighting
-    T = np.ones((len(P), rays))
-    r0 = 1.0 if hemisphere else step * 0.5
-    for r in np.arange(r0, radius + 1e-9, step):
-        x = P[:, None, :] + r * D
-        a = opacity_of(item, trilinear(vol, x))
-        T *= 1.0 - opacity_correct(a, step)
-    return 1.0 - (w * T).sum(-1) / w.sum(-1)
-
-
-def report_item(n=64, seed=0):
-    """The torso phantom as a VolumeItem with REPORT_RAMP (needs the package's samples/ on sys.path)."""
-    from samples import phantoms
-    from .. import tf
-    from ..render.desc import VolumeItem
-    hu, _, aff, _ = phantoms.torso(n, seed=seed)
-    return VolumeItem(key=("ao_report_torso", n, seed), array=hu.astype(np.float32), index_to_world=aff,
-                      lut=tf.lut_from_stops(REPORT_RAMP), window=REPORT_WINDOW)
-
-
-def ao_report(item=None, sizes=(5, 10, 20, 40), points=1500, rays=64, seed=0):
-    """DSAT occlusion vs ground truth at `points` surface voxels, per vicinity size and 1 box / 8 octants.
-
-    Columns: bits and quantisation step (data units); MAE / max vs the exact mean-opacity truth
-    (``mean_opacity_truth``: what averaging densities approximates); MAE and Pearson r vs Monte-Carlo sphere AO
-    (``sphere_ao_truth`` with radius s) and r vs hemisphere AO; timings (numpy, per 1000 points) of DSAT,
-    the table build and the Monte-Carlo truth. Returns a list of dict rows."""
-    from ..render import derived
-    item = report_item() if item is None else item
-    v = surface_voxels(item, points, seed=seed)
-    rows = []
-    for size in sizes:
-        s = half_size(size)
-        t = time.perf_counter()
-        gt_mean = mean_opacity_truth(item, v, s)
-        t_mean = time.perf_counter() - t
-        t = time.perf_counter()
-        gt_sph = sphere_ao_truth(item, v, s, rays=rays, seed=seed)
-        t_sph = time.perf_counter() - t
-        gt_hemi = sphere_ao_truth(item, v, s, rays=rays, seed=seed, hemisphere=True)
-        for octants in (False, True):
-            plain = dict(DEFAULTS, size=size, octants=octants)
-            bits = bits_for(plain)
-            derived._cache.pop(("dsat", item.key, bits), None)
-            t = time.perf_counter()
-            S = table(item, bits)
-            t_build = time.perf_counter() - t
-            t = time.perf_counter()
-            occ = occlusion_at_voxels(item, plain, v + 1, S=S, bits=bits)  # corners of the voxel centres
-            t_dsat = time.perf_counter() - t
-            e = np.abs(occ - gt_mean)
-            q = quantization(item, plain)
-            rows.append({
-                "size": size, "half_size": s, "boxes": 8 if octants else 1, "bits": bits, "step": q["step"],
-                "points": len(v), "mae_mean_opacity": float(e.mean()), "max_mean_opacity": float(e.max()),
-                "mae_sphere": float(np.abs(occ - gt_sph).mean()),
-                "r_sphere": float(np.corrcoef(occ, gt_sph)[0, 1]) if occ.std() > 0 else float("nan"),
-                "r_hemisphere": float(np.corrcoef(occ, gt_hemi)[0, 1]) if occ.std() > 0 else float("nan"),
-                "ms_dsat_per_1k": 1e3 * t_dsat / len(v) * 1000, "s_build": t_build,
-                "ms_truth_mean_per_1k": 1e3 * t_mean / len(v) * 1000,
-                "ms_truth_sphere_per_1k": 1e3 * t_sph / len(v) * 1000, "rays": rays})
-    return rows
-
-
-def format_report(rows) -> str:
-    """Markdown table of ``ao_report`` rows."""
-    head = ("| vicinity | s | boxes | bits | step (HU) | MAE vs mean-opacity | max | MAE vs sphere AO | r sphere "
-            "| r hemisphere | DSAT ms/1k pts | build s | MC sphere ms/1k pts |")
-    lines = [head, "|" + "---|" * 13]
-    for r in rows:
-        lines.append(f"| {r['size']}^3 | {r['half_size']} | {r['boxes']} | {r['bits']} | {r['step']:.4f} | "
-                     f"{r['mae_mean_opacity']:.4f} | {r['max_mean_opacity']:.3f} | {r['mae_sphere']:.4f} | "
-                     f"{r['r_sphere']:.3f} | {r['r_hemisphere']:.3f} | {r['ms_dsat_per_1k']:.1f} | "
-                     f"{r['s_build']:.3f} | {r['ms_truth_sphere_per_1k']:.0f} |")
-    return "\n".join(lines)

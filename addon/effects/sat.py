@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import FabricaError
+from ..render import gpu_util
 
 #: The fewest quantisation bits we accept for densities (below that the quantisation error is visible).
 MIN_BITS = 8
@@ -244,6 +245,9 @@ _LOCAL = 64  # invocations per work group (lines scanned per group)
 def release():
     """Drop the compiled compute shaders (GPU objects must be freed before Blender's GPU backend goes)."""
     _SHADERS.clear()
+
+
+gpu_util.on_release(release)
 
 
 def _compute_shader(variant: str):

@@ -2,17 +2,19 @@
 
 Pipeline per view (docs/vom.md):
 
-1. **Pass 1, in the ray march** (``gpu_shaders/effects/vom.glsl``, only in variants with ``USE_VOM``, DVR only):
-   a third fragment output ``out_vom`` (RG32F) = (eye distance of the first sample where the accumulated
-   opacity reaches ``opacity`` -- default 0.95, "full opacity" --, coverage 1/0). Same units as the Depth pass.
-2. **VOM maps** (``vom_maps``, numpy, once per view after compositing): per pixel the nearest VOM sample over
-   all volumes; normalised to the thesis convention ``d = (far - z) / (far - near)`` (1 = nearest,
-   0 = farthest and background) with ``near``/``far`` the camera depths of the nearest and farthest corner of the
-   union of the VOM volumes' bounding boxes in this view (clamped to the camera's clip range); quantised to
-   16 bits ``dq = floor(d * 65535 + 0.5)``; coverage mask ``cov``.
-3. **VOM** = two exclusive uint32 2D SATs (``sat.sat2d_uint32`` layout) of ``dq`` and ``cov``, stacked as layers
-   1 and 2 of a (3, H+1, W+1) table (layer 0 zero). Built in numpy and uploaded bit-exactly, or on the GPU with
-   the compute scans (``sat.build_sat2d_layers_gpu``): setting ``sat_build``.
+1. **Pass 1, in the ray march** (``gpu_shaders/effects/vom.glsl``, only in variants with ``USE_VOM``, DVR only;
+   hooks ``composited`` and ``end``): a fragment output ``out_vom`` (RG32F) = (eye distance of the first sample
+   where the accumulated opacity reaches ``min(opacity, early termination)`` -- default 0.95, "full opacity" --,
+   coverage 1/0). Same units as the Depth pass.
+2. **VOM maps**, once per view: per pixel the nearest VOM sample over all volumes; normalised to the thesis
+   convention ``d = (far - z) / (far - near)`` (1 = nearest, 0 = farthest and background) with ``near``/``far``
+   the camera depths of the nearest and farthest corner of the union of the VOM volumes' bounding boxes in this
+   view (clamped to the camera's clip range); quantised to 16 bits ``dq = floor(d * 65535 + 0.5)``; coverage
+   ``cov``. GPU: a compute pass (``vom_maps.comp.glsl``) straight from the pass-1 textures into the table's
+   layers; reference: numpy (``vom_maps``).
+3. **VOM** = two exclusive uint32 2D SATs (``sat.sat2d_uint32`` layout) of ``dq`` and ``cov``, layers 1 and 2 of
+   a (3, H+1, W+1) table (layer 0 zero). GPU: the compute scans of ``sat_build.comp.glsl`` on that texture;
+   reference: numpy cumsums (``tables``).
 4. **Screen-space pass** (``gpu_shaders/effects/vom_post.frag.glsl``; numpy ``apply_numpy``): box of half-size
    ``(sx, sy)`` around each pixel, intersected with the image (mean over the pixels inside):
 
@@ -26,17 +28,19 @@ Pipeline per view (docs/vom.md):
    Blends are premultiplied towards an opaque colour, so with film transparency the halo adds alpha and the
    composited result over any background equals the opaque-film result.
 
-5. **Halo around one label** (setting ``label`` > 0; pass-1 variant ``USE_VOM_LABEL`` with the label volume as an
-   R16 unorm texture, nearest voxel by texelFetch; post define ``VOM_LABEL``): a fourth output ``out_vom_label``
-   = the label's VOM sample as if it were rendered alone (its samples composited on their own, depth where that
-   opacity reaches the threshold; rays stopped early by nearer structures march on over label samples only).
-   Normalised like ``dq`` into ``dql``/``covl``, SAT layers 3 and 4. Both halo kinds are replaced by one halo:
-   ``int = clamp(sum(dql) / N / 65535 * factor_halo)`` on every pixel the label does not cover, unless the full
-   VOM says a nearer structure covers it: ``cov and dq * sum(covl) > sum(dql)`` (exact uint, <= 65535 * 65537).
-   It is drawn over the background and over farther structures alike; AO is unchanged.
+5. **Halo around one label** (setting ``label`` > 0; pass-1 variant ``USE_VOM_LABEL``, reading the core's label
+   volume through ``FabSample.label``; post define ``VOM_LABEL``): a second output ``out_vom_label`` = the
+   label's VOM sample as if it were rendered alone (its samples composited on their own, depth where that
+   opacity reaches the threshold; rays stopped early by nearer structures march on over label samples only,
+   respecting the visibility chain). Normalised like ``dq`` into ``dql``/``covl``, SAT layers 3 and 4. Both halo
+   kinds are replaced by one halo: ``int = clamp(sum(dql) / N / 65535 * factor_halo)`` on every pixel the label
+   does not cover, unless the full VOM says a nearer structure covers it: ``cov and dq * sum(covl) > sum(dql)``
+   (exact uint, <= 65535 * 65537). It is drawn over the background and over farther structures alike.
 
 Exactness: 16-bit depth -> any box of <= 65537 pixels (256 x 256) is exact (docs/sat.md); the vicinity is
-checked against that bound (``check_vicinity``); the coverage table is exact for any image.
+checked against that bound (``check_vicinity``); the coverage table is exact for any image. The GPU maps are
+float32 and the reference's float64, so a depth on a rounding boundary may quantise one level apart.
+Up to MAX_VOLUMES volumes with VOM per frame.
 """
 from __future__ import annotations
 
@@ -46,33 +50,32 @@ import numpy as np
 
 try:  # the reference is pure numpy; only the UI needs bpy
     import bpy
-    from bpy.props import (BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty,
-                           IntVectorProperty)
+    from bpy.props import BoolProperty, FloatProperty, FloatVectorProperty, IntProperty, IntVectorProperty
 except ImportError:  # pragma: no cover
     bpy = None
 
 from . import sat
+from ..render import gpu_util
 
 NAME = "vom"
 SCOPE = "scene"
 DEFINE = "USE_VOM"
 MODES = ("DVR",)
-SAMPLERS = []
 PUSH = [("FLOAT", "u_vom_opacity")]
 OUTPUTS = [("VEC2", "out_vom", "RG32F")]  # (eye distance of the VOM sample, coverage)
-# Only in the label variant (setting ``label`` > 0, define USE_VOM_LABEL): the label volume (R16 unorm of the ids,
-# nearest voxel by texelFetch), the label id and a fourth output (first-hit eye distance of that label, coverage).
+# Only in the label variant (setting ``label`` > 0, define USE_VOM_LABEL): the label id and a second output
+# (first-hit eye distance of that label, coverage). The label volume is the core's (needs "labels").
 LABEL_DEFINE = "USE_VOM_LABEL"
-LABEL_SAMPLERS = [("FLOAT_3D", "u_vom_labels")]
 LABEL_PUSH = [("INT", "u_vom_label")]
 LABEL_OUTPUTS = [("VEC2", "out_vom_label", "RG32F")]
 MAX_LABEL = 65535
+MAX_VOLUMES = 8
 
 DEPTH_BITS = 16
 LEVELS = (1 << DEPTH_BITS) - 1
 BACKGROUND_DEPTH = 1.0e10  # = render.desc.BACKGROUND_DEPTH (not imported: keeps this module bpy-free)
 
-#: timings (s) of the last post_gpu call: maps, table, shade (incl. upload and read-back), total
+#: timings (s) of the last post_gpu call: maps + table, shade, total
 last_timing = {}
 
 if bpy is not None:
@@ -107,10 +110,6 @@ if bpy is not None:
                            description="Halos around this segmented structure only (label id of the imported "
                                        "label volume; 0 = all structures): its first-hit depth alone builds the "
                                        "halo, nearer structures occlude it (thesis 5.2)")
-        sat_build: EnumProperty(
-            name="VOM Build", default="NUMPY",
-            items=[("NUMPY", "CPU (numpy)", "Summed-area tables in numpy, uploaded bit-exactly"),
-                   ("GPU", "GPU (compute)", "Summed-area tables built with compute shaders")])
 
 
 def enabled(settings) -> bool:
@@ -123,13 +122,12 @@ def plain(settings) -> dict:
             "color_vic": tuple(float(c) for c in settings.color_vic),
             "halo_external": bool(settings.halo_external), "halo_internal": bool(settings.halo_internal),
             "factor_halo": float(settings.factor_halo), "color_halo": tuple(float(c) for c in settings.color_halo),
-            "halo_threshold": float(settings.halo_threshold), "sat_build": str(settings.sat_build),
-            "label": int(settings.label)}
+            "halo_threshold": float(settings.halo_threshold), "label": int(settings.label)}
 
 
 DEFAULTS = {"opacity": 0.95, "size": (21, 21), "ao": True, "factor_vic": 2.0, "color_vic": (0.0, 0.0, 0.0),
             "halo_external": False, "halo_internal": False, "factor_halo": 2.0, "color_halo": (0.25, 0.45, 1.0),
-            "halo_threshold": 0.05, "sat_build": "NUMPY", "label": 0}
+            "halo_threshold": 0.05, "label": 0}
 
 
 def draw(layout, settings):
@@ -156,7 +154,6 @@ def draw(layout, settings):
     row.active = settings.halo_internal and settings.label == 0
     row.prop(settings, "halo_threshold")
     sub.prop(settings, "label")
-    box.prop(settings, "sat_build")
     sx, sy = half_size(settings.size)
     n = (2 * sx + 1) * (2 * sy + 1)
     if n <= sat.max_box_voxels(DEPTH_BITS):
@@ -178,12 +175,18 @@ def defines(plain) -> dict:
     return d
 
 
+def needs(plain):
+    return {"labels"} if label_of(plain) > 0 else set()
+
+
+HOOKS = {"composited": "vom_composited", "end": "vom_end"}
+
+
 def variant_resources(attr, defines):
-    """SAMPLERS / PUSH / OUTPUTS of one pass-1 variant (gpu_raycast._variant_list): the label resources only in
-    the label variant."""
-    base = {"SAMPLERS": SAMPLERS, "PUSH": PUSH, "OUTPUTS": OUTPUTS}[attr]
+    """SAMPLERS / PUSH / OUTPUTS of one pass-1 variant: the label resources only in the label variant."""
+    base = {"SAMPLERS": [], "PUSH": PUSH, "OUTPUTS": OUTPUTS}[attr]
     if LABEL_DEFINE in defines:
-        return base + {"SAMPLERS": LABEL_SAMPLERS, "PUSH": LABEL_PUSH, "OUTPUTS": LABEL_OUTPUTS}[attr]
+        return base + {"SAMPLERS": [], "PUSH": LABEL_PUSH, "OUTPUTS": LABEL_OUTPUTS}[attr]
     return base
 
 
@@ -200,32 +203,14 @@ def post_defines(plain) -> dict:
     return d
 
 
-def labels_texture(item, texture_cache):
-    """The item's label volume as an R16 unorm texture of the ids (exact for ids <= 65535); a 1^3 zero texture
-    when the volume has no labels (then no sample matches a label > 0)."""
-    import gpu
-    from ..errors import FabricaError
-    from ..render.gpu_raycast import _buf
-    lab = item.labels
-    if lab is None:
-        return texture_cache(("vom_labels", None), lambda: gpu.types.GPUTexture((1, 1, 1), format="R16",
-                                                                             data=_buf(np.zeros(1))))
-    if lab.shape != item.array.shape:
-        raise FabricaError(f"label volume {lab.shape} does not match the density {item.array.shape}")
-
-    def make():
-        if lab.size and (int(lab.min()) < 0 or int(lab.max()) > MAX_LABEL):
-            raise FabricaError(f"label ids must lie in 0..{MAX_LABEL} for the VOM label halo")
-        nz, ny, nx = lab.shape
-        return gpu.types.GPUTexture((nx, ny, nz), format="R16", data=_buf(lab / np.float32(MAX_LABEL)))
-    return texture_cache(("vom_labels", item.key), make, depth=lab.shape[0])
-
-
-def bind(shader, item, plain, set_uniform, texture_cache):
-    set_uniform(shader, "u_vom_opacity", float(plain["opacity"]))
+def bind(shader, item, plain, view):
+    from ..render import gpu_util
+    gpu_util.set_uniform(shader, "u_vom_opacity", float(plain["opacity"]))
     if label_of(plain) > 0:
-        set_uniform(shader, "u_vom_label", label_of(plain))
-        shader.uniform_sampler("u_vom_labels", labels_texture(item, texture_cache))
+        if label_of(plain) > MAX_LABEL:
+            from ..errors import FabricaError
+            raise FabricaError(f"VOM halo label {label_of(plain)} is above the largest label id {MAX_LABEL}")
+        gpu_util.set_uniform(shader, "u_vom_label", label_of(plain), kind="int")
 
 
 # ----------------------------------------------------------------------------------------------- geometry
@@ -241,60 +226,78 @@ def check_vicinity(plain, width, height):
     sat.check_box((min(2 * sy + 1, height), min(2 * sx + 1, width)), DEPTH_BITS)
 
 
-def _vom_items(desc):
-    return [i for i, it in enumerate(desc.volumes) if NAME in (it.effects or {}) and it.mode in MODES]
+def vom_indices(volumes):
+    return [i for i, it in enumerate(volumes) if NAME in (it.effects or {}) and it.mode in MODES]
+
+
+def _clip_range(view):
+    """(near, far) camera depths of the view's clip planes (from its projection matrix)."""
+    P = np.asarray(view.proj_matrix, np.float64)
+    Pi = np.linalg.inv(P)
+    z = [Pi @ np.array([0.0, 0.0, s, 1.0]) for s in (-1.0, 1.0)]
+    return -z[0][2] / z[0][3], -z[1][2] / z[1][3]
 
 
 def depth_range(items, view):
     """(near, far): camera depths of the nearest / farthest bounding-box corner over ``items`` in ``view``,
-    clamped to the camera's clip range. Orthographic and perspective alike (depth = -z in camera space)."""
-    from ..render.desc import rays_for
+    clamped to the camera's clip range (the GPU path's: corners through view @ index_to_world)."""
     V = np.asarray(view.view_matrix, np.float64)
     zs = []
     for it in items:
         nz, ny, nx = it.array.shape
         c = np.array([[x, y, z, 1.0] for x in (-0.5, nx - 0.5) for y in (-0.5, ny - 0.5) for z in (-0.5, nz - 0.5)])
-        cam = (V @ np.asarray(it.index_to_world, np.float64) @ c.T).T
-        zs.append(-cam[:, 2])
+        zs.append(-(V @ np.asarray(it.index_to_world, np.float64) @ c.T)[2])
     if not zs:
         return 0.0, 1.0
-    r = rays_for(view, items[0].index_to_world)
-    near = max(float(np.min(zs)), r.near)
-    far = min(float(np.max(zs)), r.far)
+    cn, cf = _clip_range(view)
+    near = max(float(np.min(zs)), cn)
+    far = min(float(np.max(zs)), cf)
     if not far > near:
         far = near + 1e-6
     return near, far
 
 
-def vom_maps(desc, view, extras):
-    """Pass-1 outputs of all VOM volumes -> {'dq' uint32 (H, W), 'cov' uint32 0/1, 'd' float64 normalised,
-    'z' nearest eye distance, 'near', 'far'}. Volumes without the output (other modes) are uncovered."""
-    H, W = view.height, view.width
-    z = np.full((H, W), np.inf)
-    idx = _vom_items(desc)
-    for i in idx:
-        o = extras[i].get("out_vom") if i < len(extras) else None
-        if o is None:
-            continue
-        zi = np.where(o[..., 1] > 0.5, o[..., 0].astype(np.float64), np.inf)
-        z = np.minimum(z, zi)
-    cov = np.isfinite(z)
-    near, far = depth_range([desc.volumes[i] for i in idx], view)
+def reference_depth_range(items, view):
+    """The reference's own (near, far): each box corner's distance along the camera's viewing axis from the eye
+    (eye and axis from the camera's world matrix), clamped to the clip range."""
+    cam = np.linalg.inv(np.asarray(view.view_matrix, np.float64))
+    eye, fwd = cam[:3, 3], -cam[:3, 2] / np.linalg.norm(cam[:3, 2])
+    lo, hi = np.inf, -np.inf
+    for it in items:
+        nz, ny, nx = it.array.shape
+        M = np.asarray(it.index_to_world, np.float64)
+        for corner in range(8):
+            ijk = np.array([(nx, ny, nz)[a] - 0.5 if corner >> a & 1 else -0.5 for a in range(3)])
+            d = float(np.dot(M[:3, :3] @ ijk + M[:3, 3] - eye, fwd))
+            lo, hi = min(lo, d), max(hi, d)
+    if not np.isfinite(lo):
+        return 0.0, 1.0
+    cn, cf = _clip_range(view)
+    lo, hi = max(lo, cn), min(hi, cf)
+    return (lo, hi) if hi > lo else (lo, lo + 1e-6)
 
-    def normalise(z, cov):
+
+def vom_maps(frame, plain=None):
+    """Reference maps from a RefFrame's pass-1 outputs: {'dq' uint32 (H, W), 'cov' uint32 0/1, 'd' float64
+    normalised, 'z' nearest eye distance, 'near', 'far', 'dql', 'covl', 'dl'}. Volumes without the output
+    (other modes) are uncovered."""
+    W, H = frame.size
+    idx = vom_indices(frame.desc.volumes)
+    near, far = reference_depth_range([frame.desc.volumes[i] for i in idx], frame.view)
+
+    def nearest(name):
+        z = np.full((H, W), np.inf)
+        for i in idx:
+            o = frame.layers[i].outputs.get(name)
+            if o is not None:
+                z = np.minimum(z, np.where(o[..., 1] > 0.5, o[..., 0].astype(np.float64), np.inf))
+        cov = np.isfinite(z)
         d = np.where(cov, np.clip((far - np.where(cov, z, far)) / (far - near), 0.0, 1.0), 0.0)
-        return d, np.floor(d * LEVELS + 0.5).astype(np.uint32)
-    d, dq = normalise(z, cov)
+        return z, cov, d, np.floor(d * LEVELS + 0.5).astype(np.uint32)
+    z, cov, d, dq = nearest("out_vom")
     out = {"dq": dq, "cov": cov.astype(np.uint32), "d": d, "z": np.where(cov, z, BACKGROUND_DEPTH),
            "near": near, "far": far}
-    # label variant: the chosen label's first-hit depth over all VOM volumes, on the same depth scale
-    zl = np.full((H, W), np.inf)
-    for i in idx:
-        o = extras[i].get("out_vom_label") if i < len(extras) else None
-        if o is not None:
-            zl = np.minimum(zl, np.where(o[..., 1] > 0.5, o[..., 0].astype(np.float64), np.inf))
-    covl = np.isfinite(zl)
-    out["dl"], out["dql"] = normalise(zl, covl)
+    _zl, covl, out["dl"], out["dql"] = nearest("out_vom_label")
     out["covl"] = covl.astype(np.uint32)
     return out
 
@@ -379,20 +382,14 @@ def apply_numpy(rgba, dq, cov, plain, S=None, dql=None, covl=None):
     return C
 
 
-# numpy FAB_HOOK_COMPOSITED (reference.render_item)
-def _nearest_label(labels, p):
-    """Label id of the nearest voxel of index-space points p[..., (x, y, z)] (clamped), like texelFetch."""
-    nz, ny, nx = labels.shape
-    q = np.floor(p + 0.5).astype(np.int64)
-    return labels[np.clip(q[..., 2], 0, nz - 1), np.clip(q[..., 1], 0, ny - 1), np.clip(q[..., 0], 0, nx - 1)]
-
-
-def reference_begin(item, plain, settings, shape, geometry=None):
-    st = {"z": np.full(shape, BACKGROUND_DEPTH), "thr": min(float(plain["opacity"]), settings.early_termination)}
+# ----------------------------------------------------------------------------------------------- reference hooks
+def reference_begin(item, plain, settings, rays):
+    H, W = rays.t0.shape
+    st = {"z": np.full((H, W), BACKGROUND_DEPTH), "thr": min(float(plain["opacity"]), settings.early_termination),
+          "dlen": rays.dlen}
     if label_of(plain) > 0:
-        st.update(label=label_of(plain), labels=item.labels, geometry=geometry, ert=settings.early_termination,
-                  zl=np.full(shape, BACKGROUND_DEPTH), al=np.zeros(shape), A=np.zeros(shape),
-                  k=np.full(shape, -1, np.int64))
+        st.update(label=label_of(plain), item=item, ert=settings.early_termination, zl=np.full((H, W), BACKGROUND_DEPTH),
+                  al=np.zeros((H, W)), A=np.zeros((H, W)), k=np.full((H, W), -1, np.int64))
     return st
 
 
@@ -405,50 +402,60 @@ def _label_sample(state, hz, hy, a, t, dlen):
     return reach
 
 
-def reference_composited(state, hz, hy, t, A_new, dlen, p=None, a=None):
+def reference_composited(state, s, a, acc):
+    hz, hy = s.pixel
     z = state["z"]
+    A_new = acc[:, 3]
     first = (z[hz, hy] == BACKGROUND_DEPTH) & (A_new >= state["thr"])
-    z[hz[first], hy[first]] = t[first] / dlen[first]
-    if "label" in state and state["labels"] is not None:
-        g = state["geometry"]
+    z[hz[first], hy[first]] = s.t[first] / state["dlen"][hz[first], hy[first]]
+    if "label" in state:
         zl = state["zl"]
-        hitl = (zl[hz, hy] == BACKGROUND_DEPTH) & (_nearest_label(state["labels"], p) == state["label"])
-        _label_sample(state, hz[hitl], hy[hitl], a[hitl], t[hitl], dlen[hitl])
+        hitl = (zl[hz, hy] == BACKGROUND_DEPTH) & (s.label == state["label"])
+        _label_sample(state, hz[hitl], hy[hitl], a[hitl], s.t[hitl], state["dlen"][hz[hitl], hy[hitl]])
         state["A"][hz, hy] = A_new
-        state["k"][hz, hy] = np.rint((t - g["t0"][hz, hy]) / g["step"]).astype(np.int64)
+        state["k"][hz, hy] = s.k
 
 
-def _label_after_termination(state):
+def _label_after_termination(state, rays):
     """Rays stopped by early termination before the label's own opacity reached the threshold march on over
-    label samples only: the label's depth must not depend on what lies in front of it (gpu: vom_label_end)."""
-    from ..render.reference import opacity_correct, trilinear
-    g, zl = state["geometry"], state["zl"]
+    label samples only: the label's depth must not depend on what lies in front of it (GPU: vom_label_end)."""
+    from ..render import sampling as R
+    from ..render.desc import quantize_unorm16, tf_mapping
+    from ..render.labels import nearest_label
+    item = state["item"]
+    vmin, vmax = float(item.array.min()), float(item.array.max())
+    vol = quantize_unorm16(item.array, vmin, vmax).astype(np.float64) / 65535.0
+    tfs, tfo = tf_mapping(vmin, vmax, item.window)
+    lut = np.asarray(item.lut, np.float64)
+    zl = state["zl"]
     active = (zl == BACKGROUND_DEPTH) & (state["k"] >= 0) & (state["A"] > state["ert"])
     k = state["k"] + 1
-    active &= k < g["nsteps"]
+    nsteps = R.ray_steps(rays.t0, rays.t1, rays.step)
+    active &= k < nsteps
     while active.any():
         ii = np.nonzero(active)
-        t = g["t0"][ii] + k[ii] * g["step"]
-        p = g["o"][ii] + t[:, None] * g["dirn"][ii]
-        hit = _nearest_label(state["labels"], p) == state["label"]
+        t = rays.t0[ii] + k[ii] * rays.step
+        p = rays.o[ii] + t[:, None] * rays.dirn[ii]
+        lab = nearest_label(item.labels, p)
+        hit = (lab == state["label"]) & rays.visible(ii, p, t, lab)
         if hit.any():
-            ca = g["alpha"](trilinear(g["vol"], p[hit]))
+            ca = np.clip(R.lut_lookup(lut, R.trilinear(vol, p[hit]) * tfs + tfo)[:, 3] * item.opacity_scale, 0, 1)
             hit[hit] = ca > 0
             ca = ca[ca > 0]
         if hit.any():
             hz, hy = ii[0][hit], ii[1][hit]
-            reach = _label_sample(state, hz, hy, opacity_correct(ca, g["step"]), t[hit], g["dlen"][hz, hy])
+            reach = _label_sample(state, hz, hy, R.opacity_correct(ca, rays.oc[hz, hy]), t[hit], rays.dlen[hz, hy])
             active[hz[reach], hy[reach]] = False
         k += 1
-        active &= k < g["nsteps"]
+        active &= k < nsteps
 
 
-def reference_end(state):
+def reference_end(state, rays, acc, depth):
     z = state["z"]
     out = {"out_vom": np.stack([z, (z != BACKGROUND_DEPTH).astype(np.float64)], axis=-1).astype(np.float32)}
     if "label" in state:
-        if state["labels"] is not None and state["geometry"] is not None:
-            _label_after_termination(state)
+        if state["item"].labels is not None:
+            _label_after_termination(state, rays)
         zl = state["zl"]
         out["out_vom_label"] = np.stack([zl, (zl != BACKGROUND_DEPTH).astype(np.float64)], -1).astype(np.float32)
     return out
@@ -458,97 +465,116 @@ def _active(plain):
     return bool(plain.get("ao") or plain.get("halo_external") or plain.get("halo_internal"))
 
 
-def post_reference(desc, view, plain, rgba, depth, extras):
+def post_reference(frame, plain):
     if not _active(plain):
-        return rgba
-    check_vicinity(plain, view.width, view.height)
-    m = vom_maps(desc, view, extras)
-    return apply_numpy(rgba, m["dq"], m["cov"], plain, dql=m["dql"], covl=m["covl"]).astype(np.float32)
+        return
+    W, H = frame.size
+    check_vicinity(plain, W, H)
+    m = vom_maps(frame, plain)
+    frame.color = apply_numpy(frame.color, m["dq"], m["cov"], plain, dql=m["dql"], covl=m["covl"])
 
 
 # ----------------------------------------------------------------------------------------------- GPU
 _PUSH_POST = [("IVEC2", "u_vom_half"), ("FLOAT", "u_vom_factor_vic"), ("VEC3", "u_vom_color_vic"),
               ("FLOAT", "u_vom_factor_halo"), ("VEC3", "u_vom_color_halo"), ("INT", "u_vom_thr_q")]
+_maps_shaders = {}
 
 
-def post_shader(plain):
+def release():
+    _maps_shaders.clear()
+
+
+gpu_util.on_release(release)
+
+
+def _maps_shader(n, label):
+    """The maps compute pass for n volumes (one invocation per table texel (x, y) of (W+1) x (H+1))."""
     import gpu
-    from ..render import gpu_raycast, shaders
-    defs = post_defines(plain)
-    key = ("vom_post",) + tuple(sorted(defs.items()))
+    from ..render import shaders
+    key = (n, label)
+    sh = _maps_shaders.get(key)
+    if sh is not None:
+        return sh
+    info = gpu.types.GPUShaderCreateInfo()
+    info.local_group_size(16, 16, 1)
+    info.define("N_VOLUMES", str(n))
+    if label:
+        info.define("VOM_LABEL", "1")
+    slot = 0
+    for i in range(n):
+        info.sampler(slot, "FLOAT_2D", f"u_vom{i}")
+        slot += 1
+        if label:
+            info.sampler(slot, "FLOAT_2D", f"u_voml{i}")
+            slot += 1
+    info.image(0, "R32UI", "UINT_3D", "vom_img", qualifiers={"WRITE"})
+    info.push_constant("IVEC2", "u_size")
+    info.push_constant("VEC2", "u_range")  # near, far
+    src = shaders.load_source("effects/vom_maps.comp.glsl")
+    fetch = "".join(f"  VOM_TAKE(u_vom{i}, z)\n" for i in range(n))
+    fetchl = "".join(f"  VOM_TAKE(u_voml{i}, zl)\n" for i in range(n)) if label else ""
+    info.compute_source(src.replace("//@VOM_FETCH", fetch, 1).replace("//@VOM_FETCH_LABEL", fetchl, 1))
+    sh, err, log = shaders._capture_stderr(lambda: gpu.shader.create_from_info(info))
+    if err is not None:
+        raise RuntimeError(f"VOM maps pass failed to compile: {log[-2000:]}")
+    _maps_shaders[key] = sh
+    return sh
 
-    def make_info():
-        info = gpu.types.GPUShaderCreateInfo()
-        for k, v in sorted(defs.items()):
-            info.define(k, v)
-        for t, n in _PUSH_POST:
-            info.push_constant(t, n)
-        info.sampler(0, "FLOAT_2D", "u_color")
-        info.sampler(1, "UINT_3D", "u_vom")
-        info.vertex_in(0, "VEC2", "pos")
-        info.fragment_out(0, "VEC4", "out_color")
-        info.vertex_source(gpu_raycast._VERT)
-        info.fragment_source(shaders.load_source("effects/vom_post.frag.glsl"))
-        return info
-    return shaders.get_shader(key, make_info)
 
-
-def vom_texture_gpu(dq, cov, build="NUMPY", dql=None, covl=None):
-    """The VOM on the GPU: R32UI (W+1, H+1, 3 or 5) in the layout of ``tables`` (numpy build + bit-exact upload,
-    or the compute build)."""
-    layers = [dq, cov] + ([dql, covl] if dql is not None else [])
-    if build == "GPU":
-        return sat.build_sat2d_layers_gpu(np.stack(layers))
-    return sat.upload_uint32_texture_gpu(tables(*layers))
-
-
-def post_gpu(desc, view, plain, rgba, depth, extras):
-    """The screen-space pass on the GPU (inside the render's GPU context): composited rgba -> rgba."""
-    if not _active(plain):
-        return rgba
+def vom_table_gpu(frame, plain):
+    """The VOM on the GPU: R32UI (W+1, H+1, 3 or 5): the maps compute pass writes dq, cov (+ the label's) into
+    layers 1.. of the zero-padded table, then the compute scans along x and y."""
     import gpu
-    from ..render import gpu_raycast
-    t0 = time.perf_counter()
-    W, H = view.width, view.height
-    check_vicinity(plain, W, H)
-    m = vom_maps(desc, view, extras)
-    t1 = time.perf_counter()
+    from ..errors import FabricaError
+    idx = vom_indices(frame.desc.volumes)
+    if len(idx) > MAX_VOLUMES:
+        raise FabricaError(f"VOM takes at most {MAX_VOLUMES} volumes per frame ({len(idx)} have it)")
     lab = label_of(plain) > 0
-    tex = vom_texture_gpu(m["dq"], m["cov"], plain.get("sat_build", "NUMPY"), dql=m["dql"] if lab else None,
-                          covl=m["covl"] if lab else None)
-    t2 = time.perf_counter()
-    col = gpu.types.GPUTexture((W, H), format="RGBA32F", data=gpu_raycast._buf(rgba))
-    out = gpu.types.GPUTexture((W, H), format="RGBA32F")
-    fb = gpu.types.GPUFrameBuffer(color_slots=(out,))
-    sh = post_shader(plain)
+    W, H = frame.size
+    L = 5 if lab else 3
+    tex = gpu.types.GPUTexture((W + 1, H + 1, L), format="R32UI")
+    near, far = depth_range([frame.desc.volumes[i] for i in idx], frame.view)
+    sh = _maps_shader(len(idx), lab)
+    sh.bind()
+    for j, i in enumerate(idx):
+        sh.uniform_sampler(f"u_vom{j}", frame.layers[i].outputs["out_vom"])
+        if lab:
+            sh.uniform_sampler(f"u_voml{j}", frame.layers[i].outputs["out_vom_label"])
+    sh.image("vom_img", tex)
+    sh.uniform_int("u_size", (W, H))
+    sh.uniform_float("u_range", (near, far))
+    gpu.compute.dispatch(sh, (W + 1 + 15) // 16, (H + 1 + 15) // 16, 1)
+    sat._scan_gpu(tex, (L, H + 1, W + 1), axes=(0, 1))
+    return tex
+
+
+def post_gpu(frame, plain):
+    """The screen-space pass on the GPU: frame.color -> AO / halos."""
+    if not _active(plain):
+        return
+    from ..render import gpu_util, shaders
+    t0 = time.perf_counter()
+    W, H = frame.size
+    check_vicinity(plain, W, H)
+    tex = vom_table_gpu(frame, plain)
+    frame.extra["vom_table"] = tex
+    t1 = time.perf_counter()
+    sh = gpu_util.pass_shader("vom_post", shaders.load_source("effects/vom_post.frag.glsl"),
+                              [("FLOAT_2D", "u_color"), ("UINT_3D", "u_vom")], [("VEC4", "out_color")],
+                              push=_PUSH_POST, defines=post_defines(plain))
     sx, sy = half_size(plain["size"])
-    with fb.bind():
-        gpu.state.blend_set("NONE")
-        gpu.state.depth_test_set("NONE")
-        sh.bind()
-        vals = {"u_vom_half": (sx, sy), "u_vom_thr_q": int(round(plain["halo_threshold"] * LEVELS)),
-                "u_vom_factor_vic": float(plain["factor_vic"]), "u_vom_color_vic": tuple(plain["color_vic"]),
-                "u_vom_factor_halo": float(plain["factor_halo"]), "u_vom_color_halo": tuple(plain["color_halo"])}
-        for name, v in vals.items():
-            try:
-                if name in ("u_vom_half", "u_vom_thr_q"):
-                    sh.uniform_int(name, v)
-                else:
-                    sh.uniform_float(name, v)
-            except ValueError:
-                pass  # optimised out of this variant
-        sh.uniform_sampler("u_color", col)
-        sh.uniform_sampler("u_vom", tex)
-        gpu_raycast._fullscreen(sh).draw(sh)
-        buf = fb.read_color(0, 0, W, H, 4, 0, "FLOAT")
-    buf.dimensions = W * H * 4
-    res = np.asarray(buf, dtype=np.float32).reshape(H, W, 4)
-    t3 = time.perf_counter()
+    out = gpu_util.new_target(W, H, "RGBA32F")
+    gpu_util.draw_pass(sh, (out,), samplers={"u_color": frame.color, "u_vom": tex}, uniforms={
+        "u_vom_factor_vic": float(plain["factor_vic"]), "u_vom_color_vic": tuple(plain["color_vic"]),
+        "u_vom_factor_halo": float(plain["factor_halo"]), "u_vom_color_halo": tuple(plain["color_halo"])},
+        bind=lambda s: (gpu_util.set_uniform(s, "u_vom_half", (sx, sy), kind="int"),
+                        gpu_util.set_uniform(s, "u_vom_thr_q", int(round(plain["halo_threshold"] * LEVELS)))))
+    frame.color = out
+    t2 = time.perf_counter()
     last_timing.clear()
-    last_timing.update(maps=t1 - t0, table=t2 - t1, shade=t3 - t2, total=t3 - t0, build=plain.get("sat_build"))
-    return res
+    last_timing.update(table=t1 - t0, shade=t2 - t1, total=t2 - t0)
 
 
-def read_vom_texture_gpu(tex, H, W):
-    """Read the VOM texture back (3, H+1, W+1) uint32 (tests)."""
-    return sat.read_uint32_texture_gpu(tex, (3, H + 1, W + 1))
+def read_vom_texture_gpu(tex, H, W, layers=3):
+    """Read the VOM texture back (layers, H+1, W+1) uint32 (tests)."""
+    return sat.read_uint32_texture_gpu(tex, (layers, H + 1, W + 1))

@@ -165,6 +165,9 @@ def _reorient(arr, aff, like_aff):
     return np.ascontiguousarray(out.transpose(2, 1, 0))
 
 
+MAX_LABEL_ID = 65535  # = render.labels.MAX_ID (16-bit label texture)
+
+
 def read_labels(path, like, **kw) -> np.ndarray:
     """Read an integer label volume (NIfTI or NRRD) on the grid of ``like`` (a VolumeData).
 
@@ -201,8 +204,9 @@ def read_labels(path, like, **kw) -> np.ndarray:
                                "a label volume must hold integer label numbers")
     if arr.size:
         lo, hi = float(arr.min()), float(arr.max())
-        if lo < -2 ** 31 or hi > 2 ** 31 - 1:
-            raise FabricaError(f"{what}: label values {lo:g} .. {hi:g} do not fit 32-bit integers")
+        if lo < 0 or hi > MAX_LABEL_ID:
+            raise FabricaError(f"{what}: label values {lo:g} .. {hi:g}; Fabrica takes label ids 0 .. {MAX_LABEL_ID} "
+                               "(0 = no structure; the GPU label texture holds 16-bit ids): renumber the labels")
     like_aff = np.asarray(like.affine, dtype=np.float64)
     sp = np.linalg.norm(like_aff[:3, :3], axis=0)
     tol = 1e-3 * float(sp.max())

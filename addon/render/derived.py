@@ -15,6 +15,7 @@ import numpy as np
 
 from .desc import quantize_unorm16, tf_mapping
 
+ESS_BRICK = 8  # occupancy brick edge (voxels): empty-space skipping and the DSAT occlusion pass's work groups
 _cache: "OrderedDict[tuple, object]" = OrderedDict()
 BUDGET = 8 << 30  # bytes of derived arrays kept before the least recently used go (several volumes fit)
 stats = Counter()
@@ -41,6 +42,17 @@ def cached(key, build):
         _k, old = _cache.popitem(last=False)
         total -= _nbytes(old)
     return val
+
+
+def forget(key):
+    """Drop one cached entry (e.g. to time a rebuild)."""
+    _cache.pop(key, None)
+
+
+def drop(predicate):
+    """Drop every cached entry whose key satisfies ``predicate(key)`` (a newer build supersedes them)."""
+    for k in [k for k in _cache if predicate(k)]:
+        del _cache[k]
 
 
 def clear():

@@ -34,6 +34,7 @@ class RenderSettings:
     depth_opacity: float = 0.5
     seed: int = 0
     gradients: str = "AUTO"  # 'AUTO' | 'PRECOMPUTED' | 'ON_THE_FLY'
+    selection: bool = False  # write the selection buffer (first visible sample's position and label per pixel)
 
 
 GRADIENT_TEX_MAX_VOXELS = 2 ** 27  # 512^3: an RGBA16F gradient volume of 1 GiB; beyond that, on the fly
@@ -53,7 +54,7 @@ class VolumeItem:
     key: tuple                 # identity of the voxel data (path, mtime, size) or any hashable for tests
     array: np.ndarray          # float32 (nz, ny, nx) original units
     index_to_world: np.ndarray  # voxel centre index -> Blender world, 4x4 float64
-    lut: np.ndarray            # (N, 4) float64 RGBA; alpha = opacity per voxel-length step
+    lut: np.ndarray            # (N, 4) float64 RGBA; alpha = opacity per opacity reference length (mm)
     window: tuple              # (lo, hi) data values mapped to LUT positions 0 and 1
     opacity_scale: float = 1.0
     shading: bool = True
@@ -62,10 +63,36 @@ class VolumeItem:
     labels: np.ndarray | None = None
     effects: dict = field(default_factory=dict)  # effect NAME -> plain settings (dict)
     mode_params: dict = field(default_factory=dict)  # non-DVR mode parameters (see render/modes.py)
+    index_to_mm: np.ndarray | None = None  # voxel index -> scan millimetres (3x3 or 4x4); None: index_to_world
+    opacity_reference: float = 0.0  # mm of tissue the TF opacity is defined for; 0: the smallest spacing
+    labels_key: tuple | None = None  # identity of the label data (edits bump it); None: derived from key
+    label_style: dict = field(default_factory=dict)  # {"color": {id: (r, g, b, w)}, "hidden": [ids]}
 
     @property
     def value_range(self):
         return float(self.array.min()), float(self.array.max())
+
+
+def index_to_mm(item) -> np.ndarray:
+    """3x3 voxel index -> scan millimetres (the physical lengths opacity is defined in). Items built without it
+    (tests) take their index -> world matrix."""
+    m = item.index_to_mm if item.index_to_mm is not None else item.index_to_world
+    return np.asarray(m, dtype=np.float64)[:3, :3]
+
+
+def spacing_mm(item) -> np.ndarray:
+    """Voxel spacing (x, y, z) in mm: the lengths of the index axes."""
+    return np.linalg.norm(index_to_mm(item), axis=0)
+
+
+def opacity_reference_mm(item) -> float:
+    """The physical length the TF opacity is defined for: the item's setting, or its smallest spacing."""
+    ref = float(item.opacity_reference or 0.0)
+    if ref > 0 and np.isfinite(ref):
+        return ref
+    sp = spacing_mm(item)
+    sp = sp[np.isfinite(sp) & (sp > 0)]
+    return float(sp.min()) if sp.size else 1.0
 
 
 @dataclass

@@ -115,9 +115,7 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
         coarse = not getattr(self, "_settled", False)
         key = (view_key, coarse)
         if key != getattr(self, "_drawn_key", None):
-            rgba = draw_viewport_image(depsgraph, vm, pm, W, H, coarse=coarse)
-            self._drawn = gpu.types.GPUTexture((rgba.shape[1], rgba.shape[0]), format="RGBA16F",
-                                               data=gpu.types.Buffer("FLOAT", rgba.size, rgba.ravel()))
+            self._drawn = viewport_frame(depsgraph, vm, pm, W, H, coarse=coarse).color  # stays on the GPU
             self._drawn_key = key
         gpu.state.blend_set("ALPHA_PREMULT")
         self.bind_display_space_shader(depsgraph.scene)
@@ -127,8 +125,8 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
         gpu.state.blend_set("NONE")
 
 
-def draw_viewport_image(depsgraph, view_matrix, window_matrix, width, height, coarse=False):
-    """The viewport's image for given view matrices (also used by tests, into an offscreen).
+def viewport_frame(depsgraph, view_matrix, window_matrix, width, height, coarse=False):
+    """The viewport's frame (frame.Frame, on the GPU) for given view matrices.
 
     While navigating (coarse) it renders at 1/divider of the region's size (the caller scales it up when it
     draws) with half the viewport samples per voxel."""
@@ -140,8 +138,14 @@ def draw_viewport_image(depsgraph, view_matrix, window_matrix, width, height, co
     desc = snapshot.snapshot(None, depsgraph, views=[view])
     desc.settings = snapshot.render_settings(scene, viewport=True)
     spv = desc.settings.samples_per_voxel * (0.5 if coarse else 1.0)
-    rgba, _ = frame.render_view(desc, view, spv=spv)
-    return np.ascontiguousarray(rgba, dtype=np.float32)
+    return frame.render_frame(desc, view, spv=spv)
+
+
+def draw_viewport_image(depsgraph, view_matrix, window_matrix, width, height, coarse=False):
+    """The viewport's image read back (tests): float32 (H, W, 4), row 0 = bottom."""
+    from . import gpu_util
+    fr = viewport_frame(depsgraph, view_matrix, window_matrix, width, height, coarse=coarse)
+    return gpu_util.read(fr.color)
 
 
 def get_panels():

@@ -1,138 +1,80 @@
-"""The GPU path: textures for a VolumeItem, the ray-march shader variant, one full-screen draw per view.
+"""The GPU ray march: textures for a VolumeItem, the shader variant, one full-screen draw per volume and view.
 
+``march(item, view, settings)`` leaves its results on the GPU (a Layer of textures: colour, depth, the
+selection buffer and the effects' extra outputs); ``frame.render_view`` composites the layers and runs the
+screen-space passes. ``render_item`` (march + read-back) is for tests and benches.
 Must run where the gpu module may draw: inside RenderEngine.render()/view_draw() (bl_use_gpu_context).
 """
 from __future__ import annotations
 
-from collections import OrderedDict
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..errors import FabricaError
-from . import derived, modes, shaders
+from . import derived, gpu_util, hooks, labels, modes, shaders
 from .. import effects
-from .desc import BACKGROUND_DEPTH, rays_for, tf_mapping, use_gradient_texture
+from .desc import BACKGROUND_DEPTH, index_to_mm, opacity_reference_mm, rays_for, tf_mapping, use_gradient_texture
 
-ESS_BRICK = 8
-_tex_cache: "OrderedDict[tuple, tuple]" = OrderedDict()  # key -> (texture, bytes)
-TEX_BUDGET = 6 << 30  # bytes of cached textures before the least recently used go (several volumes fit)
-tex_uploads = 0
-_BPP = {"R8": 1, "R16": 2, "R16F": 2, "R32F": 4, "R32UI": 4, "RG32F": 8, "RGBA16F": 8, "RGBA32F": 16}
+ESS_BRICK = derived.ESS_BRICK
+lut_texture = gpu_util.lut_texture
 
 
-def _tex_bytes(t, depth=1):
-    return int(t.width) * int(t.height) * depth * _BPP.get(str(t.format), 4)
-
-
-def _texture(key, make, depth=1, replaces=None):
-    """Cached GPU texture. ``depth`` (slices) sizes it for the byte budget; ``replaces(k)`` marks older entries
-    that the new one supersedes (e.g. the same volume's gradient texture under an old TF), dropped at once."""
-    global tex_uploads
-    hit = _tex_cache.get(key)
-    if hit is not None:
-        _tex_cache.move_to_end(key)
-        return hit[0]
-    if replaces is not None:
-        for k in [k for k in _tex_cache if replaces(k)]:
-            del _tex_cache[k]
-    t = make()
-    tex_uploads += 1
-    _tex_cache[key] = (t, _tex_bytes(t, depth))
-    total = sum(b for _t, b in _tex_cache.values())
-    while total > TEX_BUDGET and len(_tex_cache) > 1:
-        _k, (_t, b) = _tex_cache.popitem(last=False)
-        total -= b
-    return t
-
-
-def clear():
-    _tex_cache.clear()
-
-
-def cached_texture_bytes():
-    return sum(b for _t, b in _tex_cache.values())
-
-
-def release():
-    """Drop every GPU object Fabrica holds (textures, batches, shaders). GPU objects must not outlive the GPU
-    context: freeing them during interpreter shutdown, after Blender's GPU backend is gone, crashes."""
-    _tex_cache.clear()
-    _batch.clear()
-    _ubo_keep.clear()
-    shaders.clear()
-    modes.release()
-    from ..effects import sat
-    sat.release()
-    for eff in effects.ALL:
-        if hasattr(eff, "release"):
-            eff.release()
-
-
-def _buf(a):
-    import gpu
-    a = np.ascontiguousarray(a, dtype=np.float32).ravel()
-    return gpu.types.Buffer("FLOAT", a.size, a)
-
-
-def check_texture_size(shape_zyx, what="the volume"):
-    """3D textures are limited per axis (GL_MAX_3D_TEXTURE_SIZE, typically 2048): say so instead of failing in
-    the driver."""
-    import gpu
-    try:
-        limit = int(gpu.capabilities.max_texture_size_3d_get())
-    except AttributeError:  # not exposed in this Blender: the common minimum of current GPUs
-        limit = 2048
-    if max(shape_zyx) > limit:
-        nz, ny, nx = shape_zyx
-        raise FabricaError(f"{what} is {nx} x {ny} x {nz} voxels; this GPU takes at most {limit} per axis "
-                           "for a 3D texture: crop or downsample the scan")
-
-
+# ----------------------------------------------------------------------------------------------- textures
 def density_texture(item):
-    import gpu
-
     def make():
         q = derived.density_unorm16(item)
-        check_texture_size(q.shape)
-        nz, ny, nx = q.shape
-        return gpu.types.GPUTexture((nx, ny, nz), format="R16", data=_buf(q / np.float32(65535.0)))
-    return _texture(("density", item.key), make, depth=item.array.shape[0])
+        gpu_util.check_texture_size(q.shape)
+        return gpu_util.texture_3d(q, "R16", scale=1.0 / 65535.0)
+    return gpu_util.texture(("density", item.key), make, depth=item.array.shape[0])
+
+
+_gradient_w = {}  # volume key -> (gradient texture, key of the scalar its w holds)
 
 
 def gradient_texture(item, w_source=None):
-    """RGBA16F central differences; w = 0, or an effect's voxel-centred scalar (``w_source = (key, array)``,
-    e.g. DSAT's occlusion volume) that then costs no fetch of its own."""
-    import gpu
-    wkey = None if w_source is None else w_source[0]
-
+    """RGBA16F central differences (w = 0 when uploaded). ``w_source = (key, fill)``: an effect's voxel-centred
+    scalar (DSAT's occlusion) that ``fill(texture)`` writes into w on the GPU, in place, whenever ``key``
+    changes (a TF edit); it then costs shaded samples no fetch of its own. Nothing is re-uploaded for it."""
     def make():
-        g = derived.gradient_half(item)
-        if w_source is not None:
-            g = g.copy()
-            g[..., 3] = np.asarray(w_source[1], np.float16)
-        nz, ny, nx, _ = g.shape
-        return gpu.types.GPUTexture((nx, ny, nz), format="RGBA16F", data=_buf(g))
-    return _texture(("gradient", item.key, wkey), make, depth=item.array.shape[0],
-                    # a new occlusion (TF edit) supersedes the old one; the plain gradients stay for when the
-                    # effect is switched off again (toggling must not re-upload)
-                    replaces=None if wkey is None else
-                    (lambda k: k[:2] == ("gradient", item.key) and k[2] is not None and k[2] != wkey))
+        return gpu_util.texture_3d(derived.gradient_half(item), "RGBA16F")
+    tex = gpu_util.texture(("gradient", item.key), make, depth=item.array.shape[0])
+    if w_source is not None:
+        wkey, fill = w_source
+        held = _gradient_w.get(item.key)
+        if held is None or held[0] is not tex or held[1] != wkey:
+            fill(tex)
+            _gradient_w[item.key] = (tex, wkey)
+    return tex
 
 
-def lut_texture(lut):
-    import gpu
-    lut = np.asarray(lut, dtype=np.float32)
-    return _texture(("lut", hash(lut.tobytes())),
-                    lambda: gpu.types.GPUTexture((lut.shape[0], 1), format="RGBA32F", data=_buf(lut)))
+@gpu_util.on_release
+def _forget_w():
+    _gradient_w.clear()
 
 
 def occupancy_texture(item):
-    import gpu
     occ = derived.occupancy(item, ESS_BRICK)
-    bz, by, bx = occ.shape
-    return _texture(("occ", item.key, hash(occ.tobytes())),
-                    lambda: gpu.types.GPUTexture((bx, by, bz), format="R8", data=_buf(occ)), depth=bz,
-                    replaces=lambda k: k[:2] == ("occ", item.key))
+    return gpu_util.texture(("occ", item.key, hash(occ.tobytes())), lambda: gpu_util.texture_3d(occ, "R8"),
+                            depth=occ.shape[0], replaces=lambda k: k[:2] == ("occ", item.key))
+
+
+# ----------------------------------------------------------------------------------------------- variant
+def parts(item):
+    """The effects active on the item for its mode: [(module, plain settings)] in registry order."""
+    return effects.active(item)
+
+
+def needs_labels(item, settings):
+    if item.labels is None:
+        return False
+    if labels.uses_color(item) or labels.uses_hide(item) or getattr(settings, "selection", False):
+        return True
+    return any("labels" in (e.needs(st) if hasattr(e, "needs") else ()) for e, st in parts(item))
+
+
+def label_rows(item):
+    """{row name: index} of the item's label table (core rows, then the effects' LABEL_ROWS)."""
+    return {n: i for i, n in enumerate(labels.table_rows(item, parts(item)))}
 
 
 def variant_defines(item, settings):
@@ -148,42 +90,82 @@ def variant_defines(item, settings):
         d["USE_JITTER"] = "1"
     if item.mode != "DVR":
         d.update(modes.defines(item, settings))
-    for eff, st in effects.active(item):
+    for eff, st in parts(item):
         d.update(eff.defines(st))
+    if needs_labels(item, settings):
+        d["USE_LABELS"] = "1"
+        if labels.uses_color(item) and item.mode == "DVR":
+            d["USE_LABEL_COLOR"] = "1"
+        if labels.uses_hide(item):
+            d["USE_LABEL_HIDE"] = "1"
+        rows = label_rows(item)
+        if "USE_LABEL_COLOR" in d or "USE_LABEL_HIDE" in d or len(rows) > len(labels.CORE_ROWS):
+            d["USE_LABEL_TABLE"] = "1"
+            d.update({f"LABEL_ROW_{n}": str(i) for n, i in rows.items()})
+    if getattr(settings, "selection", False):
+        d["USE_SELECTION"] = "1"
     return d
 
 
-_VERT = "void main() { gl_Position = vec4(pos, 0.0, 1.0); }"
+SELECTION_OUTPUTS = [("VEC4", "out_sel_pos", "RGBA32F"), ("FLOAT", "out_sel_label", "R32F")]
+
+
+def effect_resources(eff, attr, defines):
+    """An effect's SAMPLERS / PUSH / OUTPUTS for one variant: ``eff.variant_resources(attr, defines)`` when the
+    effect has it (resources that only some of its variants use), else the constant."""
+    f = getattr(eff, "variant_resources", None)
+    return list(f(attr, defines)) if f is not None else list(getattr(eff, attr, ()))
+
+
+def outputs(defines):
+    """Extra fragment outputs [(type, name, texture format)] of a variant (colour slots 2, ...): the selection
+    buffer, then the effects' in registry order."""
+    out = list(SELECTION_OUTPUTS) if "USE_SELECTION" in defines else []
+    return out + [o for e in effects.in_defines(defines) for o in effect_resources(e, "OUTPUTS", defines)]
+
+
+def core_samplers(defines):
+    s = [("FLOAT_3D", "u_density"), ("FLOAT_2D", "u_lut"), ("FLOAT_3D", "u_occupancy")]
+    if "USE_GRADIENT_TEX" in defines:
+        s.append(("FLOAT_3D", "u_gradient"))
+    if "USE_LABELS" in defines:
+        s.append(("FLOAT_3D", "u_labels"))
+    if "USE_LABEL_TABLE" in defines:
+        s.append(("FLOAT_2D", "u_label_table"))
+    return s
+
+
 # The core's uniforms live in one uniform buffer (std140, vec4/mat4 members only): push constants are
 # limited to 128 bytes on some backends. The GLSL keeps its u_* names through the aliases below.
 _CORE_STRUCT = """
 struct FabCore {
   vec4 O0; vec4 Ox; vec4 Oy; vec4 D0; vec4 Dx; vec4 Dy;
-  mat4 index_to_world; mat4 normal_matrix;
+  mat4 index_to_world; mat4 normal_matrix; mat4 index_to_mm;
   vec4 dims;      // xyz: volume dims, w: LUT size
   vec4 inv_dims;  // xyz: 1 / dims, w: step (voxels)
   vec4 viewport;  // xy: 1 / viewport size, zw: clip near / far (camera depth)
   vec4 tf;        // xy: TF scale / offset, z: opacity scale, w: early termination
   vec4 light;     // ambient, diffuse, specular, shininess
-  vec4 misc;      // x: depth opacity, y: seed
-  vec4 occ;       // xyz: occupancy brick grid dims
+  vec4 misc;      // x: depth opacity, y: seed, z: step / opacity reference length (mm), w: largest label id
+  vec4 occ;       // xyz: occupancy brick grid dims, w: label table: texture rows per table row
 };
 """
 _CORE_ALIASES = {
     "u_O0": "(u_core.O0)", "u_Ox": "(u_core.Ox)", "u_Oy": "(u_core.Oy)",
     "u_D0": "(u_core.D0)", "u_Dx": "(u_core.Dx)", "u_Dy": "(u_core.Dy)",
     "u_index_to_world": "(u_core.index_to_world)", "u_normal_matrix": "(u_core.normal_matrix)",
+    "u_index_to_mm": "(u_core.index_to_mm)",
     "u_dims": "(u_core.dims.xyz)", "u_lut_size": "(u_core.dims.w)", "u_inv_dims": "(u_core.inv_dims.xyz)",
     "u_step": "(u_core.inv_dims.w)", "u_inv_viewport": "(u_core.viewport.xy)", "u_clip": "(u_core.viewport.zw)",
     "u_tf": "(u_core.tf.xy)", "u_opacity_scale": "(u_core.tf.z)", "u_ert": "(u_core.tf.w)",
     "u_light": "(u_core.light)", "u_depth_opacity": "(u_core.misc.x)", "u_seed": "int(u_core.misc.y)",
-    "u_occ_dims": "ivec3(u_core.occ.xyz)",
+    "u_oc_scale": "(u_core.misc.z)", "u_label_max": "int(u_core.misc.w)",
+    "u_occ_dims": "ivec3(u_core.occ.xyz)", "u_label_rows": "int(u_core.occ.w)",
 }
 CORE_UBO_SLOT = 1
-_ubo_keep = []
 
 
-def core_uniforms(item, view, settings, spv, rays, occ_dims=(1, 1, 1)):
+def core_uniforms(item, view, settings, spv, rays, occ_dims=(1, 1, 1), label_table=(1, 0)):
     """The FabCore block as a flat float list (column-major matrices)."""
     vmin, vmax = derived.value_range(item)
     nz, ny, nx = item.array.shape
@@ -193,17 +175,32 @@ def core_uniforms(item, view, settings, spv, rays, occ_dims=(1, 1, 1)):
     nm[:3, :3] = np.linalg.inv(g3).T
     i2w = np.eye(4)
     i2w[:3, :3] = g3
+    i2mm = np.eye(4)
+    i2mm[:3, :3] = index_to_mm(item)
     vals = []
     for n in ("O0", "Ox", "Oy", "D0", "Dx", "Dy"):
         vals += [*getattr(rays, n), 0.0]
-    vals += list(i2w.T.ravel()) + list(nm.T.ravel())
+    vals += list(i2w.T.ravel()) + list(nm.T.ravel()) + list(i2mm.T.ravel())
     vals += [nx, ny, nz, item.lut.shape[0], 1.0 / nx, 1.0 / ny, 1.0 / nz, 1.0 / spv]
     vals += [1.0 / view.width, 1.0 / view.height, rays.near, rays.far]
     vals += [tfs, tfo, item.opacity_scale, settings.early_termination]
     vals += [settings.ambient, settings.diffuse, settings.specular, settings.shininess]
-    vals += [settings.depth_opacity, float(settings.seed), 0.0, 0.0]
-    vals += [*occ_dims, 0.0]
+    vals += [settings.depth_opacity, float(settings.seed), (1.0 / spv) / opacity_reference_mm(item),
+             float(label_table[1])]
+    vals += [*occ_dims, float(label_table[0])]
     return [float(v) for v in vals]
+
+
+def fragment_source(defines: dict) -> str:
+    """The template with the hook prototypes, the sources of the effects compiled into this variant and the
+    generated hook chains at its //@FAB_* lines."""
+    seen = {"common.glsl"}
+    fx = effects.in_defines(defines)
+    inc = "\n".join(effects.glsl_source(e, seen) for e in fx)
+    protos, chains = hooks.ray_hook_sources(fx, defines)
+    src = shaders.load_source("raycast.frag.glsl")
+    return (src.replace("//@FAB_PROTOTYPES", protos, 1).replace("//@FAB_EFFECTS", inc, 1)
+            .replace("//@FAB_CHAINS", chains, 1))
 
 
 def shader_for(defines: dict):
@@ -218,23 +215,19 @@ def shader_for(defines: dict):
             info.define(k, v)
         info.typedef_source(_CORE_STRUCT + ("" if "MODE_DVR" in defines else modes.STRUCT))
         info.uniform_buf(CORE_UBO_SLOT, "FabCore", "u_core")
-        info.sampler(0, "FLOAT_3D", "u_density")
-        info.sampler(1, "FLOAT_2D", "u_lut")
-        info.sampler(2, "FLOAT_3D", "u_occupancy")
-        if "USE_GRADIENT_TEX" in defines:
-            info.sampler(3, "FLOAT_3D", "u_gradient")
-        for slot, (typ, name) in enumerate((s for e in effects.in_defines(defines)
-                                            for s in _variant_list(e, "SAMPLERS", defines)), 4):
+        fx = effects.in_defines(defines)
+        samplers = core_samplers(defines) + [s for e in fx for s in effect_resources(e, "SAMPLERS", defines)]
+        for slot, (typ, name) in enumerate(samplers):
             info.sampler(slot, typ, name)
-        for e in effects.in_defines(defines):
-            for typ, name in _variant_list(e, "PUSH", defines):
+        for e in fx:
+            for typ, name in effect_resources(e, "PUSH", defines):
                 info.push_constant(typ, name)
         info.vertex_in(0, "VEC2", "pos")
         info.fragment_out(0, "VEC4", "out_color")
         info.fragment_out(1, "FLOAT", "out_depth")
-        for slot, (typ, name, _fmt) in enumerate(_effect_outputs(defines), 2):  # e.g. VOM depth + coverage
+        for slot, (typ, name, _fmt) in enumerate(outputs(defines), 2):
             info.fragment_out(slot, typ, name)
-        info.vertex_source(_VERT)
+        info.vertex_source(gpu_util.FULLSCREEN_VERT)
         if "MODE_DVR" not in defines:
             modes.declare(info)
         info.fragment_source(fragment_source(defines))
@@ -242,129 +235,65 @@ def shader_for(defines: dict):
     return shaders.get_shader(key, make_info)
 
 
-def _variant_list(eff, attr, defines):
-    """An effect's SAMPLERS / PUSH / OUTPUTS for one variant: ``eff.variant_resources(attr, defines)`` when the
-    effect has it (resources that only some of its variants use, e.g. VOM's label texture), else the constant."""
-    f = getattr(eff, "variant_resources", None)
-    return list(f(attr, defines)) if f is not None else list(getattr(eff, attr, ()))
+# ----------------------------------------------------------------------------------------------- march
+@dataclass
+class Layer:
+    """One volume's ray-march results for one view, on the GPU."""
+    item: object
+    color: object                       # RGBA32F premultiplied
+    depth: object                       # R32F camera depth (BACKGROUND_DEPTH where nothing was hit)
+    outputs: dict = field(default_factory=dict)  # output name -> texture (selection buffer, effects' outputs)
 
 
-def _effect_outputs(defines):
-    """Extra fragment outputs [(type, name, texture format)] of the effects compiled into a variant (slots 2...)."""
-    return [o for e in effects.in_defines(defines) for o in _variant_list(e, "OUTPUTS", defines)]
-
-
-def fragment_source(defines: dict) -> str:
-    """The template with the sources of the effects compiled into this variant at its //@FAB_EFFECTS line."""
-    seen = {"common.glsl"}
-    inc = "\n".join(shaders.load_source(f"effects/{e.NAME}.glsl", seen) for e in effects.in_defines(defines))
-    return shaders.load_source("raycast.frag.glsl").replace("//@FAB_EFFECTS", inc, 1)
-
-
-_batch = {}
-
-
-def _fullscreen(shader):
-    from gpu_extras.batch import batch_for_shader
-    b = _batch.get(id(shader))
-    if b is None:
-        b = batch_for_shader(shader, "TRIS", {"pos": [(-1, -1), (3, -1), (-1, 3)]})
-        _batch[id(shader)] = b
-    return b
-
-
-def _set(shader, name, value):
-    try:
-        if isinstance(value, int):
-            shader.uniform_int(name, value)
-        else:
-            shader.uniform_float(name, value)
-    except ValueError:
-        pass  # optimised out of this variant
-
-
-def render_item(item, view, settings, spv=None, extras=None):
-    """Ray-march one volume for one view. Returns (premultiplied RGBA (H,W,4) float32, depth (H,W)).
-
-    Effects with extra fragment outputs (``OUTPUTS``, e.g. VOM) write them to more colour targets; they are read
-    back into ``extras[name]`` (float32 (H, W[, C])) when a dict is given."""
+def march(item, view, settings, spv=None):
+    """Ray-march one volume for one view; results stay on the GPU (Layer)."""
     import gpu
     spv = settings.samples_per_voxel if spv is None else spv
     W, H = view.width, view.height
     defines = variant_defines(item, settings)
     sh = shader_for(defines)
+    labels.check(item)
     dens = density_texture(item)
-    lut = lut_texture(item.lut)
-    occ = occupancy_texture(item) if "USE_ESS" in defines else dens
     rays = rays_for(view, item.index_to_world)
-    col_tex = gpu.types.GPUTexture((W, H), format="RGBA32F")
-    dep_tex = gpu.types.GPUTexture((W, H), format="R32F")
-    outs = _effect_outputs(defines)
-    out_tex = [gpu.types.GPUTexture((W, H), format=fmt) for _t, _n, fmt in outs]
-    fb = gpu.types.GPUFrameBuffer(color_slots=(col_tex, dep_tex, *out_tex))
-    with fb.bind():
-        fb.clear(color=(0.0, 0.0, 0.0, 0.0))
-        gpu.state.blend_set("NONE")
-        gpu.state.depth_test_set("NONE")
-        sh.bind()
-        occ_dims = (1, 1, 1)
-        if "USE_ESS" in defines:
-            bz, by, bx = derived.occupancy(item, ESS_BRICK).shape
-            occ_dims = (bx, by, bz)
-        vals = core_uniforms(item, view, settings, spv, rays, occ_dims)
-        ubo = gpu.types.GPUUniformBuf(gpu.types.Buffer("FLOAT", len(vals), vals))
-        _ubo_keep[:] = [ubo]
-        sh.uniform_block("u_core", ubo)
+    outs = outputs(defines)
+    col_tex = gpu_util.new_target(W, H, "RGBA32F")
+    dep_tex = gpu_util.new_target(W, H, "R32F")
+    out_tex = [gpu_util.new_target(W, H, fmt) for _t, _n, fmt in outs]
+    occ_dims = (1, 1, 1)
+    if "USE_ESS" in defines:
+        bz, by, bx = derived.occupancy(item, ESS_BRICK).shape
+        occ_dims = (bx, by, bz)
+    samplers = {"u_density": dens, "u_lut": lut_texture(item.lut),
+                "u_occupancy": occupancy_texture(item) if "USE_ESS" in defines else dens}
+    table_info = (1, 0)
+    if "USE_LABELS" in defines:
+        samplers["u_labels"] = labels.labels_texture(item)
+    if "USE_LABEL_TABLE" in defines:
+        tex, rows, mx = labels.table_texture(item, parts(item))
+        samplers["u_label_table"] = tex
+        table_info = (rows, mx)
+    if "USE_GRADIENT_TEX" in defines:
+        w_src = next((w for w in (e.gradient_w(item, st) for e, st in parts(item) if hasattr(e, "gradient_w"))
+                      if w is not None), None)
+        samplers["u_gradient"] = gradient_texture(item, w_src)
+    vals = core_uniforms(item, view, settings, spv, rays, occ_dims, table_info)
+    ubo = gpu_util.keep(gpu.types.GPUUniformBuf(gpu.types.Buffer("FLOAT", len(vals), vals)))
+
+    def bind(shader):
+        shader.uniform_block("u_core", ubo)
         if item.mode != "DVR":
-            modes.bind(sh, item, view, settings, _set)
-        for eff, st in effects.active(item):
-            eff.bind(sh, item, st, _set, _texture)
-        sh.uniform_sampler("u_density", dens)
-        sh.uniform_sampler("u_lut", lut)
-        sh.uniform_sampler("u_occupancy", occ)
-        if "USE_GRADIENT_TEX" in defines:
-            w_src = next((w for w in (e.gradient_w(item, st) for e, st in effects.active(item)
-                                      if hasattr(e, "gradient_w")) if w is not None), None)
-            sh.uniform_sampler("u_gradient", gradient_texture(item, w_src))
-        _fullscreen(sh).draw(sh)
-        rgba = fb.read_color(0, 0, W, H, 4, 0, "FLOAT")
-        depth = fb.read_color(0, 0, W, H, 1, 1, "FLOAT")
-        for slot, (typ, name, _fmt) in enumerate(outs, 2):
-            nc = {"FLOAT": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4}[typ]
-            buf = fb.read_color(0, 0, W, H, nc, slot, "FLOAT")
-            buf.dimensions = W * H * nc
-            if extras is not None:
-                extras[name] = np.asarray(buf, dtype=np.float32).reshape((H, W, nc) if nc > 1 else (H, W))
-    rgba.dimensions = W * H * 4
-    depth.dimensions = W * H
-    return (np.asarray(rgba, dtype=np.float32).reshape(H, W, 4),
-            np.asarray(depth, dtype=np.float32).reshape(H, W))
+            modes.bind(shader, item, view, settings)
+        for eff, st in parts(item):
+            eff.bind(shader, item, st, view)
+    gpu_util.draw_pass(sh, (col_tex, dep_tex, *out_tex), samplers=samplers, bind=bind)
+    return Layer(item, col_tex, dep_tex, {name: t for (_t, name, _f), t in zip(outs, out_tex)})
 
 
-def volume_order(items, view):
-    """Front-to-back order of the volumes for a view: by the camera depth of each bounding-box centre.
-    (Per-pixel depth is no key: a translucent volume never reaching the Depth pass's opacity would go behind
-    everything.) Exact for volumes that do not overlap in depth; intersecting volumes are not interleaved."""
-    depths = []
-    for it in items:
-        nz, ny, nx = it.array.shape
-        c = np.asarray(it.index_to_world, np.float64) @ np.array([(nx - 1) / 2, (ny - 1) / 2, (nz - 1) / 2, 1.0])
-        depths.append(-(np.asarray(view.view_matrix, np.float64) @ c)[2])
-    return list(np.argsort(depths, kind="stable"))
-
-
-def composite(layers, background, film_transparent, order=None, size=None):
-    """Composite per-volume layers (rgba premultiplied, depth) front to back in ``order`` (default: as given),
-    then the background. ``size`` (H, W) is needed when there are no layers."""
-    H, W = layers[0][0].shape[:2] if layers else size
-    rgba = np.zeros((H, W, 4), np.float32)
-    depth = np.full((H, W), BACKGROUND_DEPTH, np.float32)
-    for i in (order if order is not None else range(len(layers))):
-        c, d = layers[i]
-        rgba += (1.0 - rgba[..., 3:4]) * c
-        depth = np.minimum(depth, d)
-    if not film_transparent:
-        bg = np.asarray(background[:3], np.float32)
-        rgba[..., :3] += (1.0 - rgba[..., 3:4]) * bg
-        rgba[..., 3] = 1.0
-    return rgba, depth
+def render_item(item, view, settings, spv=None, extras=None):
+    """Ray-march one volume and read it back: (premultiplied RGBA (H, W, 4) float32, depth (H, W)); the extra
+    outputs go into ``extras[name]`` (float32 (H, W[, C])) when a dict is given."""
+    layer = march(item, view, settings, spv)
+    if extras is not None:
+        for name, tex in layer.outputs.items():
+            extras[name] = gpu_util.read(tex)
+    return gpu_util.read(layer.color), gpu_util.read(layer.depth)

@@ -84,7 +84,6 @@ struct FabModeParams {
   vec4 p1;       // x: sphere weight, y: depth near, z: 1 / (far - near), w: material Lipschitz bound
 };
 """
-_ubo_keep = []  # keep the last uniform buffer alive until the draw has been issued
 
 
 def params(item) -> dict:
@@ -198,24 +197,22 @@ def _uniform_values(item, view):
     return vals
 
 
-def release():
-    """Drop the kept uniform buffer (GPU objects must not outlive the GPU context; gpu_raycast.release)."""
-    _ubo_keep.clear()
-
-
-def bind(shader, item, view, settings, set_uniform):
+def bind(shader, item, view, settings):
     """Set the mode's uniform buffer (the item's window and LUT are the core's u_tf / u_lut)."""
     import gpu
+    from . import gpu_util
     vals = _uniform_values(item, view)
-    ubo = gpu.types.GPUUniformBuf(gpu.types.Buffer("FLOAT", len(vals), [float(v) for v in vals]))
-    _ubo_keep[:] = [ubo]
+    ubo = gpu_util.keep(gpu.types.GPUUniformBuf(gpu.types.Buffer("FLOAT", len(vals), [float(v) for v in vals])))
     shader.uniform_block("u_mode", ubo)
 
 
 # ------------------------------------------------------------------------------------------ reference
-def reference_item(item, view, settings, spv=None):
-    """Numpy float64 reference for item.mode; returns (premultiplied RGBA (H, W, 4), depth (H, W))."""
-    from .reference import lut_lookup, opacity_correct, ray_geometry, ray_steps, trilinear
+def reference_item(item, view, settings, spv=None, extras=None):
+    """Numpy float64 reference for item.mode; returns (premultiplied RGBA (H, W, 4), depth (H, W)). The
+    interval and visibility chains and the label visibility apply like in DVR (reference.make_rays/visible)."""
+    from .. import effects
+    from .reference_core import make_rays, sample_labels, visible
+    from .sampling import lut_lookup, opacity_correct, ray_steps, trilinear
     mode = item.mode
     if mode not in MODES:
         raise NotImplementedError(f"no reference for mode {mode}")
@@ -225,12 +222,14 @@ def reference_item(item, view, settings, spv=None):
     vmin, vmax, (tfs, tfo) = _tf(item)
     vol = quantize_unorm16(item.array, vmin, vmax).astype(np.float64) / 65535.0
     lut = np.asarray(item.lut, dtype=np.float64)
-    o, dirn, dlen, t0, t1 = ray_geometry(item, view)
+    rays = make_rays(item, view, step)
+    o, dirn, dlen, t0, t1 = rays.o, rays.dirn, rays.dlen, rays.t0, rays.t1
     H, W = t0.shape
     G = np.asarray(item.index_to_world, dtype=np.float64)[:3, :3]
     nsteps = ray_steps(t0, t1, step)
-    hit_box = nsteps > 0
-
+    table = rays.table
+    parts = effects.active(item)
+    trackers = [(e, e.reference_begin(item, st, settings, rays)) for e, st in parts if hasattr(e, "reference_begin")]
     def classify(v):
         c = lut_lookup(lut, v * tfs + tfo)
         c[..., 3] = np.clip(c[..., 3] * item.opacity_scale, 0.0, 1.0)
@@ -248,12 +247,16 @@ def reference_item(item, view, settings, spv=None):
     acc = np.zeros((H, W, 4))
     imax = np.zeros((H, W))
     dset = np.zeros((H, W), bool)
-    active = hit_box.copy()
+    active = nsteps > 0
     k = 0
     while active.any():
         ii = np.nonzero(active)
         t = t0[ii] + k * step
         pt = o[ii] + t[:, None] * dirn[ii]
+        vis = visible(item, rays, ii, pt, t, sample_labels(item, pt), table)
+        if not vis.all():  # skipped samples: the rays go on with the visible ones only
+            ii = tuple(q[vis] for q in ii)
+            t, pt = t[vis], pt[vis]
         v = trilinear(vol, pt)
         mm = m[ii]
         stop = np.zeros(v.shape, bool)
@@ -275,7 +278,7 @@ def reference_item(item, view, settings, spv=None):
             matd[sel] = mat[upd]
         if mode == "MIDA":
             c = classify(v)
-            a = opacity_correct(c[:, 3], step)
+            a = opacity_correct(c[:, 3], rays.oc[ii])  # per reference length, like DVR
             I = np.clip(v * tfs + tfo, 0.0, 1.0)
             delta = np.maximum(I - imax[ii], 0.0)
             beta = 1.0 - delta * (1.0 + min(gamma, 0.0))
@@ -305,15 +308,16 @@ def reference_item(item, view, settings, spv=None):
         C = np.clip(C, 0.0, 1.0)
         return np.concatenate([C, C.max(axis=-1, keepdims=True)], axis=-1)
 
-    I = np.where(hit_box, np.clip(m * tfs + tfo, 0.0, 1.0), 0.0)
+    anys = (m < 1.5) if is_min else (m > -0.5)  # some visible sample on the ray
+    I = np.where(anys, np.clip(m * tfs + tfo, 0.0, 1.0), 0.0)
     depth = np.full((H, W), BACKGROUND_DEPTH)
+    tsel = tm  # the selection buffer's sample (fab_mode_selected)
     if mode in ("MIP", "MINIP", "LMIP"):
         out = output(colour(I))
-        out[~hit_box] = 0.0
+        out[~anys] = 0.0
         hit = out[..., 3] > 0
         depth[hit] = (tm / dlen)[hit]
-        return out, depth
-    if mode in ("DEMIP", "DEMIP_SPHERE"):
+    elif mode in ("DEMIP", "DEMIP_SPHERE"):
         dw = float(p["demip_weight"])
         near, far = depth_range(item, view)
         ws = np.linalg.norm(dirn @ G.T, axis=-1)
@@ -335,18 +339,34 @@ def reference_item(item, view, settings, spv=None):
         out = output(C)
         empty = ~(I > 0)
         out[empty] = 0.0
-        hit = ~empty
-        depth[hit] = (td / dlen)[hit]
-        return out, depth
-    # MIDA
-    if gamma > 0:
-        mip = output(colour(I))
-        acc = (1.0 - gamma) * acc + gamma * mip
-        late = ~dset & (mip[..., 3] > 0)
-        depth[late] = (tm / dlen)[late]
-    depth[dset] = (td / dlen)[dset]
-    acc[~hit_box] = 0.0
-    return acc, depth
+        depth[~empty] = (td / dlen)[~empty]
+        tsel = td
+    else:  # MIDA
+        out = acc
+        if gamma > 0:
+            mip = output(colour(I))
+            out = (1.0 - gamma) * acc + gamma * mip
+            late = ~dset & (mip[..., 3] > 0)
+            depth[late] = (tm / dlen)[late]
+        depth[dset] = (td / dlen)[dset]
+        out[~anys] = 0.0
+        tsel = np.where(dset, td, tm)
+    ex = {}
+    if getattr(settings, "selection", False):
+        covered = out[..., 3] > 0
+        ps = o + tsel[..., None] * dirn
+        pos = np.zeros((H, W, 4))
+        pos[..., 3] = BACKGROUND_DEPTH
+        pos[covered, :3] = ps[covered]
+        pos[covered, 3] = (tsel / dlen)[covered]
+        lab = np.full((H, W), -1.0)
+        lab[covered] = sample_labels(item, ps[covered])
+        ex["out_sel_pos"], ex["out_sel_label"] = pos.astype(np.float32), lab.astype(np.float32)
+    for eff, state in trackers:  # the end chain (after the selection, as on the GPU)
+        ex.update(eff.reference_end(state, rays, out, depth) or {})
+    if extras is not None:
+        extras.update(ex)
+    return out, depth
 
 
 # ------------------------------------------------------------------------------ colour-sphere legend
@@ -355,8 +375,8 @@ def legend_enabled(item) -> bool:
 
 
 def post_passes(item):
-    """Per-volume post passes of an item: [(gpu_fn, reference_fn)], each fn(item, view, rgba) -> rgba. Applied
-    by frame.render_view / reference.render after the scene's effect post passes, in the order of the volumes."""
+    """Per-volume post passes of an item: [(gpu_fn, reference_fn)], each fn(frame, item) replacing frame.color.
+    Applied by frame.render_frame / reference.render_frame after the scene's post passes, in volume order."""
     return [(legend_gpu, legend_reference)] if legend_enabled(item) else []
 
 
@@ -377,9 +397,10 @@ def legend_matrix(item, view):
     return sphere_rotation(item, view).T @ _camera_rotation(view)
 
 
-def legend_reference(item, view, rgba):
-    """The legend in numpy float64 over the premultiplied ``rgba`` (H, W, 4)."""
+def legend_reference(frame, item):
+    """The legend in numpy float64 over the frame's premultiplied colour (H, W, 4)."""
     p = params(item)
+    view, rgba = frame.view, frame.color
     H, W = rgba.shape[:2]
     cx, cy, r = legend_geometry(item, W, H)
     X, Y = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
@@ -397,52 +418,26 @@ def legend_reference(item, view, rgba):
     C = np.array(rgba, np.float64, copy=True)
     c = cov[..., None]
     C = (1.0 - c) * C + c * np.concatenate([col, np.ones((H, W, 1))], axis=-1)
-    return C.astype(np.float32)
+    frame.color = C
 
 
 _PUSH_LEGEND = [("MAT4", "u_leg_rot"), ("VEC4", "u_leg"), ("VEC4", "u_leg_front"), ("VEC4", "u_leg_back")]
 
 
-def legend_shader():
-    import gpu
-    from . import gpu_raycast, shaders
-
-    def make_info():
-        info = gpu.types.GPUShaderCreateInfo()
-        for t, n in _PUSH_LEGEND:
-            info.push_constant(t, n)
-        info.sampler(0, "FLOAT_2D", "u_color")
-        info.vertex_in(0, "VEC2", "pos")
-        info.fragment_out(0, "VEC4", "out_color")
-        info.vertex_source(gpu_raycast._VERT)
-        info.fragment_source(shaders.load_source("legend.frag.glsl"))
-        return info
-    return shaders.get_shader(("legend",), make_info)
-
-
-def legend_gpu(item, view, rgba):
-    """The legend on the GPU (inside the render's GPU context): a full-screen pass over the composited image."""
-    import gpu
-    from . import gpu_raycast
+def legend_gpu(frame, item):
+    """The legend on the GPU: a full-screen pass over the frame's colour texture."""
+    from . import gpu_util, shaders
     p = params(item)
-    H, W = rgba.shape[:2]
+    W, H = frame.size
     cx, cy, r = legend_geometry(item, W, H)
     M = np.eye(4)
-    M[:3, :3] = legend_matrix(item, view)
-    col = gpu.types.GPUTexture((W, H), format="RGBA32F", data=gpu_raycast._buf(rgba))
-    out = gpu.types.GPUTexture((W, H), format="RGBA32F")
-    fb = gpu.types.GPUFrameBuffer(color_slots=(out,))
-    sh = legend_shader()
-    with fb.bind():
-        gpu.state.blend_set("NONE")
-        gpu.state.depth_test_set("NONE")
-        sh.bind()
-        sh.uniform_float("u_leg_rot", [float(v) for v in M.T.ravel()])  # column-major
-        sh.uniform_float("u_leg", (cx, cy, r, LEGEND_AMBIENT))
-        sh.uniform_float("u_leg_front", (*map(float, p["sphere_front"]), 0.0))
-        sh.uniform_float("u_leg_back", (*map(float, p["sphere_back"]), 0.0))
-        sh.uniform_sampler("u_color", col)
-        gpu_raycast._fullscreen(sh).draw(sh)
-        buf = fb.read_color(0, 0, W, H, 4, 0, "FLOAT")
-    buf.dimensions = W * H * 4
-    return np.asarray(buf, dtype=np.float32).reshape(H, W, 4)
+    M[:3, :3] = legend_matrix(item, frame.view)
+    sh = gpu_util.pass_shader("legend", shaders.load_source("legend.frag.glsl"), [("FLOAT_2D", "u_color")],
+                              [("VEC4", "out_color")], push=_PUSH_LEGEND)
+    out = gpu_util.new_target(W, H, "RGBA32F")
+    gpu_util.draw_pass(sh, (out,), samplers={"u_color": frame.color}, uniforms={
+        "u_leg_rot": [float(v) for v in M.T.ravel()],  # column-major
+        "u_leg": (cx, cy, r, LEGEND_AMBIENT),
+        "u_leg_front": (*map(float, p["sphere_front"]), 0.0),
+        "u_leg_back": (*map(float, p["sphere_back"]), 0.0)})
+    frame.color = out

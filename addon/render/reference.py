@@ -1,102 +1,40 @@
 """Numpy reference of Fabrica's optical model, independent of the GLSL: float64, vectorised over pixels.
 
-Same description, same sample positions (t_k = t_enter + k * step, jitter off), same trilinear interpolation
-with clamp-to-edge on the unorm16-quantised density, same TF lookup (linear between LUT entries), the same
-opacity correction, Blinn-Phong headlight with central differences, front-to-back compositing and early ray
-termination. Empty-space skipping is not emulated: it must not change the result, and the tests check that.
+Same description, same sample positions (t_k = t0 + k * step, jitter off), same trilinear interpolation with
+clamp-to-edge on the unorm16-quantised density, same TF lookup (linear between LUT entries), opacity per
+reference length corrected by each step's physical length, Blinn-Phong headlight with central differences,
+front-to-back compositing, early ray termination, the hook chains (render/hooks.py) walked with the effects'
+numpy implementors, the composite of several volumes and the background, and the post passes. Empty-space
+skipping is not emulated: it must not change the result, and the tests check that.
+
+Written apart from the GPU path on purpose: the compositing of several volumes (transmittance products here,
+the 'over' recurrence on the GPU), the volume order (eye position and viewing direction here, camera-space z
+there) and the effects' maps are computed differently, so a mistake on either side shows up as a difference.
 """
 from __future__ import annotations
+
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from .. import effects
-from .desc import BACKGROUND_DEPTH, pixel_ndc, quantize_unorm16, rays_for, tf_mapping, use_gradient_texture
+from . import labels as labels_mod
+from . import modes
+from .desc import BACKGROUND_DEPTH, quantize_unorm16, tf_mapping, use_gradient_texture
+from .reference_core import RefRays, RefSample, label_table, make_rays, ray_geometry, sample_labels, visible  # noqa: F401
+from .sampling import box_intersect, gradient_volume, lut_lookup, opacity_correct, ray_steps, trilinear  # noqa: F401
 
 
-def trilinear(vol, p):
-    """Trilinear interpolation of vol[z, y, x] at index-space points p[..., (x, y, z)], clamp to edge
-    (texture() with CLAMP_TO_EDGE: coordinates outside [0, n-1] take the border value)."""
-    nz, ny, nx = vol.shape
-    out_shape = p.shape[:-1]
-    p = p.reshape(-1, 3)
-    res = np.zeros(p.shape[0])
-    idx = []
-    for c, n in enumerate((nx, ny, nz)):
-        f = np.clip(p[:, c], 0.0, n - 1.0)
-        i0 = np.minimum(np.floor(f).astype(np.int64), max(n - 2, 0))
-        w = f - i0
-        if n == 1:
-            i0 = np.zeros_like(i0)
-            w = np.zeros_like(w)
-        idx.append((i0, np.minimum(i0 + 1, n - 1), w))
-    (x0, x1, wx), (y0, y1, wy), (z0, z1, wz) = idx
-    for zi, wzv in ((z0, 1 - wz), (z1, wz)):
-        for yi, wyv in ((y0, 1 - wy), (y1, wy)):
-            for xi, wxv in ((x0, 1 - wx), (x1, wx)):
-                res += wzv * wyv * wxv * vol[zi, yi, xi]
-    return res.reshape(out_shape)
-
-
-def gradient_volume(vol, component):
-    """Edge-clamped central difference of vol[z, y, x] at voxel centres along x (0), y (1) or z (2)."""
-    ax = 2 - component
-    n = vol.shape[ax]
-    idx = np.arange(n)
-    return 0.5 * (np.take(vol, np.minimum(idx + 1, n - 1), axis=ax) - np.take(vol, np.maximum(idx - 1, 0), axis=ax))
-
-
-def lut_lookup(lut, x):
-    """Linear interpolation between LUT entries at positions x in [0, 1] (clamped)."""
-    n = lut.shape[0]
-    u = np.clip(x, 0.0, 1.0) * (n - 1)
-    grid = np.arange(n, dtype=np.float64)
-    return np.stack([np.interp(u, grid, lut[:, c]) for c in range(4)], axis=-1)
-
-
-def opacity_correct(a, step):
-    a = np.clip(a, 0.0, 1.0 - 1e-6)
-    return -np.expm1(step * np.log1p(-a))
-
-
-def box_intersect(o, d, lo, hi):
-    safe = np.where(np.abs(d) < 1e-12, np.where(d < 0, -1e-12, 1e-12), d)  # as the GLSL: no 0 * inf
-    inv = 1.0 / safe
-    ta = (lo - o) * inv
-    tb = (hi - o) * inv
-    tmin = np.minimum(ta, tb).max(axis=-1)
-    tmax = np.maximum(ta, tb).min(axis=-1)
-    return tmin, tmax
-
-
-def ray_geometry(item, view):
-    rays = rays_for(view, item.index_to_world)
-    X, Y = pixel_ndc(view.width, view.height)
-    o = rays.O0 + X[..., None] * rays.Ox + Y[..., None] * rays.Oy
-    d = rays.D0 + X[..., None] * rays.Dx + Y[..., None] * rays.Dy
-    dlen = np.linalg.norm(d, axis=-1)
-    dirn = d / dlen[..., None]
-    nz, ny, nx = item.array.shape
-    t0, t1 = box_intersect(o, dirn, np.full(3, -0.5), np.array([nx, ny, nz], float) - 0.5)
-    t0 = np.maximum(t0, rays.near * dlen)
-    t1 = np.minimum(t1, rays.far * dlen)
-    return o, dirn, dlen, t0, t1
-
-
-def ray_steps(t0, t1, step):
-    """Samples per ray, t_k = t0 + k*step <= t1 (the GLSL's nsteps); 0 for rays that miss the box."""
-    hit = np.isfinite(t0) & np.isfinite(t1) & (t0 <= t1)
-    span = np.where(hit, t1, 0.0) - np.where(hit, t0, 0.0)
-    return np.where(hit, np.floor(span / step) + 1, 0).astype(np.int64)
+def _selection_init(shape):
+    return np.zeros(shape + (4,)), np.full(shape, -1.0)
 
 
 def render_item(item, view, settings, spv=None, extras=None):
     """Returns (premultiplied RGBA (H, W, 4) float64, depth (H, W)); non-DVR modes go to modes.py.
 
-    Effects with extra ray-march outputs (``reference_begin``/``reference_composited``/``reference_end``, e.g.
-    VOM) put them into ``extras`` like the GPU path."""
+    Extra outputs (the selection buffer, the effects' reference_end results) go into ``extras``."""
     if item.mode != "DVR":
-        from . import modes
-        return modes.reference_item(item, view, settings, spv=spv)
+        return modes.reference_item(item, view, settings, spv=spv, extras=extras)
     spv = settings.samples_per_voxel if spv is None else spv
     step = 1.0 / spv
     vmin, vmax = float(item.array.min()), float(item.array.max())
@@ -106,38 +44,42 @@ def render_item(item, view, settings, spv=None, extras=None):
     gvol = None
     if item.shading and use_gradient_texture(item, settings):
         gvol = [gradient_volume(vol, c).astype(np.float16).astype(np.float64) for c in range(3)]
-    o, dirn, dlen, t0, t1 = ray_geometry(item, view)
-    H, W = t0.shape
-    g3 = np.asarray(item.index_to_world, dtype=np.float64)[:3, :3]
-    nmat = np.linalg.inv(g3).T
-    view_world = -(dirn @ g3.T)
-    view_world /= np.linalg.norm(view_world, axis=-1, keepdims=True)
+    rays = make_rays(item, view, step)
+    H, W = rays.t0.shape
+    nmat = np.linalg.inv(np.asarray(item.index_to_world, dtype=np.float64)[:3, :3]).T
     acc = np.zeros((H, W, 4))
     depth = np.full((H, W), BACKGROUND_DEPTH)
-    nsteps = ray_steps(t0, t1, step)
+    sel_pos, sel_label = _selection_init((H, W))
+    sel_pos[..., 3] = BACKGROUND_DEPTH
+    nsteps = ray_steps(rays.t0, rays.t1, step)
     active = nsteps > 0
     ka, kd, ks, sh = settings.ambient, settings.diffuse, settings.specular, settings.shininess
-    effect_hooks = [(e, st) for e, st in effects.active(item) if hasattr(e, "reference_shade")]
-    # what a tracker needs to march on after early termination (VOM's per-label depth)
-    geometry = {"o": o, "dirn": dirn, "dlen": dlen, "t0": t0, "nsteps": nsteps, "step": step, "vol": vol,
-                "alpha": lambda v: np.clip(lut_lookup(lut, v * tfs + tfo)[..., 3] * item.opacity_scale, 0.0, 1.0)}
-    trackers = [(e, e.reference_begin(item, st, settings, (H, W), geometry)) for e, st in effects.active(item)
-                if hasattr(e, "reference_begin")]
+    parts = effects.active(item)
+    shade_hooks = [(e, st) for e, st in parts if hasattr(e, "reference_shade")]
+    table = rays.table
+    colors = labels_mod.uses_color(item)
+    trackers = [(e, e.reference_begin(item, st, settings, rays)) for e, st in parts if hasattr(e, "reference_begin")]
     k = 0
     while active.any():
         ii = np.nonzero(active)
-        t = t0[ii] + k * step
-        p = o[ii] + t[:, None] * dirn[ii]
+        t = rays.t0[ii] + k * step
+        p = rays.o[ii] + t[:, None] * rays.dirn[ii]
+        lab = sample_labels(item, p)
+        vis = visible(item, rays, ii, p, t, lab, table)
         v = trilinear(vol, p)
         c = lut_lookup(lut, v * tfs + tfo)
-        a_raw = np.clip(c[:, 3] * item.opacity_scale, 0.0, 1.0)
-        hit = a_raw > 0
+        c[:, 3] = np.clip(c[:, 3] * item.opacity_scale, 0.0, 1.0)
+        if colors:
+            lc = labels_mod.reference_table_lookup(table, lab, labels_mod.ROW_COLOR)
+            c[:, :3] = c[:, :3] * (1.0 - lc[:, 3:4]) + lc[:, :3] * lc[:, 3:4]
+        hit = vis & (c[:, 3] > 0)
         if hit.any():
-            a = opacity_correct(a_raw[hit], step)
+            hz, hy = ii[0][hit], ii[1][hit]
+            a = opacity_correct(c[hit, 3], rays.oc[hz, hy])
             col = c[hit, :3]
+            ph = p[hit]
+            grad = np.zeros_like(ph)
             if item.shading:
-                ph = p[hit]
-                grad = np.empty_like(ph)
                 for ax in range(3):
                     if gvol is not None:  # the precomputed field, stored as float16 like the GPU's
                         grad[:, ax] = trilinear(gvol[ax], ph)
@@ -149,44 +91,128 @@ def render_item(item, view, settings, spv=None, extras=None):
                 l2 = np.sum(n * n, axis=-1)
                 ok = l2 > 1e-20
                 n[ok] /= np.sqrt(l2[ok])[:, None]
-                vw = view_world[ii][hit]
+                vw = rays.view_world[hz, hy]
                 ndl = np.where(ok, np.abs(np.sum(n * vw, axis=-1)), 1.0)
                 spec = np.where(ok, ndl ** sh, 0.0)
                 col = col * (ka + kd * ndl)[:, None] + ks * spec[:, None]
-            for eff, st in effect_hooks:  # the effects' FAB_HOOK_SHADE
-                col = eff.reference_shade(item, st, col, p[hit], a_raw[hit])
-            hz, hy = ii[0][hit], ii[1][hit]
+            s = RefSample(ph, t[hit], k, v[hit], c[hit], grad, lab[hit], (hz, hy))
+            for eff, st in shade_hooks:  # the shade chain
+                col = eff.reference_shade(item, st, col, s)
             A = acc[hz, hy, 3]
             acc[hz, hy, :3] += ((1 - A) * a)[:, None] * col
             A_new = A + (1 - A) * a
             acc[hz, hy, 3] = A_new
             first = (depth[hz, hy] == BACKGROUND_DEPTH) & (A_new >= settings.depth_opacity)
-            depth[hz[first], hy[first]] = t[hit][first] / dlen[hz[first], hy[first]]
-            for eff, state in trackers:  # the effects' FAB_HOOK_COMPOSITED
-                eff.reference_composited(state, hz, hy, t[hit], A_new, dlen[hz, hy], p[hit], a)
+            depth[hz[first], hy[first]] = t[hit][first] / rays.dlen[hz[first], hy[first]]
+            new_sel = sel_label[hz, hy] < 0
+            sel_pos[hz[new_sel], hy[new_sel], :3] = ph[new_sel]
+            sel_pos[hz[new_sel], hy[new_sel], 3] = t[hit][new_sel] / rays.dlen[hz[new_sel], hy[new_sel]]
+            sel_label[hz[new_sel], hy[new_sel]] = lab[hit][new_sel]
+            for eff, state in trackers:  # the composited chain
+                eff.reference_composited(state, s, a, acc[hz, hy])
             done = A_new > settings.early_termination
             active[hz[done], hy[done]] = False
         k += 1
         active &= nsteps > k
-    for eff, state in trackers:
-        if extras is not None:
-            extras.update(eff.reference_end(state))
+    out = {}
+    for eff, state in trackers:  # the end chain
+        out.update(eff.reference_end(state, rays, acc, depth) or {})
+    if getattr(settings, "selection", False):
+        out["out_sel_pos"] = sel_pos.astype(np.float32)
+        out["out_sel_label"] = sel_label.astype(np.float32)
+    if extras is not None:
+        extras.update(out)
     return acc, depth
 
 
-def render(desc, view=None):
-    """Reference of a whole SceneDesc view: composited over the background like the engine."""
-    from .gpu_raycast import composite, volume_order
+# ----------------------------------------------------------------------------------------------- the frame
+@dataclass
+class RefLayer:
+    item: object
+    color: np.ndarray
+    depth: np.ndarray
+    outputs: dict = field(default_factory=dict)
+
+
+@dataclass
+class RefFrame:
+    """The reference's frame, handed along the post passes' post_reference (each may replace ``color``)."""
+    desc: object
+    view: object
+    layers: list
+    order: list
+    color: np.ndarray = None
+    depth: np.ndarray = None
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def size(self):
+        return self.view.width, self.view.height
+
+
+def volume_order(items, view):
+    """Front-to-back order by the distance of each box centre along the viewing direction (eye and forward
+    axis from the camera's world matrix)."""
+    cam = np.linalg.inv(np.asarray(view.view_matrix, np.float64))
+    eye, forward = cam[:3, 3], -cam[:3, 2] / np.linalg.norm(cam[:3, 2])
+    keys = []
+    for it in items:
+        nz, ny, nx = it.array.shape
+        M = np.asarray(it.index_to_world, np.float64)
+        centre = M[:3, :3] @ (0.5 * (np.array([nx, ny, nz], np.float64) - 1.0)) + M[:3, 3]
+        keys.append(float(np.dot(centre - eye, forward)))
+    return sorted(range(len(items)), key=lambda i: (keys[i], i))
+
+
+def composite(layers, order, shape):
+    """Front-to-back composite of premultiplied layers as transmittance products:
+    C = sum_i T_i c_i with T_i = prod_{j < i} (1 - a_j); alpha = 1 - prod (1 - a_i); depth = min."""
+    H, W = shape
+    C = np.zeros((H, W, 4))
+    T = np.ones((H, W))
+    z = np.full((H, W), BACKGROUND_DEPTH)
+    for i in order:
+        c = np.asarray(layers[i].color, np.float64)
+        C[..., :3] += T[..., None] * c[..., :3]
+        T = T * (1.0 - c[..., 3])
+        z = np.minimum(z, layers[i].depth)
+    C[..., 3] = 1.0 - T
+    return C, z, T
+
+
+def background(desc, view, shape):
+    """The background under the picture: the world colour (opaque) or nothing, then the background chain."""
+    H, W = shape
+    bg = np.zeros((H, W, 4))
+    if not desc.film_transparent:
+        bg[..., :3] = np.asarray(desc.background[:3], np.float64)
+        bg[..., 3] = 1.0
+    for eff, st in effects.background_parts(desc):
+        bg = eff.reference_background(st, bg, view)
+    return bg
+
+
+def render_frame(desc, view=None, spv=None):
     view = view or desc.views[0]
-    extras = [{} for _ in desc.volumes]
-    layers = [tuple(np.asarray(x, np.float32) for x in render_item(it, view, desc.settings, extras=ex))
-              for it, ex in zip(desc.volumes, extras)]
-    rgba, depth = composite(layers, desc.background, desc.film_transparent, order=volume_order(desc.volumes, view),
-                            size=(view.height, view.width))
-    for eff, st in effects.post_passes(desc):  # the same post passes as frame.render_view, in numpy
-        rgba = eff.post_reference(desc, view, st, rgba, depth, extras)
-    from . import modes
-    for it in desc.volumes:  # per-volume post passes (frame.render_view), in numpy
+    layers = []
+    for it in desc.volumes:
+        ex = {}
+        c, d = render_item(it, view, desc.settings, spv=spv, extras=ex)
+        layers.append(RefLayer(it, np.asarray(c, np.float32).astype(np.float64), np.asarray(d, np.float32), ex))
+    order = volume_order(desc.volumes, view)
+    C, z, T = composite(layers, order, (view.height, view.width))
+    bg = background(desc, view, (view.height, view.width))
+    C = C + T[..., None] * bg  # what the layers let through
+    fr = RefFrame(desc, view, layers, order, C, z)
+    for eff, st in effects.post_passes(desc):  # the same post passes as frame.render_frame, in numpy
+        eff.post_reference(fr, st)
+    for it in desc.volumes:
         for _gpu, ref_fn in modes.post_passes(it):
-            rgba = ref_fn(it, view, rgba)
-    return rgba, depth
+            ref_fn(fr, it)
+    return fr
+
+
+def render(desc, view=None, spv=None):
+    """Reference of a whole SceneDesc view: (premultiplied RGBA (H, W, 4), depth (H, W)), like frame.render_view."""
+    fr = render_frame(desc, view, spv)
+    return fr.color, fr.depth

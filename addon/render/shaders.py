@@ -20,13 +20,19 @@ compile_count = 0  # how many variants were compiled in this session (tests chec
 
 
 def load_source(name, _seen=None):
+    """A file of gpu_shaders/ with its ``#include "file"`` lines resolved (each file once per ``_seen`` set)."""
     seen = _seen if _seen is not None else set()
-    path = os.path.join(SHADER_DIR, name)
+    name = name.replace(os.sep, "/")
     if name in seen:
         return ""
     seen.add(name)
-    with open(path, encoding="utf-8") as f:
-        src = f.read()
+    with open(os.path.join(SHADER_DIR, name), encoding="utf-8") as f:
+        return resolve_includes(f.read(), seen)
+
+
+def resolve_includes(src, _seen=None):
+    """GLSL text with its ``#include "file"`` lines (paths relative to gpu_shaders/) replaced by the files."""
+    seen = _seen if _seen is not None else set()
     return _INCLUDE.sub(lambda m: load_source(m.group(1), seen), src)
 
 

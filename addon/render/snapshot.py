@@ -6,7 +6,7 @@ import numpy as np
 from .. import readback, tf
 from ..errors import FabricaError
 from .desc import RenderSettings, SceneDesc, View, VolumeItem
-from ..effects import ALL as EFFECTS
+from .. import effects
 
 
 def render_settings(scene, viewport=False) -> RenderSettings:
@@ -21,7 +21,7 @@ def render_settings(scene, viewport=False) -> RenderSettings:
 
 def _effect_settings(owner, scope="volume"):
     out = {}
-    for eff in EFFECTS:
+    for eff in effects.ALL:
         if getattr(eff, "SCOPE", "volume") != scope:
             continue
         st = getattr(owner, eff.NAME, None)
@@ -43,6 +43,17 @@ def _mode_params(fs):
             "sphere_back": tuple(map(float, fs.sphere_back)), "sphere_rotation": rot,
             "legend": bool(fs.sphere_legend), "legend_corner": str(fs.sphere_legend_corner),
             "legend_size": float(fs.sphere_legend_size)}
+
+
+def label_style(fs) -> dict:
+    """The volume's label list as the core's plain label style (render/labels.py)."""
+    color, hidden = {}, []
+    for lab in fs.labels:
+        if not lab.visible:
+            hidden.append(int(lab.label_id))
+        if lab.use_color and lab.color_weight > 0:
+            color[int(lab.label_id)] = (*map(float, lab.color), float(lab.color_weight))
+    return {"color": color, "hidden": hidden}
 
 
 def volume_items(depsgraph):
@@ -71,7 +82,9 @@ def volume_items(depsgraph):
         items.append(VolumeItem(key=va.key, array=va.array, index_to_world=m, lut=lut, window=(lo, hi),
                                 opacity_scale=fs.opacity_scale, shading=fs.shading, mode=fs.mode,
                                 name=obj.name, labels=va.labels, effects={**_effect_settings(fs), **scene_fx},
-                                mode_params=_mode_params(fs)))
+                                mode_params=_mode_params(fs), index_to_mm=va.grid_affine,
+                                opacity_reference=float(fs.opacity_reference),
+                                label_style=label_style(fs) if va.labels is not None else {}))
     return items
 
 

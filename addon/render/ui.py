@@ -1,12 +1,12 @@
 """Properties-editor panels: render settings (Render tab) and volume data (Volume data tab)."""
 import bpy
 
-from ..effects import ALL as EFFECTS
+from .. import effects
 
 
 def draw_effects(layout, owner, scope):
     """Each registered effect of this scope draws its own section (effect.draw(layout, settings))."""
-    for eff in EFFECTS:
+    for eff in effects.ALL:
         if getattr(eff, "SCOPE", "volume") == scope and hasattr(eff, "draw"):
             eff.draw(layout, getattr(owner, eff.NAME))
 
@@ -67,6 +67,11 @@ class FABRICA_PT_volume(_FabricaPanel, bpy.types.Panel):
         col.prop(fs, "window_center")
         col.prop(fs, "window_width")
         lay.prop(fs, "opacity_scale")
+        row = lay.row()
+        row.prop(fs, "opacity_reference", text="Opacity per (mm)")
+        sp = [float(v) for v in vol.get("fabrica_spacing", [])] if vol.get("fabrica_spacing") else []
+        if fs.opacity_reference <= 0 and sp:
+            lay.label(text=f"Opacity per {min(sp):.3g} mm of tissue (the smallest spacing)")
         if fs.mode == "DVR":
             lay.prop(fs, "shading")
         else:
@@ -103,6 +108,39 @@ class FABRICA_PT_volume(_FabricaPanel, bpy.types.Panel):
         draw_effects(lay, fs, "volume")
 
 
+class FABRICA_UL_labels(bpy.types.UIList):
+    def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index):
+        row = layout.row(align=True)
+        row.prop(item, "visible", text="", icon="HIDE_OFF" if item.visible else "HIDE_ON", emboss=False)
+        row.label(text=str(item.label_id))
+        row.prop(item, "name", text="", emboss=False)
+        row.prop(item, "use_color", text="")
+        sub = row.row(align=True)
+        sub.active = item.use_color
+        sub.prop(item, "color", text="")
+
+
+class FABRICA_PT_volume_labels(_FabricaPanel, bpy.types.Panel):
+    bl_label = "Structures"
+    bl_context = "data"
+    bl_parent_id = "FABRICA_PT_volume"
+
+    @classmethod
+    def poll(cls, context):
+        return context.volume is not None and context.engine in cls.COMPAT_ENGINES and \
+            len(context.volume.fabrica.labels) > 0
+
+    def draw(self, context):
+        fs = context.volume.fabrica
+        self.layout.template_list("FABRICA_UL_labels", "", fs, "labels", fs, "labels_index", rows=4)
+        if 0 <= fs.labels_index < len(fs.labels):
+            lab = fs.labels[fs.labels_index]
+            col = self.layout.column()
+            col.use_property_split = True
+            col.active = lab.use_color
+            col.prop(lab, "color_weight")
+
+
 class FABRICA_PT_volume_info(_FabricaPanel, bpy.types.Panel):
     bl_label = "Scan Info"
     bl_context = "data"
@@ -124,7 +162,8 @@ class FABRICA_PT_volume_info(_FabricaPanel, bpy.types.Panel):
                 lay.label(text=f"{k.replace('_', ' ').title()}: {v}")
 
 
-_classes = (FABRICA_PT_render, FABRICA_PT_volume, FABRICA_PT_volume_info)
+_classes = (FABRICA_PT_render, FABRICA_PT_volume, FABRICA_UL_labels, FABRICA_PT_volume_labels,
+            FABRICA_PT_volume_info)
 
 
 def register():

@@ -1,8 +1,10 @@
 /* DSAT volumetric ambient occlusion (thesis 5.3; Python side and numpy reference: addon/effects/dsat.py).
- * Compiled only into variants with USE_DSAT. u_dsat: exclusive uint32 SAT of the quantised densities
- * (R32UI, (n+1) texels per axis); u_dsat_inv_levels = 1 / (2^bits - 1) maps a box mean back to the
- * normalised density that fab_classify() takes (the same TF window/LUT as the ray caster).
- * Box sums are exact: the bit depth is chosen on the Python side for the largest box queried. */
+ * Shade hook dsat_shade, compiled only into variants with USE_DSAT. Per-sample variant: u_dsat is the exclusive
+ * uint32 SAT of the quantised densities (R32UI, (n+1) texels per axis); u_dsat_inv_levels = 1 / (2^bits - 1)
+ * maps a box mean back to the normalised density that fab_classify() takes (the same TF window/LUT as the ray
+ * caster). Box sums are exact: the bit depth is chosen on the Python side for the largest box queried.
+ * Occlusion-volume variant (DSAT_OCC_VOLUME): occ was computed at the voxel centres by dsat_occ.comp.glsl and
+ * is read trilinearly: from the gradient texture's w (s.gw) or from its own R16F volume u_dsat_occ. */
 #ifndef DSAT_OCC_VOLUME
 #include "sat.glsl"
 
@@ -18,27 +20,26 @@ float dsat_box_opacity(ivec3 lo, ivec3 hi)
 }
 #endif
 
-vec3 dsat_shade(vec3 col, vec3 p, float alpha, float gw)
+vec3 dsat_shade(vec3 col, FabSample s, FabRay ray)
 {
 #ifndef DSAT_ALL_SAMPLES
-  if (!(alpha > u_dsat_min_opacity)) { /* the sample's TF opacity, from the ray caster */
+  if (!(s.tf.a > u_dsat_min_opacity)) { /* the sample's TF opacity */
     return col;
   }
 #endif
-  ivec3 c = ivec3(floor(p)) + 1; /* split corner: octants [c - s, c) and [c, c + s) per axis */
 #if defined(DSAT_OCC_VOLUME) && defined(USE_GRADIENT_TEX)
-  /* occ precomputed at the voxel centres (dsat.occlusion_voxels), interpolated with the gradient: no fetch */
-  float occ = gw; /* FAB_GRADIENT_W at the hook site */
+  float occ = s.gw; /* occ at the voxel centres, interpolated with the gradient: no fetch of its own */
 #elif defined(DSAT_OCC_VOLUME)
-  float occ = texture(u_dsat_occ, (p + 0.5) * u_inv_dims).r; /* the same volume in its own R16F texture */
-#elif defined(DSAT_ONE_BOX)
-  int s = u_dsat_half;
-  float occ = sqrt(dsat_box_opacity(c - s, c + s));
+  float occ = texture(u_dsat_occ, (s.p + 0.5) * u_inv_dims).r; /* the same volume in its own R16F texture */
 #else
-  int s = u_dsat_half;
+  ivec3 c = ivec3(floor(s.p)) + 1; /* split corner: octants [c - s, c) and [c, c + s) per axis */
+  int h = u_dsat_half;
+#  ifdef DSAT_ONE_BOX
+  float occ = sqrt(dsat_box_opacity(c - h, c + h));
+#  else
   /* The 8 octants share one 3x3x3 lattice of corners (clamped to the table): 27 fetches, not 64. */
   ivec3 n = textureSize(u_dsat, 0) - 1;
-  ivec3 g[3] = ivec3[3](clamp(c - s, ivec3(0), n), clamp(c, ivec3(0), n), clamp(c + s, ivec3(0), n));
+  ivec3 g[3] = ivec3[3](clamp(c - h, ivec3(0), n), clamp(c, ivec3(0), n), clamp(c + h, ivec3(0), n));
   uint S[27];
   for (int k = 0; k < 3; k++) {
     for (int j = 0; j < 3; j++) {
@@ -60,13 +61,8 @@ vec3 dsat_shade(vec3 col, vec3 p, float alpha, float gw)
     }
   }
   float occ = sqrt(sum / 8.0); /* (5.13) */
+#  endif
 #endif
   float dark = smoothstep(u_dsat_min_dark, 0.99, occ); /* (5.14) */
   return max(col - dark * u_dsat_color, vec3(0.0));     /* (5.15) */
 }
-
-#if defined(DSAT_OCC_VOLUME) && defined(USE_GRADIENT_TEX)
-#  define FAB_HOOK_SHADE(col, p, t, grad, alpha) col = dsat_shade(col, p, alpha, FAB_GRADIENT_W)
-#else
-#  define FAB_HOOK_SHADE(col, p, t, grad, alpha) col = dsat_shade(col, p, alpha, 0.0)
-#endif

@@ -1,0 +1,234 @@
+"""GPU utilities every GPU module of Fabrica uses: buffers, the texture cache, full-screen passes, read-back,
+uniform setting and the release of everything at exit.
+
+Must run where the gpu module may draw: inside RenderEngine.render()/view_draw() (bl_use_gpu_context).
+GPU objects are cached at module level; ``release()`` frees them all (at exit and on unregister: freeing them
+during interpreter teardown, after Blender's GPU backend is gone, crashes).
+"""
+from __future__ import annotations
+
+from collections import OrderedDict
+
+import numpy as np
+
+from ..errors import FabricaError
+
+FULLSCREEN_VERT = "void main() { gl_Position = vec4(pos, 0.0, 1.0); }"
+
+_tex_cache: "OrderedDict[tuple, tuple]" = OrderedDict()  # key -> (texture, bytes)
+TEX_BUDGET = 6 << 30  # bytes of cached textures before the least recently used go (several volumes fit)
+tex_uploads = 0       # textures made through the cache (tests: a camera move uploads nothing)
+_BPP = {"R8": 1, "R16": 2, "R16F": 2, "R32F": 4, "R32UI": 4, "RG16F": 4, "RG32F": 8, "RGBA8": 4,
+        "RGBA16F": 8, "RGBA32F": 16}
+_release_hooks = []   # callables that drop GPU objects other modules keep
+_batch = {}
+_keep = []            # uniform buffers that must live until the draw that uses them was issued
+
+
+def buf(a):
+    """A FLOAT gpu.types.Buffer of any array-like (C order)."""
+    import gpu
+    a = np.ascontiguousarray(a, dtype=np.float32).ravel()
+    return gpu.types.Buffer("FLOAT", a.size, a)
+
+
+def tex_bytes(t, depth=1):
+    return int(t.width) * int(t.height) * depth * _BPP.get(str(t.format), 4)
+
+
+def texture(key, make, depth=1, replaces=None):
+    """A cached GPU texture. ``depth`` (slices) sizes it for the byte budget; ``replaces(k)`` marks older entries
+    that the new one supersedes (e.g. the same volume's occupancy under an old TF), dropped at once."""
+    global tex_uploads
+    hit = _tex_cache.get(key)
+    if hit is not None:
+        _tex_cache.move_to_end(key)
+        return hit[0]
+    if replaces is not None:
+        for k in [k for k in _tex_cache if replaces(k)]:
+            del _tex_cache[k]
+    t = make()
+    tex_uploads += 1
+    _tex_cache[key] = (t, tex_bytes(t, depth))
+    total = sum(b for _t, b in _tex_cache.values())
+    while total > TEX_BUDGET and len(_tex_cache) > 1:
+        _k, (_t, b) = _tex_cache.popitem(last=False)
+        total -= b
+    return t
+
+
+def lut_texture(lut):
+    import gpu
+    lut = np.asarray(lut, dtype=np.float32)
+    return texture(("lut", hash(lut.tobytes())),
+                            lambda: gpu.types.GPUTexture((lut.shape[0], 1), format="RGBA32F", data=buf(lut)))
+
+
+def cached_keys():
+    return list(_tex_cache)
+
+
+def cached_texture_bytes():
+    return sum(b for _t, b in _tex_cache.values())
+
+
+def clear():
+    _tex_cache.clear()
+
+
+def on_release(fn):
+    """Register ``fn()`` to be called by ``release()`` (modules that keep GPU objects of their own)."""
+    if fn not in _release_hooks:
+        _release_hooks.append(fn)
+    return fn
+
+
+def release():
+    """Drop every GPU object Fabrica holds (textures, batches, uniform buffers, shaders, modules' own)."""
+    from . import shaders
+    _tex_cache.clear()
+    _batch.clear()
+    _keep.clear()
+    shaders.clear()
+    for fn in _release_hooks:  # modules that keep compiled passes or state of their own (on_release)
+        fn()
+
+
+def keep(obj):
+    """Keep a GPU object (a uniform buffer) alive after the draw that uses it was issued: the last few stay
+    referenced until newer ones replace them (a draw may execute after Python dropped its buffer)."""
+    _keep.append(obj)
+    del _keep[:-32]
+    return obj
+
+
+def check_texture_size(shape_zyx, what="the volume"):
+    """3D textures are limited per axis (GL_MAX_3D_TEXTURE_SIZE, typically 2048): say so instead of failing in
+    the driver."""
+    import gpu
+    try:
+        limit = int(gpu.capabilities.max_texture_size_3d_get())
+    except AttributeError:  # not exposed in this Blender: the common minimum of current GPUs
+        limit = 2048
+    if max(shape_zyx) > limit:
+        nz, ny, nx = shape_zyx
+        raise FabricaError(f"{what} is {nx} x {ny} x {nz} voxels; this GPU takes at most {limit} per axis "
+                           "for a 3D texture: crop or downsample the scan")
+
+
+def texture_3d(array_zyx, fmt="R16F", scale=1.0):
+    """An uncached 3D texture of a (nz, ny, nx[, c]) array (values times ``scale``)."""
+    import gpu
+    a = np.asarray(array_zyx)
+    nz, ny, nx = a.shape[:3]
+    return gpu.types.GPUTexture((nx, ny, nz), format=fmt, data=buf(a if scale == 1.0 else a * np.float32(scale)))
+
+
+def texture_2d(array_hw, fmt="RGBA32F"):
+    """An uncached 2D texture of a (H, W[, C]) array (row 0 = bottom, as render results)."""
+    import gpu
+    a = np.asarray(array_hw)
+    return gpu.types.GPUTexture((a.shape[1], a.shape[0]), format=fmt, data=buf(a))
+
+
+def new_target(width, height, fmt):
+    import gpu
+    return gpu.types.GPUTexture((int(width), int(height)), format=fmt)
+
+
+def fullscreen(shader):
+    """The full-screen triangle batch of a shader (vertex input ``pos``)."""
+    from gpu_extras.batch import batch_for_shader
+    b = _batch.get(id(shader))
+    if b is None:
+        b = batch_for_shader(shader, "TRIS", {"pos": [(-1, -1), (3, -1), (-1, 3)]})
+        _batch[id(shader)] = b
+    return b
+
+
+def set_uniform(shader, name, value, kind=None):
+    """Set a push constant (``kind`` 'int' for INT/IVEC* constants; a plain Python int is one too); silently
+    skip one the compiler optimised out of this variant."""
+    try:
+        if kind == "int" or (kind is None and isinstance(value, (int, np.integer)) and not isinstance(value, bool)):
+            shader.uniform_int(name, value)
+        else:
+            shader.uniform_float(name, value)
+    except ValueError:
+        pass
+
+
+def draw_pass(shader, targets, samplers=None, uniforms=None, bind=None):
+    """One full-screen draw of ``shader`` into colour ``targets`` (GPU textures of one size), with samplers
+    {name: texture}, push constants {name: value} and an optional ``bind(shader)`` for the rest."""
+    import gpu
+    fb = gpu.types.GPUFrameBuffer(color_slots=tuple(targets))
+    with fb.bind():
+        fb.clear(color=(0.0, 0.0, 0.0, 0.0))
+        gpu.state.blend_set("NONE")
+        gpu.state.depth_test_set("NONE")
+        shader.bind()
+        for k, v in (uniforms or {}).items():
+            set_uniform(shader, k, v)
+        for k, t in (samplers or {}).items():
+            shader.uniform_sampler(k, t)
+        if bind is not None:
+            bind(shader)
+        fullscreen(shader).draw(shader)
+    return fb
+
+
+def pass_shader(key, source, samplers, outputs, push=(), defines=None, typedefs=None, ubos=()):
+    """A cached full-screen pass shader: ``samplers`` [(type, name)], ``outputs`` [(type, name)], ``push``
+    [(type, name)], ``ubos`` [(slot, struct name, instance name)] with their ``typedefs`` source."""
+    import gpu
+    from . import shaders
+    defs = dict(defines or {})
+
+    def make_info():
+        info = gpu.types.GPUShaderCreateInfo()
+        for k, v in sorted(defs.items()):
+            info.define(k, v)
+        if typedefs:
+            info.typedef_source(typedefs)
+        for slot, struct, inst in ubos:
+            info.uniform_buf(slot, struct, inst)
+        for t, n in push:
+            info.push_constant(t, n)
+        for slot, (t, n) in enumerate(samplers):
+            info.sampler(slot, t, n)
+        info.vertex_in(0, "VEC2", "pos")
+        for slot, (t, n) in enumerate(outputs):
+            info.fragment_out(slot, t, n)
+        info.vertex_source(FULLSCREEN_VERT)
+        info.fragment_source(source)
+        return info
+    return shaders.get_shader((key,) + tuple(sorted(defs.items())), make_info)
+
+
+_NCH = {"R8": 1, "R16": 1, "R16F": 1, "R32F": 1, "RG16F": 2, "RG32F": 2, "RGBA8": 4, "RGBA16F": 4,
+        "RGBA32F": 4}
+
+
+def read(tex, channels=None):
+    """Read a 2D colour texture back: float32 (H, W[, C]), row 0 = bottom."""
+    import gpu
+    W, H = int(tex.width), int(tex.height)
+    n = channels or _NCH.get(str(tex.format), 4)
+    fb = gpu.types.GPUFrameBuffer(color_slots=(tex,))
+    with fb.bind():
+        b = fb.read_color(0, 0, W, H, n, 0, "FLOAT")
+    b.dimensions = W * H * n
+    a = np.asarray(b, dtype=np.float32)
+    return a.reshape((H, W, n) if n > 1 else (H, W))
+
+
+def read_pixel(tex, x, y, channels=None):
+    """One texel of a 2D colour texture: float32 (C,)."""
+    import gpu
+    n = channels or _NCH.get(str(tex.format), 4)
+    fb = gpu.types.GPUFrameBuffer(color_slots=(tex,))
+    with fb.bind():
+        b = fb.read_color(int(x), int(y), 1, 1, n, 0, "FLOAT")
+    b.dimensions = n
+    return np.asarray(b, dtype=np.float32)

@@ -1,0 +1,100 @@
+"""The reference's rays and hook chains (numpy): the rays of a view through a volume with the interval chain
+applied, the visibility chain, labels. Shared by the DVR reference (render/reference.py) and the modes'
+(render/modes.py); the effects' numpy hooks receive its RefRays / RefSample.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .. import effects
+from . import labels as labels_mod
+from .desc import index_to_mm, opacity_reference_mm, pixel_ndc, rays_for
+from .sampling import box_intersect
+
+
+@dataclass
+class RefRays:
+    """The rays of one view through one volume (arrays (H, W[, 3])), after the interval chain."""
+    o: np.ndarray
+    dirn: np.ndarray
+    dlen: np.ndarray
+    t0: np.ndarray
+    t1: np.ndarray
+    oc: np.ndarray          # opacity-correction exponent of one step (physical step length / reference length)
+    step: float
+    view_world: np.ndarray  # unit vector towards the eye, world
+    view: object = None
+    item: object = None
+    table: np.ndarray | None = None  # the item's per-label table (render/labels.py) when it has labels
+
+    def visible(self, ii, p, t, label):
+        """The visibility chain at samples (N,) of pixels ii (effects' numpy hooks call it, e.g. VOM's label
+        march after early termination)."""
+        return visible(self.item, self, ii, p, t, label, self.table)
+
+
+@dataclass
+class RefSample:
+    """Samples of a batch (N of them) handed to the shade / composited implementors."""
+    p: np.ndarray       # (N, 3) index space
+    t: np.ndarray       # (N,)
+    k: int              # step index
+    v: np.ndarray       # normalised density
+    tf: np.ndarray      # (N, 4) TF colour + opacity (uncorrected)
+    grad: np.ndarray    # (N, 3)
+    label: np.ndarray   # (N,) label ids (0 without labels)
+    pixel: tuple        # (rows, cols) of the samples' pixels
+
+
+def ray_geometry(item, view):
+    """(o, dirn, dlen, t0, t1) of the box and the camera clip range, before the interval hooks."""
+    rays = rays_for(view, item.index_to_world)
+    X, Y = pixel_ndc(view.width, view.height)
+    o = rays.O0 + X[..., None] * rays.Ox + Y[..., None] * rays.Oy
+    d = rays.D0 + X[..., None] * rays.Dx + Y[..., None] * rays.Dy
+    dlen = np.linalg.norm(d, axis=-1)
+    dirn = d / dlen[..., None]
+    nz, ny, nx = item.array.shape
+    t0, t1 = box_intersect(o, dirn, np.full(3, -0.5), np.array([nx, ny, nz], float) - 0.5)
+    t0 = np.maximum(t0, rays.near * dlen)
+    t1 = np.minimum(t1, rays.far * dlen)
+    return o, dirn, dlen, t0, t1
+
+
+def make_rays(item, view, step):
+    """RefRays with the interval chain applied (every active effect's reference_interval, registry order)."""
+    o, dirn, dlen, t0, t1 = ray_geometry(item, view)
+    A = index_to_mm(item)
+    oc = step * np.linalg.norm(dirn @ A.T, axis=-1) / opacity_reference_mm(item)
+    G = np.asarray(item.index_to_world, np.float64)[:3, :3]
+    vw = -(dirn @ G.T)
+    vw /= np.linalg.norm(vw, axis=-1, keepdims=True)
+    r = RefRays(o, dirn, dlen, t0, t1, oc, step, vw, view, item,
+                label_table(item) if item.labels is not None else None)
+    for eff, st in effects.active(item):
+        if hasattr(eff, "reference_interval"):
+            r.t0, r.t1 = eff.reference_interval(item, st, r, r.t0, r.t1)
+    return r
+
+
+def sample_labels(item, p):
+    return labels_mod.nearest_label(item.labels, p) if item.labels is not None else np.zeros(len(p), np.int64)
+
+
+def label_table(item):
+    return labels_mod.table(item, effects.active(item))
+
+
+def visible(item, rays, ii, p, t, label, table=None):
+    """The visibility of samples (N,) at pixels ii: label visibility, then every effect's reference_visible."""
+    ok = np.ones(len(t), bool)
+    if labels_mod.uses_hide(item):
+        ok &= labels_mod.reference_table_lookup(table, label, labels_mod.ROW_VISIBLE)[:, 0] >= 0.5
+    for eff, st in effects.active(item):
+        if hasattr(eff, "reference_visible") and ok.any():
+            ok &= np.asarray(eff.reference_visible(item, st, rays, ii, p, t, label), bool)
+    return ok
+
+

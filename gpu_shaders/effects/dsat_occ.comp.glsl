@@ -1,0 +1,67 @@
+/* DSAT occlusion volume (thesis eq. 5.13 at voxel centres; Python side and the numpy reference:
+ * addon/effects/dsat.py). One invocation per voxel, one work group per 8^3 occupancy brick; groups whose brick
+ * no shaded sample can read (u_needed: occupancy dilated by one brick) return at once.
+ * Octants around voxel v, per axis [v - s, v + 1) (bit 0) or [v, v + s + 1) (bit 1), clamped to the volume;
+ * DSAT_ONE_BOX: the whole box [v - s, v + s + 1). Box sums from the exact uint32 table u_dsat ((n+1)^3 texels,
+ * wrap-around arithmetic: exact while a box's true sum < 2^32, guaranteed by the bit depth). Opacity of a box =
+ * the TF alpha of its mean density (the ray caster's window mapping and LUT, times the opacity scale, clamped).
+ * Output: GRADIENT_W -- the w of the RGBA16F gradient texture (xyz kept); OWN_VOLUME -- an R16F volume. */
+
+float dsat_alpha(float vn)
+{
+  float x = clamp(vn * u_tf.x + u_tf.y, 0.0, 1.0);
+  float a = texture(u_lut, vec2((x * (u_tf.w - 1.0) + 0.5) / u_tf.w, 0.5)).a;
+  return clamp(a * u_tf.z, 0.0, 1.0);
+}
+
+uint dsat_fetch(ivec3 p)
+{
+  return texelFetch(u_dsat, p, 0).r;
+}
+
+/* Exact sum and count of the box [lo, hi) clamped to the volume. */
+float dsat_box_alpha(ivec3 lo, ivec3 hi)
+{
+  lo = clamp(lo, ivec3(0), u_dims);
+  hi = clamp(hi, lo, u_dims);
+  int cnt = (hi.x - lo.x) * (hi.y - lo.y) * (hi.z - lo.z);
+  if (cnt <= 0) {
+    return 0.0;
+  }
+  uint s = dsat_fetch(hi) - dsat_fetch(ivec3(lo.x, hi.y, hi.z)) - dsat_fetch(ivec3(hi.x, lo.y, hi.z)) -
+           dsat_fetch(ivec3(hi.x, hi.y, lo.z)) + dsat_fetch(ivec3(lo.x, lo.y, hi.z)) +
+           dsat_fetch(ivec3(lo.x, hi.y, lo.z)) + dsat_fetch(ivec3(hi.x, lo.y, lo.z)) - dsat_fetch(lo);
+  return dsat_alpha(float(s) / float(cnt) * u_inv_levels);
+}
+
+void main()
+{
+  ivec3 b = ivec3(gl_WorkGroupID);
+  if (texelFetch(u_needed, b, 0).r < 0.5) {
+    return;
+  }
+  ivec3 v = ivec3(gl_GlobalInvocationID);
+  if (any(greaterThanEqual(v, u_dims))) {
+    return;
+  }
+  int s = u_half;
+#ifdef DSAT_ONE_BOX
+  float occ = sqrt(dsat_box_alpha(v - s, v + s + 1));
+#else
+  /* the octants' corners: per axis v - s, v, v + 1, v + s + 1 (octants overlap at the voxel) */
+  float sum = 0.0;
+  for (int o = 0; o < 8; o++) {
+    ivec3 bit = ivec3(o & 1, (o >> 1) & 1, (o >> 2) & 1);
+    ivec3 lo = v - s * (1 - bit);
+    ivec3 hi = v + 1 + s * bit;
+    sum += dsat_box_alpha(lo, hi);
+  }
+  float occ = sqrt(sum / 8.0);
+#endif
+#ifdef GRADIENT_W
+  vec4 g = imageLoad(occ_img, v);
+  imageStore(occ_img, v, vec4(g.xyz, occ));
+#else
+  imageStore(occ_img, v, vec4(occ));
+#endif
+}
