@@ -194,3 +194,46 @@ def in_gpu_context(fn):
     if "error" in out:
         raise AssertionError("inside the GPU context:\n" + out["error"])
     return out.get("result")
+
+
+# ------------------------------------------------------------------------------------ GPU vs reference
+def coverage(fab, desc, view=None):
+    """Pixels the scene covers in the reference (H, W) bool: some volume's composited opacity, or a post pass
+    (a halo, a legend), changes them against the bare background; and the reference image."""
+    R = fab.addon.render.reference
+    view = view or desc.views[0]
+    fr = R.render_frame(desc, view)
+    H, W = view.height, view.width
+    alpha = 1.0 - np.prod([1.0 - np.asarray(l.color[..., 3], np.float64) for l in fr.layers], axis=0) \
+        if fr.layers else np.zeros((H, W))
+    bg = R.background(desc, view, (H, W))
+    changed = np.abs(fr.color - bg).max(axis=-1) > 1e-6
+    return (alpha > 1e-6) | changed, fr.color, fr.depth
+
+
+def compare_covered(fab, rgba, desc=None, min_cover=0.1, mean=None, mx=None, label="", view=None):
+    """GPU image vs the numpy reference on the covered pixels (asserting they are at least ``min_cover`` of the
+    image) with tolerances near the measured error; uncovered pixels must be the background (to 1e-5).
+    Returns (reference rgba, errors on the covered pixels, the coverage mask)."""
+    desc = desc or desc_from_scene(fab)
+    cov, ref, _ = coverage(fab, desc, view)
+    assert np.isfinite(rgba).all()
+    share = cov.mean()
+    assert share >= min_cover, f"{label}: the scene covers {share:.1%} of the image, expected >= {min_cover:.0%}"
+    err = np.abs(np.asarray(rgba, np.float64) - ref)
+    e = err[cov]
+    outside = err[~cov].max() if (~cov).any() else 0.0
+    print(f"GPU vs reference {label}: covered {share:.1%}, mean {e.mean():.2e}, p99 {np.percentile(e, 99):.2e}, "
+          f"max {e.max():.2e}, outside max {outside:.1e}")
+    if mean is not None:
+        assert e.mean() <= mean, (label, e.mean(), mean)
+    if mx is not None:
+        assert e.max() <= mx, (label, e.max(), mx)
+    assert outside <= 1e-5, (label, outside)
+    return ref, e, cov
+
+
+def gpu_frame(fab, desc, view=None, spv=None):
+    """frame.render_view of a SceneDesc inside a real render's GPU context: (rgba, depth)."""
+    R = fab.addon.render
+    return in_gpu_context(lambda dg: R.frame.render_view(desc, view or desc.views[0], spv=spv))

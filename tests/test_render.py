@@ -5,7 +5,8 @@ import bpy
 from bpy_extras.object_utils import world_to_camera_view
 from mathutils import Vector
 
-from helpers import add_camera, add_volume, desc_from_scene, render, set_ramp, setup_render
+from helpers import (add_camera, add_volume, compare_covered, coverage, desc_from_scene, render, set_ramp,
+                     setup_render)
 
 RAMP = [(0.0, (0, 0, 0, 0)), (0.25, (0.9, 0.4, 0.2, 0.0)), (0.6, (0.9, 0.8, 0.6, 0.3)), (1.0, (1, 1, 1, 0.9))]
 
@@ -16,17 +17,17 @@ def blob(n=24, c=(11.5, 11.5, 11.5), r=9.0):
     return (np.clip(1.0 - d / r, 0, 1) * 1000).astype(np.float32)
 
 
-def compare(fab, rgba, depth=None, mean=1 / 255, mx=4 / 255):
-    ref, ref_depth = fab.addon.render.reference.render(desc_from_scene(fab))
-    err = np.abs(rgba - ref)
-    assert np.isfinite(rgba).all()
-    assert err.mean() <= mean and err.max() <= mx, (err.mean() * 255, err.max() * 255)
+def compare(fab, rgba, depth=None, mean=1.5e-6, mx=1.2e-5, min_cover=0.1, label=""):
+    """GPU vs the numpy reference on the pixels the scene covers (coverage asserted), tolerances near the
+    measured error; the Depth pass agrees where both hit."""
+    ref, e, cov = compare_covered(fab, rgba, min_cover=min_cover, mean=mean, mx=mx, label=label)
     if depth is not None:
+        ref_depth = coverage(fab, desc_from_scene(fab))[2]
         both = (ref_depth < 1e9) & (depth < 1e9)
         assert np.mean((ref_depth < 1e9) != (depth < 1e9)) < 0.01
         if both.any():
-            assert np.median(np.abs(depth[both] - ref_depth[both])) < 1e-3 * np.median(ref_depth[both])
-    return ref, err
+            assert np.median(np.abs(depth[both] - ref_depth[both])) < 1e-4 * np.median(ref_depth[both])
+    return ref, e
 
 
 def centroid(img, thr):
@@ -34,8 +35,9 @@ def centroid(img, thr):
     return xs.mean(), ys.mean()
 
 
+@pytest.mark.parametrize("spv", [1.0, 1.6])
 @pytest.mark.parametrize("phantom", ["shepp_logan", "torso", "vessels", "mri_head"])
-def test_phantom_matches_reference(fab, tmp_out, phantom):
+def test_phantom_matches_reference(fab, tmp_out, phantom, spv):
     from samples import phantoms
     gen = {"shepp_logan": lambda: phantoms.shepp_logan_3d(40), "torso": lambda: phantoms.torso(40),
            "vessels": lambda: phantoms.vessel_tree(40), "mri_head": lambda: phantoms.mri_head(40)}
@@ -46,11 +48,14 @@ def test_phantom_matches_reference(fab, tmp_out, phantom):
         preset = "CT_ANGIO"
     obj = add_volume(fab, arr, aff, tmp_out, preset=preset, scale=0.01, modality=meta.get("modality", "OT"))
     c = np.array(obj.matrix_world) @ aff @ np.array([*(np.array(arr.shape[::-1]) / 2 - 0.5), 1.0])
-    add_camera(tuple(c[:3] + np.array([1.2, -3.2, 1.0])), tuple(c[:3]))
-    setup_render(64, 64, spv=1.0)
-    rgba, depth = render(str(tmp_out / f"{phantom}.png"))
+    near = phantom == "vessels"  # a thin vessel tree: frame it closer
+    add_camera(tuple(c[:3] + np.array([1.2, -3.2, 1.0]) * (0.45 if near else 1.0)), tuple(c[:3]))
+    setup_render(64, 64, spv=spv, transparent=True)
+    rgba, depth = render(str(tmp_out / f"{phantom}_{spv}.png"))
     assert rgba[..., 3].max() > 0.3, "nothing visible"
-    compare(fab, rgba, depth)
+    # measured: mean <= 1.5e-6, max <= 6.6e-4 (a sample exactly on a TF edge, float32 vs float64)
+    compare(fab, rgba, depth, mean=1.5e-5, mx=7e-3, min_cover=0.08 if near else 0.5,
+            label=f"{phantom} spv {spv}")
 
 
 @pytest.mark.parametrize("ortho", [False, True])
@@ -72,7 +77,7 @@ def test_marker_where_camera_says(fab, tmp_out, ortho):
     p = world_to_camera_view(bpy.context.scene, cam, Vector(mk[:3]))
     cx, cy = centroid(rgba[..., 3], 0.5)
     assert abs(cx - (p.x * 80 - 0.5)) < 1.5 and abs(cy - (p.y * 60 - 0.5)) < 1.5, (cx, cy, p)
-    compare(fab, rgba)
+    compare(fab, rgba, mean=1e-5, mx=7e-3, min_cover=0.02)  # a 6^3 marker: a small share by design
 
 
 def _scene(fab, tmp_out, arr=None, aff=None, ramp=RAMP, window=(0, 1000), scale=0.1, **rs):
@@ -87,7 +92,7 @@ def _scene(fab, tmp_out, arr=None, aff=None, ramp=RAMP, window=(0, 1000), scale=
 
 def test_tiny_steps_converge_without_nan(fab, tmp_out):
     obj, c, ext = _scene(fab, tmp_out)
-    add_camera(tuple(c + np.array([0.3, -1.0, 0.4]) * ext * 1.5), tuple(c))
+    add_camera(tuple(c + np.array([0.3, -1.0, 0.4]) * ext * 0.8), tuple(c))
     setup_render(32, 32, spv=64.0)
     fine, _ = render(str(tmp_out / "spv64.png"))
     assert np.isfinite(fine).all()
@@ -99,7 +104,7 @@ def test_tiny_steps_converge_without_nan(fab, tmp_out):
 
 def test_transparent_tf_gives_background(fab, tmp_out):
     obj, c, ext = _scene(fab, tmp_out, ramp=[(0.0, (1, 1, 1, 0)), (1.0, (1, 1, 1, 0))])
-    add_camera(tuple(c + np.array([0, -1.0, 0]) * ext * 1.5), tuple(c))
+    add_camera(tuple(c + np.array([0, -1.0, 0]) * ext * 0.8), tuple(c))
     setup_render(32, 32, world=(0.2, 0.3, 0.4))
     rgba, depth = render()
     assert np.array_equal(rgba[..., :3], np.broadcast_to(np.float32([0.2, 0.3, 0.4]), rgba[..., :3].shape))
@@ -127,7 +132,7 @@ def test_constant_volume_no_nan(fab, tmp_out):
     arr = np.full((10, 10, 10), 7.0, np.float32)
     obj, c, ext = _scene(fab, tmp_out, arr=arr, ramp=[(0.0, (1, 0.5, 0.2, 0.3)), (1.0, (1, 0.5, 0.2, 0.3))],
                          window=(0, 10))
-    add_camera(tuple(c + np.array([0.4, -1.0, 0.3]) * ext * 1.5), tuple(c))
+    add_camera(tuple(c + np.array([0.4, -1.0, 0.3]) * ext * 0.8), tuple(c))
     setup_render(32, 32)
     rgba, _ = render()
     assert np.isfinite(rgba).all() and rgba[..., 3].max() > 0.5
@@ -162,18 +167,22 @@ def test_one_voxel_thick(fab, tmp_out):
     compare(fab, rgba)
 
 
-@pytest.mark.parametrize("spacing", [0.2, 1.0, 5.0])
-def test_spacing(fab, tmp_out, spacing):
-    aff = np.diag([spacing, spacing, spacing, 1.0])
-    obj, c, ext = _scene(fab, tmp_out, aff=aff)
-    add_camera(tuple(c + np.array([0.3, -1.0, 0.4]) * ext * 1.5), tuple(c))
-    setup_render(32, 32)
-    rgba, _ = render()
-    compare(fab, rgba)
-    if spacing == 1.0:
-        return
-    # the same picture at every spacing: the camera distance scales with the volume
-    np.save(str(tmp_out / "img.npy"), rgba)
+def test_spacing_changes_nothing_but_size(fab, tmp_out):
+    """An isotropic scan at 0.2, 1 and 5 mm spacing, the camera distance scaled with it: the same picture (opacity
+    is per reference length = the spacing here, so the per-step opacity is the same), each equal to its
+    reference."""
+    pics = {}
+    for spacing in (0.2, 1.0, 5.0):
+        bpy.ops.wm.read_homefile(use_empty=True)
+        aff = np.diag([spacing, spacing, spacing, 1.0])
+        obj, c, ext = _scene(fab, tmp_out, aff=aff)
+        add_camera(tuple(c + np.array([0.3, -1.0, 0.4]) * ext * 0.8), tuple(c), clip=(ext * 0.01, ext * 10))
+        setup_render(32, 32, spv=1.3)
+        pics[spacing], _ = render(str(tmp_out / f"spacing_{spacing}.png"))
+        compare(fab, pics[spacing], min_cover=0.15, label=f"spacing {spacing}")
+    for spacing in (0.2, 5.0):
+        d = np.abs(pics[spacing] - pics[1.0]).max()
+        assert d < 2e-5, (spacing, d)
 
 
 def test_far_from_origin_small_voxels(fab, tmp_out):
@@ -181,7 +190,7 @@ def test_far_from_origin_small_voxels(fab, tmp_out):
     aff[:3, 3] = (1e6, -1e6, 1e6)  # mm; with scale 0.01 the volume sits 10^4 units away
     obj, c, ext = _scene(fab, tmp_out, aff=aff, scale=0.01)
     assert np.linalg.norm(c) > 1e4
-    add_camera(tuple(c + np.array([0.3, -1.0, 0.4]) * ext * 1.5), tuple(c), clip=(ext * 0.01, ext * 10))
+    add_camera(tuple(c + np.array([0.3, -1.0, 0.4]) * ext * 0.8), tuple(c), clip=(ext * 0.01, ext * 10))
     setup_render(32, 32)
     rgba, _ = render(str(tmp_out / "far.png"))
     assert rgba[..., 3].max() > 0.3
@@ -193,18 +202,18 @@ def test_empty_space_skipping_changes_nothing(fab, tmp_out):
     arr[5:15, 5:15, 5:15] = blob(10, c=(4.5, 4.5, 4.5), r=5)
     arr[25:35, 20:30, 22:32] = 800
     obj, c, ext = _scene(fab, tmp_out, arr=arr)
-    add_camera(tuple(c + np.array([0.5, -1.0, 0.3]) * ext * 1.3), tuple(c))
+    add_camera(tuple(c + np.array([0.5, -1.0, 0.3]) * ext * 0.8), tuple(c))
     setup_render(48, 48)
     a, _ = render(str(tmp_out / "ess_on.png"))
     bpy.context.scene.fabrica.empty_space_skipping = False
     b, _ = render(str(tmp_out / "ess_off.png"))
     assert np.abs(a - b).max() < 1e-5
-    compare(fab, a)
+    compare(fab, a, min_cover=0.05)  # two small blocks in a 40^3 box
 
 
 def test_film_transparent(fab, tmp_out):
     obj, c, ext = _scene(fab, tmp_out)
-    add_camera(tuple(c + np.array([0, -1.0, 0]) * ext * 1.5), tuple(c))
+    add_camera(tuple(c + np.array([0, -1.0, 0]) * ext * 0.8), tuple(c))
     setup_render(32, 32, transparent=True, world=(1, 0, 0))
     rgba, _ = render()
     assert rgba[0, 0, 3] == 0 and rgba[0, 0, 0] == 0
@@ -214,7 +223,7 @@ def test_film_transparent(fab, tmp_out):
 def test_camera_move_rebuilds_nothing(fab, tmp_out):
     R = fab.addon.render
     obj, c, ext = _scene(fab, tmp_out)
-    cam = add_camera(tuple(c + np.array([0, -1.0, 0]) * ext * 1.5), tuple(c))
+    cam = add_camera(tuple(c + np.array([0, -1.0, 0]) * ext * 0.8), tuple(c))
     setup_render(32, 32)
     render()
     builds = sum(R.derived.stats.values())
@@ -246,7 +255,7 @@ def test_precomputed_gradients_equal_on_the_fly(fab, tmp_out):
     for mode in ("PRECOMPUTED", "ON_THE_FLY"):
         scene.fabrica.gradients = mode
         out[mode], _ = render(str(tmp_out / f"{mode.lower()}.png"))
-        compare(fab, out[mode])
+        compare(fab, out[mode], mean=1.5e-5, mx=7e-3, min_cover=0.4, label=mode)
     d = np.abs(out["PRECOMPUTED"] - out["ON_THE_FLY"])
     assert d.max() < 2 / 255 and d.mean() < 0.1 / 255, (d.max() * 255, d.mean() * 255)
 
@@ -278,7 +287,7 @@ def test_missing_vdb_reports_error_and_keeps_running(fab, tmp_out):
     import os
     import shutil
     obj, c, ext = _scene(fab, tmp_out)
-    add_camera(tuple(c + np.array([0, -1.0, 0]) * ext * 1.5), tuple(c))
+    add_camera(tuple(c + np.array([0, -1.0, 0]) * ext * 0.8), tuple(c))
     setup_render(16, 16)
     path = fab.addon.readback.vdb_path(obj.data)
     shutil.move(path, path + ".bak")
@@ -297,7 +306,7 @@ def test_settings_reach_the_depsgraph_without_manual_tags(fab, tmp_out):
     """A script (or the UI) sets a Fabrica property: the next snapshot sees it, with no update_tag() call;
     animated settings follow the frame (the render depsgraph evaluates them)."""
     obj, c, ext = _scene(fab, tmp_out)
-    add_camera(tuple(c + np.array([0, -1.0, 0]) * ext * 1.5), tuple(c))
+    add_camera(tuple(c + np.array([0, -1.0, 0]) * ext * 0.8), tuple(c))
     setup_render(16, 16)
     fs = obj.data.fabrica
     fs.mode = "MIP"
@@ -375,7 +384,7 @@ def test_jitter_is_deterministic_unbiased_and_keeps_ess_exact(fab, tmp_out):
     """Jitter on: no NaN, the same picture twice (deterministic per frame), empty-space skipping still changes
     nothing, and the picture stays close to the unjittered one while differing from it (it is applied)."""
     obj, c, ext = _scene(fab, tmp_out)
-    add_camera(tuple(c + np.array([0.4, -1.0, 0.3]) * ext * 1.5), tuple(c))
+    add_camera(tuple(c + np.array([0.4, -1.0, 0.3]) * ext * 0.8), tuple(c))
     setup_render(48, 48, spv=1.0, jitter=True)
     a, _ = render(str(tmp_out / "jitter.png"))
     b, _ = render()
@@ -390,7 +399,7 @@ def test_jitter_is_deterministic_unbiased_and_keeps_ess_exact(fab, tmp_out):
 
 def test_zero_scale_object_is_skipped(fab, tmp_out):
     obj, c, ext = _scene(fab, tmp_out)
-    add_camera(tuple(c + np.array([0, -1.0, 0]) * ext * 1.5), tuple(c))
+    add_camera(tuple(c + np.array([0, -1.0, 0]) * ext * 0.8), tuple(c))
     setup_render(16, 16)
     obj.scale = (0.0, 0.0, 0.0)
     bpy.context.view_layer.update()

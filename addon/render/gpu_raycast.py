@@ -205,7 +205,8 @@ def fragment_source(defines: dict) -> str:
 
 def shader_for(defines: dict):
     import gpu
-    key = tuple(sorted(defines.items()))
+    # the variant: its defines and the chain order of the effects compiled into it (the registry's order)
+    key = tuple(sorted(defines.items())) + (tuple(e.NAME for e in effects.in_defines(defines)),)
 
     def make_info():
         info = gpu.types.GPUShaderCreateInfo()

@@ -45,18 +45,19 @@ class Hook:
     params: str        # GLSL parameter list of the chain (and of every implementor)
     args: str          # the call's argument list
     identity: str      # body of the empty chain
+    thread: str = ""   # the argument a value-returning chain threads through its implementors
 
 
 RAY_HOOKS = (
     Hook("interval", ("ALL",), "void", "FabRay ray, inout float t0, inout float t1", "ray, t0, t1", ""),
     Hook("visible", ("ALL",), "bool", "FabRay ray, vec3 p, float t, int label", "ray, p, t, label",
          "return true;"),
-    Hook("shade", ("DVR",), "vec3", "vec3 col, FabSample s, FabRay ray", "col, s, ray", "return col;"),
+    Hook("shade", ("DVR",), "vec3", "vec3 col, FabSample s, FabRay ray", "col, s, ray", "return col;", "col"),
     Hook("composited", ("DVR",), "void", "FabSample s, float a, vec4 acc, FabRay ray", "s, a, acc, ray", ""),
     Hook("end", ("ALL",), "void", "FabRay ray, inout vec4 acc, inout float depth", "ray, acc, depth", ""),
 )
 FRAME_HOOKS = (
-    Hook("background", (), "vec4", "vec2 px, vec4 bg", "px, bg", "return bg;"),
+    Hook("background", (), "vec4", "vec2 px, vec4 bg", "px, bg", "return bg;", "bg"),
 )
 HOOKS = {h.name: h for h in RAY_HOOKS + FRAME_HOOKS}
 POST = "post"  # screen-space passes: Python-level (effects' post_gpu / post_reference), no GLSL chain
@@ -76,9 +77,9 @@ def chain_source(hook: Hook, functions) -> str:
         body = "  return " + " && ".join(f"{f}({hook.args})" for f in fs) + ";\n"
     elif hook.ret == "void":
         body = "".join(f"  {f}({hook.args});\n" for f in fs)
-    else:  # a value threaded through the chain (its first parameter)
-        first = hook.args.split(",")[0].strip()
-        body = "".join(f"  {first} = {f}({hook.args});\n" for f in fs) + f"  return {first};\n"
+    else:  # a value threaded through the chain
+        v = hook.thread
+        body = "".join(f"  {v} = {f}({hook.args});\n" for f in fs) + f"  return {v};\n"
     return head + body + "}\n"
 
 

@@ -1,0 +1,398 @@
+"""The ray-march core: hook chains (every combination of the registered effects and test effects, on both paths),
+opacity per millimetre, labels in the core, the selection buffer, compositing, the import graph."""
+import ast
+import itertools
+import os
+
+import bpy
+import numpy as np
+import pytest
+
+import dummy_effects as DE
+from helpers import (add_camera, add_volume, compare_covered, desc_from_scene, gpu_frame, in_gpu_context,
+                     set_ramp, setup_render)
+
+CT_RAMP = [(0.0, (0, 0, 0, 0)), (0.44, (0.9, 0.3, 0.25, 0.0)), (0.5, (0.9, 0.35, 0.3, 0.4)),
+           (0.56, (1.0, 0.9, 0.8, 0.7)), (0.7, (1.0, 0.95, 0.85, 1.0)), (1.0, (1, 1, 1, 1.0))]
+CT_WINDOW = (-1000.0, 1500.0)
+
+
+@pytest.fixture
+def dummies(fab):
+    """The test effects registered after the real ones (chain order: dsat, vom, tint, cutter, paper, gain)."""
+    DE.FAB = fab
+    for m in DE.ALL:
+        fab.addon.effects.register(m)
+    yield DE
+    for m in DE.ALL:
+        fab.addon.effects.unregister(m)
+
+
+def torso_scene(fab, tmp_out, n=32, w=40, h=40, spv=1.3, transparent=False):
+    from samples import phantoms
+    hu, labels, aff, meta = phantoms.torso(n)
+    obj = add_volume(fab, hu.astype(np.float32), aff, tmp_out, name="torso", scale=0.01, modality="CT",
+                     labels=labels.astype(np.int32))
+    set_ramp(obj, CT_RAMP, CT_WINDOW)
+    c = np.array(obj.matrix_world) @ aff @ np.array([*(np.array(hu.shape[::-1]) / 2 - 0.5), 1.0])
+    add_camera(tuple(c[:3] + np.array([1.6, -4.0, 1.3])), tuple(c[:3]))
+    setup_render(w, h, spv=spv, transparent=transparent)
+    return obj
+
+
+def _vom_plain(fab, **kw):
+    p = dict(fab.addon.effects.vom.DEFAULTS, halo_external=True)
+    p.update(kw)
+    return p
+
+
+def _configure(fab, desc, names, mode="DVR"):
+    """Switch the effects named in ``names`` on in the description (everything else off)."""
+    item = desc.volumes[0]
+    item.mode = mode
+    nx = item.array.shape[2]
+    fx = {}
+    if "dsat" in names:
+        fx["dsat"] = dict(fab.addon.effects.dsat.DEFAULTS, size=8)
+    if "dsat_ps" in names:
+        fx["dsat"] = dict(fab.addon.effects.dsat.DEFAULTS, size=8, volume=False)
+    if "tint" in names:
+        fx["tint"] = {"tint": (0.9, 0.75, 1.1, 0.15)}
+    if "cutter" in names:
+        fx["cutter"] = {"cut": 0.62 * nx, "hole": (0.4 * nx, 0.35 * item.array.shape[1], 0.5 * item.array.shape[0],
+                                                    0.22 * nx)}
+    desc.effects = {}
+    if "vom" in names:
+        fx["vom"] = desc.effects["vom"] = _vom_plain(fab)
+    if "paper" in names:
+        desc.effects["paper"] = {"paper": (0.9, 0.85, 0.7, 0.8)}
+    if "gain" in names:
+        desc.effects["gain"] = {"gain": (0.85, 0.05)}
+    item.effects = fx
+    return desc
+
+
+def _render_both(fab, desc):
+    rgba, depth = gpu_frame(fab, desc)
+    return rgba, depth
+
+
+COMBO_NAMES = ("dsat", "vom", "tint", "cutter")
+
+
+@pytest.mark.parametrize("combo", [c for r in range(len(COMBO_NAMES) + 1)
+                                   for c in itertools.combinations(COMBO_NAMES, r)], ids=lambda c: "+".join(c) or "none")
+def test_every_combination_of_effects_matches_reference(fab, tmp_out, dummies, combo):
+    """Every subset of {DSAT, VOM, a second shade effect, interval+visible+composited+end} on the anisotropic torso
+    (slices 1.25x the pixel spacing), at 1.3 samples per voxel, with the background and post-pass test effects
+    alternating: GPU = reference on the covered pixels, and each effect changes the picture."""
+    i = [c for r in range(len(COMBO_NAMES) + 1) for c in itertools.combinations(COMBO_NAMES, r)].index(combo)
+    extra = (("paper",) if i % 2 else ()) + (("gain",) if i % 3 == 0 else ())
+    torso_scene(fab, tmp_out, transparent=bool(i % 2))
+    desc = _configure(fab, desc_from_scene(fab), combo + extra)
+    rgba, _ = _render_both(fab, desc)
+    label = "+".join(combo + extra) or "none"
+    # measured (all 16 subsets): mean <= 3e-6, max <= 2e-3 (samples on a TF edge, float32 vs float64)
+    compare_covered(fab, rgba, desc, min_cover=0.3, mean=3e-5, mx=2e-2, label=label)
+    from helpers import save_png
+    save_png(rgba, tmp_out / f"{label}.png")
+    if combo:  # the last effect really acts (a chain that dropped it would give the picture without it)
+        rgba_wo, _ = _render_both(fab, _configure(fab, desc_from_scene(fab), combo[:-1] + extra))
+        assert np.abs(rgba - rgba_wo).max() > 0.02, (label, np.abs(rgba - rgba_wo).max())
+
+
+def test_two_shade_effects_chain_in_registry_order(fab, tmp_out, dummies):
+    """DSAT then the tint (registry order) differs from the tint then DSAT (DSAT subtracts, the tint scales): both
+    paths follow the order."""
+    torso_scene(fab, tmp_out)
+    desc = _configure(fab, desc_from_scene(fab), ("dsat", "tint"))
+    a, _ = gpu_frame(fab, desc)
+    compare_covered(fab, a, desc, min_cover=0.3, mean=3e-5, mx=2e-2, label="dsat, tint")
+    E = fab.addon.effects
+    E.unregister(DE.TINT)
+    E.register(DE.TINT, index=0)  # the tint first
+    try:
+        b, _ = gpu_frame(fab, desc)
+        compare_covered(fab, b, desc, min_cover=0.3, mean=3e-5, mx=2e-2, label="tint, dsat")
+    finally:
+        E.unregister(DE.TINT)
+        E.register(DE.TINT)
+    assert np.abs(a - b).max() > 0.01
+
+
+@pytest.mark.parametrize("mode", ["MIP", "MINIP", "LMIP", "MIDA", "DEMIP", "DEMIP_SPHERE"])
+def test_ray_hooks_apply_in_every_mode(fab, tmp_out, dummies, mode):
+    """The interval, visibility and end hooks (and the background) act in every render mode, the same on the GPU
+    and in the reference; MIDA composites with per-length opacity at 1.3 samples per voxel."""
+    torso_scene(fab, tmp_out)
+    desc = _configure(fab, desc_from_scene(fab), ("cutter", "paper"), mode=mode)
+    rgba, _ = gpu_frame(fab, desc)
+    # MinIP shows the air: only the paper-lit body outline and the cut differ from the background
+    compare_covered(fab, rgba, desc, min_cover=0.05 if mode == "MINIP" else 0.3, mean=3e-5, mx=2e-2, label=mode)
+    plain, _ = gpu_frame(fab, _configure(fab, desc_from_scene(fab), ("paper",), mode=mode))
+    assert np.abs(rgba - plain).max() > 0.05
+
+
+def test_no_effect_compiles_the_bare_template(fab, tmp_out):
+    """Without effects the hook chains are identities: no effect function, push constant or output is compiled."""
+    R = fab.addon.render
+    torso_scene(fab, tmp_out)
+    desc = desc_from_scene(fab)
+    item = desc.volumes[0]
+    d = R.gpu_raycast.variant_defines(item, desc.settings)
+    assert not any(k.startswith("USE_") and k not in ("USE_SHADING", "USE_GRADIENT_TEX", "USE_ESS", "USE_JITTER")
+                   for k in d), d
+    src = R.gpu_raycast.fragment_source(d)
+    for h in R.hooks.RAY_HOOKS:  # every chain is the identity
+        assert R.hooks.chain_source(h, []) in src, h.name
+    assert "dsat" not in src.lower() and "vom" not in src.lower()
+    assert R.gpu_raycast.outputs(d) == []
+
+
+def test_import_graph_has_no_cycles(fab):
+    """Walk every module of the installed package (module-level and function-level relative imports): the graph
+    of Fabrica's own modules is acyclic."""
+    root = os.path.dirname(fab.__file__)
+    mods = {}
+    for dp, dn, fn in os.walk(root):
+        dn[:] = [d for d in dn if d not in ("wheels", "__pycache__")]
+        for f in fn:
+            if f.endswith(".py"):
+                rel = os.path.relpath(os.path.join(dp, f), root)[:-3].replace(os.sep, ".")
+                mods[rel[:-9].rstrip(".") if rel.endswith("__init__") else rel] = os.path.join(dp, f)
+    assert "addon.render.gpu_raycast" in mods and "addon.effects.vom" in mods
+    edges = {m: set() for m in mods}
+    for m, path in mods.items():
+        pkg = m if path.endswith("__init__.py") else m.rpartition(".")[0]
+        for node in ast.walk(ast.parse(open(path, encoding="utf-8").read())):
+            if isinstance(node, ast.ImportFrom) and node.level > 0:
+                base = [p for p in pkg.split(".") if p]
+                base = base[:len(base) - (node.level - 1)] if node.level > 1 else base
+                target = ".".join(base + ([node.module] if node.module else []))
+                for a in node.names:
+                    sub = f"{target}.{a.name}" if target else a.name
+                    if sub in mods:
+                        edges[m].add(sub)
+                    elif target in mods:
+                        edges[m].add(target)
+    assert sum(len(e) for e in edges.values()) > 50  # the walk sees the imports
+    state, cycles = {}, []
+
+    def visit(u, stack):
+        state[u] = 1
+        stack.append(u)
+        for v in sorted(edges[u]):
+            if state.get(v) == 1:
+                cycles.append(stack[stack.index(v):] + [v])
+            elif v not in state:
+                visit(v, stack)
+        stack.pop()
+        state[u] = 2
+    for m in sorted(mods):
+        if m not in state:
+            visit(m, [])
+    assert not cycles, "import cycles: " + "; ".join(" -> ".join(c) for c in cycles)
+
+
+# ------------------------------------------------------------------------------------------ opacity per mm
+def _uniform_cube(fab, tmp_out, spacing, n_mm=100.0, alpha=0.03, name="cube"):
+    sx, sy, sz = spacing
+    shape = tuple(int(round(n_mm / s)) for s in (sz, sy, sx))
+    arr = np.full(shape, 500.0, np.float32)
+    aff = np.diag([sx, sy, sz, 1.0])
+    aff[:3, 3] = -0.5 * (np.array(shape[::-1]) - 1) * np.array(spacing)
+    obj = add_volume(fab, arr, aff, tmp_out, name=name, scale=0.01)
+    set_ramp(obj, [(0.0, (0.8, 0.6, 0.4, alpha)), (1.0, (0.8, 0.6, 0.4, alpha))], (0.0, 1000.0))
+    obj.data.fabrica.shading = False
+    return obj
+
+
+@pytest.mark.parametrize("spacing", [(1.0, 1.0, 4.0), (0.6, 0.9, 2.5)])
+def test_opacity_per_mm_is_the_same_along_every_axis(fab, tmp_out, spacing):
+    """A 100 mm cube of uniform tissue (TF opacity 0.03 per reference length = the smallest spacing), anisotropic
+    voxels, seen orthographically along x, y, z and two oblique directions: the accumulated alpha at the centre
+    is 1 - (1 - 0.03)^(L / ref) for the path length L in mm, whatever the axis, on the GPU and in the reference
+    (the old per-voxel definition gave 0.954 along x but 0.547 along z for 1 x 1 x 4 mm)."""
+    ref_mm = min(spacing)
+    for direction in ((1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (1, 0.6, 0.8)):
+        bpy.ops.wm.read_homefile(use_empty=True)
+        _uniform_cube(fab, tmp_out, spacing)
+        d = np.array(direction, float) / np.linalg.norm(direction)
+        add_camera(tuple(-3.0 * d), (0, 0, 0), ortho_scale=0.2, clip=(0.1, 10.0))
+        setup_render(9, 9, spv=4.0, transparent=True)
+        bpy.context.scene.fabrica.early_termination = 1.0  # accumulate the whole path
+        desc = desc_from_scene(fab)
+        rgba, _ = gpu_frame(fab, desc)
+        ref, _ = fab.addon.render.reference.render(desc)
+        # path length through the cube (mm) along d at the centre ray: the cube spans n_mm in every axis
+        L = 100.0 / np.max(np.abs(d))
+        want = 1.0 - (1.0 - 0.03) ** (L / ref_mm)
+        a_gpu, a_ref = rgba[4, 4, 3], ref[4, 4, 3]
+        # samples every 1/4 voxel: the sampled length differs from L by less than one step (<= max spacing / 4)
+        step_mm = max(spacing) / 4.0
+        lo = 1.0 - (1.0 - 0.03) ** ((L - step_mm) / ref_mm)
+        hi = 1.0 - (1.0 - 0.03) ** ((L + step_mm) / ref_mm)
+        assert lo <= a_ref <= hi and abs(a_gpu - a_ref) < 2e-5, (direction, a_gpu, a_ref, want)
+
+
+def test_opacity_reference_length_setting(fab, tmp_out):
+    """'Opacity per' = 2 mm on a 1 mm scan halves the per-mm opacity exponent: alpha = 1 - (1 - a)^(L / 2)."""
+    obj = _uniform_cube(fab, tmp_out, (1.0, 1.0, 1.0))
+    obj.data.fabrica.opacity_reference = 2.0
+    add_camera((0, -3.0, 0), (0, 0, 0), ortho_scale=0.2, clip=(0.1, 10.0))
+    setup_render(9, 9, spv=4.0, transparent=True)
+    desc = desc_from_scene(fab)
+    assert desc.volumes[0].opacity_reference == 2.0
+    rgba, _ = gpu_frame(fab, desc)
+    want = 1.0 - 0.97 ** (100.0 / 2.0)
+    assert abs(rgba[4, 4, 3] - want) < 0.004, (rgba[4, 4, 3], want)
+
+
+# ------------------------------------------------------------------------------------------ labels, selection
+def test_every_label_id_decodes_exactly(fab, tmp_out):
+    """A 256 x 256 x 1 label volume holding every id 0..65535 once, seen orthographically voxel by voxel: the
+    selection buffer returns each voxel's id exactly (R16 unorm decode) and its index-space position."""
+    ids = np.arange(65536, dtype=np.int32).reshape(1, 256, 256)
+    arr = np.full((1, 256, 256), 800.0, np.float32)
+    arr[0, 0, 0] = 0.0
+    obj = add_volume(fab, arr, np.eye(4), tmp_out, name="ids", scale=0.01, labels=ids)
+    set_ramp(obj, [(0.0, (1, 1, 1, 1.0)), (1.0, (1, 1, 1, 1.0))], (0.0, 1000.0))
+    obj.data.fabrica.shading = False
+    add_camera((1.275, 1.275, 3.0), (1.275, 1.275, 0.0), ortho_scale=2.56, clip=(0.1, 10.0))
+    setup_render(256, 256, spv=1.0, transparent=True)
+    desc = desc_from_scene(fab)
+    desc.settings.selection = True
+    R = fab.addon.render
+
+    def run(dg):
+        layer = R.gpu_raycast.march(desc.volumes[0], desc.views[0], desc.settings)
+        return {k: R.gpu_util.read(t) for k, t in layer.outputs.items()}
+    out = in_gpu_context(run)
+    lab = out["out_sel_label"]
+    assert np.array_equal(lab.astype(np.int64), ids[0]), np.count_nonzero(lab.astype(np.int64) != ids[0])
+    pos = out["out_sel_pos"]
+    jj, ii = np.mgrid[0:256, 0:256]
+    assert np.abs(pos[..., 0] - ii).max() < 1e-3 and np.abs(pos[..., 1] - jj).max() < 1e-3
+
+
+def test_label_ids_beyond_the_limit_are_refused(fab, tmp_out):
+    """Label ids above 65535 (or negative) are refused with a message naming the limit, at import and in the core."""
+    import nibabel as nib
+    from samples import phantoms
+    hu, labels, aff, _ = phantoms.torso(16)
+    lab = labels.astype(np.int32)
+    lab[0, 0, 0] = 70000
+    p = tmp_out / "labels_big.nii.gz"
+    ras = np.diag([-1.0, -1.0, 1.0, 1.0]) @ aff
+    nib.save(nib.Nifti1Image(np.ascontiguousarray(lab.transpose(2, 1, 0)), ras), str(p))
+    pscan = tmp_out / "scan.nii.gz"
+    nib.save(nib.Nifti1Image(np.ascontiguousarray(hu.transpose(2, 1, 0)), ras), str(pscan))
+    n_obj = len(bpy.data.objects)
+    with pytest.raises(fab.addon.errors.FabricaError) as e:
+        fab.addon.importer.import_volume(bpy.context, str(pscan), labels_path=str(p), directory=str(tmp_out))
+    assert "65535" in str(e.value) and "labels_big" in str(e.value)
+    assert len(bpy.data.objects) == n_obj
+    item = fab.addon.render.desc.VolumeItem(key=("big",), array=hu.astype(np.float32), index_to_world=aff,
+                                            lut=np.ones((4, 4)), window=(0, 1), labels=lab, name="big labels")
+    with pytest.raises(fab.addon.errors.FabricaError) as e:
+        fab.addon.render.labels.check(item)
+    assert "65535" in str(e.value) and "big labels" in str(e.value)
+
+
+@pytest.mark.parametrize("mode", ["DVR", "MIP"])
+def test_label_colour_and_visibility(fab, tmp_out, mode):
+    """Per-label tables: the kidneys (6) in their own colour, the ribs (2) hidden (in every mode); GPU = reference,
+    and the style really changes the picture; the label list came from the import."""
+    obj = torso_scene(fab, tmp_out, n=40, w=48, h=48)
+    fs = obj.data.fabrica
+    assert sorted(lab.label_id for lab in fs.labels) == [1, 2, 3, 4, 5, 6, 7]
+    fs.mode = mode
+    base = desc_from_scene(fab)
+    plain, _ = gpu_frame(fab, base)
+    for lab in fs.labels:
+        if lab.label_id == 6:
+            lab.use_color, lab.color = True, (0.1, 0.9, 0.2)
+        if lab.label_id == 2:
+            lab.visible = False
+    bpy.context.view_layer.update()
+    desc = desc_from_scene(fab)
+    st = desc.volumes[0].label_style
+    assert st["hidden"] == [2] and 6 in st["color"]
+    rgba, _ = gpu_frame(fab, desc)
+    compare_covered(fab, rgba, desc, min_cover=0.3, mean=3e-5, mx=2e-2, label=f"labels {mode}")
+    assert np.abs(rgba - plain).max() > 0.05
+
+
+@pytest.mark.parametrize("mode", ["DVR", "MIP", "DEMIP"])
+def test_selection_buffer_matches_reference(fab, tmp_out, mode):
+    """The selection buffer (first visible sample: index-space position, camera depth, label) on the GPU and in the
+    reference agree on the covered pixels."""
+    obj = torso_scene(fab, tmp_out, n=40, w=48, h=48)
+    obj.data.fabrica.mode = mode
+    desc = desc_from_scene(fab)
+    desc.settings.selection = True
+    R = fab.addon.render
+
+    def run(dg):
+        layer = R.gpu_raycast.march(desc.volumes[0], desc.views[0], desc.settings)
+        return {k: R.gpu_util.read(t) for k, t in layer.outputs.items()}
+    g = in_gpu_context(run)
+    ex = {}
+    R.reference.render_item(desc.volumes[0], desc.views[0], desc.settings, extras=ex)
+    hit = (g["out_sel_label"] >= 0) & (ex["out_sel_label"] >= 0)
+    assert hit.mean() > 0.3
+    assert np.mean((g["out_sel_label"] >= 0) != (ex["out_sel_label"] >= 0)) < 0.01
+    dp = np.abs(g["out_sel_pos"][hit, :3] - ex["out_sel_pos"][hit, :3]).max(axis=-1)
+    assert np.percentile(dp, 99) < 1e-3, np.percentile(dp, 99)
+    assert np.mean(g["out_sel_label"][hit] != ex["out_sel_label"][hit]) < 0.01
+    assert len(set(np.unique(g["out_sel_label"][hit]).astype(int))) >= 2
+
+
+# ------------------------------------------------------------------------------------------ compositing
+def test_two_overlapping_volumes_composite_analytically(fab, tmp_out):
+    """Two constant slabs (unshaded) overlapping in the image, one behind the other, seen orthographically along
+    their thin axis: per slab alpha a_i = 1 - (1 - a)^(N_i e) with N_i samples of e reference lengths; composited
+    colour c1 a1 + (1 - a1) c2 a2, alpha 1 - (1 - a1)(1 - a2), over the world colour. GPU and reference alike."""
+    slab = np.full((4, 10, 10), 500.0, np.float32)
+    slab[0, 0, 0] = 0.0  # a value range; the corner voxel is outside the centre ray's neighbourhood
+    objs = []
+    for name, col, a, y in (("front", (0.9, 0.2, 0.1), 0.2, -2.0), ("back", (0.1, 0.3, 0.9), 0.5, 2.0)):
+        aff = np.array([[1.0, 0, 0, -4.5], [0, 0, 1.0, y], [0, 1.0, 0, -4.5], [0, 0, 0, 1.0]])  # z index -> +y mm
+        o = add_volume(fab, slab, aff, tmp_out, name=name, scale=0.1)
+        set_ramp(o, [(0.0, (*col, a)), (1.0, (*col, a))], (0.0, 1000.0))
+        o.data.fabrica.shading = False
+        objs.append((o, np.array(col), a))
+    add_camera((0.0, -3.0, 0.0), (0.0, 0.0, 0.0), ortho_scale=0.6, clip=(0.1, 10.0))
+    setup_render(9, 9, spv=1.3, world=(0.05, 0.1, 0.05))
+    desc = desc_from_scene(fab)
+    rgba, _ = gpu_frame(fab, desc)
+    ref, _ = fab.addon.render.reference.render(desc)
+    # each slab: 4 voxels of 1 mm along the ray (span 4), samples t0 + k / 1.3 -> N = floor(4 * 1.3) + 1 = 6
+    e = 1.0 / 1.3
+    (_o1, c1, a1), (_o2, c2, a2) = objs
+    A1, A2 = 1 - (1 - a1) ** (6 * e), 1 - (1 - a2) ** (6 * e)
+    C = c1 * A1 + (1 - A1) * c2 * A2
+    A = 1 - (1 - A1) * (1 - A2)
+    want = C + (1 - A) * np.array([0.05, 0.1, 0.05])
+    for img in (rgba, ref):
+        assert np.abs(img[4, 4, :3] - want).max() < 1e-4, (img[4, 4], want)
+        assert abs(img[4, 4, 3] - 1.0) < 1e-6
+
+
+def test_volume_order_paths_agree(fab):
+    """The GPU path's volume order (camera-space z of the box centres) and the reference's (distance along the
+    viewing axis from the eye) agree for random volumes and cameras."""
+    R = fab.addon.render
+    rng = np.random.default_rng(4)
+    for _ in range(50):
+        items = []
+        for i in range(4):
+            M = np.eye(4)
+            M[:3, :3] = rng.normal(size=(3, 3)) * 0.1
+            M[:3, 3] = rng.uniform(-5, 5, 3)
+            items.append(R.desc.VolumeItem(key=(i,), array=np.zeros(tuple(rng.integers(1, 9, 3)), np.float32),
+                                           index_to_world=M, lut=np.ones((2, 4)), window=(0, 1)))
+        eye = rng.uniform(-20, 20, 3)
+        view = R.desc.View("", R.desc.look_at(eye, rng.uniform(-1, 1, 3)),
+                           R.desc.perspective(0.8, 1.0, 0.1, 100.0), 8, 8)
+        assert R.frame.volume_order(items, view) == R.reference.volume_order(items, view)
