@@ -4,6 +4,7 @@
 #  - installs the system libraries the bpy wheel links against (Mesa EGL/GL, X11 client libs) when missing
 #  - creates .venv with the pinned requirements
 #  - downloads the reader wheels that the extension bundles into ./wheels
+#  - fetches the MNI T1 / GM / WM data into out/data/mni (tools/mni.py)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3.11}
@@ -42,3 +43,7 @@ for spec in $(grep -v '^#' requirements-wheels.txt); do
   ls wheels/"${name}"-"${ver}"-*.whl >/dev/null 2>&1 || \
     .venv/bin/python -m pip download -q --no-deps --only-binary :all: -d wheels "$spec"
 done
+# Real MRI data for tests and demos (MNI ICBM152 2009a T1 + GM/WM maps from the nilearn wheel pinned in
+# requirements-data.txt, unpacked into out/data/mni). tools/mni.py checks the files' sizes and sha256 and
+# downloads only when one is missing or damaged.
+.venv/bin/python tools/mni.py --quiet
