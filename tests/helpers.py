@@ -237,3 +237,19 @@ def gpu_frame(fab, desc, view=None, spv=None):
     """frame.render_view of a SceneDesc inside a real render's GPU context: (rgba, depth)."""
     R = fab.addon.render
     return in_gpu_context(lambda dg: R.frame.render_view(desc, view or desc.views[0], spv=spv))
+
+
+from contextlib import contextmanager  # noqa: E402
+
+
+@contextmanager
+def bad_input(err_type, path, reason):
+    """Expect ``err_type`` whose message names the file (its base name) and matches the ``reason`` pattern."""
+    import re
+    import pytest
+    with pytest.raises(err_type) as e:
+        yield e
+    msg = str(e.value)
+    name = os.path.basename(os.path.normpath(str(path)))
+    assert name in msg, f"the message does not name {name!r}: {msg}"
+    assert re.search(reason, msg), f"the message does not say {reason!r}: {msg}"

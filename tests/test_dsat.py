@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 import bpy
 
-from helpers import add_camera, add_volume, desc_from_scene, render, set_ramp, setup_render
+from helpers import (add_camera, add_volume, compare_covered, desc_from_scene, in_gpu_context, render, set_ramp,
+                     setup_render)
 
 # CT-like ramp over [-1000, 1500] HU: soft tissue faint, bone opaque
 RAMP = [(0.0, (0, 0, 0, 0)), (0.44, (0.9, 0.3, 0.25, 0.0)), (0.5, (0.9, 0.35, 0.3, 0.4)),
@@ -12,7 +13,7 @@ WINDOW = (-1000.0, 1500.0)
 
 
 def torso_scene(fab, tmp_out, n=40, size=16, vicinity="OCTANTS", all_samples=False, enabled=True, w=64, h=64,
-                evaluation="VOLUME"):
+                evaluation="VOLUME", spv=1.0):
     from samples import phantoms
     hu, labels, aff, meta = phantoms.torso(n)
     obj = add_volume(fab, hu.astype(np.float32), aff, tmp_out, name="torso", scale=0.01, modality="CT")
@@ -25,29 +26,28 @@ def torso_scene(fab, tmp_out, n=40, size=16, vicinity="OCTANTS", all_samples=Fal
     d.evaluation = evaluation
     d.color = (0.7, 0.7, 0.7)
     c = np.array(obj.matrix_world) @ aff @ np.array([*(np.array(hu.shape[::-1]) / 2 - 0.5), 1.0])
-    add_camera(tuple(c[:3] + np.array([2.4, -6.0, 2.0])), tuple(c[:3]))
-    setup_render(w, h, spv=1.0)
+    add_camera(tuple(c[:3] + np.array([1.6, -4.0, 1.3])), tuple(c[:3]))
+    setup_render(w, h, spv=spv)
     return obj
 
 
-def compare(fab, rgba, mean=1 / 255, mx=4 / 255):
-    ref, _ = fab.addon.render.reference.render(desc_from_scene(fab))
-    err = np.abs(rgba - ref)
-    assert np.isfinite(rgba).all()
-    assert err.mean() <= mean and err.max() <= mx, (err.mean() * 255, err.max() * 255)
-    print(f"DSAT vs reference: mean {err.mean() * 255:.4f}/255, max {err.max() * 255:.3f}/255")
-    return ref, err
+def compare(fab, rgba, mean=1e-4, mx=5e-3, min_cover=0.3, label=""):
+    """GPU vs reference on the covered pixels. Measured: per sample mean <= 1.1e-6, max <= 3e-5; occlusion volume
+    mean <= 1.9e-5, max <= 4.7e-4 (float16 storage of occ, as the reference models it; float32 classification)."""
+    ref, e, cov = compare_covered(fab, rgba, min_cover=min_cover, mean=mean, mx=mx, label=label)
+    return ref, e
 
 
-@pytest.mark.parametrize("vicinity,all_samples,size,evaluation", [
-    ("OCTANTS", False, 8, "VOLUME"), ("OCTANTS", False, 8, "PER_SAMPLE"), ("OCTANTS", True, 6, "VOLUME"),
-    ("OCTANTS", True, 6, "PER_SAMPLE"), ("BOX", False, 4, "VOLUME"), ("BOX", False, 4, "PER_SAMPLE"),
-    ("OCTANTS", False, 40, "PER_SAMPLE")])
-def test_dsat_matches_reference(fab, tmp_out, vicinity, all_samples, size, evaluation):
-    obj = torso_scene(fab, tmp_out, size=size, vicinity=vicinity, all_samples=all_samples, evaluation=evaluation)
-    rgba, _ = render(str(tmp_out / f"dsat_{vicinity}_{int(all_samples)}_{size}_{evaluation}.png"))
+@pytest.mark.parametrize("vicinity,all_samples,size,evaluation,spv", [
+    ("OCTANTS", False, 8, "VOLUME", 1.0), ("OCTANTS", False, 8, "PER_SAMPLE", 1.0), ("OCTANTS", True, 6, "VOLUME", 1.6),
+    ("OCTANTS", True, 6, "PER_SAMPLE", 1.6), ("BOX", False, 4, "VOLUME", 1.3), ("BOX", False, 4, "PER_SAMPLE", 1.3),
+    ("OCTANTS", False, 40, "PER_SAMPLE", 1.0), ("OCTANTS", False, 8, "VOLUME", 1.6)])
+def test_dsat_matches_reference(fab, tmp_out, vicinity, all_samples, size, evaluation, spv):
+    obj = torso_scene(fab, tmp_out, size=size, vicinity=vicinity, all_samples=all_samples, evaluation=evaluation,
+                      spv=spv)
+    rgba, _ = render(str(tmp_out / f"dsat_{vicinity}_{int(all_samples)}_{size}_{evaluation}_{spv}.png"))
     assert rgba[..., 3].max() > 0.5, "nothing visible"
-    compare(fab, rgba)
+    compare(fab, rgba, label=f"{vicinity} all={all_samples} s={size} {evaluation} spv {spv}")
     if size < 40:  # the effect is really there (at 40^3 the vicinity means are mostly transparent tissue)
         obj.data.fabrica.dsat.enabled = False
         off, _ = render()
@@ -84,56 +84,90 @@ def test_occlusion_volume_close_to_per_sample(fab, tmp_out):
     assert d.mean() < 0.5 * effect.mean() and d.mean() < 1 / 255
     assert np.percentile(d, 99) < 12 / 255
     obj.data.fabrica.dsat.enabled = True
-    builds = R.derived.stats["dsat"]
-    occ_builds = R.derived.stats["dsat_occ"]
+    D = fab.addon.effects.dsat
+    render()
+    builds, passes, uploads = R.derived.stats["dsat"], D.stats["occ_passes"], R.gpu_util.tex_uploads
     set_ramp(obj, [(p, (c[0], c[1], c[2], min(1.0, c[3] * 1.3))) for p, c in RAMP], WINDOW)
     render()
-    assert R.derived.stats["dsat"] == builds and R.derived.stats["dsat_occ"] == occ_builds + 1
+    # a TF edit re-runs the GPU occlusion pass once; the table is never rebuilt and nothing big is uploaded
+    # (the new LUT, the occupancy bricks and the pass's brick mask: a few KB)
+    assert R.derived.stats["dsat"] == builds and D.stats["occ_passes"] == passes + 1
+    assert R.gpu_util.tex_uploads - uploads <= 3
 
 
-def test_occlusion_voxels_cover_every_voxel_a_shaded_sample_reads(fab, tmp_out):
-    """Every voxel that a shaded sample's trilinear read of the occlusion volume touches holds its exact value
-    (brute force with voxel_boxes), so the mask never drops a value the GPU interpolates."""
-    D = fab.addon.effects.dsat
+def _gpu_occlusion(fab, item, plain, gradients=True):
+    """The occlusion volume the GPU computed (its compute pass), read back: float32 (nz, ny, nx)."""
     R = fab.addon.render
-    torso_scene(fab, tmp_out, size=8)
+    D = fab.addon.effects.dsat
+    nz, ny, nx = item.array.shape
+
+    def run(dg):
+        if gradients:
+            tex = R.gpu_raycast.gradient_texture(item, D.gradient_w(item, plain))
+            return R.gpu_util.read_3d(tex, (nz, ny, nx), channels=4)[..., 3]
+        return R.gpu_util.read_3d(D.occlusion_texture(item, plain), (nz, ny, nx))
+    return in_gpu_context(run)
+
+
+@pytest.mark.parametrize("octants,gradients", [(True, True), (False, True), (True, False)])
+def test_gpu_occlusion_volume_equals_reference_where_read(fab, tmp_out, octants, gradients):
+    """The GPU compute pass's occlusion (in the gradient texture's w, or its own R16F volume) equals the reference's
+    own float64 evaluation of eq. 5.13 at every voxel a shaded sample can read (the needed bricks), to float16
+    rounding; and those bricks hold every voxel that random shaded samples interpolate from."""
+    R = fab.addon.render
+    D = fab.addon.effects.dsat
+    torso_scene(fab, tmp_out, n=40, size=8, vicinity="OCTANTS" if octants else "BOX")
     item = desc_from_scene(fab).volumes[0]
     plain = item.effects["dsat"]
-    _key, occ = D.occlusion_voxels(item, plain)
+    occ = _gpu_occlusion(fab, item, plain, gradients)
+    need = D.needed_bricks(item).astype(bool)
+    B = R.derived.ESS_BRICK
+    nz, ny, nx = item.array.shape
+    vox = np.argwhere(np.repeat(np.repeat(np.repeat(need, B, 0), B, 1), B, 2)[:nz, :ny, :nx])
+    assert len(vox) / item.array.size > 0.05  # real work (the torso's bones and vessels fill most bricks)
+    want = D.occlusion(item, plain, vox, centred=True)
+    got = occ[tuple(vox.T)]
+    err = np.abs(got - want)
+    print(f"GPU occlusion vs reference at {len(vox)} voxels: max {err.max():.2e}")
+    assert err.max() < 6e-4  # float16 storage: half an ulp at 1 is 2.4e-4; classification in float32
+    # every voxel a shaded sample interpolates lies in a needed brick
     rng = np.random.default_rng(9)
-    nz, ny, nx = item.array.shape
     p = rng.uniform(-0.5, np.array([nx, ny, nz]) - 0.5, (100000, 3))
-    vmin, vmax = float(item.array.min()), float(item.array.max())
-    vol = R.desc.quantize_unorm16(item.array, vmin, vmax) / 65535.0
-    shaded = D.opacity_of(item, R.reference.trilinear(vol, p)) > plain["min_opacity"]
-    ps = p[shaded][:2000]
-    f = np.floor(np.clip(ps, 0, np.array([nx, ny, nz]) - 1)).astype(int)
-    corners = np.concatenate([f + np.array([dx, dy, dz]) for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)])
-    corners = np.minimum(corners, np.array([nx, ny, nz]) - 1)[:, ::-1]  # (z, y, x)
-    want = D.occlusion_at_voxels(item, plain, corners, centred=True).astype(np.float16).astype(np.float32)
-    assert np.array_equal(occ[tuple(corners.T)], want)
+    vol = R.desc.quantize_unorm16(item.array, *R.derived.value_range(item)) / 65535.0
+    shaded = D.opacity_of(item, R.sampling.trilinear(vol, p)) > plain["min_opacity"]
+    assert shaded.sum() > 500
+    idx, _w = D._trilinear_corners(p[shaded], (nx, ny, nz))
+    b = idx.reshape(-1, 3) // B
+    assert need[tuple(b.T)].all()
 
 
-def test_candidate_corners_cover_every_shaded_sample(fab, tmp_out):
-    """The occlusion volume's mask is conservative: every sample with TF opacity above the threshold has its
-    split corner in it (random samples, brute force through the reference's classification)."""
-    R = fab.addon.render
+def test_occlusion_of_a_half_space_is_analytic(fab, tmp_out):
+    """An opaque half-space (x >= 40) with a step TF: on the face (x = 39 and 40) half the octants are full and
+    half empty, occ = sqrt(1/2); deep inside 1; far outside 0 -- GPU pass and reference alike, away from the
+    y/z borders."""
     D = fab.addon.effects.dsat
-    torso_scene(fab, tmp_out)
+    arr = np.zeros((24, 24, 64), np.float32)
+    arr[:, :, 40:] = 1000.0
+    obj = add_volume(fab, arr, np.eye(4), tmp_out, name="half", scale=0.05)
+    set_ramp(obj, [(0.0, (1, 1, 1, 0)), (0.499, (1, 1, 1, 0)), (0.501, (1, 1, 1, 1)), (1.0, (1, 1, 1, 1))],
+             (0.0, 1000.0))
+    d = obj.data.fabrica.dsat
+    d.enabled, d.size, d.all_samples = True, 8, True
+    add_camera((1.6, -3.0, 0.6), (1.6, 0.6, 0.6))
+    setup_render(16, 16)
     item = desc_from_scene(fab).volumes[0]
     plain = item.effects["dsat"]
-    mask = D._candidate_corners(item, plain)
-    rng = np.random.default_rng(5)
-    nz, ny, nx = item.array.shape
-    p = rng.uniform(-0.5, np.array([nx, ny, nz]) - 0.5, (200000, 3))
-    vmin, vmax = float(item.array.min()), float(item.array.max())
-    vol = R.desc.quantize_unorm16(item.array, vmin, vmax) / 65535.0
-    a = D.opacity_of(item, R.reference.trilinear(vol, p))
-    shaded = a > plain["min_opacity"]
-    assert shaded.sum() > 1000
-    c = D.split_corner(p[shaded])
-    assert mask[tuple(c.T)].all()
-    assert mask.mean() < 0.6  # and it is a real restriction, not everything
+    occ = _gpu_occlusion(fab, item, plain)
+    need = D.needed_bricks(item)
+    assert need.mean() < 0.85  # the pass skips the bricks far out in the air (x < 8 here)
+    s = D.half_size(plain["size"])
+    core = (slice(s + 1, 24 - s - 1), slice(s + 1, 24 - s - 1))
+    for x, want in ((39, 0.5 ** 0.5), (40, 0.5 ** 0.5), (40 + s, 1.0), (40 + s + 3, 1.0), (39 - s - 1, 0.0),
+                    (26, 0.0)):
+        g = occ[core[0], core[1], x]
+        v = np.argwhere(np.ones(g.shape, bool)) + [s + 1, s + 1]
+        r = D.occlusion(item, plain, np.column_stack([v, np.full(len(v), x)]), centred=True)
+        assert np.abs(g - want).max() < 5e-4 and np.abs(r - want).max() < 1e-12, (x, g.min(), g.max(), r[:3])
 
 
 def test_tf_change_does_not_rebuild_table(fab, tmp_out):
@@ -148,7 +182,7 @@ def test_tf_change_does_not_rebuild_table(fab, tmp_out):
     b, _ = render()
     assert np.abs(a - b).max() > 0.01  # the picture (and the occlusion) changed
     assert R.derived.stats["dsat"] == 1  # ... without rebuilding the density table
-    assert R.gpu_util.tex_uploads - uploads <= 1  # only the new LUT, never the table again
+    assert R.gpu_util.tex_uploads - uploads <= 2  # the new LUT and occupancy bricks, never the table again
     compare(fab, b)
     # a larger vicinity that needs fewer bits builds a new table; the same bits reuse it
     obj.data.fabrica.dsat.size = 20  # octants 10^3, still 16 bits
@@ -171,7 +205,7 @@ def test_disabled_compiles_no_dsat(fab, tmp_out):
     assert not any("DSAT" in k for k in d)
     src = R.gpu_raycast.fragment_source(d)
     assert "dsat" not in src.lower() and "sat3_box" not in src
-    assert tuple(sorted(d.items())) in R.shaders._cache  # the variant this render compiled/used
+    assert R.gpu_raycast.variant_key(d) in R.shaders._cache  # the variant this render compiled/used
     bpy.data.volumes[0].fabrica.dsat.enabled = True
     bpy.data.volumes[0].update_tag()
     bpy.context.view_layer.update()

@@ -129,13 +129,23 @@ def test_labels_imported_aligned(fab, tmp_path):
     assert obj.data["fabrica_has_labels"]
 
 
-def test_register_unregister_register(fab):
+def test_register_unregister_register(fab, tmp_path):
     fab.unregister()
     assert not hasattr(bpy.types.Scene, "fabrica")
     assert not hasattr(bpy.ops.fabrica, "import_volume") or "import_volume" not in dir(bpy.ops.fabrica)
     fab.register()
     assert hasattr(bpy.types.Scene, "fabrica")
-    assert bpy.ops.fabrica.import_volume.poll() in (True, False)
+    assert bpy.ops.fabrica.import_volume.poll() is True
+    # and the engine renders again after the round trip (its GPU objects were released and are rebuilt)
+    from helpers import add_camera, add_volume, render, set_ramp, setup_render
+    arr = np.zeros((8, 8, 8), np.float32)
+    arr[2:6, 2:6, 2:6] = 1000.0
+    obj = add_volume(fab, arr, np.eye(4), tmp_path, scale=0.1)
+    set_ramp(obj, [(0.0, (0, 0, 0, 0)), (0.5, (1, 1, 1, 1)), (1.0, (1, 1, 1, 1))], (0, 1000))
+    add_camera((0.35, -3.0, 0.35), (0.35, 0.35, 0.35))
+    setup_render(16, 16, transparent=True)
+    rgba, _ = render()
+    assert rgba[..., 3].max() > 0.9
 
 
 def test_foreign_vdb_in_ijk_order(fab, tmp_path):

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 from mathutils import Quaternion
 
-from helpers import add_camera, add_volume, desc_from_scene, render, save_png, set_ramp, setup_render
+from helpers import (add_camera, add_volume, compare_covered, desc_from_scene, in_gpu_context, render, save_png,
+                     set_ramp, setup_render)
 
 GREY = [(0.0, (0, 0, 0, 0)), (1.0, (1, 1, 1, 1))]
 N = 32
@@ -72,13 +73,12 @@ def test_legend_matches_reference(fab, tmp_out, corner, size, oblique):
            oblique=oblique)
     rgba, _ = render(str(tmp_out / f"legend_{corner.lower()}.png"))
     desc = desc_from_scene(fab)
-    ref, _ = fab.addon.render.reference.render(desc)
+    # the blobs and the disc: measured mean <= 2e-6, max <= 6e-5
+    ref, e, cov = compare_covered(fab, rgba, desc, min_cover=0.04, mean=3e-6, mx=1e-3, label=f"legend {corner}")
     save_png(ref, str(tmp_out / f"legend_{corner.lower()}_ref.png"))
-    err = np.abs(rgba - ref)
     box = _legend_box(fab, desc)
-    print(f"legend {corner} {size}: image mean {err.mean() * 255:.4f}/255 max {err.max() * 255:.4f}/255; "
-          f"legend box mean {err[box].mean() * 255:.4f}/255 max {err[box].max() * 255:.4f}/255")
-    assert err.mean() <= 1 / 255 and err.max() <= 4 / 255, (err.mean() * 255, err.max() * 255)
+    err = np.abs(rgba - ref)
+    assert err[box].max() <= 1e-3
     # the legend is really there: its disc is opaque and coloured
     r, c, rad = _centre_px(fab, desc)
     assert rgba[r, c, 3] == pytest.approx(1.0)
@@ -88,7 +88,6 @@ def test_legend_matches_reference(fab, tmp_out, corner, size, oblique):
 
 def test_legend_pass_equals_reference_on_noise(fab):
     """The legend pass alone, GPU vs numpy, over a random premultiplied image (any rotation, size, corner)."""
-    from test_vom import _call_in_gpu_context
     M = fab.addon.render.modes
     D = fab.addon.render.desc
     rng = np.random.default_rng(3)
@@ -108,13 +107,23 @@ def test_legend_pass_equals_reference_on_noise(fab):
                                        "sphere_rotation": None if R is None else R.tolist(),
                                        "sphere_front": (0.9, 0.2, 0.1), "sphere_back": (0.1, 0.3, 0.95)})
         items.append(it)
-    outs = _call_in_gpu_context(lambda: [M.legend_gpu(it, view, base) for it in items])
+    from types import SimpleNamespace as NS
+    GU = fab.addon.render.gpu_util
+
+    def run(dg):
+        out = []
+        for it in items:
+            fr = NS(view=view, size=(W, H), color=GU.texture_2d(base, "RGBA32F"))
+            M.legend_gpu(fr, it)
+            out.append(GU.read(fr.color))
+        return out
+    outs = in_gpu_context(run)
     for it, g in zip(items, outs):
-        ref = M.legend_reference(it, view, base)
-        err = np.abs(g - ref)
-        print(f"legend pass {it.mode_params['legend_corner']}: mean {err.mean() * 255:.5f}/255 "
-              f"max {err.max() * 255:.4f}/255")
-        assert err.mean() <= 1 / 255 and err.max() <= 4 / 255
+        fr = NS(view=view, size=(W, H), color=base.astype(np.float64))
+        M.legend_reference(fr, it)
+        err = np.abs(g - fr.color)
+        print(f"legend pass {it.mode_params['legend_corner']}: mean {err.mean():.2e} max {err.max():.2e}")
+        assert err.mean() <= 1e-5 and err.max() <= 5e-4  # measured: mean ~1e-7, max ~5e-5 (the rim)
         assert np.abs(g - base).max() > 0.1  # drawn
 
 
@@ -140,9 +149,7 @@ def test_legend_centre_front_and_flipped_by_sphere_object(fab, tmp_out):
     rgba3, _ = render(str(tmp_out / "legend_flipped.png"))
     print("centre (flipped)", rgba3[r, c, :3], "back", back)
     assert np.abs(rgba3[r, c, :3] - back).max() < 1e-3
-    ref3, _ = fab.addon.render.reference.render(desc_from_scene(fab))
-    err = np.abs(rgba3 - ref3)
-    assert err.mean() <= 1 / 255 and err.max() <= 4 / 255
+    compare_covered(fab, rgba3, min_cover=0.04, mean=3e-6, mx=1e-3, label="legend flipped")
     # a net quarter turn about the camera x axis: the axis lies in the image plane, the centre shows the mid colour
     sph.rotation_quaternion = sph.rotation_quaternion @ Quaternion((1, 0, 0), -np.pi / 2)
     bpy.context.view_layer.update()
@@ -157,12 +164,7 @@ def test_legend_off_draws_nothing(fab, tmp_out):
     off, _ = render(str(tmp_out / "legend_off.png"))
     desc = desc_from_scene(fab)
     assert fab.addon.render.modes.post_passes(desc.volumes[0]) == []
-    # the reference without the option is exactly composite(render_item) (no post pass)
-    R = fab.addon.render
-    layer = tuple(np.asarray(x, np.float32) for x in R.reference.render_item(desc.volumes[0], desc.views[0],
-                                                                             desc.settings))
-    plain, _ = R.gpu_raycast.composite([layer], desc.background, desc.film_transparent)
-    assert np.array_equal(R.reference.render(desc)[0], plain)
+    compare_covered(fab, off, desc, min_cover=0.04, mean=3e-6, mx=1e-3, label="legend off")
     _set(obj, sphere_legend=True)
     on, _ = render(str(tmp_out / "legend_on.png"))
     box = _legend_box(fab, desc_from_scene(fab))

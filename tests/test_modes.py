@@ -4,7 +4,7 @@ import pytest
 
 import bpy
 
-from helpers import add_camera, add_volume, desc_from_scene, render, set_ramp, setup_render
+from helpers import add_camera, add_volume, compare_covered, desc_from_scene, render, set_ramp, setup_render
 
 GREY = [(0.0, (0, 0, 0, 0)), (1.0, (1, 1, 1, 1))]
 COLOUR = [(0.0, (0.0, 0.0, 0.2, 0.0)), (0.5, (0.9, 0.3, 0.1, 0.3)), (1.0, (1.0, 1.0, 0.6, 0.9))]
@@ -32,15 +32,18 @@ def _mode(obj, mode, **params):
     bpy.context.view_layer.update()
 
 
-def _compare(fab, name, tmp_out):
+# measured over the cases (covered pixels): mean <= 8e-8, max <= 1.8e-6
+MEAN, MAX = 1e-6, 2e-5
+
+
+def _compare(fab, name, tmp_out, min_cover=0.2):
     rgba, depth = render(str(tmp_out / f"{name}.png"))
     desc = desc_from_scene(fab)
-    ref, ref_depth = fab.addon.render.reference.render(desc)
-    err = np.abs(rgba - ref)
+    ref_depth = fab.addon.render.reference.render(desc)[1]
+    ref, e, cov = compare_covered(fab, rgba, desc, min_cover=min_cover, mean=MEAN, mx=MAX, label=name)
     from helpers import save_png
     save_png(ref, str(tmp_out / f"{name}_ref.png"))
-    print(f"{name}: mean {err.mean() * 255:.4f}/255 max {err.max() * 255:.4f}/255")
-    return rgba, depth, ref, ref_depth, err
+    return rgba, depth, ref, ref_depth, e
 
 
 CASES = [
@@ -61,14 +64,16 @@ CASES = [
 
 @pytest.mark.parametrize("mode,params", CASES, ids=[f"{m}-{i}" for i, (m, _) in enumerate(CASES)])
 def test_mode_matches_reference(fab, tmp_out, mode, params):
-    obj = add_volume(fab, phantom(), np.eye(4), tmp_out)
+    """Each mode against the reference, on an anisotropic grid (1 x 1 x 1.6 mm); MIDA composites with opacity per
+    length, so it runs at a non-unit sampling rate."""
+    aff = np.diag([1.0, 1.0, 1.6, 1.0])
+    obj = add_volume(fab, phantom(), aff, tmp_out)
     set_ramp(obj, COLOUR if params.get("mip_colormap") or mode == "MIDA" else GREY, (0, 100))
     _mode(obj, mode, **params)
-    add_camera((45, -55, 40), (15.5, 15.5, 15.5))
-    setup_render(64, 64, spv=1.0)
+    add_camera((45, -55, 50), (15.5, 15.5, 24.8))
+    setup_render(64, 64, spv=1.6 if mode == "MIDA" else 1.0, transparent=True)
     rgba, depth, ref, ref_depth, err = _compare(fab, f"{mode}", tmp_out)
     assert rgba[..., :3].max() > 0.2, "image is (nearly) black"
-    assert err.mean() <= 1 / 255 and err.max() <= 4 / 255, (err.mean() * 255, err.max() * 255)
     # depth pass: the same selected samples (a discrete choice may flip at a few pixels)
     both = (ref_depth < 1e9) & (depth < 1e9)
     assert np.array_equal(ref_depth < 1e9, depth < 1e9) or np.mean((ref_depth < 1e9) != (depth < 1e9)) < 0.01
@@ -124,10 +129,8 @@ def test_demip_depth_two_bars(fab, tmp_out, front_val, expect_face):
     add_camera(tuple(cw + [0, 0, cam_h]), tuple(cw), ortho_scale=40.0)
     rgba, depth = render(str(tmp_out / f"bars_{front_val}.png"))
     desc0 = desc_from_scene(fab)
-    ref, ref_depth = fab.addon.render.reference.render(desc0)
-    err = np.abs(rgba - ref)
-    print("bars: mean", err.mean() * 255, "max", err.max() * 255)
-    assert err.mean() <= 1 / 255 and err.max() <= 4 / 255
+    ref_depth = fab.addon.render.reference.render(desc0)[1]
+    compare_covered(fab, rgba, desc0, min_cover=0.1, mean=MEAN, mx=MAX, label="bars")
 
     # pixel of index-space (x, y): ortho_scale 40 over 64 px, centred on the volume centre
     def px(ix, iy):
@@ -185,10 +188,7 @@ def test_color_sphere_front_back(fab, tmp_out):
     add_camera(tuple(cw + [0, 0, 100.0]), tuple(cw), ortho_scale=40.0)
     setup_render(64, 64, spv=2.0)
     rgba, _ = render(str(tmp_out / "sphere_default.png"))
-    ref, _ = fab.addon.render.reference.render(desc_from_scene(fab))
-    err = np.abs(rgba - ref)
-    print("sphere: mean", err.mean() * 255, "max", err.max() * 255)
-    assert err.mean() <= 1 / 255 and err.max() <= 4 / 255
+    compare_covered(fab, rgba, min_cover=0.05, mean=MEAN, mx=MAX, label="sphere")
 
     def px(ix):
         w = M[:3, :3] @ np.array([ix, (n - 1) / 2, 0.0]) + M[:3, 3] - cw
@@ -213,8 +213,7 @@ def test_color_sphere_front_back(fab, tmp_out):
     cf3, cb3 = rgba3[pf[0], pf[1], :3], rgba3[pb[0], pb[1], :3]
     print("flipped: front blob", cf3, "back blob", cb3)
     assert cf3[2] > 0.6 and cf3[0] < 0.3 and cb3[0] > 0.6 and cb3[2] < 0.3
-    ref3, _ = fab.addon.render.reference.render(desc_from_scene(fab))
-    assert np.abs(rgba3 - ref3).mean() <= 1 / 255 and np.abs(rgba3 - ref3).max() <= 4 / 255
+    compare_covered(fab, rgba3, min_cover=0.05, mean=MEAN, mx=MAX, label="sphere flipped")
 
 
 def test_lmip_shows_lower_front_peak(fab, tmp_out):
@@ -238,10 +237,7 @@ def test_lmip_shows_lower_front_peak(fab, tmp_out):
     for name, mode, thr in (("lmip", "LMIP", 0.4), ("lmip_high", "LMIP", 0.7), ("mip", "MIP", 0.5)):
         _mode(obj, mode, lmip_threshold=thr)
         rgba, depth = render(str(tmp_out / f"{name}.png"))
-        ref, _ = fab.addon.render.reference.render(desc_from_scene(fab))
-        err = np.abs(rgba - ref)
-        print(name, "mean", err.mean() * 255, "max", err.max() * 255, "centre", rgba[31:33, 31:33, 0].ravel())
-        assert err.mean() <= 1 / 255 and err.max() <= 4 / 255
+        compare_covered(fab, rgba, min_cover=0.05, mean=MEAN, mx=MAX, label=name)
         out[name] = (rgba, depth)
     centre = slice(31, 33)
     assert np.allclose(out["lmip"][0][centre, centre, 0], 0.6, atol=0.02)
@@ -254,7 +250,6 @@ def test_lmip_shows_lower_front_peak(fab, tmp_out):
 def test_demip_lut_skip_is_exact_for_a_constant_lut(fab, tmp_out):
     """DeMIP skips LUT lookups when the material cannot have changed (Lipschitz bound); a constant LUT has
     bound 0, and the first sample must still set the stored depth (GPU equals the numpy reference)."""
-    from helpers import add_camera, add_volume, desc_from_scene, render, set_ramp, setup_render
     n = 24
     z, y, x = np.mgrid[:n, :n, :n]
     arr = (np.clip(1 - np.sqrt((x - 11.5) ** 2 + (y - 11.5) ** 2 + (z - 11.5) ** 2) / 10, 0, 1) * 1000)
@@ -265,7 +260,5 @@ def test_demip_lut_skip_is_exact_for_a_constant_lut(fab, tmp_out):
     add_camera((1.15, -4.0, 1.15), (1.15, 1.15, 1.15))
     setup_render(32, 32)
     rgba, depth = render(str(tmp_out / "demip_const.png"))
-    ref, ref_depth = fab.addon.render.reference.render(desc_from_scene(fab))
-    err = np.abs(rgba - ref)
-    assert err.mean() <= 1 / 255 and err.max() <= 4 / 255, (err.mean() * 255, err.max() * 255)
+    compare_covered(fab, rgba, min_cover=0.2, mean=MEAN, mx=MAX, label="demip const LUT")
     assert fab.addon.render.modes.material_lipschitz(desc_from_scene(fab).volumes[0]) < 1e-9

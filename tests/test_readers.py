@@ -7,6 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from helpers import bad_input
+
 NX, NY, NZ = 9, 7, 5
 SP = (0.7, 0.9, 2.5)
 # (i, j, k) -> value of three marked voxels
@@ -116,12 +118,12 @@ def test_nifti_4d_needs_frame(R, Err, tmp_path):
     a = np.stack([phantom(np.float32, seed=s) + 1000 * s for s in range(3)], axis=-1)  # (nz,ny,nx,3)
     p = tmp_path / "t.nii.gz"
     nib.save(nib.Nifti1Image(np.ascontiguousarray(a.transpose(2, 1, 0, 3)), np.diag([*SP, 1])), str(p))
-    with pytest.raises(Err, match=r"3 frames.*choose"):
+    with bad_input(Err, p, r"3 frames.*choose"):
         R.read_volume(p)
     vol = R.read_volume(p, frame=1)
     np.testing.assert_array_equal(vol.array, a[..., 1])
     assert vol.meta["frame"] == 1 and vol.meta["n_frames"] == 3
-    with pytest.raises(Err, match="out of range"):
+    with bad_input(Err, p, "out of range"):
         R.read_volume(p, frame=3)
 
 
@@ -133,11 +135,11 @@ def test_nifti_truncated(R, Err, tmp_path, ext):
     nib.save(nib.Nifti1Image(a, np.eye(4)), str(p))
     data = p.read_bytes()
     p.write_bytes(data[: len(data) // 2])
-    with pytest.raises(Err, match="truncated|damaged|cannot read"):
+    with bad_input(Err, p, "truncated|damaged|cannot read"):
         R.read_volume(p)
     # the header itself cut
     p.write_bytes(data[:100])
-    with pytest.raises(Err):
+    with bad_input(Err, p, "truncated|damaged|cannot read|header"):
         R.read_volume(p)
 
 
@@ -163,7 +165,7 @@ def test_nifti_complex_refused(R, Err, tmp_path):
     a = phantom(np.float32).astype(np.complex64)
     p = tmp_path / "c.nii"
     nib.save(nib.Nifti1Image(a.transpose(2, 1, 0), np.eye(4)), str(p))
-    with pytest.raises(Err, match="complex"):
+    with bad_input(Err, p, "complex"):
         R.read_volume(p)
 
 
@@ -217,7 +219,7 @@ def test_nrrd_no_space_and_vector_axis(R, Err, tmp_path):
     p = tmp_path / "vec.nrrd"
     # file order: component fastest, then x, y, z
     nrrd.write(str(p), np.ascontiguousarray(a.transpose(0, 3, 2, 1)), hdr)
-    with pytest.raises(Err, match=r"3 frames \(vector\)"):
+    with bad_input(Err, p, r"3 frames \(vector\)"):
         R.read_volume(p)
     vol = R.read_volume(p, frame=1)
     np.testing.assert_array_equal(vol.array, a[1])
@@ -228,7 +230,7 @@ def test_nrrd_no_space_and_vector_axis(R, Err, tmp_path):
 def test_nrrd_corrupt_header(R, Err, tmp_path):
     p = tmp_path / "bad.nrrd"
     p.write_bytes(b"NRRD0004\ntype: short\ndimension: 3\nsizes: 4 4\nencoding: raw\n\n" + b"\0" * 32)
-    with pytest.raises(Err, match="bad.nrrd"):
+    with bad_input(Err, p, "bad.nrrd"):
         R.read_volume(p)
 
 
@@ -339,7 +341,7 @@ def test_dicom_two_series(R, Err, tmp_path):
     v2 = R.read_volume(d, series_uid=u2)
     np.testing.assert_array_equal(v2.array, a2[::-1])
     assert v2.meta["series_uid"] == u2
-    with pytest.raises(Err, match="no series"):
+    with bad_input(Err, d, "no series"):
         R.read_volume(d, series_uid="1.2.3")
 
 
@@ -348,7 +350,7 @@ def test_dicom_missing_slice(R, Err, tmp_path):
     normal = np.cross((1.0, 0, 0), (0, C, S))
     pos = [np.array([0.0, 0, 0]) + kk * 2.5 * normal for kk in range(7) if kk != 4]
     write_series(tmp_path / "gap", a, positions=pos)
-    with pytest.raises(Err, match=r"1 slice missing between slice 4 and 5 of 6") as e:
+    with bad_input(Err, tmp_path / "gap", r"1 slice missing between slice 4 and 5 of 6") as e:
         R.read_volume(tmp_path / "gap")
     assert "7.500" in str(e.value) and "12.500" in str(e.value)
 
@@ -358,7 +360,7 @@ def test_dicom_uneven_spacing(R, Err, tmp_path):
     ds = [0.0, 2.5, 5.0, 7.2, 9.7]
     pos = [np.array([0.0, 0.0, d]) for d in ds]
     write_series(tmp_path / "uneven", a, row=(1.0, 0, 0), col=(0, 1.0, 0), positions=pos)
-    with pytest.raises(Err, match="uneven") as e:
+    with bad_input(Err, tmp_path / "uneven", "uneven") as e:
         R.read_volume(tmp_path / "uneven")
     assert "2.200" in str(e.value)
 
@@ -368,12 +370,12 @@ def test_dicom_mixed_sizes_and_orientations(R, Err, tmp_path):
     uid = generate_uid()
     write_series(tmp_path / "m", phantom(np.int16, nz=3), uid=uid)
     write_series(tmp_path / "m" / "extra", phantom(np.int16, nz=1, nx=5), uid=uid, origin=(0, 0, 200))
-    with pytest.raises(Err, match="different image sizes"):
+    with bad_input(Err, tmp_path / "m", "different image sizes"):
         R.read_volume(tmp_path / "m")
     uid = generate_uid()
     write_series(tmp_path / "o", phantom(np.int16, nz=3), uid=uid, row=(1.0, 0, 0), col=(0, 1.0, 0))
     write_series(tmp_path / "o" / "loc", phantom(np.int16, nz=1), uid=uid, row=(1.0, 0, 0), col=(0, 0, 1.0))
-    with pytest.raises(Err, match="different orientations"):
+    with bad_input(Err, tmp_path / "o", "different orientations"):
         R.read_volume(tmp_path / "o")
 
 
@@ -417,7 +419,7 @@ def test_npy(R, Err, tmp_path):
     check_marks(vol, {ijk: np.array(SP) * ijk for ijk in MARKS})
     obj = tmp_path / "obj.npy"
     np.save(obj, np.array([{"a": 1}], dtype=object), allow_pickle=True)
-    with pytest.raises(Err, match="pickle|object"):
+    with bad_input(Err, obj, "pickle|object"):
         R.read_volume(obj)
 
 
@@ -428,7 +430,7 @@ def test_npy_bad_dtypes_and_empty(R, Err, tmp_path):
                            ("s.npy", np.zeros((3, 4), "U3"), "not supported")):
         p = tmp_path / name
         np.save(p, arr)
-        with pytest.raises(Err, match=pat):
+        with bad_input(Err, p, pat):
             R.read_volume(p)
 
 
@@ -443,14 +445,14 @@ def test_raw_big_endian_with_header(R, Err, tmp_path):
     check_marks(vol, {ijk: np.array(SP) * ijk for ijk in MARKS})
     bad = R.RawOptions(dims=(NX, NY, NZ + 1), dtype="int16", endian="big", spacing=SP, header_bytes=16)
     expected, actual = 16 + NX * NY * (NZ + 1) * 2, 16 + NX * NY * NZ * 2
-    with pytest.raises(Err) as e:
+    with bad_input(Err, p, "bytes") as e:
         R.read_volume(p, raw=bad)
     assert str(expected) in str(e.value) and str(actual) in str(e.value)
-    with pytest.raises(Err, match="dimensions"):
+    with bad_input(Err, p, "dimensions"):
         R.read_volume(p, raw=None)
-    with pytest.raises(Err, match="zero-length"):
+    with bad_input(Err, p, "zero-length"):
         R.read_volume(p, raw=R.RawOptions(dims=(0, NY, NZ), dtype="int16"))
-    with pytest.raises(Err, match="not supported"):
+    with bad_input(Err, p, "not supported"):
         R.read_volume(p, raw=R.RawOptions(dims=(NX, NY, NZ), dtype="complex64"))
 
 
@@ -509,40 +511,40 @@ def test_read_labels(R, Err, tmp_path):
     np.testing.assert_array_equal(R.read_labels(tmp_path / "flip.nii", like), lab)
     # non-integer values
     _nifti(tmp_path / "frac.nii", lab.astype(np.float32) + 0.5, A)
-    with pytest.raises(Err, match="non-integer"):
+    with bad_input(Err, tmp_path / "frac.nii", "non-integer"):
         R.read_labels(tmp_path / "frac.nii", like)
     # shifted by a millimetre
     B = A.copy()
     B[:3, 3] += (1.0, 0, 0)
     _nifti(tmp_path / "shift.nii", lab, B)
-    with pytest.raises(Err, match=r"voxel-to-world matrix differs.*by up to 1 mm"):
+    with bad_input(Err, tmp_path / "shift.nii", r"voxel-to-world matrix differs.*by up to 1 mm"):
         R.read_labels(tmp_path / "shift.nii", like)
     # different dimensions
     _nifti(tmp_path / "small.nii", lab[:, :, :5].copy(), A)
-    with pytest.raises(Err, match=r"dimensions \(5, 7, 5\) differ"):
+    with bad_input(Err, tmp_path / "small.nii", r"dimensions \(5, 7, 5\) differ"):
         R.read_labels(tmp_path / "small.nii", like)
 
 
 # ------------------------------------------------------------------------------------------------- paths
 def test_unreadable_paths(R, Err, tmp_path):
-    with pytest.raises(Err, match="no such file"):
+    with bad_input(Err, tmp_path / "missing.nii.gz", "no such file"):
         R.read_volume(tmp_path / "missing.nii.gz")
-    with pytest.raises(Err, match="no such file"):
+    with bad_input(Err, tmp_path / "missing.nrrd", "no such file"):
         R.detect_format(tmp_path / "missing.nrrd")
     empty = tmp_path / "nothing"
     empty.mkdir()
     (empty / "notes.txt").write_text("hello")
-    with pytest.raises(Err, match="without DICOM"):
+    with bad_input(Err, empty, "without DICOM"):
         R.read_volume(empty)
-    with pytest.raises(Err, match="no DICOM image files"):
+    with bad_input(Err, empty, "no DICOM image files"):
         R.read_volume(empty, fmt="dicom")
     junk = tmp_path / "junk.xyz"
     junk.write_bytes(b"\0" * 10)
-    with pytest.raises(Err, match="cannot tell the format"):
+    with bad_input(Err, junk, "cannot tell the format"):
         R.read_volume(junk)
     notnii = tmp_path / "fake.nii"
     notnii.write_text("this is not nifti")
-    with pytest.raises(Err, match="fake.nii"):
+    with bad_input(Err, notnii, "fake.nii"):
         R.read_volume(notnii)
 
 
@@ -552,7 +554,7 @@ def test_permission_denied(R, Err, tmp_path):
     np.save(p, phantom(np.float32))
     p.chmod(0)
     try:
-        with pytest.raises(Err, match="permission"):
+        with bad_input(Err, p, "permission"):
             R.read_volume(p)
     finally:
         p.chmod(0o644)

@@ -1,7 +1,7 @@
 import numpy as np
 import bpy
 
-from helpers import add_camera, add_volume, desc_from_scene, render, set_ramp, setup_render
+from helpers import add_camera, add_volume, compare_covered, desc_from_scene, render, set_ramp, setup_render
 
 
 def test_engine_registered(fab):
@@ -20,9 +20,6 @@ def test_sphere_matches_reference(fab, tmp_out):
     add_camera((40, -60, 30), (11.5, 11.5, 11.5))
     setup_render(64, 64, spv=1.0)
     rgba, depth = render(str(tmp_out / "sphere.png"))
-    desc = desc_from_scene(fab)
-    ref, ref_depth = fab.addon.render.reference.render(desc)
-    err = np.abs(rgba - ref)
-    print("mean", err.mean() * 255, "max", err.max() * 255)
     assert rgba[..., :3].max() > 0.2
-    assert err.mean() <= 1 / 255 and err.max() <= 4 / 255
+    # measured: mean ~1e-7, max ~1e-6 on the covered pixels
+    compare_covered(fab, rgba, min_cover=0.05, mean=2e-6, mx=2e-5, label="sphere")

@@ -5,6 +5,7 @@ import ast
 import inspect
 
 import bpy
+import numpy as np
 import pytest
 
 
@@ -26,6 +27,10 @@ def test_panel_properties_exist(fab):
     scene_rna = bpy.types.Scene.bl_rna.properties["fabrica"].fixed_type.bl_rna.properties
     vol_rna = bpy.types.Volume.bl_rna.properties["fabrica"].fixed_type.bl_rna.properties
     used = _props_used(R.ui.FABRICA_PT_render.draw) + _props_used(R.ui.FABRICA_PT_volume.draw)
+    lab_rna = vol_rna["labels"].fixed_type.bl_rna.properties
+    for fn in (R.ui.FABRICA_UL_labels.draw_item, R.ui.FABRICA_PT_volume_labels.draw):
+        for owner, name in _props_used(fn):
+            assert name in lab_rna or name in vol_rna, f"labels UI shows {owner}.{name}, which does not exist"
     assert len(used) > 20
     for owner, name in used:
         rna = scene_rna if owner == "s" else vol_rna
@@ -37,10 +42,25 @@ def test_panel_properties_exist(fab):
             assert name in eff_rna, f"{eff.NAME} panel shows {name}, which does not exist"
 
 
-@pytest.mark.parametrize("panel", ["FABRICA_PT_render", "FABRICA_PT_volume", "FABRICA_PT_volume_info"])
-def test_panels_registered_for_fabrica(fab, panel):
+@pytest.mark.parametrize("panel", ["FABRICA_PT_render", "FABRICA_PT_volume", "FABRICA_PT_volume_info",
+                                   "FABRICA_PT_volume_labels"])
+def test_panels_show_only_with_the_fabrica_engine(fab, tmp_path, panel):
+    """Each panel's poll: shown for the Fabrica engine (with a volume in the context for the volume panels;
+    the structures list only when the volume has labels), hidden for other engines."""
+    from types import SimpleNamespace as NS
+    from helpers import add_volume
+    from samples import phantoms
+    hu, labels, aff, _ = phantoms.torso(16)
+    with_labels = add_volume(fab, hu.astype(np.float32), aff, tmp_path, name="lab", labels=labels.astype(np.int32))
+    plain = add_volume(fab, hu.astype(np.float32), aff, tmp_path, name="plain")
     cls = getattr(bpy.types, panel)
-    assert cls.COMPAT_ENGINES == {"FABRICA"}
+    for engine in ("CYCLES", "BLENDER_EEVEE_NEXT", "BLENDER_WORKBENCH"):
+        assert not cls.poll(NS(engine=engine, volume=with_labels.data, scene=bpy.context.scene))
+    assert cls.poll(NS(engine="FABRICA", volume=with_labels.data, scene=bpy.context.scene))
+    if panel != "FABRICA_PT_render":
+        assert not cls.poll(NS(engine="FABRICA", volume=None, scene=bpy.context.scene))
+    if panel == "FABRICA_PT_volume_labels":
+        assert not cls.poll(NS(engine="FABRICA", volume=plain.data, scene=bpy.context.scene))
 
 
 def test_import_menu_entry(fab):

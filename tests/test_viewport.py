@@ -3,7 +3,7 @@ here, so a small engine calls the same draw code inside a real render() (where t
 import bpy
 import numpy as np
 
-from helpers import add_camera, add_volume, in_gpu_context, set_ramp, setup_render
+from helpers import add_camera, add_volume, compare_covered, in_gpu_context, set_ramp, setup_render
 
 
 def test_viewport_image_matches_reference(fab, tmp_out):
@@ -18,7 +18,7 @@ def test_viewport_image_matches_reference(fab, tmp_out):
     setup_render(8, 8)
     scene = bpy.context.scene
     scene.fabrica.viewport_samples_per_voxel = 1.0
-    vm = R.desc.look_at((-3.0, -5.0, 4.0), (1.15, 1.15, 1.15))
+    vm = R.desc.look_at((-1.3, -2.4, 2.0), (1.15, 1.15, 1.15))
     pm = R.desc.perspective(0.8, 64 / 48, 0.1, 100.0)
     engine = R.engine
     _got = in_gpu_context(lambda dg: {
@@ -31,10 +31,8 @@ def test_viewport_image_matches_reference(fab, tmp_out):
     view = R.desc.View("", vm, pm, 64, 48)
     desc = R.snapshot.snapshot(None, dg, views=[view])
     desc.settings = R.snapshot.render_settings(scene, viewport=True)
-    ref, _ = R.reference.render(desc, view)
-    err = np.abs(full - ref)
     assert full[..., :3].max() > 0.2
-    assert err.mean() <= 1 / 255 and err.max() <= 4 / 255, (err.mean() * 255, err.max() * 255)
+    compare_covered(fab, full, desc, min_cover=0.1, mean=2e-6, mx=2e-5, label="viewport", view=view)
     # navigating: half the resolution (the viewport scales it up when drawing), still the same picture
     coarse = _got["coarse"]
     assert coarse.shape == (24, 32, 4)

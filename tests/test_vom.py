@@ -1,11 +1,10 @@
 """VOM screen-space ambient occlusion and halos (thesis 5.2): GPU vs numpy reference, variants, SAT exactness."""
-import time
-
 import bpy
 import numpy as np
 import pytest
 
-from helpers import add_camera, add_volume, desc_from_scene, in_gpu_context, render, set_ramp, setup_render
+from helpers import (add_camera, add_volume, compare_covered, desc_from_scene, in_gpu_context, render, set_ramp,
+                     setup_render)
 
 # CT-like ramp over [-1000, 1500] HU: soft tissue transparent, contrast/bone opaque (as test_dsat)
 RAMP = [(0.0, (0, 0, 0, 0)), (0.44, (0.9, 0.3, 0.25, 0.0)), (0.5, (0.9, 0.35, 0.3, 0.4)),
@@ -55,13 +54,11 @@ def spheres_scene(fab, tmp_out, w=64, h=64, transparent=False):
     return obj
 
 
-def compare(fab, rgba, mean=1 / 255, mx=4 / 255, label=""):
-    ref, _ = fab.addon.render.reference.render(desc_from_scene(fab))
-    err = np.abs(rgba - ref)
-    assert np.isfinite(rgba).all()
-    print(f"VOM {label} vs reference: mean {err.mean() * 255:.4f}/255, max {err.max() * 255:.3f}/255")
-    assert err.mean() <= mean and err.max() <= mx, (err.mean() * 255, err.max() * 255)
-    return ref, err
+def compare(fab, rgba, mean=2e-5, mx=2e-2, label=""):
+    """GPU vs reference on the covered pixels (halos count as covered). Measured: mean <= 2e-6, max <= 1e-3 (a
+    depth on a 16-bit rounding boundary quantises one level apart: float32 maps on the GPU, float64 in numpy)."""
+    ref, e, cov = compare_covered(fab, rgba, min_cover=0.12, mean=mean, mx=mx, label=label)
+    return ref, e
 
 
 CONFIGS = {
@@ -70,7 +67,7 @@ CONFIGS = {
     # internal halos need covered vicinities: the thin torso bones reach 0.95 rarely, so a lower threshold
     "internal": dict(ao=False, halo_internal=True, factor_halo=3.0, halo_threshold=0.02, size=(5, 5),
                      opacity=0.5),
-    "all_gpu": dict(ao=True, halo_external=True, halo_internal=True, sat_build="GPU", size=(15, 25)),
+    "all": dict(ao=True, halo_external=True, halo_internal=True, size=(15, 25)),
 }
 
 
@@ -102,12 +99,10 @@ def _dilate(mask, r):
     return out
 
 
-def _maps(fab):
-    desc = desc_from_scene(fab)
-    ex = [{} for _ in desc.volumes]
-    for it, e in zip(desc.volumes, ex):
-        fab.addon.render.reference.render_item(it, desc.views[0], desc.settings, extras=e)
-    return fab.addon.effects.vom.vom_maps(desc, desc.views[0], ex)
+def _maps(fab, desc=None):
+    """The reference's VOM maps of the scene (its own pass 1, normalisation and quantisation)."""
+    fr = fab.addon.render.reference.render_frame(desc or desc_from_scene(fab))
+    return fab.addon.effects.vom.vom_maps(fr)
 
 
 def test_halo_around_silhouette_and_ao_in_creases(fab, tmp_out):
@@ -172,8 +167,8 @@ def test_disabled_vom_compiles_and_costs_nothing(fab, tmp_out):
     assert not any("VOM" in k for k in d)
     src = R.gpu_raycast.fragment_source(d)
     assert "vom_composited" not in src and "out_vom" not in src and "u_vom" not in src
-    assert R.gpu_raycast._effect_outputs(d) == []  # no third fragment output / colour target
-    assert tuple(sorted(d.items())) in R.shaders._cache
+    assert R.gpu_raycast.outputs(d) == []  # no third fragment output / colour target
+    assert R.gpu_raycast.variant_key(d) in R.shaders._cache
     ex = {}
     _call_in_gpu_context(lambda: R.gpu_raycast.render_item(item, desc.views[0], desc.settings, extras=ex))
     assert ex == {}
@@ -183,7 +178,7 @@ def test_disabled_vom_compiles_and_costs_nothing(fab, tmp_out):
     item = desc.volumes[0]
     d = R.gpu_raycast.variant_defines(item, desc.settings)
     assert d.get("USE_VOM") == "1" and "vom_composited" in R.gpu_raycast.fragment_source(d)
-    assert [o[1] for o in R.gpu_raycast._effect_outputs(d)] == ["out_vom"]
+    assert [o[1] for o in R.gpu_raycast.outputs(d)] == ["out_vom"]
     item.mode = "MIP"  # DVR only
     assert "USE_VOM" not in R.gpu_raycast.variant_defines(item, desc.settings)
 
@@ -192,22 +187,90 @@ def _call_in_gpu_context(fn):
     return in_gpu_context(lambda depsgraph: fn())
 
 
-def test_gpu_vom_build_equals_numpy(fab):
-    """The compute-shader VOM build and the numpy build + upload give the same table, bit for bit."""
+def _synthetic(fab, d, cov, W, H):
+    """One VOM volume (a 10^3 box) and a camera, with pass-1 outputs (eye distance, coverage) whose normalised
+    depth is ``d`` where ``cov``: (desc, view, out_vom array)."""
+    R = fab.addon.render
     F = fab.addon.effects.vom
-    rng = np.random.default_rng(5)
-    H, W = 61, 97
-    dq = rng.integers(0, 65536, (H, W)).astype(np.uint32)
-    cov = (rng.random((H, W)) < 0.6).astype(np.uint32)
-    dq *= cov
-    ref = F.tables(dq, cov)
+    item = R.desc.VolumeItem(key=("vom-synthetic",), array=np.zeros((10, 10, 10), np.float32),
+                             index_to_world=np.diag([0.1, 0.1, 0.1, 1.0]), lut=np.ones((2, 4)), window=(0, 1),
+                             effects={"vom": dict(F.DEFAULTS)})
+    view = R.desc.View("", R.desc.look_at((0.45, -5.0, 0.45), (0.45, 0.45, 0.45)),
+                       R.desc.perspective(0.5, W / H, 0.1, 100.0), W, H)
+    near, far = F.depth_range([item], view)
+    rn, rf = F.reference_depth_range([item], view)
+    assert abs(near - rn) < 1e-9 and abs(far - rf) < 1e-9  # the two paths' depth ranges agree
+    z = np.where(cov, far - d * (far - near), F.BACKGROUND_DEPTH)
+    desc = R.desc.SceneDesc(views=[view], volumes=[item], settings=R.desc.RenderSettings())
+    return desc, view, np.stack([z, cov.astype(np.float64)], -1).astype(np.float32)
 
-    def run():
-        a = F.read_vom_texture_gpu(F.vom_texture_gpu(dq, cov, "GPU"), H, W)
-        b = F.read_vom_texture_gpu(F.vom_texture_gpu(dq, cov, "NUMPY"), H, W)
-        return a, b
-    a, b = _call_in_gpu_context(run)
-    assert np.array_equal(a, ref) and np.array_equal(b, ref)
+
+def _brute_force_vom(base, dq, cov, plain):
+    """The VOM pass by explicit boxes (no summed-area table): AO, then external / internal halos (eq. 5.3-5.10)."""
+    F = None  # noqa: F841  (no Fabrica code below)
+    H, W = dq.shape
+    sx, sy = plain["size"][0] // 2, plain["size"][1] // 2
+    C = base.astype(np.float64).copy()
+    L = 65535.0
+    for y in range(H):
+        for x in range(W):
+            ys, xs = slice(max(0, y - sy), min(H, y + sy + 1)), slice(max(0, x - sx), min(W, x + sx + 1))
+            box_d, box_c = dq[ys, xs].astype(np.float64), cov[ys, xs]
+            d = dq[y, x] / L
+            if plain["ao"] and cov[y, x]:
+                avg = box_d.sum() / (L * box_c.sum())
+                t = np.clip((avg - d) * plain["factor_vic"] / 0.99, 0, 1)
+                dark = t * t * (3 - 2 * t)
+                C[y, x] = (1 - dark) * C[y, x] + dark * np.array([*plain["color_vic"], 1.0])
+            avg_all = box_d.sum() / (L * box_d.size)
+            w = 0.0
+            if plain["halo_external"] and not cov[y, x]:
+                w = avg_all * plain["factor_halo"]
+            if plain["halo_internal"] and cov[y, x] and avg_all - d > plain["halo_threshold"] + 1e-12:
+                w = (avg_all - d) * plain["factor_halo"]
+            w = min(max(w, 0.0), 1.0)
+            C[y, x] = (1 - w) * C[y, x] + w * np.array([*plain["color_halo"], 1.0])
+    return C
+
+
+@pytest.mark.parametrize("cfg", ["ao", "halo", "internal"])
+def test_vom_on_a_synthetic_depth_map_equals_brute_force(fab, cfg):
+    """A known depth map (a near block, a far plateau, a slope, background rows) goes through the GPU pipeline
+    (maps compute pass, compute scans, shade pass) and the reference (numpy maps, tables, apply_numpy): both equal
+    the pass computed box by box without any summed-area table."""
+    R = fab.addon.render
+    F = fab.addon.effects.vom
+    W, H = 48, 32
+    Y, X = np.mgrid[0:H, 0:W]
+    cov = Y < 24
+    d = np.where(X < 20, 0.9, 0.25) + np.where((X > 30) & (Y > 10), 0.01 * (X - 30), 0.0)
+    desc, view, out = _synthetic(fab, d, cov, W, H)
+    plain = dict(F.DEFAULTS, size=(11, 9), ao=cfg == "ao", halo_external=cfg == "halo",
+                 halo_internal=cfg == "internal", factor_vic=3.0, factor_halo=2.0, halo_threshold=0.02,
+                 color_vic=(0.1, 0.0, 0.05))
+    base = np.zeros((H, W, 4), np.float32)
+    base[cov] = (0.4, 0.5, 0.6, 1.0)
+    from types import SimpleNamespace as NS
+
+    def run(dg):
+        GU = R.gpu_util
+        lay = NS(outputs={"out_vom": GU.texture_2d(out, "RG32F")})
+        fr = NS(desc=desc, view=view, size=(W, H), layers=[lay], color=GU.texture_2d(base, "RGBA32F"), extra={})
+        F.post_gpu(fr, plain)
+        return GU.read(fr.color), F.read_vom_texture_gpu(fr.extra["vom_table"], H, W)
+    gpu_img, table = in_gpu_context(run)
+    rfr = NS(desc=desc, view=view, size=(W, H), layers=[NS(outputs={"out_vom": out})], color=base.astype(np.float64))
+    m = F.vom_maps(rfr)
+    dq_gpu = np.diff(np.diff(table[1].astype(np.int64), axis=0), axis=1)  # the table's per-pixel values
+    assert np.array_equal(np.diff(np.diff(table[2].astype(np.int64), axis=0), axis=1), cov.astype(np.int64))
+    assert np.abs(dq_gpu - m["dq"].astype(np.int64)).max() <= 1  # float32 vs float64 normalisation
+    want_dq = np.where(cov, np.floor(d * 65535 + 0.5), 0)
+    assert np.abs(m["dq"] - want_dq).max() <= 1  # the depth went through float32 (z) and back
+    F.post_reference(rfr, plain)
+    want = _brute_force_vom(base, m["dq"], m["cov"].astype(bool), plain)
+    assert np.abs(want - base).max() > 0.05  # the effect is there
+    assert np.abs(rfr.color - want).max() < 1e-9
+    assert np.abs(gpu_img - want).max() < 2e-4, np.abs(gpu_img - want).max()
 
 
 @pytest.mark.parametrize("shape", [(64, 64), (512, 512)])
@@ -252,42 +315,3 @@ def test_vicinity_beyond_image_is_clamped(fab, tmp_out):
     F.check_vicinity({"size": (255, 255)}, 4096, 4096)  # 65025 px: exact
     with pytest.raises(fab.addon.errors.FabricaError):
         F.check_vicinity({"size": (255, 259)}, 4096, 4096)  # 255 x 259 = 66045 > 65537
-
-
-def test_vom_cost(fab, tmp_out):
-    """Frame time (frame.render_view: ray march + read-back + compositing + post passes, inside a GPU context) at
-    512^2 on a 128^3 torso without VOM / with VOM (AO + both halos) built in numpy / on the GPU. Median of 5,
-    rounds interleaved, one run (printed)."""
-    import statistics
-    R = fab.addon.render
-    F = fab.addon.effects.vom
-    torso_scene(fab, tmp_out, n=128, w=512, h=512)
-    descs = {}
-    set_vom(enabled=False)
-    descs["off"] = desc_from_scene(fab)
-    for mode in ("NUMPY", "GPU"):
-        set_vom(ao=True, halo_external=True, halo_internal=True, sat_build=mode)
-        descs[mode] = desc_from_scene(fab)
-
-    def run():
-        ts = {k: [] for k in descs}
-        parts = {k: [] for k in descs}
-        for k, d in descs.items():  # warm up: compile, upload
-            R.frame.render_view(d, d.views[0])
-        for _ in range(5):
-            for k, d in descs.items():
-                F.last_timing.clear()
-                t = time.perf_counter()
-                R.frame.render_view(d, d.views[0])
-                ts[k].append(time.perf_counter() - t)
-                parts[k].append(dict(F.last_timing))
-        return ts, parts
-    ts, parts = _call_in_gpu_context(run)
-    off = statistics.median(ts["off"])
-    for mode in ("NUMPY", "GPU"):
-        t = statistics.median(ts[mode])
-        med = {k: statistics.median(p[k] for p in parts[mode]) for k in ("maps", "table", "shade", "total")}
-        print(f"VOM 512^2 torso(128) [{mode}]: frame {t * 1e3:.0f} ms vs {off * 1e3:.0f} ms without "
-              f"(+{(t / off - 1) * 100:.0f} %); post pass {med['total'] * 1e3:.1f} ms = maps {med['maps'] * 1e3:.1f}"
-              f" + table {med['table'] * 1e3:.1f} + shade {med['shade'] * 1e3:.1f}")
-    assert statistics.median(ts["NUMPY"]) < 2.0 * off + 0.2

@@ -59,11 +59,9 @@ def scene(fab, tmp_out, w=96, h=96, drop=(), transparent=False, name="lab"):
 
 
 def ref_maps(fab, desc=None):
-    desc = desc or desc_from_scene(fab)
-    ex = [{} for _ in desc.volumes]
-    for it, e in zip(desc.volumes, ex):
-        fab.addon.render.reference.render_item(it, desc.views[0], desc.settings, extras=e)
-    return fab.addon.effects.vom.vom_maps(desc, desc.views[0], ex), ex
+    """The reference's VOM maps and each volume's pass-1 outputs."""
+    fr = fab.addon.render.reference.render_frame(desc or desc_from_scene(fab))
+    return fab.addon.effects.vom.vom_maps(fr), [l.outputs for l in fr.layers]
 
 
 def label_cfg(label=2, **kw):
@@ -74,7 +72,7 @@ def label_cfg(label=2, **kw):
 
 CASES = {
     "label2": label_cfg(2),
-    "label3_ao_gpu": label_cfg(3, ao=True, sat_build="GPU"),
+    "label3_ao": label_cfg(3, ao=True),
     "label1_internal_flag": label_cfg(1, halo_external=False, halo_internal=True),
     "absent_label": label_cfg(9),
 }
@@ -202,6 +200,7 @@ def test_label_depth_ignores_structures_in_front(fab, tmp_out):
     # without the label setting the variant has no label resources
     set_vom(label=0)
     d = R.gpu_raycast.variant_defines(desc_from_scene(fab).volumes[0], desc_alone.settings)
-    assert "USE_VOM_LABEL" not in d and [o[1] for o in R.gpu_raycast._effect_outputs(d)] == ["out_vom"]
+    assert "USE_VOM_LABEL" not in d and "USE_LABELS" not in d
+    assert [o[1] for o in R.gpu_raycast.outputs(d)] == ["out_vom"]
     vom = fab.addon.effects.vom
-    assert R.gpu_raycast._variant_list(vom, "SAMPLERS", d) == [] and R.gpu_raycast._variant_list(vom, "PUSH", d) == vom.PUSH
+    assert R.gpu_raycast.effect_resources(vom, "PUSH", d) == vom.PUSH

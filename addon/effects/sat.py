@@ -365,15 +365,5 @@ def upload_uint32_texture_gpu(arr):
 
 
 def read_uint32_texture_gpu(tex, shape_zyx):
-    """Read an R32UI 3D texture back, layer by layer, into a uint32 numpy array ``(nz, ny, nx)``."""
-    import gpu
-
-    nz, ny, nx = shape_zyx
-    out = np.empty((nz, ny, nx), np.uint32)
-    for z in range(nz):
-        fb = gpu.types.GPUFrameBuffer(color_slots={"texture": tex, "layer": z})
-        with fb.bind():
-            buf = fb.read_color(0, 0, nx, ny, 1, 0, "UINT")
-        buf.dimensions = nx * ny
-        out[z] = np.asarray(buf, dtype=np.uint32).reshape(ny, nx)
-    return out
+    """Read an R32UI 3D texture back into a uint32 numpy array ``(nz, ny, nx)`` (gpu_util.read_3d)."""
+    return gpu_util.read_3d(tex, shape_zyx, uint=True)

@@ -53,7 +53,10 @@ def load(path, opts, spacing=None):
     p = check_path(path, "file")
     if opts is None:
         raise FabricaError(f"'{p}' is a raw file: give its dimensions, voxel type, byte order and spacing")
-    dims, dt, hb, sp = _validate(opts)
+    try:
+        dims, dt, hb, sp = _validate(opts)
+    except FabricaError as e:
+        raise FabricaError(f"'{p}': {e}") from None
     if spacing is not None:
         sp = spacing3(spacing)
     nx, ny, nz = dims

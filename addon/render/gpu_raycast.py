@@ -203,10 +203,14 @@ def fragment_source(defines: dict) -> str:
             .replace("//@FAB_CHAINS", chains, 1))
 
 
+def variant_key(defines: dict):
+    """The compiled variant's identity: its defines and the chain order of the effects compiled into it."""
+    return tuple(sorted(defines.items())) + (tuple(e.NAME for e in effects.in_defines(defines)),)
+
+
 def shader_for(defines: dict):
     import gpu
-    # the variant: its defines and the chain order of the effects compiled into it (the registry's order)
-    key = tuple(sorted(defines.items())) + (tuple(e.NAME for e in effects.in_defines(defines)),)
+    key = variant_key(defines)
 
     def make_info():
         info = gpu.types.GPUShaderCreateInfo()

@@ -232,3 +232,43 @@ def read_pixel(tex, x, y, channels=None):
         b = fb.read_color(int(x), int(y), 1, 1, n, 0, "FLOAT")
     b.dimensions = n
     return np.asarray(b, dtype=np.float32)
+
+
+_READ3D_SRC = """
+void main()
+{
+  ivec2 q = ivec2(gl_FragCoord.xy);
+  ivec3 p = ivec3(q.x, q.y % u_ny, q.y / u_ny + u_z0);
+#ifdef READ_UINT
+  out_value = uvec4(texelFetch(u_src, p, 0).r, 0u, 0u, 0u);
+#else
+  out_value = texelFetch(u_src, p, 0);
+#endif
+}
+"""
+
+
+def read_3d(tex, shape_zyx, channels=1, uint=False):
+    """Read a 3D texture back: (nz, ny, nx[, channels]) float32, or uint32 for R32UI textures (``uint``). Slices
+    are unrolled into 2D targets by a full-screen pass (no layered framebuffer: some Blender versions refuse
+    texture layers as attachments), at most 8192 rows per pass."""
+    nz, ny, nx = (int(v) for v in shape_zyx)
+    defs = {"READ_UINT": "1"} if uint else {}
+    sh = pass_shader("read3d", _READ3D_SRC, [("UINT_3D" if uint else "FLOAT_3D", "u_src")],
+                     [("UVEC4" if uint else "VEC4", "out_value")], push=[("INT", "u_ny"), ("INT", "u_z0")],
+                     defines=defs)
+    per = max(1, 8192 // max(ny, 1))
+    out = np.empty((nz, ny, nx, channels), np.uint32 if uint else np.float32)
+    import gpu
+    for z0 in range(0, nz, per):
+        n = min(per, nz - z0)
+        tgt = new_target(nx, ny * n, "R32UI" if uint else "RGBA32F")
+        fb = draw_pass(sh, (tgt,), samplers={"u_src": tex},
+                       bind=lambda s, z0=z0: (s.uniform_int("u_ny", ny), s.uniform_int("u_z0", z0)))
+        with fb.bind():
+            b = fb.read_color(0, 0, nx, ny * n, 1 if uint else 4, 0, "UINT" if uint else "FLOAT")
+        b.dimensions = nx * ny * n * (1 if uint else 4)
+        a = np.asarray(b, dtype=np.uint32 if uint else np.float32).reshape(n, ny, nx, 1 if uint else 4)
+        out[z0:z0 + n] = a[..., :channels]
+    del gpu
+    return out[..., 0] if channels == 1 else out
