@@ -253,3 +253,24 @@ def bad_input(err_type, path, reason):
     name = os.path.basename(os.path.normpath(str(path)))
     assert name in msg, f"the message does not name {name!r}: {msg}"
     assert re.search(reason, msg), f"the message does not say {reason!r}: {msg}"
+
+
+def gpu_layer_outputs(fab, item, view, settings):
+    """One volume's ray march on the GPU, its extra outputs (selection buffer, effects' outputs) read back."""
+    R = fab.addon.render
+
+    def run(dg):
+        layer = R.gpu_raycast.march(item, view, settings)
+        return {k: R.gpu_util.read(t) for k, t in layer.outputs.items()}
+    return in_gpu_context(run)
+
+
+def two_blobs(n=32):
+    """Two blobs of the same value, one in front (+z, towards a camera above) and one behind the volume centre."""
+    z, y, x = np.mgrid[:n, :n, :n].astype(np.float64)
+    c = (n - 1) / 2
+    arr = np.zeros((n, n, n))
+    for bx, bz in ((c - 7, c + 9), (c + 7, c - 9)):
+        d = np.sqrt((x - bx) ** 2 + (y - c) ** 2 + (z - bz) ** 2)
+        arr = np.maximum(arr, 100 * np.clip(1.5 - d / 3.0, 0, 1))
+    return arr.astype(np.float32)

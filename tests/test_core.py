@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import dummy_effects as DE
-from helpers import (add_camera, add_volume, compare_covered, desc_from_scene, gpu_frame, in_gpu_context,
+from helpers import (add_camera, add_volume, compare_covered, desc_from_scene, gpu_frame, gpu_layer_outputs,
                      set_ramp, setup_render)
 
 CT_RAMP = [(0.0, (0, 0, 0, 0)), (0.44, (0.9, 0.3, 0.25, 0.0)), (0.5, (0.9, 0.35, 0.3, 0.4)),
@@ -262,12 +262,7 @@ def test_every_label_id_decodes_exactly(fab, tmp_out):
     setup_render(256, 256, spv=1.0, transparent=True)
     desc = desc_from_scene(fab)
     desc.settings.selection = True
-    R = fab.addon.render
-
-    def run(dg):
-        layer = R.gpu_raycast.march(desc.volumes[0], desc.views[0], desc.settings)
-        return {k: R.gpu_util.read(t) for k, t in layer.outputs.items()}
-    out = in_gpu_context(run)
+    out = gpu_layer_outputs(fab, desc.volumes[0], desc.views[0], desc.settings)
     lab = out["out_sel_label"]
     assert np.array_equal(lab.astype(np.int64), ids[0]), np.count_nonzero(lab.astype(np.int64) != ids[0])
     pos = out["out_sel_pos"]
@@ -332,11 +327,7 @@ def test_selection_buffer_matches_reference(fab, tmp_out, mode):
     desc = desc_from_scene(fab)
     desc.settings.selection = True
     R = fab.addon.render
-
-    def run(dg):
-        layer = R.gpu_raycast.march(desc.volumes[0], desc.views[0], desc.settings)
-        return {k: R.gpu_util.read(t) for k, t in layer.outputs.items()}
-    g = in_gpu_context(run)
+    g = gpu_layer_outputs(fab, desc.volumes[0], desc.views[0], desc.settings)
     ex = {}
     R.reference.render_item(desc.volumes[0], desc.views[0], desc.settings, extras=ex)
     hit = (g["out_sel_label"] >= 0) & (ex["out_sel_label"] >= 0)

@@ -6,21 +6,14 @@ import pytest
 from mathutils import Quaternion
 
 from helpers import (add_camera, add_volume, compare_covered, desc_from_scene, in_gpu_context, render, save_png,
-                     set_ramp, setup_render)
+                     set_ramp, setup_render, two_blobs)
 
 GREY = [(0.0, (0, 0, 0, 0)), (1.0, (1, 1, 1, 1))]
 N = 32
 
 
-def _blobs(n=N):
-    """Two blobs, one in front of (+z, towards a camera above) and one behind the volume centre."""
-    z, y, x = np.mgrid[:n, :n, :n].astype(np.float64)
-    c = (n - 1) / 2
-    arr = np.zeros((n, n, n))
-    for bx, bz in ((c - 7, c + 9), (c + 7, c - 9)):
-        d = np.sqrt((x - bx) ** 2 + (y - c) ** 2 + (z - bz) ** 2)
-        arr = np.maximum(arr, 100 * np.clip(1.5 - d / 3.0, 0, 1))
-    return arr.astype(np.float32)
+def _blobs(n=32):
+    return two_blobs(n)
 
 
 def _scene(fab, tmp_out, w=96, h=64, mode="DEMIP_SPHERE", oblique=False, **params):

@@ -4,7 +4,8 @@ import pytest
 
 import bpy
 
-from helpers import add_camera, add_volume, compare_covered, desc_from_scene, render, set_ramp, setup_render
+from helpers import (add_camera, add_volume, compare_covered, desc_from_scene, render, set_ramp, setup_render,
+                     two_blobs)
 
 GREY = [(0.0, (0, 0, 0, 0)), (1.0, (1, 1, 1, 1))]
 COLOUR = [(0.0, (0.0, 0.0, 0.2, 0.0)), (0.5, (0.9, 0.3, 0.1, 0.3)), (1.0, (1.0, 1.0, 0.6, 0.9))]
@@ -165,14 +166,7 @@ def test_demip_depth_two_bars(fab, tmp_out, front_val, expect_face):
 
 
 def _blobs(n=32):
-    """Two blobs with the same value, one in front (+z, towards a camera above) and one behind the centre."""
-    z, y, x = np.mgrid[:n, :n, :n].astype(np.float64)
-    c = (n - 1) / 2
-    arr = np.zeros((n, n, n))
-    for bx, bz in ((c - 7, c + 9), (c + 7, c - 9)):
-        d = np.sqrt((x - bx) ** 2 + (y - c) ** 2 + (z - bz) ** 2)
-        arr = np.maximum(arr, 100 * np.clip(1.5 - d / 3.0, 0, 1))
-    return arr.astype(np.float32)
+    return two_blobs(n)
 
 
 def test_color_sphere_front_back(fab, tmp_out):

@@ -17,6 +17,14 @@ class _FabricaPanel:
     COMPAT_ENGINES = {"FABRICA"}
 
 
+class _VolumePanel(_FabricaPanel):
+    bl_context = "data"
+
+    @classmethod
+    def poll(cls, context):
+        return context.volume is not None and context.engine in cls.COMPAT_ENGINES
+
+
 class FABRICA_PT_render(_FabricaPanel, bpy.types.Panel):
     bl_label = "Fabrica"
     bl_context = "render"
@@ -47,13 +55,8 @@ class FABRICA_PT_render(_FabricaPanel, bpy.types.Panel):
         draw_effects(lay, s, "scene")
 
 
-class FABRICA_PT_volume(_FabricaPanel, bpy.types.Panel):
+class FABRICA_PT_volume(_VolumePanel, bpy.types.Panel):
     bl_label = "Fabrica Volume"
-    bl_context = "data"
-
-    @classmethod
-    def poll(cls, context):
-        return context.volume is not None and context.engine in cls.COMPAT_ENGINES
 
     def draw(self, context):
         vol = context.volume
@@ -120,15 +123,13 @@ class FABRICA_UL_labels(bpy.types.UIList):
         sub.prop(item, "color", text="")
 
 
-class FABRICA_PT_volume_labels(_FabricaPanel, bpy.types.Panel):
+class FABRICA_PT_volume_labels(_VolumePanel, bpy.types.Panel):
     bl_label = "Structures"
-    bl_context = "data"
     bl_parent_id = "FABRICA_PT_volume"
 
     @classmethod
     def poll(cls, context):
-        return context.volume is not None and context.engine in cls.COMPAT_ENGINES and \
-            len(context.volume.fabrica.labels) > 0
+        return super().poll(context) and len(context.volume.fabrica.labels) > 0
 
     def draw(self, context):
         fs = context.volume.fabrica
@@ -141,15 +142,10 @@ class FABRICA_PT_volume_labels(_FabricaPanel, bpy.types.Panel):
             col.prop(lab, "color_weight")
 
 
-class FABRICA_PT_volume_info(_FabricaPanel, bpy.types.Panel):
+class FABRICA_PT_volume_info(_VolumePanel, bpy.types.Panel):
     bl_label = "Scan Info"
-    bl_context = "data"
     bl_parent_id = "FABRICA_PT_volume"
     bl_options = {"DEFAULT_CLOSED"}
-
-    @classmethod
-    def poll(cls, context):
-        return context.volume is not None and context.engine in cls.COMPAT_ENGINES
 
     def draw(self, context):
         vol = context.volume
