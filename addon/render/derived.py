@@ -9,6 +9,7 @@ nothing is rebuilt when only the camera moves.
 """
 from __future__ import annotations
 
+import time
 from collections import Counter, OrderedDict
 
 import numpy as np
@@ -18,7 +19,8 @@ from .desc import quantize_unorm16, tf_mapping
 ESS_BRICK = 8  # occupancy brick edge (voxels): empty-space skipping and the DSAT occlusion pass's work groups
 _cache: "OrderedDict[tuple, object]" = OrderedDict()
 BUDGET = 8 << 30  # bytes of derived arrays kept before the least recently used go (several volumes fit)
-stats = Counter()
+stats = Counter()    # builds per kind (key[0])
+seconds = Counter()  # seconds spent building, per kind
 
 
 def _nbytes(v):
@@ -34,7 +36,9 @@ def cached(key, build):
     if hit is not None:
         _cache.move_to_end(key)
         return hit
+    t0 = time.perf_counter()
     val = build()
+    seconds[key[0]] += time.perf_counter() - t0
     stats[key[0]] += 1
     _cache[key] = val
     total = sum(_nbytes(v) for v in _cache.values())
@@ -58,6 +62,7 @@ def drop(predicate):
 def clear():
     _cache.clear()
     stats.clear()
+    seconds.clear()
 
 
 def value_range(item):
