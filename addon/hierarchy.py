@@ -145,15 +145,27 @@ def block_sums(array, k, acc=None):
     """Exact sums of the level-k blocks (see the module doc) and their voxel counts.
 
     Returns ``(sums, counts)``: ``sums`` in an exact accumulator dtype (uint32/uint64/int32/int64 for integer
-    input, float64 for floats), ``counts`` int64 of the same shape (``k^3`` for full blocks). Reduces z, then y,
-    then x, so the first pass streams whole planes."""
+    input, float64 for floats), ``counts`` int64 of the same shape (``k^3`` for full blocks). Works one output
+    plane at a time: the k input planes of a block are added into a plane-sized accumulator, which is then
+    reduced along y and x while it is still in cache, so the volume is read once and nothing volume-sized is
+    written."""
     a = _as_volume(array)
     k = _check_k(k)
     acc = _acc_dtype(a, k ** 3) if acc is None else np.dtype(acc)
-    s = a
-    for axis in (0, 1, 2):
-        s = _reduce_axis(s, k, axis, acc) if k > 1 else s.astype(acc)
-    return s, _counts(a.shape, k)
+    if k == 1:
+        return a.astype(acc), _counts(a.shape, k)
+    nz, ny, nx = a.shape
+    Lz, Ly, Lx = level_shape(a.shape, k)
+    out = np.empty((Lz, Ly, Lx), acc)
+    plane = np.empty((ny, nx), acc)
+    for b in range(Lz):
+        z0, z1 = b * k, min((b + 1) * k, nz)
+        plane[...] = a[z0]
+        for z in range(z0 + 1, z1):
+            np.add(plane, a[z], out=plane)
+        rows = _reduce_axis(plane[None], k, 1, acc)
+        out[b] = _reduce_axis(rows, k, 2, acc)[0]
+    return out, _counts(a.shape, k)
 
 
 def _counts(shape, k):

@@ -202,6 +202,8 @@ class GrowResult:
 #: Distances are exact integers in units of 2^-DIST_BITS mm (see RegionGrower).
 DIST_BITS = 32
 _Q = float(1 << DIST_BITS)
+_FAR = 1 << 62  # "unbounded" in those units (int64 arithmetic stays far from overflow)
+
 
 class RegionGrower:
     """Incremental face-connected region growing from one seed on the editing side of a clipping plane.
@@ -214,9 +216,9 @@ class RegionGrower:
     mm, default identity; slab_mm: slab thickness, default 2 voxel diagonals; budget: max voxels per call.
 
     Exact distances: the plane's coefficients (mm per index step along i, j, k, and the offset) are rounded to
-    multiples of 2^-32 mm, so every voxel's signed distance is an exact int64 multiple of 2^-32 mm, computed
-    incrementally along the front (``P(neighbour) = P(voxel) +- coefficient``) with no rounding and no order
-    dependence; ``plane_distance`` gives the same numbers. The rounded plane differs from the given one by at
+    multiples of 2^-32 mm, so every voxel's signed distance ``a*i + b*j + c*k + e`` is an exact int64 multiple
+    of 2^-32 mm: no rounding, no dependence on the path or the order of evaluation, and the comparisons with 0
+    and d are exact; ``plane_distance`` gives the same numbers. The rounded plane differs from the given one by at
     most ``(nx + ny + nz + 1) * 2^-33`` mm (2e-7 mm at 512^3).
     """
 
@@ -333,8 +335,10 @@ class RegionGrower:
 
     def _to_units(self, d: float) -> int:
         """Largest integer distance <= d (so ``P <= units`` iff ``P * 2^-32 <= d``)."""
-        if d == math.inf:
-            return (1 << 62)
+        if d >= _FAR / _Q:
+            return _FAR
+        if d <= -_FAR / _Q:
+            return -_FAR
         return int(math.floor(d * _Q))
 
     def _in_range(self, v):

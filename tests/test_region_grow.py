@@ -269,7 +269,11 @@ def test_result_fields_and_order(R):
     assert r.limit == 6.0 and r.done and not r.exhausted and r.slabs == math.ceil(6.0 / g.slab)
     r2 = g.grow_to(1e9)
     assert r2.exhausted and g.front_size == 0 and r2.total == r.added + r2.added
-    assert g.grow_to(2e9).added == 0
+    assert g.grow_to(2e9).added == 0 and g.grow_to(1e300).added == 0 and g.grow_to(math.inf).added == 0
+    # an unbounded first call grows the whole connected region
+    lab2 = np.zeros(dens.shape, np.uint8)
+    r3 = R.RegionGrower(dens, lab2, (12, 11, 10), (1, 1), (12, 11, 9.7), (0.1, 0.2, 1), 4).grow_to(math.inf)
+    assert r3.exhausted and np.array_equal(lab2, lab)
 
 
 def test_density_bounds_are_exact_in_the_data_type(R):
