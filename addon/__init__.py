@@ -1,5 +1,5 @@
 """Fabrica core: data model, readers, VDB I/O, render engine, effects. Registered by the package root."""
-from . import props, render
+from . import colour, hierarchy, props, region_grow, render  # noqa: F401 (numerics are public submodules)
 
 _modules = (props, render)
 

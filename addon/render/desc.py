@@ -35,6 +35,7 @@ class RenderSettings:
     seed: int = 0
     gradients: str = "AUTO"  # 'AUTO' | 'PRECOMPUTED' | 'ON_THE_FLY'
     selection: bool = False  # write the selection buffer (first visible sample's position and label per pixel)
+    working_space: str = "Linear Rec.709"  # the scene's working colour space (bpy.data.colorspace.working_space)
 
 
 GRADIENT_TEX_MAX_VOXELS = 2 ** 27  # 512^3: an RGBA16F gradient volume of 1 GiB; beyond that, on the fly

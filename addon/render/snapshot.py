@@ -16,7 +16,14 @@ def render_settings(scene, viewport=False) -> RenderSettings:
         jitter=s.jitter, early_termination=s.early_termination,
         empty_space_skipping=s.empty_space_skipping, ambient=s.ambient, diffuse=s.diffuse,
         specular=s.specular, shininess=s.shininess, depth_opacity=s.depth_opacity, gradients=s.gradients,
-        seed=int(scene.frame_current))
+        seed=int(scene.frame_current), working_space=working_space())
+
+
+def working_space() -> str:
+    """The scene's working colour space (Blender 5: Linear Rec.709 by default, Linear Rec.2020, ACEScg)."""
+    import bpy
+    cs = getattr(bpy.data, "colorspace", None)
+    return str(getattr(cs, "working_space", "") or "Linear Rec.709")
 
 
 def _effect_settings(owner, scope="volume"):
