@@ -178,7 +178,11 @@ _tag.tags = True
 def tag_on_update(cls):
     """Give every property of a PropertyGroup class an update callback that tags its datablock (keeping any
     update callback it already has). Called before registering the class."""
+    import sys
     for name, prop in list(cls.__annotations__.items()):
+        if isinstance(prop, str):  # a module with `from __future__ import annotations` (the effects): evaluate
+            prop = eval(prop, vars(sys.modules[cls.__module__]))  # noqa: S307 - our own property declarations
+            cls.__annotations__[name] = prop
         fn, kw = getattr(prop, "function", None), getattr(prop, "keywords", None)
         if (fn is None or kw is None or fn in (PointerProperty, CollectionProperty)
                 or getattr(kw.get("update"), "tags", False)):

@@ -148,7 +148,9 @@ def save_png(rgba, path, bottom_first=True):
 
 
 def desc_from_scene(fab):
-    """The same SceneDesc the engine builds, for the numpy reference (no GPU needed)."""
+    """The same SceneDesc the engine builds, for the numpy reference (no GPU needed). Pending property edits are
+    evaluated first (a render evaluates them too)."""
+    bpy.context.view_layer.update()
     dg = bpy.context.evaluated_depsgraph_get()
     snap = fab.addon.render.snapshot
     view = snap.camera_view(None, dg)

@@ -41,11 +41,19 @@ def compare(fab, rgba, mean=1e-4, mx=5e-3, min_cover=0.3, label=""):
 @pytest.mark.parametrize("vicinity,all_samples,size,evaluation,spv", [
     ("OCTANTS", False, 8, "VOLUME", 1.0), ("OCTANTS", False, 8, "PER_SAMPLE", 1.0), ("OCTANTS", True, 6, "VOLUME", 1.6),
     ("OCTANTS", True, 6, "PER_SAMPLE", 1.6), ("BOX", False, 4, "VOLUME", 1.3), ("BOX", False, 4, "PER_SAMPLE", 1.3),
-    ("OCTANTS", False, 40, "PER_SAMPLE", 1.0), ("OCTANTS", False, 8, "VOLUME", 1.6)])
+    ("OCTANTS", False, 40, "PER_SAMPLE", 1.0), ("OCTANTS", False, 8, "VOLUME", 1.6),
+    ("OCTANTS", False, 8, "VOLUME:2", 1.3), ("OCTANTS", False, 8, "VOLUME:4", 1.0), ("OCTANTS", False, 8, "VOLUME:otf", 1.3)])
 def test_dsat_matches_reference(fab, tmp_out, vicinity, all_samples, size, evaluation, spv):
+    evaluation, _, grid = evaluation.partition(":")
     obj = torso_scene(fab, tmp_out, size=size, vicinity=vicinity, all_samples=all_samples, evaluation=evaluation,
                       spv=spv)
-    rgba, _ = render(str(tmp_out / f"dsat_{vicinity}_{int(all_samples)}_{size}_{evaluation}_{spv}.png"))
+    if grid == "otf":  # gradients on the fly: the step-1 occlusion volume in its own texture
+        bpy.context.scene.fabrica.gradients = "ON_THE_FLY"
+    elif grid:  # a coarse occlusion grid (every 2nd / 4th voxel), in its own texture
+        obj.data.fabrica.dsat.grid = grid
+        assert fab.addon.effects.dsat.grid_step(desc_from_scene(fab).volumes[0],
+                                                desc_from_scene(fab).volumes[0].effects["dsat"]) == int(grid)
+    rgba, _ = render(str(tmp_out / f"dsat_{vicinity}_{int(all_samples)}_{size}_{evaluation}{grid}_{spv}.png"))
     assert rgba[..., 3].max() > 0.5, "nothing visible"
     compare(fab, rgba, label=f"{vicinity} all={all_samples} s={size} {evaluation} spv {spv}")
     if size < 40:  # the effect is really there (at 40^3 the vicinity means are mostly transparent tissue)
@@ -96,17 +104,41 @@ def test_occlusion_volume_close_to_per_sample(fab, tmp_out):
 
 
 def _gpu_occlusion(fab, item, plain, gradients=True):
-    """The occlusion volume the GPU computed (its compute pass), read back: float32 (nz, ny, nx)."""
+    """The occlusion grid the GPU computed (its compute pass), read back: float32 (mz, my, mx)."""
     R = fab.addon.render
     D = fab.addon.effects.dsat
     nz, ny, nx = item.array.shape
 
     def run(dg):
-        if gradients:
+        if gradients and D.grid_step(item, plain) == 1:
             tex = R.gpu_raycast.gradient_texture(item, D.gradient_w(item, plain))
             return R.gpu_util.read_3d(tex, (nz, ny, nx), channels=4)[..., 3]
-        return R.gpu_util.read_3d(D.occlusion_texture(item, plain), (nz, ny, nx))
+        mx, my, mz = D.grid_dims(item, D.grid_step(item, plain))
+        return R.gpu_util.read_3d(D.occlusion_texture(item, plain), (mz, my, mx))
     return in_gpu_context(run)
+
+
+@pytest.mark.parametrize("grid", ["2", "3"])
+def test_gpu_coarse_grid_equals_reference(fab, tmp_out, grid):
+    """A coarse occlusion grid (points every r voxels, the last one past the volume's end when (n-1) % r != 0):
+    the GPU pass's values equal the reference's exact occlusion at the points' voxels, to float16 rounding."""
+    D = fab.addon.effects.dsat
+    torso_scene(fab, tmp_out, n=40, size=8)
+    bpy.context.scene.objects["torso"].data.fabrica.dsat.grid = grid if grid != "3" else "4"
+    item = desc_from_scene(fab).volumes[0]
+    plain = dict(item.effects["dsat"], grid=grid)
+    r = D.grid_step(item, plain)
+    assert r == int(grid)
+    occ = _gpu_occlusion(fab, item, plain)
+    mx, my, mz = D.grid_dims(item, r)
+    assert occ.shape == (mz, my, mx) and (mx - 1) * r >= item.array.shape[2] - 1
+    need = D.needed_bricks(item).astype(bool)
+    J = np.argwhere(np.ones((mz, my, mx), bool))
+    b = np.minimum(J * r // 8, np.array(need.shape) - 1)
+    J = J[need[tuple(b.T)]]
+    want = D.occlusion(item, plain, J * r, centred=True)
+    err = np.abs(occ[tuple(J.T)] - want)
+    assert len(J) > 100 and err.max() < 6e-4, err.max()
 
 
 @pytest.mark.parametrize("octants,gradients", [(True, True), (False, True), (True, False)])

@@ -16,6 +16,8 @@ Ray-march part (render/gpu_raycast.py compiles it; render/reference.py walks the
     needs(plain) -> set                optional core features: {"labels"} (the label volume in FabSample.label)
     LABEL_ROWS, label_row(item, plain, name, n_ids)   optional per-label table rows (render/labels.py)
     gradient_w(item, plain) -> (key, make) | None      optional: a voxel-centred scalar in the gradient's w
+    prepare(item, plain, view, defines)  optional: GPU work before the draw (uploads, compute passes): nothing may
+                                       dispatch or draw between the ray march's shader bind and its draw
     bind(shader, item, plain, view)    its push constants and samplers for one draw (GPU context)
     reference_<hook>(...)              the numpy implementor of every hook in HOOKS (signatures: hooks.py)
 Frame part (render/frame.py, render/reference.py):

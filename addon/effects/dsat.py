@@ -63,6 +63,7 @@ HOOKS = {"shade": "dsat_shade"}
 SAMPLERS = [("UINT_3D", "u_dsat")]
 OCC_SAMPLERS = [("FLOAT_3D", "u_dsat_occ")]
 OCC_DEFINE = "DSAT_OCC_VOLUME"
+GRID_PUSH = [("VEC4", "u_dsat_grid_scale"), ("VEC4", "u_dsat_grid_offset")]  # uv = p * scale + offset
 PUSH = [("INT", "u_dsat_half"), ("FLOAT", "u_dsat_inv_levels"), ("FLOAT", "u_dsat_min_opacity"),
         ("FLOAT", "u_dsat_min_dark"), ("VEC3", "u_dsat_color")]
 
@@ -95,6 +96,14 @@ if bpy is not None:
                     "27 table fetches per shaded sample, nothing rebuilt on a TF change (best while editing "
                     "the transfer function)")],
             description="The same occlusion either way; where it is computed")
+        grid: EnumProperty(
+            name="Occlusion Grid", default="AUTO",
+            items=[("AUTO", "Auto", "Every voxel for small scans; every 2nd, 3rd or 4th voxel (interpolated) for "
+                                    "large ones, so a transfer-function edit never waits long"),
+                   ("1", "Every Voxel", "Occlusion at every voxel (exact, slowest to rebuild)"),
+                   ("2", "Every 2nd Voxel", "8x fewer points, interpolated"),
+                   ("4", "Every 4th Voxel", "64x fewer points, interpolated")],
+            description="Spacing of the occlusion volume's points (Occlusion Volume evaluation)")
 
 
 def enabled(settings) -> bool:
@@ -105,11 +114,11 @@ def plain(settings) -> dict:
     return {"size": int(settings.size), "octants": settings.vicinity == "OCTANTS",
             "all_samples": bool(settings.all_samples), "min_opacity": float(settings.min_opacity),
             "min_dark": float(settings.min_dark), "color": tuple(float(c) for c in settings.color),
-            "volume": settings.evaluation == "VOLUME"}
+            "volume": settings.evaluation == "VOLUME", "grid": str(settings.grid)}
 
 
 DEFAULTS = {"size": 16, "octants": True, "all_samples": False, "min_opacity": 0.1, "min_dark": 0.1,
-            "color": (0.6, 0.6, 0.6), "volume": True}
+            "color": (0.6, 0.6, 0.6), "volume": True, "grid": "AUTO"}
 
 
 def draw(layout, settings):
@@ -128,6 +137,8 @@ def draw(layout, settings):
     box.prop(settings, "min_dark")
     box.prop(settings, "color")
     box.prop(settings, "evaluation")
+    if settings.evaluation == "VOLUME":
+        box.prop(settings, "grid")
     s = half_size(settings.size)
     try:
         vol, octs = settings.evaluation == "VOLUME", settings.vicinity == "OCTANTS"
@@ -149,14 +160,24 @@ def defines(plain) -> dict:
     return d
 
 
+def item_defines(item, plain) -> dict:
+    """Defines that depend on the volume too: a coarse occlusion grid (step > 1) lives in its own texture."""
+    if plain.get("volume", False) and grid_step(item, plain) > 1:
+        return {"DSAT_OCC_GRID": "1"}
+    return {}
+
+
 def variant_resources(attr, defines):
     """The occlusion-volume variant reads the gradient texture's w (shaded with precomputed gradients) or its own
     R16F volume u_dsat_occ, never the table."""
+    own = OCC_DEFINE in defines and ("DSAT_OCC_GRID" in defines or "USE_GRADIENT_TEX" not in defines)
     if attr == "SAMPLERS":
         if OCC_DEFINE in defines:
-            return [] if "USE_GRADIENT_TEX" in defines else OCC_SAMPLERS
+            return OCC_SAMPLERS if own else []
         return SAMPLERS
-    return {"PUSH": PUSH, "OUTPUTS": []}[attr]
+    if attr == "PUSH":
+        return PUSH + (GRID_PUSH if own else [])
+    return []
 
 
 # ----------------------------------------------------------------------------------------------- table
@@ -337,10 +358,10 @@ def reference_shade(item, plain, col, s):
     mask = np.ones(len(col), bool) if plain.get("all_samples") else (alpha > plain["min_opacity"])
     if not mask.any():
         return col
-    if plain.get("volume"):  # the occlusion volume: exact occ at the 8 voxels read, float16 as stored, trilinear
-        nz, ny, nx = item.array.shape
-        idx, w = _trilinear_corners(s.p[mask], (nx, ny, nz))
-        occ_v = occlusion(item, plain, idx.reshape(-1, 3), centred=True).reshape(idx.shape[:2])
+    if plain.get("volume"):  # the occlusion grid: exact occ at the 8 points read, float16 as stored, trilinear
+        r = grid_step(item, plain)
+        idx, w = _trilinear_corners(s.p[mask] / r, grid_dims(item, r))  # grid indices (z, y, x)
+        occ_v = occlusion(item, plain, r * idx.reshape(-1, 3), centred=True).reshape(idx.shape[:2])
         occ = np.sum(w * occ_v.astype(np.float16).astype(np.float64), axis=1)
     else:
         occ = occlusion(item, plain, split_corner(s.p[mask]), centred=False)
@@ -349,9 +370,44 @@ def reference_shade(item, plain, col, s):
     return col
 
 
+# ----------------------------------------------------------------------------------------------- grid
+GRID_BUDGET = 700_000  # occlusion points a TF edit may recompute (AUTO): ~64 table fetches each
+
+
+def grid_step(item, plain) -> int:
+    """Spacing r (voxels) of the occlusion volume's points: 1, 2, 3 or 4. AUTO: the smallest r whose points in
+    the needed bricks fit GRID_BUDGET, at most max(1, s // 2) so the interpolation spans at most half the
+    vicinity's half-size (docs/dsat.md: the error this costs, measured)."""
+    g = str(plain.get("grid", "AUTO"))
+    if g != "AUTO":
+        return max(1, int(g))
+    from ..render import derived
+    need = derived.cached(("dsat_need_count", item.key, occlusion_key(item, plain)[5:]),
+                          lambda: int(needed_bricks(item).sum()))
+    voxels = need * derived.ESS_BRICK ** 3
+    r_max = max(1, half_size(plain["size"]) // 2)
+    for r in range(1, 5):
+        if voxels / r ** 3 <= GRID_BUDGET or r >= r_max:
+            return min(r, 4)
+    return 4
+
+
+def grid_dims(item, r):
+    """Points per axis (x, y, z) of a grid of step r over the voxel centres 0..n-1: ceil((n - 1) / r) + 1."""
+    nz, ny, nx = item.array.shape
+    return tuple(-(-(n - 1) // r) + 1 for n in (nx, ny, nz))
+
+
+def grid_map(item, r):
+    """(scale, offset) with the texture coordinate uv = p * scale + offset of index-space point p on the grid of
+    step r (point j sits at voxel r * j; texel centre j at uv = (j + 0.5) / m)."""
+    m = np.array(grid_dims(item, r), np.float64)
+    return tuple(1.0 / (r * m)), tuple(0.5 / m)
+
+
 # ----------------------------------------------------------------------------------------------- GPU
-OCC_BRICK = 8  # the compute pass's work group: one occupancy brick (render/derived.ESS_BRICK)
-stats = {"occ_passes": 0}
+OCC_BRICK = 8  # the compute pass's work group: 8^3 points
+stats = {"occ_passes": 0, "occ_points": 0}
 
 
 def occlusion_key(item, plain):
@@ -362,8 +418,9 @@ def occlusion_key(item, plain):
 
 
 def needed_bricks(item):
-    """Occupancy bricks dilated by one brick: a voxel a shaded sample interpolates from lies in one of them
-    (a sample reads voxels within one voxel of it; its brick is occupied). uint8 (bz, by, bx)."""
+    """Occupancy bricks dilated by one brick: every point a shaded sample interpolates from, on a grid of step
+    r <= 8, lies in one of them (the sample's brick is occupied; its grid neighbours are within r of it).
+    uint8 (bz, by, bx)."""
     from ..render import derived
     occ = derived.occupancy(item, derived.ESS_BRICK) > 0
     p = np.pad(occ, 1)
@@ -394,6 +451,8 @@ def _occ_shader(target_fmt, octants):
     info.sampler(2, "FLOAT_3D", "u_needed")
     info.image(0, target_fmt, "FLOAT_3D", "occ_img", qualifiers={"READ", "WRITE"})
     info.push_constant("IVEC3", "u_dims")
+    info.push_constant("IVEC3", "u_grid")   # points per axis
+    info.push_constant("INT", "u_step")     # voxels between points
     info.push_constant("INT", "u_half")
     info.push_constant("FLOAT", "u_inv_levels")
     info.push_constant("VEC4", "u_tf")  # scale, offset, opacity scale, LUT size
@@ -415,11 +474,11 @@ def release():
 gpu_util.on_release(release)
 
 
-def fill_occlusion(item, plain, target):
-    """Run the compute pass: occ at every voxel of the needed bricks into ``target`` (the RGBA16F gradient
-    texture's w, in place, or an R16F volume)."""
+def fill_occlusion(item, plain, target, r=1):
+    """Run the compute pass: occ at every point (step r) of the needed bricks into ``target`` (the RGBA16F
+    gradient texture's w in place when r = 1, or an R16F grid)."""
     import gpu
-    from ..render import derived, gpu_util
+    from ..render import derived
     from ..render.desc import tf_mapping
     bits = bits_for(dict(plain, volume=True))
     S = table(item, bits)
@@ -431,54 +490,73 @@ def fill_occlusion(item, plain, target):
     tfs, tfo = tf_mapping(vmin, vmax, item.window)
     sh = _occ_shader(str(target.format), plain.get("octants", True))
     nz, ny, nx = item.array.shape
+    mx, my, mz = grid_dims(item, r)
     sh.bind()
     sh.uniform_sampler("u_dsat", tab)
     sh.uniform_sampler("u_lut", gpu_util.lut_texture(item.lut))
     sh.uniform_sampler("u_needed", need_tex)
     sh.image("occ_img", target)
     sh.uniform_int("u_dims", (nx, ny, nz))
+    sh.uniform_int("u_grid", (mx, my, mz))
+    sh.uniform_int("u_step", int(r))
     sh.uniform_int("u_half", half_size(plain["size"]))
     sh.uniform_float("u_inv_levels", 1.0 / float((1 << bits) - 1))
     sh.uniform_float("u_tf", (tfs, tfo, float(item.opacity_scale), float(item.lut.shape[0])))
-    bz, by, bx = need.shape
-    gpu.compute.dispatch(sh, bx, by, bz)
+    g = OCC_BRICK
+    gpu.compute.dispatch(sh, -(-mx // g), -(-my // g), -(-mz // g))
     stats["occ_passes"] += 1
+    stats["occ_points"] += mx * my * mz
 
 
 def gradient_w(item, plain):
-    """The occlusion volume rides in the gradient texture's w: (key, fill(texture)) for gpu_raycast."""
-    if not plain.get("volume"):
+    """At step 1 the occlusion rides in the gradient texture's w: (key, fill(texture)) for gpu_raycast."""
+    if not plain.get("volume") or grid_step(item, plain) > 1:
         return None
     return occlusion_key(item, plain), lambda tex: fill_occlusion(item, plain, tex)
 
 
 def occlusion_texture(item, plain):
-    """The R16F occlusion volume of the variant without precomputed gradients (filled by the compute pass)."""
-    from ..render import gpu_util
-    key = occlusion_key(item, plain)
-    nz, ny, nx = item.array.shape
+    """The R16F occlusion grid (its own texture: a coarse grid, or step 1 without precomputed gradients), filled
+    by the compute pass."""
+    r = grid_step(item, plain)
+    key = occlusion_key(item, plain) + (r,)
+    mx, my, mz = grid_dims(item, r)
 
     def make():
-        tex = gpu_util.texture_3d(np.zeros((nz, ny, nx), np.float32), "R16F")
-        fill_occlusion(item, plain, tex)
+        tex = gpu_util.texture_3d(np.zeros((mz, my, mx), np.float32), "R16F")
+        fill_occlusion(item, plain, tex, r)
         return tex
-    return gpu_util.texture(key, make, depth=nz, replaces=lambda k: k[:2] == ("dsat_occ", item.key) and k != key)
+    return gpu_util.texture(key, make, depth=mz, replaces=lambda k: k[:2] == ("dsat_occ", item.key) and k != key)
+
+
+def prepare(item, plain, view, defines):
+    """Before the draw binds its shader: build / fill the textures this draw reads (the occlusion pass is a compute
+    dispatch with samplers of its own, which must not run between the ray march's bind and draw)."""
+    if plain.get("volume"):
+        if "DSAT_OCC_GRID" in defines or "USE_GRADIENT_TEX" not in defines:
+            occlusion_texture(item, plain)
+    else:
+        bits = bits_for(plain)
+        S = table(item, bits)
+        gpu_util.texture(("dsat", item.key, bits), lambda: sat.upload_uint32_texture_gpu(S), depth=S.shape[0])
 
 
 def bind(shader, item, plain, view):
-    """Uniforms and the R32UI table (or the R16F occlusion volume) for one draw (inside the GPU context)."""
-    from ..render import gpu_util
-    bits = bits_for(plain)  # per-sample table (plain has volume False here)
+    """Uniforms and the R32UI table (or the occlusion grid) for one draw (inside the GPU context)."""
     gpu_util.set_uniform(shader, "u_dsat_min_opacity", float(plain["min_opacity"]))
     gpu_util.set_uniform(shader, "u_dsat_min_dark", float(plain["min_dark"]))
     gpu_util.set_uniform(shader, "u_dsat_color", tuple(float(c) for c in plain["color"]))
     if plain.get("volume"):
-        try:  # the variant without precomputed gradients reads its own R16F volume
+        try:  # a coarse grid, or the variant without precomputed gradients: its own R16F texture
             shader.uniform_from_name("u_dsat_occ")
         except ValueError:
             return  # in the gradient texture's w (filled by the core through gradient_w)
+        scale, offset = grid_map(item, grid_step(item, plain))
+        gpu_util.set_uniform(shader, "u_dsat_grid_scale", (*scale, 0.0))
+        gpu_util.set_uniform(shader, "u_dsat_grid_offset", (*offset, 0.0))
         shader.uniform_sampler("u_dsat_occ", occlusion_texture(item, plain))
         return
+    bits = bits_for(plain)  # the per-sample table (plain has volume False here)
     S = table(item, bits)
     tex = gpu_util.texture(("dsat", item.key, bits), lambda: sat.upload_uint32_texture_gpu(S), depth=S.shape[0])
     gpu_util.set_uniform(shader, "u_dsat_half", int(half_size(plain["size"])))

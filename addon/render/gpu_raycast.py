@@ -92,6 +92,8 @@ def variant_defines(item, settings):
         d.update(modes.defines(item, settings))
     for eff, st in parts(item):
         d.update(eff.defines(st))
+        if hasattr(eff, "item_defines"):  # defines that depend on the volume as well (e.g. its size)
+            d.update(eff.item_defines(item, st))
     if needs_labels(item, settings):
         d["USE_LABELS"] = "1"
         if labels.uses_color(item) and item.mode == "DVR":
@@ -281,6 +283,9 @@ def march(item, view, settings, spv=None):
         w_src = next((w for w in (e.gradient_w(item, st) for e, st in parts(item) if hasattr(e, "gradient_w"))
                       if w is not None), None)
         samplers["u_gradient"] = gradient_texture(item, w_src)
+    for eff, st in parts(item):  # GPU work of the effects (uploads, compute passes) before the draw binds
+        if hasattr(eff, "prepare"):  # its shader: a compute pass in between would rebind texture units
+            eff.prepare(item, st, view, defines)
     vals = core_uniforms(item, view, settings, spv, rays, occ_dims, table_info)
     ubo = gpu_util.keep(gpu.types.GPUUniformBuf(gpu.types.Buffer("FLOAT", len(vals), vals)))
 

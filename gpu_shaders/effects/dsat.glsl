@@ -3,8 +3,9 @@
  * uint32 SAT of the quantised densities (R32UI, (n+1) texels per axis); u_dsat_inv_levels = 1 / (2^bits - 1)
  * maps a box mean back to the normalised density that fab_classify() takes (the same TF window/LUT as the ray
  * caster). Box sums are exact: the bit depth is chosen on the Python side for the largest box queried.
- * Occlusion-volume variant (DSAT_OCC_VOLUME): occ was computed at the voxel centres by dsat_occ.comp.glsl and
- * is read trilinearly: from the gradient texture's w (s.gw) or from its own R16F volume u_dsat_occ. */
+ * Occlusion-volume variant (DSAT_OCC_VOLUME): occ was computed at grid points (every r-th voxel centre) by
+ * dsat_occ.comp.glsl and is read trilinearly: at r = 1 from the gradient texture's w (s.gw), else (DSAT_OCC_GRID,
+ * or without precomputed gradients) from its own R16F grid u_dsat_occ. */
 #ifndef DSAT_OCC_VOLUME
 #include "sat.glsl"
 
@@ -27,10 +28,11 @@ vec3 dsat_shade(vec3 col, FabSample s, FabRay ray)
     return col;
   }
 #endif
-#if defined(DSAT_OCC_VOLUME) && defined(USE_GRADIENT_TEX)
+#if defined(DSAT_OCC_VOLUME) && defined(USE_GRADIENT_TEX) && !defined(DSAT_OCC_GRID)
   float occ = s.gw; /* occ at the voxel centres, interpolated with the gradient: no fetch of its own */
 #elif defined(DSAT_OCC_VOLUME)
-  float occ = texture(u_dsat_occ, (s.p + 0.5) * u_inv_dims).r; /* the same volume in its own R16F texture */
+  /* its own R16F grid (points every r voxels; r = 1 without precomputed gradients): uv = p * scale + offset */
+  float occ = texture(u_dsat_occ, s.p * u_dsat_grid_scale.xyz + u_dsat_grid_offset.xyz).r;
 #else
   ivec3 c = ivec3(floor(s.p)) + 1; /* split corner: octants [c - s, c) and [c, c + s) per axis */
   int h = u_dsat_half;

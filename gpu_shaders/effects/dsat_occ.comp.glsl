@@ -1,6 +1,8 @@
 /* DSAT occlusion volume (thesis eq. 5.13 at voxel centres; Python side and the numpy reference:
- * addon/effects/dsat.py). One invocation per voxel, one work group per 8^3 occupancy brick; groups whose brick
- * no shaded sample can read (u_needed: occupancy dilated by one brick) return at once.
+ * addon/effects/dsat.py). One invocation per grid point j (u_grid points per axis), at voxel v = u_step * j
+ * (the last point per axis may lie beyond the volume by < u_step: its boxes are clamped); work groups of 8^3
+ * points. A point whose brick no shaded sample can read from (u_needed: occupancy dilated by one brick) is
+ * skipped (at u_step = 1 a whole group at once).
  * Octants around voxel v, per axis [v - s, v + 1) (bit 0) or [v, v + s + 1) (bit 1), clamped to the volume;
  * DSAT_ONE_BOX: the whole box [v - s, v + s + 1). Box sums from the exact uint32 table u_dsat ((n+1)^3 texels,
  * wrap-around arithmetic: exact while a box's true sum < 2^32, guaranteed by the bit depth). Opacity of a box =
@@ -36,12 +38,13 @@ float dsat_box_alpha(ivec3 lo, ivec3 hi)
 
 void main()
 {
-  ivec3 b = ivec3(gl_WorkGroupID);
-  if (texelFetch(u_needed, b, 0).r < 0.5) {
+  ivec3 j = ivec3(gl_GlobalInvocationID);
+  if (any(greaterThanEqual(j, u_grid))) {
     return;
   }
-  ivec3 v = ivec3(gl_GlobalInvocationID);
-  if (any(greaterThanEqual(v, u_dims))) {
+  ivec3 v = j * u_step;
+  ivec3 b = clamp(v / 8, ivec3(0), textureSize(u_needed, 0) - 1);
+  if (texelFetch(u_needed, b, 0).r < 0.5) {
     return;
   }
   int s = u_half;
@@ -59,9 +62,9 @@ void main()
   float occ = sqrt(sum / 8.0);
 #endif
 #ifdef GRADIENT_W
-  vec4 g = imageLoad(occ_img, v);
-  imageStore(occ_img, v, vec4(g.xyz, occ));
+  vec4 g = imageLoad(occ_img, j);
+  imageStore(occ_img, j, vec4(g.xyz, occ));
 #else
-  imageStore(occ_img, v, vec4(occ));
+  imageStore(occ_img, j, vec4(occ));
 #endif
 }
