@@ -12,6 +12,37 @@ from . import frame, snapshot
 from .desc import View
 
 last_stats = {}
+viewport_stats = {"updates": 0, "ignored_updates": 0, "frames": 0, "reports": 0}  # tests and the bench read it
+
+
+def update_summary(depsgraph):
+    """The depsgraph's updates as plain tuples (id type, object type or '', transform, geometry, shading)."""
+    out = []
+    for u in depsgraph.updates:
+        idb = u.id
+        out.append((type(idb).__name__, getattr(idb, "type", "") if isinstance(idb, bpy.types.Object) else "",
+                    bool(u.is_updated_transform), bool(u.is_updated_geometry), bool(u.is_updated_shading)))
+    return out
+
+
+def viewport_change_matters(updates) -> bool:
+    """Whether depsgraph updates (update_summary tuples) change the viewport's picture:
+    - the Scene with any flag: Fabrica's render settings (their update callbacks tag the scene); the Scene with no
+      flag is a selection or active-object change: ignored;
+    - Volume, Material, node trees, World: the scan, its TF, the background;
+    - an object's transform/geometry/shading, except cameras and lights (the viewport's own view matrices decide
+      what it sees; a camera view's change reaches view_draw through them) -- volumes, the colour sphere, planes,
+      meshes."""
+    for id_type, ob_type, tr, geo, sh in updates:
+        if id_type == "Scene":
+            if tr or geo or sh:
+                return True
+        elif id_type == "Object":
+            if ob_type not in ("CAMERA", "LIGHT") and (tr or geo or sh):
+                return True
+        elif id_type in ("Volume", "Material", "World") or id_type.endswith("NodeTree"):
+            return True
+    return False
 last_result = {}  # the arrays of the last final render's passes (bottom row first), for scripts and tests
 last_views = {}   # view name -> Combined of the last render, per multiview eye
 last_views_depth = {}
@@ -82,14 +113,23 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
     # a redraw with the same key (a gizmo hover, an overlay change) just draws it again. A view change draws a
     # coarse image at once and one debounced timer asks for the refined one when the view has settled.
     def view_update(self, context, depsgraph):
-        self._data_version = getattr(self, "_data_version", 0) + 1  # data or settings changed
+        if getattr(self, "_data_version", None) is None or viewport_change_matters(update_summary(depsgraph)):
+            self._data_version = getattr(self, "_data_version", 0) + 1  # data or settings changed: re-render
+            viewport_stats["updates"] += 1
+        else:
+            viewport_stats["ignored_updates"] += 1  # a selection change: the drawn image stays
 
     def view_draw(self, context, depsgraph):
         try:
             self._view_draw(context, depsgraph)
+            self._last_error = None
         except Exception as e:  # noqa: BLE001
-            traceback.print_exc()
-            self.report({"ERROR"}, f"Fabrica viewport: {e}")
+            msg = f"Fabrica viewport: {e}"
+            if msg != getattr(self, "_last_error", None):  # once per distinct problem, not at every redraw
+                traceback.print_exc()
+                self.report({"ERROR"}, msg)
+                viewport_stats["reports"] += 1
+            self._last_error = msg
 
     def _refine_later(self):
         try:
@@ -117,6 +157,7 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
         if key != getattr(self, "_drawn_key", None):
             self._drawn = viewport_frame(depsgraph, vm, pm, W, H, coarse=coarse).color  # stays on the GPU
             self._drawn_key = key
+            viewport_stats["frames"] += 1
         gpu.state.blend_set("ALPHA_PREMULT")
         self.bind_display_space_shader(depsgraph.scene)
         from gpu_extras.presets import draw_texture_2d
