@@ -31,9 +31,9 @@ def torso_scene(fab, tmp_out, n=40, size=16, vicinity="OCTANTS", all_samples=Fal
     return obj
 
 
-def compare(fab, rgba, mean=1e-4, mx=5e-3, min_cover=0.3, label=""):
-    """GPU vs reference on the covered pixels. Measured: per sample mean <= 1.1e-6, max <= 3e-5; occlusion volume
-    mean <= 1.9e-5, max <= 4.7e-4 (float16 storage of occ, as the reference models it; float32 classification)."""
+def compare(fab, rgba, mean=1.5e-5, mx=5e-4, min_cover=0.3, label=""):
+    """GPU vs reference on the covered pixels. Measured, per sample and occlusion volume alike: mean <= 1.1e-6,
+    max <= 3e-5 (the GPU pass rounds occ to half precision to nearest, as the reference does)."""
     ref, e, cov = compare_covered(fab, rgba, min_cover=min_cover, mean=mean, mx=mx, label=label)
     return ref, e
 

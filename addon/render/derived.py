@@ -1,6 +1,7 @@
 """Derived data, built lazily and cached by what it depends on (never by the camera or the TF unless it must).
 
-    density_unorm16(item)   -> uint16 (nz, ny, nx)      depends on the voxels only
+    density_unorm16(item)   -> uint16 (nz, ny, nx)      depends on the voxels only (gradients are built on the GPU
+                                                         from its texture: render/gpu_raycast.build_gradients)
     brick_minmax(item, B)   -> (min, max) per brick     depends on the voxels only (1-voxel apron)
     occupancy(item, B)      -> uint8 per brick          depends on the voxels, the LUT, window and opacity
 
@@ -72,21 +73,6 @@ def value_range(item):
 def density_unorm16(item):
     vmin, vmax = value_range(item)
     return cached(("unorm16", item.key), lambda: quantize_unorm16(item.array, vmin, vmax))
-
-
-def gradient_half(item):
-    """Central differences (edge-clamped) of the unorm16 density at voxel centres, as float16 RGBA
-    (nz, ny, nx, 4), in normalised-density units per voxel; w = 0. Depends on the voxels only."""
-    def build():
-        q = density_unorm16(item).astype(np.float32) / np.float32(65535.0)
-        g = np.zeros(q.shape + (4,), np.float16)
-        for c, ax in enumerate((2, 1, 0)):  # x, y, z components
-            n = q.shape[ax]
-            hi = np.take(q, np.minimum(np.arange(n) + 1, n - 1), axis=ax)
-            lo = np.take(q, np.maximum(np.arange(n) - 1, 0), axis=ax)
-            g[..., c] = (np.float32(0.5) * (hi - lo)).astype(np.float16)
-        return g
-    return cached(("gradient", item.key), build)
 
 
 def brick_minmax(item, brick):

@@ -203,10 +203,24 @@ def quantize_unorm16(array, vmin, vmax):
     """The density texture: values normalised over [vmin, vmax] and quantised to 16 bits (exact for integer
     data spanning <= 65535 steps). A constant volume maps to 0. Returns uint16."""
     span = vmax - vmin
+    a = np.asarray(array)
     if not np.isfinite(span) or span <= 0:
-        return np.zeros(array.shape, np.uint16)
-    q = (np.asarray(array, dtype=np.float64) - vmin) * (65535.0 / span)
-    return np.clip(np.rint(q), 0, 65535).astype(np.uint16)
+        return np.zeros(a.shape, np.uint16)
+    out = np.empty(a.shape, np.uint16)
+    flat_in = a.reshape(a.shape[0], -1) if a.ndim > 1 else a.reshape(1, -1)
+    flat_out = out.reshape(flat_in.shape)
+    step = max(1, (1 << 21) // max(1, flat_in.shape[1]))  # float64 work in slabs of ~2M values (16 MB)
+    buf = np.empty((min(step, flat_in.shape[0]), flat_in.shape[1]), np.float64)
+    k = 65535.0 / span
+    for s in range(0, flat_in.shape[0], step):
+        x = flat_in[s:s + step]
+        t = buf[: len(x)]
+        np.subtract(x, vmin, out=t)
+        np.multiply(t, k, out=t)
+        np.rint(t, out=t)
+        np.clip(t, 0, 65535, out=t)
+        flat_out[s:s + step] = t
+    return out
 
 
 def tf_mapping(vmin, vmax, window):

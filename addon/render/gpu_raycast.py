@@ -36,7 +36,7 @@ def gradient_texture(item, w_source=None):
     scalar (DSAT's occlusion) that ``fill(texture)`` writes into w on the GPU, in place, whenever ``key``
     changes (a TF edit); it then costs shaded samples no fetch of its own. Nothing is re-uploaded for it."""
     def make():
-        return gpu_util.texture_3d(derived.gradient_half(item), "RGBA16F")
+        return build_gradients(density_texture(item), item.array.shape)
     tex = gpu_util.texture(("gradient", item.key), make, depth=item.array.shape[0])
     if w_source is not None:
         wkey, fill = w_source
@@ -47,9 +47,36 @@ def gradient_texture(item, w_source=None):
     return tex
 
 
+_compute = {}
+
+
 @gpu_util.on_release
 def _forget_w():
     _gradient_w.clear()
+    _compute.clear()
+
+
+def build_gradients(density_tex, shape_zyx):
+    """The RGBA16F gradient texture computed on the GPU from the density texture (gradient_build.comp.glsl): no
+    numpy copy (8 bytes per voxel) and no upload."""
+    import gpu
+    sh = _compute.get("gradient")
+    if sh is None:
+        info = gpu.types.GPUShaderCreateInfo()
+        info.local_group_size(8, 8, 8)
+        info.sampler(0, "FLOAT_3D", "u_density")
+        info.image(0, "RGBA16F", "FLOAT_3D", "grad_img", qualifiers={"WRITE"})
+        info.push_constant("IVEC3", "u_dims")
+        info.compute_source(shaders.load_source("gradient_build.comp.glsl"))
+        sh = _compute["gradient"] = gpu.shader.create_from_info(info)
+    nz, ny, nx = shape_zyx
+    tex = gpu.types.GPUTexture((nx, ny, nz), format="RGBA16F")
+    sh.bind()
+    sh.uniform_sampler("u_density", density_tex)
+    sh.image("grad_img", tex)
+    sh.uniform_int("u_dims", (nx, ny, nz))
+    gpu.compute.dispatch(sh, -(-nx // 8), -(-ny // 8), -(-nz // 8))
+    return tex
 
 
 def occupancy_texture(item):

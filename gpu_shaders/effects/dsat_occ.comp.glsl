@@ -9,6 +9,8 @@
  * the TF alpha of its mean density (the ray caster's window mapping and LUT, times the opacity scale, clamped).
  * Output: GRADIENT_W -- the w of the RGBA16F gradient texture (xyz kept); OWN_VOLUME -- an R16F volume. */
 
+#include "lib/half.glsl"
+
 float dsat_alpha(float vn)
 {
   float x = clamp(vn * u_tf.x + u_tf.y, 0.0, 1.0);
@@ -61,6 +63,7 @@ void main()
   }
   float occ = sqrt(sum / 8.0);
 #endif
+  occ = fab_round_half(occ); /* the half store is then exact (the reference rounds to nearest too) */
 #ifdef GRADIENT_W
   vec4 g = imageLoad(occ_img, j);
   imageStore(occ_img, j, vec4(g.xyz, occ));
