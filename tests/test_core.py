@@ -10,7 +10,7 @@ import pytest
 
 import dummy_effects as DE
 from helpers import (add_camera, add_volume, compare_covered, desc_from_scene, gpu_frame, gpu_layer_outputs,
-                     set_ramp, setup_render)
+                     in_gpu_context, set_ramp, setup_render)
 
 CT_RAMP = [(0.0, (0, 0, 0, 0)), (0.44, (0.9, 0.3, 0.25, 0.0)), (0.5, (0.9, 0.35, 0.3, 0.4)),
            (0.56, (1.0, 0.9, 0.8, 0.7)), (0.7, (1.0, 0.95, 0.85, 1.0)), (1.0, (1, 1, 1, 1.0))]
@@ -387,3 +387,30 @@ def test_volume_order_paths_agree(fab):
         view = R.desc.View("", R.desc.look_at(eye, rng.uniform(-1, 1, 3)),
                            R.desc.perspective(0.8, 1.0, 0.1, 100.0), 8, 8)
         assert R.frame.volume_order(items, view) == R.reference.volume_order(items, view)
+
+
+@pytest.mark.parametrize("kind", ["float", "int16"])
+def test_gpu_density_quantisation_equals_the_reference_bit_for_bit(fab, tmp_out, kind):
+    """The density texture is quantised on the GPU slab by slab (float32: rint((x - vmin) * k)); the reference's
+    quantize_unorm16 computes the same float32 operations: equal at every voxel, for random floats (incl. the
+    range's ends) and for CT integers; slabs smaller than the volume exercise the slab offsets."""
+    R = fab.addon.render
+    rng = np.random.default_rng(11)
+    if kind == "float":
+        a = rng.normal(size=(37, 23, 29)).astype(np.float32) * 317.3
+    else:
+        a = rng.integers(-1024, 3072, size=(37, 23, 29)).astype(np.float32)
+    a[0, 0, 0], a[-1, -1, -1] = a.min() - 1.5, a.max() + 2.25
+    item = R.desc.VolumeItem(key=("quant", kind), array=a, index_to_world=np.eye(4), lut=np.ones((2, 4)),
+                             window=(0, 1))
+    old = R.gpu_raycast.SLAB_VOXELS
+    R.gpu_raycast.SLAB_VOXELS = 23 * 29 * 5  # 8 slabs
+    try:
+        def run(dg):
+            return R.gpu_util.read_3d(R.gpu_raycast.density_texture(item), a.shape)
+        got = np.rint(in_gpu_context(run).astype(np.float64) * 65535).astype(np.int64)
+    finally:
+        R.gpu_raycast.SLAB_VOXELS = old
+    want = R.desc.quantize_unorm16(a, float(a.min()), float(a.max())).astype(np.int64)
+    assert want.min() == 0 and want.max() == 65535
+    assert np.array_equal(got, want), np.count_nonzero(got != want)

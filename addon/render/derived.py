@@ -76,26 +76,28 @@ def density_unorm16(item):
 
 
 def brick_minmax(item, brick):
+    """Per brick of ``brick``^3 voxels the min / max of the quantised density over the brick and a 1-voxel apron
+    (a sample in brick b interpolates voxels b*B-1 .. (b+1)*B), as uint16. Computed on the float data (the
+    quantisation is monotone, so the quantised extremes are the extremes' quantisation): no unorm16 copy."""
     def build():
-        q = density_unorm16(item)
-        nz, ny, nx = q.shape
-        # Apron: a sample in brick b interpolates voxels b*B-1 .. (b+1)*B, so pad by one with edge values.
-        p = np.pad(q, 1, mode="edge")
+        a = item.array
+        nz, ny, nx = a.shape
         bz, by, bx = (-(-n // brick) for n in (nz, ny, nx))
-        lo = np.empty((bz, by, bx), np.uint16)
-        hi = np.empty((bz, by, bx), np.uint16)
-        # Max/min over overlapping windows [b*B, b*B + B + 2) of the padded array, separably per axis.
-        def win(a, axis, op):
-            n_b = -(-(a.shape[axis] - 2) // brick)
+
+        def win(x, axis, op):  # op over the windows [b*B - 1, b*B + B + 1) along one axis (clamped)
+            n = x.shape[axis]
+            nb = -(-n // brick)
             out = []
-            for b in range(n_b):
-                sl = [slice(None)] * 3
-                sl[axis] = slice(b * brick, min(b * brick + brick + 2, a.shape[axis]))
-                out.append(op(a[tuple(sl)], axis=axis, keepdims=True))
+            for b in range(nb):
+                sl = [slice(None)] * x.ndim
+                sl[axis] = slice(max(0, b * brick - 1), min(n, b * brick + brick + 1))
+                out.append(op(x[tuple(sl)], axis=axis, keepdims=True))
             return np.concatenate(out, axis=axis)
-        for op, dst in ((np.min, lo), (np.max, hi)):
-            t = win(win(win(p, 0, op), 1, op), 2, op)
-            dst[...] = t
+        lo_f = win(win(win(a, 0, np.min), 1, np.min), 2, np.min)
+        hi_f = win(win(win(a, 0, np.max), 1, np.max), 2, np.max)
+        vmin, vmax = value_range(item)
+        lo, hi = quantize_unorm16(lo_f, vmin, vmax), quantize_unorm16(hi_f, vmin, vmax)
+        assert lo.shape == (bz, by, bx)
         return lo, hi
     return cached(("bricks", item.key, brick), build)
 

@@ -199,23 +199,32 @@ def pixel_ndc(width, height):
 
 
 # ------------------------------------------------------------------------------------------- data mapping
-def quantize_unorm16(array, vmin, vmax):
-    """The density texture: values normalised over [vmin, vmax] and quantised to 16 bits (exact for integer
-    data spanning <= 65535 steps). A constant volume maps to 0. Returns uint16."""
-    span = vmax - vmin
-    a = np.asarray(array)
+def unorm16_scale(vmin, vmax):
+    """(vmin, k) as float32: the density texture holds q = rint((x - vmin) * k) clipped to 0..65535, every
+    operation in float32 (the GPU's quantisation pass computes exactly the same IEEE float32 values)."""
+    span = float(vmax) - float(vmin)
     if not np.isfinite(span) or span <= 0:
-        return np.zeros(a.shape, np.uint16)
-    out = np.empty(a.shape, np.uint16)
+        return np.float32(vmin if np.isfinite(vmin) else 0.0), np.float32(0.0)
+    return np.float32(vmin), np.float32(65535.0 / span)
+
+
+def quantize_unorm16(array, vmin, vmax):
+    """The density texture: values normalised over [vmin, vmax] and quantised to 16 bits in float32 arithmetic
+    (``unorm16_scale``; exact for integer data spanning 65535 steps; a step of the quantisation otherwise). A
+    constant volume maps to 0. Returns uint16. Works in slabs, so no float64 or float32 copy of the volume."""
+    a = np.asarray(array)
+    v0, k = unorm16_scale(vmin, vmax)
+    out = np.zeros(a.shape, np.uint16)
+    if k == 0:
+        return out
     flat_in = a.reshape(a.shape[0], -1) if a.ndim > 1 else a.reshape(1, -1)
     flat_out = out.reshape(flat_in.shape)
-    step = max(1, (1 << 21) // max(1, flat_in.shape[1]))  # float64 work in slabs of ~2M values (16 MB)
-    buf = np.empty((min(step, flat_in.shape[0]), flat_in.shape[1]), np.float64)
-    k = 65535.0 / span
+    step = max(1, (1 << 22) // max(1, flat_in.shape[1]))  # ~4M values (16 MB) at a time
+    buf = np.empty((min(step, flat_in.shape[0]), flat_in.shape[1]), np.float32)
     for s in range(0, flat_in.shape[0], step):
         x = flat_in[s:s + step]
         t = buf[: len(x)]
-        np.subtract(x, vmin, out=t)
+        np.subtract(x, v0, out=t, dtype=np.float32)
         np.multiply(t, k, out=t)
         np.rint(t, out=t)
         np.clip(t, 0, 65535, out=t)

@@ -13,18 +13,47 @@ import numpy as np
 
 from . import derived, gpu_util, hooks, labels, modes, shaders
 from .. import effects
-from .desc import BACKGROUND_DEPTH, index_to_mm, opacity_reference_mm, rays_for, tf_mapping, use_gradient_texture
+from .desc import (BACKGROUND_DEPTH, index_to_mm, opacity_reference_mm, rays_for, tf_mapping, unorm16_scale,
+                   use_gradient_texture)
 
 ESS_BRICK = derived.ESS_BRICK
 lut_texture = gpu_util.lut_texture
 
 
 # ----------------------------------------------------------------------------------------------- textures
+SLAB_VOXELS = 1 << 23  # float voxels uploaded per slab when building the density texture (32 MB)
+
+
 def density_texture(item):
+    """The R16 unorm density texture, quantised on the GPU from the float data uploaded slab by slab
+    (density_build.comp.glsl: the same float32 formula as desc.quantize_unorm16): no unorm16 copy in memory and
+    no volume-sized float buffer."""
     def make():
-        q = derived.density_unorm16(item)
-        gpu_util.check_texture_size(q.shape)
-        return gpu_util.texture_3d(q, "R16", scale=1.0 / 65535.0)
+        import gpu
+        a = item.array
+        gpu_util.check_texture_size(a.shape)
+        nz, ny, nx = a.shape
+        tex = gpu.types.GPUTexture((nx, ny, nz), format="R16")
+        sh = _compute_shader("density", "density_build.comp.glsl", lambda info: (
+            info.image(0, "R32F", "FLOAT_3D", "src_img", qualifiers={"READ"}),
+            info.image(1, "R16", "FLOAT_3D", "dst_img", qualifiers={"WRITE"}),
+            info.push_constant("IVEC3", "u_dims"), info.push_constant("INT", "u_z0"),
+            info.push_constant("VEC2", "u_quant")))
+        vmin, vmax = derived.value_range(item)
+        v0, k = unorm16_scale(vmin, vmax)
+        dz = max(1, SLAB_VOXELS // max(1, nx * ny))
+        for z0 in range(0, nz, dz):
+            slab = np.ascontiguousarray(a[z0:z0 + dz], dtype=np.float32)
+            src = gpu_util.texture_3d(slab, "R32F")
+            sh.bind()
+            sh.image("src_img", src)
+            sh.image("dst_img", tex)
+            sh.uniform_int("u_dims", (nx, ny, slab.shape[0]))
+            sh.uniform_int("u_z0", z0)
+            sh.uniform_float("u_quant", (float(v0), float(k)))
+            gpu.compute.dispatch(sh, -(-nx // 8), -(-ny // 8), -(-slab.shape[0] // 8))
+            del src
+        return tex
     return gpu_util.texture(("density", item.key), make, depth=item.array.shape[0])
 
 
@@ -56,19 +85,30 @@ def _forget_w():
     _compute.clear()
 
 
+def _compute_shader(name, source, declare):
+    """A cached compute shader of work groups 8^3 from gpu_shaders/<source>; ``declare(info)`` adds its resources."""
+    import gpu
+    sh = _compute.get(name)
+    if sh is None:
+        info = gpu.types.GPUShaderCreateInfo()
+        info.local_group_size(8, 8, 8)
+        declare(info)
+        info.compute_source(shaders.load_source(source))
+        sh, err, log = shaders._capture_stderr(lambda: gpu.shader.create_from_info(info))
+        if err is not None:
+            raise RuntimeError(f"compute pass {name} failed to compile: {log[-2000:]}")
+        _compute[name] = sh
+    return sh
+
+
 def build_gradients(density_tex, shape_zyx):
     """The RGBA16F gradient texture computed on the GPU from the density texture (gradient_build.comp.glsl): no
     numpy copy (8 bytes per voxel) and no upload."""
     import gpu
-    sh = _compute.get("gradient")
-    if sh is None:
-        info = gpu.types.GPUShaderCreateInfo()
-        info.local_group_size(8, 8, 8)
-        info.sampler(0, "FLOAT_3D", "u_density")
-        info.image(0, "RGBA16F", "FLOAT_3D", "grad_img", qualifiers={"WRITE"})
-        info.push_constant("IVEC3", "u_dims")
-        info.compute_source(shaders.load_source("gradient_build.comp.glsl"))
-        sh = _compute["gradient"] = gpu.shader.create_from_info(info)
+    sh = _compute_shader("gradient", "gradient_build.comp.glsl", lambda info: (
+        info.sampler(0, "FLOAT_3D", "u_density"),
+        info.image(0, "RGBA16F", "FLOAT_3D", "grad_img", qualifiers={"WRITE"}),
+        info.push_constant("IVEC3", "u_dims")))
     nz, ny, nx = shape_zyx
     tex = gpu.types.GPUTexture((nx, ny, nz), format="RGBA16F")
     sh.bind()
