@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 
-from . import readers, tf, vdb_io
+from . import readback, readers, tf, vdb_io
 from .errors import FabricaError
 
 DEFAULT_SCALE = 0.01  # Blender units per millimetre: a 200 mm head is 2 units, like the default cube
@@ -123,7 +123,10 @@ def import_volume(context, path, *, fmt=None, series_uid=None, frame=None, raw=N
     created = []
     materials_before = set(bpy.data.materials)
     try:
-        vdb_io.write_vdb(vdb_file, vol, labels)
+        dens, labels_written = vdb_io.write_vdb(vdb_file, vol, labels)
+        # the first render needs no read-back: the cache holds what the file holds
+        readback.seed(vdb_file, dens, vol.affine, vol.meta, labels_written)
+        del dens, labels_written
         t2 = time.perf_counter()
         vd = bpy.data.volumes.new(name)
         created.append(vd)

@@ -67,7 +67,8 @@ def _grid_from(vdb, cls, arr_zyx, background, affine, name):
 
 
 def write_vdb(path, vol: VolumeData, labels: np.ndarray | None = None):
-    """Write ``vol`` (and an optional integer label array of the same shape) to ``path`` atomically."""
+    """Write ``vol`` (and an optional integer label array of the same shape) to ``path`` atomically. Returns
+    (the float32 density as written, the int32 labels or None): what reading the file back gives."""
     vdb = openvdb()
     arr = vol.array
     dens = arr.astype(np.float32, copy=False)
@@ -101,6 +102,7 @@ def write_vdb(path, vol: VolumeData, labels: np.ndarray | None = None):
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+    return dens, (None if labels is None else np.asarray(labels).astype(np.int32, copy=False))
 
 
 def _read_grid(vdb, grid, dtype):

@@ -246,3 +246,27 @@ def test_operator_dicom_folder_with_two_series(fab, tmp_path):
     obj = bpy.context.view_layer.objects.active
     assert tuple(obj.data["fabrica_dims"])[2] == 4 and obj.data["fabrica_modality"] == "CT"
     assert obj.data["fabrica_units"] == "HU"
+
+
+def test_import_seeds_the_readback_cache_with_what_the_file_holds(fab, tmp_path):
+    """The importer puts the written arrays into the read-back cache (the first render reads nothing back): the
+    seeded entry equals reading the .vdb from disk -- voxels, labels, voxel-to-mm matrix and metadata."""
+    import nibabel as nib
+    from samples import phantoms
+    hu, labels, aff, _ = phantoms.torso(20)
+    ras = np.diag([-1.0, -1.0, 1.0, 1.0]) @ aff
+    p, pl = tmp_path / "t.nii.gz", tmp_path / "t_labels.nii.gz"
+    nib.save(nib.Nifti1Image(np.ascontiguousarray(hu.transpose(2, 1, 0)), ras), str(p))
+    nib.save(nib.Nifti1Image(np.ascontiguousarray(labels.transpose(2, 1, 0)), ras), str(pl))
+    RB = fab.addon.readback
+    obj, _ = fab.addon.importer.import_volume(bpy.context, str(p), labels_path=str(pl), directory=str(tmp_path))
+    path = RB.vdb_path(obj.data)
+    seeded = RB.read_cached(path)
+    RB.clear_cache()
+    disk = RB.read_cached(path)
+    assert seeded is not disk
+    assert seeded.key == disk.key
+    assert np.array_equal(seeded.array, disk.array) and seeded.array.dtype == disk.array.dtype == np.float32
+    assert np.array_equal(seeded.labels, disk.labels)
+    assert np.allclose(seeded.grid_affine, disk.grid_affine, rtol=0, atol=1e-12)
+    assert seeded.meta == disk.meta
