@@ -49,6 +49,17 @@ def cached(key, build):
     return val
 
 
+_seen = set()  # volume keys with a rendered frame
+
+
+def mark_rendered(key):
+    _seen.add(tuple(key))
+
+
+def rendered_before(key) -> bool:
+    return tuple(key) in _seen
+
+
 def forget(key):
     """Drop one cached entry (e.g. to time a rebuild)."""
     _cache.pop(key, None)
@@ -64,6 +75,7 @@ def clear():
     _cache.clear()
     stats.clear()
     seconds.clear()
+    _seen.clear()
 
 
 def value_range(item):
