@@ -133,6 +133,7 @@ def import_volume(context, path, *, fmt=None, series_uid=None, frame=None, raw=N
         vd.filepath = bpy.path.relpath(vdb_file) if bpy.data.filepath else vdb_file
         if not vd.grids.load():
             raise FabricaError(f"Blender could not load the written grid: {vd.grids.error_message}")
+        vd.grids.unload()  # checked; Fabrica renders from its own cache, and Blender reloads it when it draws it
         meta = vol.meta
         for k in ("modality", "units", "format", "source", "description"):
             if k in meta:
@@ -174,5 +175,9 @@ def import_volume(context, path, *, fmt=None, series_uid=None, frame=None, raw=N
         except OSError:  # never let the clean-up hide the real error
             pass
         raise
+    from . import memory
+    warnings = list(vol.warnings)
+    del vol
+    memory.trim()  # the reader's array and OpenVDB's grid were freed: give their pages back
     timings.update(read=t1 - t0, write_vdb=t2 - t1, create_object=t3 - t2, total=t3 - t0)
-    return obj, list(vol.warnings)
+    return obj, warnings

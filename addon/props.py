@@ -155,7 +155,8 @@ class FabricaSceneSettings(bpy.types.PropertyGroup):
     specular: FloatProperty(name="Specular", default=0.25, min=0.0, max=2.0)
     shininess: FloatProperty(name="Shininess", default=32.0, min=1.0, max=512.0)
     gradients: EnumProperty(name="Gradients", default="AUTO", items=[
-        ("AUTO", "Auto", "Precomputed up to 512^3 voxels (1 GiB of RGBA16F), on the fly beyond"),
+        ("AUTO", "Auto", "Precomputed up to 256^3 voxels (128 MiB of RGBA16F), on the fly beyond (as fast there, "
+                         "and no 1 GiB texture to build before the first frame)"),
         ("PRECOMPUTED", "Precomputed", "An RGBA16F gradient volume: 1 texture fetch per shaded sample"),
         ("ON_THE_FLY", "On the Fly", "Six density fetches per shaded sample, no extra memory")],
         description="Where the shading normals come from (the same central differences either way)")

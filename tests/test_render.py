@@ -406,30 +406,3 @@ def test_zero_scale_object_is_skipped(fab, tmp_out):
     bpy.context.view_layer.update()
     rgba, _ = render()
     assert np.allclose(rgba[..., :3], 0.0)
-
-
-def test_large_volume_defers_the_gradient_texture_to_its_second_frame(fab, tmp_out):
-    """Auto gradients on a volume above GRADIENT_DEFER_VOXELS (lowered here to this phantom's size): the first
-    frame computes gradients on the fly (nothing built before its first pixel), the second uses the texture;
-    both equal their reference, and the two pictures agree to the float16 storage of the gradients."""
-    R = fab.addon.render
-    old = R.desc.GRADIENT_DEFER_VOXELS
-    R.desc.GRADIENT_DEFER_VOXELS = 1000
-    try:
-        from samples import phantoms
-        arr, aff, meta = phantoms.shepp_logan_3d(40, antialias=True)
-        add_volume(fab, arr, aff, tmp_out, preset="CT_SKIN_BONE", scale=0.01, modality="CT")
-        add_camera((1.0, -3.5, 1.2), (0, 0, 0))
-        setup_render(64, 64, spv=1.0)
-        d1 = desc_from_scene(fab)
-        assert not d1.volumes[0].warm and not R.desc.use_gradient_texture(d1.volumes[0], d1.settings)
-        first, _ = render(str(tmp_out / "first.png"))
-        compare(fab, first, desc=d1, mean=1.5e-5, mx=7e-3, min_cover=0.4, label="first frame")
-        d2 = desc_from_scene(fab)
-        assert d2.volumes[0].warm and R.desc.use_gradient_texture(d2.volumes[0], d2.settings)
-        second, _ = render(str(tmp_out / "second.png"))
-        compare(fab, second, desc=d2, mean=1.5e-5, mx=7e-3, min_cover=0.4, label="second frame")
-        d = np.abs(first - second)
-        assert d.max() < 2 / 255 and d.mean() < 0.1 / 255
-    finally:
-        R.desc.GRADIENT_DEFER_VOXELS = old

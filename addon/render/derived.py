@@ -49,15 +49,8 @@ def cached(key, build):
     return val
 
 
-_seen = set()  # volume keys with a rendered frame
-
-
-def mark_rendered(key):
-    _seen.add(tuple(key))
-
-
-def rendered_before(key) -> bool:
-    return tuple(key) in _seen
+def stats_total() -> int:
+    return sum(stats.values())
 
 
 def forget(key):
@@ -75,7 +68,6 @@ def clear():
     _cache.clear()
     stats.clear()
     seconds.clear()
-    _seen.clear()
 
 
 def value_range(item):

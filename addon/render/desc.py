@@ -38,20 +38,18 @@ class RenderSettings:
     working_space: str = "Linear Rec.709"  # the scene's working colour space (bpy.data.colorspace.working_space)
 
 
-GRADIENT_TEX_MAX_VOXELS = 2 ** 27  # 512^3: an RGBA16F gradient volume of 1 GiB; beyond that, on the fly
-GRADIENT_DEFER_VOXELS = 2 ** 24    # above 256^3 (Auto) the first frame of a volume computes gradients on the fly
+GRADIENT_TEX_MAX_VOXELS = 2 ** 24  # Auto: precomputed up to 256^3 (an RGBA16F volume of 128 MiB), on the fly above
 
 
 def use_gradient_texture(item, settings) -> bool:
-    """Precomputed gradients (1 RGBA16F fetch per shaded sample) unless asked otherwise or too large. Auto: a large
-    volume's first frame computes them on the fly (building the texture costs ~3 frames at 512^3) and the frames
-    after it use the texture: ``item.warm`` says a frame of this volume was rendered before."""
+    """Precomputed gradients (1 RGBA16F fetch per shaded sample) unless asked otherwise or too large. Auto stops
+    at 256^3: measured on this machine, a 256^3 torso frame is 1.5x faster with the texture (built in ~0.4 s), a
+    512^3 CT frame is as fast without it, while the texture would cost 1 GiB and ~3 s before the first frame."""
     if settings.gradients == "ON_THE_FLY":
         return False
     if settings.gradients == "PRECOMPUTED":
         return True
-    n = item.array.size
-    return n <= GRADIENT_TEX_MAX_VOXELS and (n <= GRADIENT_DEFER_VOXELS or bool(item.warm))
+    return item.array.size <= GRADIENT_TEX_MAX_VOXELS
 
 
 @dataclass
@@ -72,7 +70,6 @@ class VolumeItem:
     opacity_reference: float = 0.0  # mm of tissue the TF opacity is defined for; 0: the smallest spacing
     labels_key: tuple | None = None  # identity of the label data (edits bump it); None: derived from key
     label_style: dict = field(default_factory=dict)  # {"color": {id: (r, g, b, w)}, "hidden": [ids]}
-    warm: bool = False  # a frame of this volume was rendered before (deferred builds may happen now)
 
     @property
     def value_range(self):

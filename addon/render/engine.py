@@ -8,7 +8,7 @@ import bpy
 import numpy as np
 
 from ..errors import FabricaError
-from . import frame, snapshot
+from . import derived, frame, snapshot
 from .desc import View
 
 last_stats = {}
@@ -83,6 +83,7 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
         W, H = snapshot.resolution(scene)
         t0 = time.perf_counter()
         multiview = scene.render.use_multiview
+        builds_before = derived.stats_total()
         names = [v.name for v in scene.render.views if v.use] if multiview else [""]
         if multiview and scene.render.views_format == "STEREO_3D":
             names = [n for n in ("left", "right") if n in names] or names
@@ -106,6 +107,9 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
             last_views[name] = rgba
             last_views_depth[name] = depth
             self.end_result(result)
+        if derived.stats_total() != builds_before:  # something was built: hand its temporaries' pages back
+            from .. import memory
+            memory.trim()
         last_stats.update(seconds=time.perf_counter() - t0, width=W, height=H, views=len(names))
 
     # ------------------------------------------------------------------ viewport

@@ -363,7 +363,6 @@ def march(item, view, settings, spv=None):
         for eff, st in parts(item):
             eff.bind(shader, item, st, view)
     gpu_util.draw_pass(sh, (col_tex, dep_tex, *out_tex), samplers=samplers, bind=bind)
-    derived.mark_rendered(item.key)
     return Layer(item, col_tex, dep_tex, {name: t for (_t, name, _f), t in zip(outs, out_tex)})
 
 

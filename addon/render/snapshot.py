@@ -4,7 +4,6 @@ from __future__ import annotations
 import numpy as np
 
 from .. import readback, tf
-from . import derived
 from ..errors import FabricaError
 from .desc import RenderSettings, SceneDesc, View, VolumeItem
 from .. import effects
@@ -92,8 +91,7 @@ def volume_items(depsgraph):
                                 name=obj.name, labels=va.labels, effects={**_effect_settings(fs), **scene_fx},
                                 mode_params=_mode_params(fs), index_to_mm=va.grid_affine,
                                 opacity_reference=float(fs.opacity_reference),
-                                label_style=label_style(fs) if va.labels is not None else {},
-                                warm=derived.rendered_before(va.key)))
+                                label_style=label_style(fs) if va.labels is not None else {}))
     return items
 
 
