@@ -133,7 +133,6 @@ def import_volume(context, path, *, fmt=None, series_uid=None, frame=None, raw=N
         vd.filepath = bpy.path.relpath(vdb_file) if bpy.data.filepath else vdb_file
         if not vd.grids.load():
             raise FabricaError(f"Blender could not load the written grid: {vd.grids.error_message}")
-        vd.grids.unload()  # checked; Fabrica renders from its own cache, and Blender reloads it when it draws it
         meta = vol.meta
         for k in ("modality", "units", "format", "source", "description"):
             if k in meta:
