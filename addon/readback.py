@@ -90,5 +90,12 @@ def volume_arrays(obj, depsgraph=None):
     return va.array, m, va.meta, va.labels
 
 
+def forget(path):
+    """Drop the cached arrays of a file (it was removed)."""
+    path = os.path.abspath(path)
+    for k in [k for k in _CACHE if k[0] == path]:
+        del _CACHE[k]
+
+
 def clear_cache():
     _CACHE.clear()

@@ -60,7 +60,11 @@ class FABRICA_OT_import_volume(bpy.types.Operator, ImportHelper):
                               description="Use the Fabrica render engine and aim the camera at the scan "
                                           "(a camera is added when the scene has none), so F12 shows it")
 
-    def execute(self, context):
+    background: BoolProperty(name="In the Background", default=True, options={"HIDDEN", "SKIP_SAVE"},
+                             description="With a window: read and write in the background, with progress, "
+                                         "Esc to cancel")
+
+    def _args(self):
         path = self.filepath
         if self.directory and (not path or os.path.isdir(path) or path.endswith(os.sep)):
             path = self.directory
@@ -73,18 +77,71 @@ class FABRICA_OT_import_volume(bpy.types.Operator, ImportHelper):
         kw = {}
         if fmt in ("tiff", "npy") or path.lower().endswith((".tif", ".tiff", ".npy")):
             kw["spacing"] = tuple(self.spacing)
-        try:
-            obj, warnings = importer.import_volume(
-                context, path, fmt=fmt, series_uid=None if self.series in ("AUTO", "") else self.series,
-                frame=None if self.frame < 0 else self.frame, raw=raw, scale=self.scale,
-                labels_path=bpy.path.abspath(self.labels_path) or None, preset=self.preset, **kw)
-        except FabricaError as e:
-            self.report({"ERROR"}, str(e))
-            return {"CANCELLED"}
-        except OSError as e:  # disk full, permissions, a cache folder that cannot be made
+        return path, dict(fmt=fmt, series_uid=None if self.series in ("AUTO", "") else self.series,
+                          frame=None if self.frame < 0 else self.frame, raw=raw,
+                          labels_path=bpy.path.abspath(self.labels_path) or None, **kw)
+
+    def _report_error(self, e):
+        if isinstance(e, FabricaError):
+            self.report({"WARNING"} if isinstance(e, importer.ImportCancelled) else {"ERROR"}, str(e))
+        elif isinstance(e, OSError):  # disk full, permissions, a cache folder that cannot be made
             self.report({"ERROR"}, f"Fabrica could not write the volume cache: {e.strerror or e} "
                                    f"({e.filename or importer.cache_dir()})")
+        else:
+            raise e
+
+    def execute(self, context):
+        try:
+            importer.check_options(self.scale, self.preset)
+            path, kw = self._args()
+            if self.background and context.window is not None and not bpy.app.background:
+                return self._start(context, path, kw)
+            obj, warnings = importer.import_volume(context, path, scale=self.scale, preset=self.preset, **kw)
+        except (FabricaError, OSError) as e:
+            self._report_error(e)
             return {"CANCELLED"}
+        return self._finish(context, obj, warnings)
+
+    # ---------------------------------------------------------------- with a window: worker thread + modal
+    def _start(self, context, path, kw):
+        self._job = importer.ImportJob(path, importer.cache_dir(), **kw).start()
+        wm = context.window_manager
+        wm.progress_begin(0, 100)
+        self._timer = wm.event_timer_add(0.1, window=context.window)
+        wm.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def _stop(self, context):
+        wm = context.window_manager
+        wm.event_timer_remove(self._timer)
+        wm.progress_end()
+        if context.workspace is not None:
+            context.workspace.status_text_set(None)
+
+    def modal(self, context, event):
+        job = self._job
+        if event.type == "ESC" and event.value == "PRESS":
+            job.cancel()
+            return {"RUNNING_MODAL"}
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}  # the rest of Blender keeps working
+        context.window_manager.progress_update(int(100 * job.fraction))
+        if context.workspace is not None:
+            context.workspace.status_text_set(f"Fabrica: {job.text}  (Esc to cancel)")
+        if not job.done:
+            return {"RUNNING_MODAL"}
+        self._stop(context)
+        if job.error is not None:
+            self._report_error(job.error)
+            return {"CANCELLED"}
+        try:
+            obj, warnings = importer.create(context, job.prepared, scale=self.scale, preset=self.preset)
+        except (FabricaError, OSError) as e:
+            self._report_error(e)
+            return {"CANCELLED"}
+        return self._finish(context, obj, warnings)
+
+    def _finish(self, context, obj, warnings):
         for w in warnings:
             self.report({"WARNING"}, w)
         if self.setup_scene:

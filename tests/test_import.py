@@ -270,3 +270,38 @@ def test_import_seeds_the_readback_cache_with_what_the_file_holds(fab, tmp_path)
     assert np.array_equal(seeded.labels, disk.labels)
     assert np.allclose(seeded.grid_affine, disk.grid_affine, rtol=0, atol=1e-12)
     assert seeded.meta == disk.meta
+
+
+@pytest.mark.parametrize("when", ["after reading", "while writing"])
+def test_import_job_reports_progress_and_cancels_cleanly(fab, tmp_path, when):
+    """The background import (what the operator runs with a window): progress goes up step by step with a text;
+    Esc (cancel) after the read or during the write leaves no file, no cached arrays and no datablock."""
+    import nibabel as nib
+    I = fab.addon.importer
+    arr = (np.random.default_rng(0).random((20, 21, 22)) * 1000).astype(np.int16)
+    p = tmp_path / "scan.nii.gz"
+    nib.save(nib.Nifti1Image(arr.transpose(2, 1, 0), np.eye(4)), str(p))
+    out = tmp_path / "cache"
+    out.mkdir()
+    job = I.ImportJob(str(p), str(out)).start()
+    assert job.wait(60) and job.error is None and job.prepared is not None
+    assert os.path.exists(job.prepared.vdb_file) and job.fraction >= 0.95 and job.text
+    os.unlink(job.prepared.vdb_file)
+    fab.addon.readback.forget(job.prepared.vdb_file)
+    seen = []
+    job = I.ImportJob(str(p), str(out))
+    real = job._progress
+
+    def progress(f, text):
+        seen.append(f)
+        real(f, text)
+        if (when == "after reading" and f == 0.0) or (when == "while writing" and text.startswith("Writing")):
+            job.cancel()
+    job._progress = progress
+    job.start()
+    assert job.wait(60)
+    assert isinstance(job.error, I.ImportCancelled) and "nothing was created" in str(job.error)
+    assert seen == sorted(seen) and len(seen) >= 2
+    assert os.listdir(out) == []
+    assert not any(k[0].startswith(str(out)) for k in fab.addon.readback._CACHE)
+    assert len(bpy.data.volumes) == 0 and len(bpy.data.objects) == 0
