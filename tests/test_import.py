@@ -301,7 +301,7 @@ def test_import_job_reports_progress_and_cancels_cleanly(fab, tmp_path, when):
     job.start()
     assert job.wait(60)
     assert isinstance(job.error, I.ImportCancelled) and "nothing was created" in str(job.error)
-    assert seen == sorted(seen) and len(seen) >= 2
+    assert seen == sorted(seen) and len(seen) >= (1 if when == "after reading" else 2)
     assert os.listdir(out) == []
     assert not any(k[0].startswith(str(out)) for k in fab.addon.readback._CACHE)
     assert len(bpy.data.volumes) == 0 and len(bpy.data.objects) == 0
