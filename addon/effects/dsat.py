@@ -491,6 +491,8 @@ def fill_occlusion(item, plain, target, r=1):
     sh = _occ_shader(str(target.format), plain.get("octants", True))
     nz, ny, nx = item.array.shape
     mx, my, mz = grid_dims(item, r)
+    from ..render import progress
+    progress.note(f"Computing the ambient occlusion ({mx * my * mz / 1e6:.1f} M points)")
     sh.bind()
     sh.uniform_sampler("u_dsat", tab)
     sh.uniform_sampler("u_lut", gpu_util.lut_texture(item.lut))

@@ -15,6 +15,7 @@ from collections import Counter, OrderedDict
 
 import numpy as np
 
+from . import progress
 from .desc import quantize_unorm16, tf_mapping
 
 ESS_BRICK = 8  # occupancy brick edge (voxels): empty-space skipping and the DSAT occlusion pass's work groups
@@ -37,6 +38,7 @@ def cached(key, build):
     if hit is not None:
         _cache.move_to_end(key)
         return hit
+    progress.building(key[0])
     t0 = time.perf_counter()
     val = build()
     seconds[key[0]] += time.perf_counter() - t0

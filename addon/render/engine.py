@@ -70,8 +70,10 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
             self.register_pass(scene, renderlayer, "Depth", 1, "Z", "VALUE")
 
     def render(self, depsgraph):
+        from . import progress
         try:
-            self._render(depsgraph)
+            with progress.reporting(lambda text: self.update_stats("Fabrica", text)):
+                self._render(depsgraph)
         except FabricaError as e:
             self.report({"ERROR"}, str(e))
         except Exception as e:  # never take Blender down; say what happened
@@ -124,8 +126,10 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
             viewport_stats["ignored_updates"] += 1  # a selection change: the drawn image stays
 
     def view_draw(self, context, depsgraph):
+        from . import progress
         try:
-            self._view_draw(context, depsgraph)
+            with progress.reporting(lambda text: self.update_stats("Fabrica", text)):
+                self._view_draw(context, depsgraph)
             self._last_error = None
         except Exception as e:  # noqa: BLE001
             msg = f"Fabrica viewport: {e}"

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import derived, gpu_util, hooks, labels, modes, shaders
+from . import derived, gpu_util, hooks, labels, modes, progress, shaders
 from .. import effects
 from .desc import (BACKGROUND_DEPTH, index_to_mm, opacity_reference_mm, rays_for, tf_mapping, unorm16_scale,
                    use_gradient_texture)
@@ -32,6 +32,7 @@ def density_texture(item):
         import gpu
         a = item.array
         gpu_util.check_texture_size(a.shape)
+        progress.note(f"Uploading {item.name or 'the volume'} ({a.size / 1e6:.0f} M voxels)")
         nz, ny, nx = a.shape
         tex = gpu.types.GPUTexture((nx, ny, nz), format="R16")
         sh = _compute_shader("density", "density_build.comp.glsl", lambda info: (
@@ -110,6 +111,7 @@ def build_gradients(density_tex, shape_zyx):
         info.image(0, "RGBA16F", "FLOAT_3D", "grad_img", qualifiers={"WRITE"}),
         info.push_constant("IVEC3", "u_dims")))
     nz, ny, nx = shape_zyx
+    progress.note("Computing the gradients")
     tex = gpu.types.GPUTexture((nx, ny, nz), format="RGBA16F")
     sh.bind()
     sh.uniform_sampler("u_density", density_tex)
