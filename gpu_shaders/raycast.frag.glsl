@@ -150,6 +150,7 @@ void main()
       vec4 lc = fab_label_row(label, LABEL_ROW_COLOR);
       c.rgb = mix(c.rgb, lc.rgb, lc.w);
 #  endif
+      c = fab_hook_classify(c, ray, p, t, label);  // effects may restyle the sample (the identity without)
       if (c.a > 0.0) {
         FabSample s;
         s.p = p;

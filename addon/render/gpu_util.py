@@ -57,6 +57,19 @@ def texture(key, make, depth=1, replaces=None):
     return t
 
 
+def peek(key):
+    """The texture cached under ``key`` or None (no upload, no LRU change)."""
+    hit = _tex_cache.get(key)
+    return hit[0] if hit is not None else None
+
+
+def take(key):
+    """Remove the texture cached under ``key`` from the cache and return it (None if absent): a caller that
+    updates it in place (labels.py's incremental label edits) stores it again under its new key."""
+    hit = _tex_cache.pop(key, None)
+    return hit[0] if hit is not None else None
+
+
 def lut_texture(lut):
     import gpu
     lut = np.asarray(lut, dtype=np.float32)

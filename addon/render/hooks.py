@@ -11,6 +11,7 @@ removes, so a scene without effects runs the same code as a template without hoo
 |-------------|-----------------------------------------------|----------------------------------------------------|-------|
 | interval    | once per ray, before the march                | void f(FabRay ray, inout float t0, inout float t1) | all   |
 | visible     | per sample, before the density fetch          | bool f(FabRay ray, vec3 p, float t, int label)     | all   |
+| classify    | per DVR sample, after the TF (+ label colour) | vec4 f(vec4 c, FabRay ray, vec3 p, float t, int label) | DVR |
 | shade       | per DVR sample with opacity, after Phong      | vec3 f(vec3 col, FabSample s, FabRay ray)          | DVR   |
 | composited  | after a DVR sample is composited              | void f(FabSample s, float a, vec4 acc, FabRay ray) | DVR   |
 | end         | once per ray, after the march (and the mode)  | void f(FabRay ray, inout vec4 acc, inout float depth) | all |
@@ -22,7 +23,8 @@ Reference (numpy, vectorised; ``reference.py`` walks the same chains with these)
 | hook        | numpy implementor                                                                  |
 |-------------|------------------------------------------------------------------------------------|
 | interval    | reference_interval(item, plain, rays, t0, t1) -> (t0, t1)    (arrays (H, W))       |
-| visible     | reference_visible(item, plain, rays, p, t, label) -> bool (N,)                      |
+| visible     | reference_visible(item, plain, rays, ii, p, t, label) -> bool (N,)                  |
+| classify    | reference_classify(item, plain, rays, ii, p, t, label, c) -> c (N, 4)              |
 | shade       | reference_shade(item, plain, col, s) -> col (N, 3); s: RefSample                    |
 | composited  | reference_begin(item, plain, settings, rays) -> state;                             |
 |             | reference_composited(state, s, a, acc) with s.pixel = (rows, cols) of the samples  |
@@ -30,7 +32,10 @@ Reference (numpy, vectorised; ``reference.py`` walks the same chains with these)
 | background  | reference_background(plain, bg (H, W, 4), view) -> bg                              |
 
 ``interval`` may only shrink [t0, t1]; ``visible`` returns false to skip a sample in every mode (the chain is
-their conjunction). A sample skipped by ``visible`` is not classified, shaded or composited.
+their conjunction). A sample skipped by ``visible`` is not classified, shaded or composited. ``classify`` may
+change a DVR sample's TF colour and opacity (before opacity correction, shading and compositing; the cut-away
+region drawn pale and transparent, the overlap of two extrusions in its own colour: effects/clip.py); it runs
+right after ``visible`` accepted the same sample.
 """
 from __future__ import annotations
 
@@ -52,6 +57,9 @@ RAY_HOOKS = (
     Hook("interval", ("ALL",), "void", "FabRay ray, inout float t0, inout float t1", "ray, t0, t1", ""),
     Hook("visible", ("ALL",), "bool", "FabRay ray, vec3 p, float t, int label", "ray, p, t, label",
          "return true;"),
+    # added for the cross-sections (effects/clip.py): change a DVR sample's TF colour / opacity
+    Hook("classify", ("DVR",), "vec4", "vec4 c, FabRay ray, vec3 p, float t, int label", "c, ray, p, t, label",
+         "return c;", "c"),
     Hook("shade", ("DVR",), "vec3", "vec3 col, FabSample s, FabRay ray", "col, s, ray", "return col;", "col"),
     Hook("composited", ("DVR",), "void", "FabSample s, float a, vec4 acc, FabRay ray", "s, a, acc, ray", ""),
     Hook("end", ("ALL",), "void", "FabRay ray, inout vec4 acc, inout float depth", "ray, acc, depth", ""),

@@ -128,6 +128,31 @@ def nearest_label(labels, p):
 
 
 # ----------------------------------------------------------------------------------------------- GPU
+#: Incremental updates of an uploaded label volume. An editor of the labels (region growing on demand:
+#: addon/label_edits.py) registers ``fn(item, old_key, texture) -> bool`` with ``add_patcher``: given the labels
+#: key of a cached upload of the same volume, it writes only the voxels that changed since into ``texture`` (in
+#: place, GPU context) and returns True; the texture is then kept under the item's new key. False: full upload.
+_patchers = []
+
+
+def add_patcher(fn):
+    if fn not in _patchers:
+        _patchers.append(fn)
+    return fn
+
+
+def _patched(item, key, base, depth):
+    from . import gpu_util
+    for k in gpu_util.cached_keys():
+        if k[0] != "labels" or k[1] is None or k[1] == key or tuple(k[1][:len(base)]) != base:
+            continue
+        tex = gpu_util.peek(k)
+        if any(p(item, k[1], tex) for p in _patchers):
+            gpu_util.take(k)
+            return gpu_util.texture(("labels", key), lambda: tex, depth=depth)
+    return None
+
+
 def labels_texture(item):
     """The label volume as a cached R16 unorm texture (a 1^3 zero texture when the item has none)."""
     from . import gpu_util
@@ -143,6 +168,10 @@ def labels_texture(item):
     def make():
         gpu_util.check_texture_size(lab.shape, "the label volume")
         return gpu_util.texture_3d(lab.astype(np.float32), "R16", scale=1.0 / MAX_ID)
+    if _patchers and gpu_util.peek(("labels", key)) is None:  # an edit of an uploaded volume: patch it
+        tex = _patched(item, key, base, lab.shape[0])
+        if tex is not None:
+            return tex
     # an edited label volume (a new labels_key of the same data) supersedes the older upload
     return gpu_util.texture(("labels", key), make, depth=lab.shape[0],
                             replaces=lambda k: k[0] == "labels" and k[1] is not None and k[1] != key

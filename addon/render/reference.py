@@ -56,6 +56,7 @@ def render_item(item, view, settings, spv=None, extras=None):
     ka, kd, ks, sh = settings.ambient, settings.diffuse, settings.specular, settings.shininess
     parts = effects.active(item)
     shade_hooks = [(e, st) for e, st in parts if hasattr(e, "reference_shade")]
+    classify_hooks = [(e, st) for e, st in parts if hasattr(e, "reference_classify")]
     table = rays.table
     colors = labels_mod.uses_color(item)
     trackers = [(e, e.reference_begin(item, st, settings, rays)) for e, st in parts if hasattr(e, "reference_begin")]
@@ -72,6 +73,8 @@ def render_item(item, view, settings, spv=None, extras=None):
         if colors:
             lc = labels_mod.reference_table_lookup(table, lab, labels_mod.ROW_COLOR)
             c[:, :3] = c[:, :3] * (1.0 - lc[:, 3:4]) + lc[:, :3] * lc[:, 3:4]
+        for eff, st in classify_hooks:  # the classify chain (effects restyle a sample's TF colour / opacity)
+            c = eff.reference_classify(item, st, rays, ii, p, t, lab, c)
         hit = vis & (c[:, 3] > 0)
         if hit.any():
             hz, hy = ii[0][hit], ii[1][hit]

@@ -92,6 +92,9 @@ def volume_items(depsgraph):
                                 mode_params=_mode_params(fs), index_to_mm=va.grid_affine,
                                 opacity_reference=float(fs.opacity_reference),
                                 label_style=label_style(fs) if va.labels is not None else {}))
+        for eff in effects.ALL:  # effects that refine the item from the object (clip: the edited label volume)
+            if hasattr(eff, "adjust_item"):
+                eff.adjust_item(items[-1], obj, va)
     return items
 
 
