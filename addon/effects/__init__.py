@@ -30,9 +30,9 @@ from __future__ import annotations
 
 import os
 
-from . import dsat, vom
+from . import clip, dsat, vom
 
-ALL = [dsat, vom]
+ALL = [dsat, vom, clip]  # clip: the cross-sections (ch. 7), appended after the earlier effects
 
 
 def register(module, index=None):
