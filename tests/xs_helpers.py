@@ -37,7 +37,7 @@ def torso(fab, tmp_out, n=32, w=40, h=40, spv=1.3, labels=True, transparent=Fals
     return obj, c[:3], hu, lab, aff
 
 
-def cut(obj, centre, normal=(0.25, -1.0, 0.15), offset=(0.0, 0.0, 0.0), slot=1, name=None):
+def cut(obj, centre, normal=(-0.5, -1.0, 0.1), offset=(0.0, 0.0, 0.0), slot=1, name=None):
     """A plane through centre + offset with ``normal`` (world) in slot ``slot`` of the volume."""
     emp = add_plane(name or f"Plane {slot}", tuple(np.asarray(centre) + np.asarray(offset)), normal)
     setattr(obj.data.fabrica.clip, f"plane_{slot}", emp)

@@ -165,8 +165,7 @@ def draw(layout, settings):
     if not _slots(settings):
         box.label(text="Add a clipping plane to cut the volume")
         return
-    row = box.row(align=True)
-    row.operator("fabrica.extrude_structure", text="Extrude (drag in the viewport)", icon="MOD_SOLIDIFY")
+    box.label(text="Extrude: the Extrude Structure tool (3D viewport toolbar), drag on the cut", icon="INFO")
     if len(settings.extrusions):
         box.template_list("UI_UL_list", "fabrica_extrusions", settings, "extrusions", settings,
                           "extrusions_index", rows=3)
