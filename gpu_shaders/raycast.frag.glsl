@@ -9,6 +9,8 @@
 //   USE_ESS            empty-space skipping over occupancy bricks of size ESS_BRICK
 //   USE_JITTER         deterministic per-pixel ray start offset
 //   USE_LABELS         the label volume (R16 unorm ids, nearest voxel): FabSample.label, the hooks' label
+//   USE_LABELS_LAZY    fab_label(p) and the label table for effects that fetch labels only where they need them
+//                      (every sample's label stays 0)
 //   USE_LABEL_TABLE    per-label table rows (fab_label_row): LABEL_ROW_COLOR, LABEL_ROW_VISIBLE, effects' rows
 //   USE_LABEL_COLOR    per-label colour override of the TF colour (row LABEL_ROW_COLOR: rgb, weight)
 //   USE_LABEL_HIDE     per-label visibility (row LABEL_ROW_VISIBLE: x < 0.5 = hidden), every mode
@@ -55,7 +57,7 @@ vec3 fab_shade(vec3 col, vec3 grad, vec3 view_world)
   return col * (u_light.x + u_light.y * ndl) + u_light.z * spec;
 }
 
-#ifdef USE_LABELS
+#if defined(USE_LABELS) || defined(USE_LABELS_LAZY)
 // Label id of the nearest voxel (R16 unorm holds id / 65535 exactly; ids <= 65535).
 int fab_label(vec3 p)
 {

@@ -40,6 +40,15 @@ def test_one_plane_ribs_and_aorta_match_reference(fab, tmp_out, spv):
     # measured: mean 1.7e-6 / 1.2e-6, max 5.8e-5 / 3.1e-5 (spv 1 / 1.7)
     compare_covered(fab, rgba, desc, min_cover=0.2, mean=3e-5, mx=2e-3, label=f"extruded spv {spv}")
     assert np.abs(base - full).max() > 0.2 and np.abs(rgba - base).max() > 0.2
+    # empty-space skipping (with the cut-away bricks no extrusion reaches cleared) changes nothing
+    R = fab.addon.render
+    occ = R.derived.occupancy(desc.volumes[0], R.derived.ESS_BRICK)
+    ref_occ = _clip(fab).refine_occupancy(desc.volumes[0], desc.volumes[0].effects["clip"], occ, R.derived.ESS_BRICK)
+    assert 0 < (occ > ref_occ).sum() and (ref_occ <= occ).all()
+    bpy.context.scene.fabrica.empty_space_skipping = False
+    bpy.context.view_layer.update()
+    no_ess, _ = gpu_frame(fab, desc_from_scene(fab))
+    assert np.abs(no_ess - rgba).max() < 1e-6, np.abs(no_ess - rgba).max()
 
 
 @pytest.mark.parametrize("mode", ["MIP", "LMIP", "MIDA", "DEMIP_SPHERE"])
@@ -236,8 +245,12 @@ def test_no_plane_compiles_and_builds_nothing(fab, tmp_out):
     extrude(obj, 2, 1, 10.0)
     desc = desc_from_scene(fab)
     d = R.gpu_raycast.variant_defines(desc.volumes[0], desc.settings)
-    assert {"USE_CLIP", "USE_LABELS", "USE_LABEL_TABLE", "CLIP_EXTRUDE", "LABEL_ROW_CLIP"} <= set(d)
+    assert {"USE_CLIP", "USE_LABELS_LAZY", "USE_LABEL_TABLE", "CLIP_EXTRUDE", "LABEL_ROW_CLIP"} <= set(d)
+    assert "USE_LABELS" not in d  # kept samples never fetch their label
     assert "CLIP_CONNECTED" not in d and "CLIP_GHOST" not in d and "CLIP_TWO" not in d
+    desc.settings.selection = True  # a pick needs every sample's label: the core fetches them
+    d = R.gpu_raycast.variant_defines(desc.volumes[0], desc.settings)
+    assert "USE_LABELS" in d and "USE_LABELS_LAZY" not in d and "LABEL_ROW_CLIP" in d
 
 
 def test_moving_the_plane_keeps_the_extrusions(fab, tmp_out):

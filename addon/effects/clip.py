@@ -298,7 +298,9 @@ def defines(plain) -> dict:
 
 
 def needs(plain):
-    return {"labels"} if has_extrusions(plain) else set()
+    # the label volume and table, but no per-sample label fetch: clip_visible reads a label only on the cut-away
+    # side (kept samples are drawn whatever their label)
+    return {"label_table"} if has_extrusions(plain) else set()
 
 
 def hooks(defines):
@@ -406,6 +408,57 @@ def mask_texture(item, plain):
     m = connectivity_mask(item, plain)
     return gpu_util.texture(key, lambda: gpu_util.texture_3d(m.astype(np.float32) / 255.0, "R8"),
                             depth=m.shape[0], replaces=lambda k: k[0] == "clip_mask" and k[1] == key[1] and k != key)
+
+
+# ----------------------------------------------------------------------------------------------- skipping
+OCC_MARGIN_MM = 1e-3  # bricks within this of a boundary stay (the GPU measures Pi in float32)
+
+
+def brick_has_label(item, structure, brick):
+    """bool (bz, by, bx): some voxel of the brick has label ``structure`` (cached by the labels)."""
+    from ..render import derived, labels as L
+
+    def build():
+        lab = item.labels
+        nz, ny, nx = lab.shape
+        bz, by, bx = (-(-n // brick) for n in (nz, ny, nx))
+        m = np.zeros((bz * brick, by * brick, bx * brick), bool)
+        m[:nz, :ny, :nx] = lab == structure
+        return m.reshape(bz, brick, by, brick, bx, brick).any(axis=(1, 3, 5))
+    return derived.cached(("clip_brick_label", tuple(L.labels_key(item)), int(structure), brick), build)
+
+
+def refine_occupancy(item, plain, occ, brick):
+    """Empty-space skipping, sharpened (gpu_raycast.occupancy_texture): a brick lying wholly in the cut-away
+    region (every plane's distance > 0 at all its corners) draws nothing unless a structure extruded from some
+    plane i is in it and the brick comes within that extrusion's distance of plane i (its nearest corner). Such
+    bricks are cleared; the rest stay. A brick's samples read only its own voxels' labels, so this is exact."""
+    if plain.get("ghost"):
+        return occ
+    planes = index_planes(item, plain)
+    bz, by, bx = occ.shape
+    z, y, x = np.meshgrid(np.arange(bz), np.arange(by), np.arange(bx), indexing="ij")
+    lo = [c * brick - 0.5 for c in (x, y, z)]
+    mins = []
+    for _s, _n, N, C in planes:  # Pi is linear: its minimum over the brick's box is at the corner N points from
+        m = C + sum(N[a] * (lo[a] + (0.0 if N[a] >= 0 else brick)) for a in range(3))
+        mins.append(m)
+    in_e = np.ones(occ.shape, bool)
+    for m in mins:
+        in_e &= m > OCC_MARGIN_MM
+    if not in_e.any():
+        return occ
+    drawn = np.zeros(occ.shape, bool)
+    order = [p[0] for p in planes]
+    if item.labels is not None:
+        for e in plain.get("extrusions", ()):
+            if e["plane"] not in order:
+                continue
+            j = order.index(e["plane"])
+            near = mins[j] <= e["distance"] + OCC_MARGIN_MM
+            if near.any():
+                drawn |= near & brick_has_label(item, e["structure"], brick)
+    return np.where(in_e & ~drawn, 0, occ).astype(occ.dtype)
 
 
 # ----------------------------------------------------------------------------------------------- GPU

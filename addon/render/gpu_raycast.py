@@ -54,6 +54,11 @@ def _forget_w():
 
 def occupancy_texture(item):
     occ = derived.occupancy(item, ESS_BRICK)
+    # effects may clear bricks where they draw nothing (conservatively: the picture must not change), e.g. the
+    # cross-sections' cut-away side outside every extrusion (effects/clip.py)
+    for eff, st in parts(item):
+        if hasattr(eff, "refine_occupancy"):
+            occ = eff.refine_occupancy(item, st, occ, ESS_BRICK)
     return gpu_util.texture(("occ", item.key, hash(occ.tobytes())), lambda: gpu_util.texture_3d(occ, "R8"),
                             depth=occ.shape[0], replaces=lambda k: k[:2] == ("occ", item.key))
 
@@ -70,6 +75,15 @@ def needs_labels(item, settings):
     if labels.uses_color(item) or labels.uses_hide(item) or getattr(settings, "selection", False):
         return True
     return any("labels" in (e.needs(st) if hasattr(e, "needs") else ()) for e, st in parts(item))
+
+
+def needs_lazy_labels(item):
+    """Some active effect needs the label volume and the label table but reads labels itself, only where it
+    needs them (``needs`` -> {"label_table"}; clip: on the cut-away side only): the core then compiles
+    fab_label / fab_label_row without fetching every sample's label (USE_LABELS_LAZY, FabSample.label 0)."""
+    if item.labels is None:
+        return False
+    return any("label_table" in (e.needs(st) if hasattr(e, "needs") else ()) for e, st in parts(item))
 
 
 def label_rows(item):
@@ -92,6 +106,11 @@ def variant_defines(item, settings):
         d.update(modes.defines(item, settings))
     for eff, st in parts(item):
         d.update(eff.defines(st))
+    lazy = not needs_labels(item, settings) and needs_lazy_labels(item)
+    if lazy:  # the label volume and table for effects that fetch labels themselves (needs_lazy_labels)
+        d["USE_LABELS_LAZY"] = "1"
+        d["USE_LABEL_TABLE"] = "1"
+        d.update({f"LABEL_ROW_{n}": str(i) for n, i in label_rows(item).items()})
     if needs_labels(item, settings):
         d["USE_LABELS"] = "1"
         if labels.uses_color(item) and item.mode == "DVR":
@@ -128,7 +147,7 @@ def core_samplers(defines):
     s = [("FLOAT_3D", "u_density"), ("FLOAT_2D", "u_lut"), ("FLOAT_3D", "u_occupancy")]
     if "USE_GRADIENT_TEX" in defines:
         s.append(("FLOAT_3D", "u_gradient"))
-    if "USE_LABELS" in defines:
+    if "USE_LABELS" in defines or "USE_LABELS_LAZY" in defines:
         s.append(("FLOAT_3D", "u_labels"))
     if "USE_LABEL_TABLE" in defines:
         s.append(("FLOAT_2D", "u_label_table"))
@@ -271,7 +290,7 @@ def march(item, view, settings, spv=None):
     samplers = {"u_density": dens, "u_lut": lut_texture(item.lut),
                 "u_occupancy": occupancy_texture(item) if "USE_ESS" in defines else dens}
     table_info = (1, 0)
-    if "USE_LABELS" in defines:
+    if "USE_LABELS" in defines or "USE_LABELS_LAZY" in defines:
         samplers["u_labels"] = labels.labels_texture(item)
     if "USE_LABEL_TABLE" in defines:
         tex, rows, mx = labels.table_texture(item, parts(item))

@@ -67,7 +67,13 @@ bool clip_visible(FabRay ray, vec3 p, float t, int label)
   }
   int st = 0;
 #if defined(CLIP_EXTRUDE) && defined(USE_LABEL_TABLE)
-  vec4 row = fab_label_row(label, LABEL_ROW_CLIP);  // label 0: all zero, never extruded
+#  ifdef USE_LABELS
+  int lab = label;
+#  else
+  int lab = fab_label(p);  // USE_LABELS_LAZY: only cut-away samples need their label
+#  endif
+  // label 0 (not segmented): never extruded, no table fetch (most cut-away samples are air)
+  vec4 row = lab == 0 ? vec4(0.0) : fab_label_row(lab, LABEL_ROW_CLIP);
   bool e1 = d1 <= row.x;
 #  ifdef CLIP_TWO
   bool e2 = d2 <= row.y;
