@@ -1,0 +1,300 @@
+"""Bench section: adaptive cross-sections (issue 10, thesis ch. 7, Table 7.1 and 7.3).
+
+What the user feels, measured with F12 (``bpy.ops.render.render()``) and with the growth the Extrude Structure
+tool runs per mouse move:
+
+- ``edit_over_clipped_phong``: F12 of the editing frames (torso 256^3 with labels, one plane, ribs + aorta + heart
+  pulled out, averaged over a drag: 1/4 .. 4/4 of 60 / 45 / 30 mm) over F12 of the clipped Phong frame (the
+  same plane, nothing extruded: no label code at all); thesis Table 7.1 (averages over minutes of editing):
+  1.1-1.45. ``edit_final_over_clipped_phong``: the final state alone.
+- ``two_planes_over_one``: the same drag with two planes (a wedge, extrusions from both) over one.
+- ``slab_grow_ms_256``: one slab (the plane moved by two voxel diagonals) of on-demand growth of bone (a rib
+  picked on the cut, bone window) on the raw 256^3 torso, as the tool runs it (xsection.Growth.grow: the grower + the label edit log), median
+  over the slabs after the first; thesis 8-12 ms.
+- ``grow_1M_voxels_s``: the thesis's worst case, air-like material filling 4 slices of 512^2 (1 048 576 voxels)
+  grown in one call; thesis 958K voxels in 0.19 s.
+- extra: ``label_patch_ms_256`` (the GPU patch of the label texture after one slab) against
+  ``label_upload_ms_256`` (a full re-upload), ``grow_first_slab_ms_256``.
+
+The three F12 variants are interleaved (each round renders all three, the order rotating), >= 7 rounds; each
+ratio is the median of the per-round ratios and ``<key>_noise`` half their interquartile range.
+
+    FABRICA_ZIP=dist/fabrica-0.1.0.zip .venv/bin/python tools/benches/xsection.py [--quick]
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import harness as H  # noqa: E402  (installs the extension, imports bpy)
+import numpy as np  # noqa: E402
+
+NAME = "xsection"
+TARGETS = {
+    "edit_over_clipped_phong": ("<=", 1.45, "thesis Table 7.1: editing costs 1.1-1.45x the clipped Phong frame"),
+    "two_planes_over_one": ("<=", 1.10, "thesis Table 7.1: almost no difference between one and two planes"),
+    "slab_grow_ms_256": ("<=", 12.0, "thesis 7.3: 8-12 ms per slab"),
+    "grow_1M_voxels_s": ("<=", 0.19, "thesis 7.3: worst case 958K voxels in 0.19 s"),
+}
+FAB = H.FAB
+CT_RAMP = [(0.0, (0, 0, 0, 0)), (0.44, (0.9, 0.3, 0.25, 0.0)), (0.5, (0.9, 0.35, 0.3, 0.4)),
+           (0.56, (1.0, 0.9, 0.8, 0.7)), (0.7, (1.0, 0.95, 0.85, 1.0)), (1.0, (1, 1, 1, 1.0))]
+CT_WINDOW = (-1000.0, 1500.0)
+
+
+def log(*a):
+    print("[bench xsection]", *a, flush=True)
+
+
+def _fresh():
+    import bpy
+    bpy.ops.wm.read_homefile(use_empty=True)
+    FAB.addon.render.derived.clear()
+    FAB.addon.label_edits.clear()
+
+
+def _plane(name, point, normal):
+    import bpy
+    from mathutils import Matrix, Vector
+    emp = bpy.data.objects.new(name, None)
+    bpy.context.scene.collection.objects.link(emp)
+    q = Vector(normal).normalized().to_track_quat("Z", "Y")
+    emp.matrix_world = Matrix.Translation(Vector(point)) @ q.to_matrix().to_4x4()
+    return emp
+
+
+def _torso(n, directory, labels=True, size=512):
+    import bpy
+    from samples import phantoms
+    hu, lab, aff, _meta = phantoms.torso(n)
+    obj = H.add_volume(hu.astype(np.float32), aff, directory, name=f"torso{n}", labels=lab.astype(np.int32)
+                       if labels else None)
+    H.helpers.set_ramp(obj, CT_RAMP, CT_WINDOW)
+    c, r = H.volume_box_world(obj, hu.shape)
+    d = np.array([0.35, -1.0, 0.3])
+    H.add_camera(tuple(c + d / np.linalg.norm(d) * r * 2.6), tuple(c), clip=(r * 0.5, r * 6))
+    H.setup_render(size, size, spv=1.0, jitter=True)
+    bpy.context.view_layer.update()
+    return obj, c, hu, lab, aff
+
+
+def _ratios(a, b):
+    r = np.asarray(b, float) / np.asarray(a, float)
+    q25, q50, q75 = np.percentile(r, [25, 50, 75])
+    return float(q50), float((q75 - q25) / 2)
+
+
+def frames(res, meta, quick, directory):
+    """The F12 ratios (interleaved). The editing frames follow a drag, as the thesis's "average frame rates
+    obtained in several minutes of edition": the ribs, aorta and heart at 1/4, 2/4, 3/4 and all of their final
+    distances (60, 45, 30 mm); the ratios use the mean over those states. The final state alone is reported too
+    (``edit_final_over_clipped_phong``)."""
+    import bpy
+    _fresh()
+    n, size, rounds = (96, 256, 3) if quick else (256, 512, 7)
+    obj, c, hu, lab, aff = _torso(n, directory, size=size)
+    st = obj.data.fabrica.clip
+    p1 = _plane("Plane 1", tuple(c), (-0.5, -1.0, 0.1))
+    p2 = _plane("Plane 2", tuple(c), (0.8, -1.0, 0.0))
+    st.plane_1 = p1
+    X = FAB.addon.xsection
+    ex = {2: 60.0, 5: 45.0, 4: 30.0}  # ribs, aorta, heart (mm)
+    fracs = (0.25, 0.5, 0.75, 1.0)
+
+    def set_variant(v):
+        kind, f = v
+        st.extrusions.clear()
+        st.plane_2 = p2 if kind == "two" else None
+        if kind in ("one", "two"):
+            for s, d in ex.items():
+                X.set_extrusion(obj, s, 1, d * f)
+                if kind == "two":
+                    X.set_extrusion(obj, s, 2, d * f)
+        obj.data.update_tag()
+        bpy.context.view_layer.update()
+    variants = [("clipped", 0.0)] + [("one", f) for f in fracs] + [("two", f) for f in fracs]
+    for v in variants:  # compile, upload, warm up
+        set_variant(v)
+        H.render()
+        _t, _te, rgba = H.render()
+        if v[1] in (0.0, 1.0):
+            H.save_png(rgba, H.OUT / f"xsection_{v[0]}.png")
+    times = {v: [] for v in variants}
+    for r in range(rounds):
+        k = r % len(variants)
+        for v in variants[k:] + variants[:k]:
+            set_variant(v)
+            t, _te, _rgba = H.render()
+            times[v].append(t)
+    clipped = np.array(times[("clipped", 0.0)])
+    one = np.mean([times[("one", f)] for f in fracs], axis=0)
+    two = np.mean([times[("two", f)] for f in fracs], axis=0)
+    res["f12_clipped_ms"] = 1e3 * float(np.median(clipped))
+    res["f12_one_ms"] = 1e3 * float(np.median(one))
+    res["f12_two_ms"] = 1e3 * float(np.median(two))
+    res["f12_one_final_ms"] = 1e3 * float(np.median(times[("one", 1.0)]))
+    res["edit_over_clipped_phong"], res["edit_over_clipped_phong_noise"] = _ratios(clipped, one)
+    res["two_planes_over_one"], res["two_planes_over_one_noise"] = _ratios(one, two)
+    res["edit_final_over_clipped_phong"], res["edit_final_over_clipped_phong_noise"] = _ratios(
+        clipped, times[("one", 1.0)])
+    res["two_planes_final_over_one"], res["two_planes_final_over_one_noise"] = _ratios(
+        times[("one", 1.0)], times[("two", 1.0)])
+    meta["frames"] = {"volume": f"torso {n}^3 ({hu.shape[::-1]} x, y, z), labels", "image": f"{size}^2",
+                      "samples_per_voxel": 1.0, "rounds": rounds, "extrusions_mm": ex, "drag_fractions": fracs,
+                      "times_s": {f"{k}@{f}": [round(x, 4) for x in v] for (k, f), v in times.items()}}
+
+
+def growth_256(res, meta, quick, directory):
+    """Slab-by-slab growth of the aorta on the raw torso, as the tool runs it; then the label texture patch."""
+    import bpy
+    _fresh()
+    n = 96 if quick else 256
+    obj, c, hu, truth, aff = _torso(n, directory, labels=False, size=64)
+    # a bone window (opacity from 400 HU): the seed's material is bone, the ribs reach far into the cut-away side
+    H.helpers.set_ramp(obj, [(0.0, (0, 0, 0, 0)), (0.56, (1, 1, 1, 0.0)), (0.6, (1, 0.95, 0.9, 0.8)),
+                             (1.0, (1, 1, 1, 1))], CT_WINDOW)
+    obj.data.fabrica.clip.plane_1 = _plane("Plane 1", tuple(c), (-0.5, -1.0, 0.1))
+    bpy.context.view_layer.update()
+    X = FAB.addon.xsection
+    it, plain = X.item_and_plain(obj)
+    _name, N, C = X.plane_geometry(it, plain, 1)
+    a = np.argwhere((truth == 2) & (hu > 700))
+    dd = a[:, ::-1] @ N + C
+    seed = a[np.argmin(np.abs(dd))][::-1].astype(float)  # a rib voxel on the cut
+    g = X.Growth(obj, it, plain, 1, seed)
+    slab = g.grower.slab
+    per, vox = [], []
+    d = 0.0
+    for k in range(25 if not quick else 10):
+        d += slab
+        t0 = time.perf_counter()
+        added = g.grow(d)
+        per.append(time.perf_counter() - t0)
+        vox.append(added)
+    g.confirm()
+    res["grow_first_slab_ms_256"] = 1e3 * per[0]
+    res["slab_grow_ms_256"] = 1e3 * float(np.median(per[1:]))
+    res["slab_grow_ms_256_p90"] = 1e3 * float(np.percentile(per[1:], 90))
+    res["slab_grow_voxels_256"] = float(np.median(vox[1:]))
+    meta["growth_256"] = {"volume": f"raw torso {hu.shape[::-1]}", "slab_mm": slab, "slabs": len(per),
+                          "voxels_per_slab": vox, "ms_per_slab": [round(1e3 * x, 2) for x in per],
+                          "range": list(g.range), "total_voxels": int(sum(vox))}
+    # the GPU label texture: full upload, then one more slab patched
+    R = FAB.addon.render
+
+    def gpu(_dg):
+        desc, _view = H.scene_desc()
+        item = desc.volumes[0]
+        R.gpu_util.take(("labels", tuple(R.labels.labels_key(item))))
+        t0 = time.perf_counter()
+        R.labels.labels_texture(item)
+        import gpu as _g
+        R.gpu_util.read_pixel(R.gpu_util.new_target(1, 1, "R32F"), 0, 0)  # sync
+        t_full = time.perf_counter() - t0
+        X.extrude(obj, g.structure, 1, d + slab, seed=tuple(g.seed))
+        desc, _view = H.scene_desc()
+        item = desc.volumes[0]
+        p0 = FAB.addon.label_edits.stats["patched_voxels"]
+        t0 = time.perf_counter()
+        tex = R.labels.labels_texture(item)
+        R.gpu_util.read_pixel(R.gpu_util.new_target(1, 1, "R32F"), 0, 0)
+        t_patch = time.perf_counter() - t0
+        return t_full, t_patch, FAB.addon.label_edits.stats["patched_voxels"] - p0
+    t_full, t_patch, nv = H.in_gpu_context(gpu)
+    res["label_upload_ms_256"] = 1e3 * t_full
+    res["label_patch_ms_256"] = 1e3 * t_patch
+    res["label_patch_voxels_256"] = float(nv)
+
+
+def growth_1m(res, meta, quick, directory):
+    """4 slices of 512^2 of one material, grown in one call from the middle of the cut (the thesis's worst case)."""
+    import bpy
+    _fresh()
+    nx = 256 if quick else 512
+    nz = 8
+    arr = np.full((nz, nx, nx), 500.0, np.float32)
+    arr[0, 0, 0] = 0.0
+    aff = np.eye(4)
+    obj = H.add_volume(arr, aff, directory, name="slab1m", labels=None, preset="LINEAR_GREY", modality="OT")
+    H.helpers.set_ramp(obj, [(0.0, (1, 1, 1, 0.0)), (0.2, (1, 1, 1, 0.5)), (1.0, (1, 1, 1, 0.5))], (0.0, 1000.0))
+    c, r = H.volume_box_world(obj, arr.shape)
+    H.add_camera(tuple(c + np.array([0.3, -1.0, 1.5]) * r), tuple(c))
+    H.setup_render(32, 32)
+    # the plane between slices 1 and 2 (index z = 1.5), its cut-away side up: growing 4 mm reaches slices 2..5
+    kz = 1.5
+    zw = (np.array(obj.matrix_world) @ np.array([0, 0, kz, 1.0]))[2]
+    obj.data.fabrica.clip.plane_1 = _plane("Plane 1", (c[0], c[1], zw), (0, 0, 1.0))
+    bpy.context.view_layer.update()
+    X = FAB.addon.xsection
+    it, plain = X.item_and_plain(obj)
+    seed = (nx / 2, nx / 2, 2.0)
+    reps = []
+    added = 0
+    for rep in range(1 if quick else 5):
+        g = X.Growth(obj, it, plain, 1, seed, budget=5_000_000)
+        g.h = 0.0  # the thesis's slab: exactly the 4 slices above the cut (no half-voxel cell margin)
+        t0 = time.perf_counter()
+        added = g.grow(4.0 - 1e-9)
+        reps.append(time.perf_counter() - t0)
+        g.cancel()
+    res["grow_1M_voxels_s"] = float(np.median(reps))
+    res["grow_1M_voxels"] = float(added)
+    meta["growth_1m"] = {"volume": f"{nx} x {nx} x {nz}", "voxels": int(added), "seconds": reps}
+
+
+def run(res, meta, quick):
+    import tempfile
+    meta["uptime_start"] = os.popen("uptime").read().strip()
+    with tempfile.TemporaryDirectory(prefix="fabrica-xsection-") as d:
+        for name, fn in (("growth_1m", growth_1m), ("growth_256", growth_256), ("frames", frames)):
+            log(name)
+            t0 = time.perf_counter()
+            fn(res, meta, quick, d)
+            log(f"{name}: {time.perf_counter() - t0:.1f} s")
+    meta["uptime_end"] = os.popen("uptime").read().strip()
+
+
+def docs(res, meta):
+    def met(k):
+        op, tgt, _src = TARGETS[k]
+        v = res.get(k)
+        if v is None:
+            return "not measured"
+        return "met" if (v <= tgt if op == "<=" else v >= tgt) else "**missed**"
+    fr = meta.get("frames", {})
+    lines = ["## Adaptive cross-sections (thesis ch. 7)", "",
+             f"F12 of the torso ({fr.get('volume', '?')}) at {fr.get('image', '?')}, 1 sample per voxel, "
+             f"{fr.get('rounds', '?')} interleaved rounds; growth as the Extrude Structure tool runs it. "
+             f"Load: {meta.get('uptime_start', '?')}", "",
+             "| key | measured | noise | target | |", "|---|---|---|---|---|"]
+    for k, (op, tgt, src) in TARGETS.items():
+        v = res.get(k, float("nan"))
+        nz = res.get(f"{k}_noise")
+        lines.append(f"| `{k}` | {v:.3g} | {'' if nz is None else f'±{nz:.2g}'} | {op} {tgt:g} ({src}) | {met(k)} |")
+    lines += ["", f"F12 medians: clipped Phong {res.get('f12_clipped_ms', 0):.0f} ms, editing (1 plane, mean over "
+              f"the drag) {res.get('f12_one_ms', 0):.0f} ms (final state {res.get('f12_one_final_ms', 0):.0f} ms: "
+              f"{res.get('edit_final_over_clipped_phong', 0):.2f} ±{res.get('edit_final_over_clipped_phong_noise', 0):.2f}"
+              f"x), editing (2 planes) {res.get('f12_two_ms', 0):.0f} ms (final: "
+              f"{res.get('two_planes_final_over_one', 0):.2f} ±{res.get('two_planes_final_over_one_noise', 0):.2f}x one). "
+              f"Growth: first slab {res.get('grow_first_slab_ms_256', 0):.1f} ms, then "
+              f"{res.get('slab_grow_ms_256', 0):.2f} ms per slab (p90 {res.get('slab_grow_ms_256_p90', 0):.2f}, "
+              f"{res.get('slab_grow_voxels_256', 0):.0f} voxels); 4 x 512^2 slices: "
+              f"{res.get('grow_1M_voxels', 0):.0f} voxels in {res.get('grow_1M_voxels_s', 0):.3f} s. Label texture "
+              f"after a slab: patched {res.get('label_patch_ms_256', 0):.1f} ms "
+              f"({res.get('label_patch_voxels_256', 0):.0f} voxels) vs full upload "
+              f"{res.get('label_upload_ms_256', 0):.1f} ms."]
+    return lines
+
+
+if __name__ == "__main__":
+    quick = "--quick" in sys.argv
+    res, meta = {}, {"machine": H.machine_info()}
+    run(res, meta, quick)
+    out = H.OUT / ("xsection_quick.json" if quick else "xsection.json")
+    out.write_text(json.dumps({"results": res, "meta": meta}, indent=1, default=str))
+    print("\n".join(docs(res, meta)))
+    print(json.dumps(res, indent=1))
