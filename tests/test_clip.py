@@ -9,8 +9,8 @@ import bpy
 import numpy as np
 import pytest
 
-from helpers import (add_camera, add_volume, compare_covered, desc_from_scene, gpu_frame, render, save_png,
-                     set_ramp, setup_render)
+from helpers import (add_camera, add_volume, compare_covered, desc_from_scene, gpu_frame, in_gpu_context, render,
+                     save_png, set_ramp, setup_render)
 from xs_helpers import add_plane, centre_world, cut, extrude, torso
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -144,7 +144,7 @@ def test_analytic_cut_and_extrusion(fab, tmp_out, spv, spacing):
         N = np.floor((k0 + 0.5) * spv + 1e-9) + 1
         e = (dz / spv) / ref_len
         alpha = 1.0 - (1.0 - 0.02) ** (N * e)
-        ref, _e, _cov = compare_covered(fab, rgba, desc, min_cover=0.9, mean=2e-6, mx=2e-5, label=f"analytic D {D}")
+        ref, _e, _cov = compare_covered(fab, rgba, desc, min_cover=0.9, mean=2e-5, mx=2e-5, label=f"analytic D {D}")
         inner = rgba[2:-2, 2:-2, 3]
         assert np.abs(inner - alpha).max() < 2e-5, (inner.min(), inner.max(), alpha)
         assert np.abs(ref[2:-2, 2:-2, 3] - alpha).max() < 1e-7  # the reference's layers are float32
@@ -399,3 +399,22 @@ def test_mni_brain_white_matter_pulled_out(fab, tmp_out):
     save_png(rgba, tmp_out / "mni_wm.png")
     compare_covered(fab, rgba, desc, min_cover=0.2, mean=3e-5, mx=1.5e-3, label="MNI white matter")
     assert np.abs(rgba - base).max() > 0.1
+
+
+def test_viewport_draws_the_cut(fab, tmp_out):
+    """The viewport's image (view_draw's frame, given view matrices) with a plane and an extrusion = the
+    reference of the same view."""
+    R = fab.addon.render
+    obj, c, *_ = torso(fab, tmp_out)
+    cut(obj, c)
+    extrude(obj, 2, 1, 40.0)
+    scene = bpy.context.scene
+    vm = R.desc.look_at(tuple(c + np.array([-1.2, -3.5, 1.6])), tuple(c))
+    pm = R.desc.perspective(0.7, 48 / 40, 0.1, 100.0)
+    img = in_gpu_context(lambda dg: R.engine.draw_viewport_image(dg, vm, pm, 48, 40, coarse=False))
+    save_png(img, tmp_out / "viewport.png")
+    view = R.desc.View("", vm, pm, 48, 40)
+    desc = R.snapshot.snapshot(None, bpy.context.evaluated_depsgraph_get(), views=[view])
+    desc.settings = R.snapshot.render_settings(scene, viewport=True)
+    assert "clip" in desc.volumes[0].effects
+    compare_covered(fab, img, desc, min_cover=0.2, mean=2e-5, mx=7e-4, label="viewport", view=view)

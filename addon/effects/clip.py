@@ -360,7 +360,10 @@ def connectivity_mask(item, plain):
     """uint8 (nz, ny, nx): bit j set where the voxel belongs to a connected extrusion's component on active
     plane j (module doc, Prop. 3). Cached by the labels, the planes and the connected extrusions."""
     from ..render import derived
-    return derived.cached(connectivity_key(item, plain), lambda: _build_mask(item, plain))
+    key = connectivity_key(item, plain)
+    # a drag changes the key at every step: the item's older masks go (one volume-sized array each)
+    derived.drop(lambda k: k[0] == "clip_mask" and k[1] == key[1] and k != key)
+    return derived.cached(key, lambda: _build_mask(item, plain))
 
 
 def component(labels, structure, seed_xyz, N, C, lo, hi, index_to_mm):

@@ -8,9 +8,9 @@ tool runs per mouse move:
   same plane, nothing extruded: no label code at all); thesis Table 7.1 (averages over minutes of editing):
   1.1-1.45. ``edit_final_over_clipped_phong``: the final state alone.
 - ``two_planes_over_one``: the same drag with two planes (a wedge, extrusions from both) over one.
-- ``slab_grow_ms_256``: one slab (the plane moved by two voxel diagonals) of on-demand growth of bone (a rib
-  picked on the cut, bone window) on the raw 256^3 torso, as the tool runs it (xsection.Growth.grow: the grower + the label edit log), median
-  over the slabs after the first; thesis 8-12 ms.
+- ``slab_grow_ms_256``: one slab (the plane moved by two voxel diagonals) of on-demand growth of the contrast-
+  filled aorta (picked on an axial cut, grown upwards along it) on the raw 256^3 torso, as the tool runs it (xsection.Growth.grow: the grower +
+  the label edit log), median over the slabs after the first that still add voxels; thesis 8-12 ms.
 - ``grow_1M_voxels_s``: the thesis's worst case, air-like material filling 4 slices of 512^2 (1 048 576 voxels)
   grown in one call; thesis 958K voxels in 0.19 s.
 - extra: ``label_patch_ms_256`` (the GPU patch of the label texture after one slab) against
@@ -154,17 +154,16 @@ def growth_256(res, meta, quick, directory):
     _fresh()
     n = 96 if quick else 256
     obj, c, hu, truth, aff = _torso(n, directory, labels=False, size=64)
-    # a bone window (opacity from 400 HU): the seed's material is bone, the ribs reach far into the cut-away side
-    H.helpers.set_ramp(obj, [(0.0, (0, 0, 0, 0)), (0.56, (1, 1, 1, 0.0)), (0.6, (1, 0.95, 0.9, 0.8)),
-                             (1.0, (1, 1, 1, 1))], CT_WINDOW)
-    obj.data.fabrica.clip.plane_1 = _plane("Plane 1", tuple(c), (-0.5, -1.0, 0.1))
+    # an axial cut (the upper half cut away), the contrast-filled aorta picked on its section (CT ramp: opacity from
+    # 100 HU) and grown upwards along it (the arch, the heart and the vessels it meets on the way)
+    obj.data.fabrica.clip.plane_1 = _plane("Plane 1", tuple(c - np.array([0, 0, 0.4])), (0.0, 0.0, 1.0))
     bpy.context.view_layer.update()
     X = FAB.addon.xsection
     it, plain = X.item_and_plain(obj)
     _name, N, C = X.plane_geometry(it, plain, 1)
-    a = np.argwhere((truth == 2) & (hu > 700))
+    a = np.argwhere((truth == 5) & (hu > 150))
     dd = a[:, ::-1] @ N + C
-    seed = a[np.argmin(np.abs(dd))][::-1].astype(float)  # a rib voxel on the cut
+    seed = a[np.argmin(np.abs(dd))][::-1].astype(float)  # an aorta voxel on the cut
     g = X.Growth(obj, it, plain, 1, seed)
     slab = g.grower.slab
     per, vox = [], []
@@ -177,9 +176,11 @@ def growth_256(res, meta, quick, directory):
         vox.append(added)
     g.confirm()
     res["grow_first_slab_ms_256"] = 1e3 * per[0]
-    res["slab_grow_ms_256"] = 1e3 * float(np.median(per[1:]))
-    res["slab_grow_ms_256_p90"] = 1e3 * float(np.percentile(per[1:], 90))
-    res["slab_grow_voxels_256"] = float(np.median(vox[1:]))
+    grew = [i for i in range(1, len(per)) if vox[i] > 0]  # the slabs the structure still reaches
+    res["slab_grow_ms_256"] = 1e3 * float(np.median([per[i] for i in grew]))
+    res["slab_grow_ms_256_p90"] = 1e3 * float(np.percentile([per[i] for i in grew], 90))
+    res["slab_grow_voxels_256"] = float(np.median([vox[i] for i in grew]))
+    res["slab_grow_slabs_256"] = float(len(grew))
     meta["growth_256"] = {"volume": f"raw torso {hu.shape[::-1]}", "slab_mm": slab, "slabs": len(per),
                           "voxels_per_slab": vox, "ms_per_slab": [round(1e3 * x, 2) for x in per],
                           "range": list(g.range), "total_voxels": int(sum(vox))}
@@ -282,7 +283,8 @@ def docs(res, meta):
               f"{res.get('two_planes_final_over_one', 0):.2f} ±{res.get('two_planes_final_over_one_noise', 0):.2f}x one). "
               f"Growth: first slab {res.get('grow_first_slab_ms_256', 0):.1f} ms, then "
               f"{res.get('slab_grow_ms_256', 0):.2f} ms per slab (p90 {res.get('slab_grow_ms_256_p90', 0):.2f}, "
-              f"{res.get('slab_grow_voxels_256', 0):.0f} voxels); 4 x 512^2 slices: "
+              f"median {res.get('slab_grow_voxels_256', 0):.0f} voxels, {res.get('slab_grow_slabs_256', 0):.0f} "
+              f"slabs); 4 x 512^2 slices: "
               f"{res.get('grow_1M_voxels', 0):.0f} voxels in {res.get('grow_1M_voxels_s', 0):.3f} s. Label texture "
               f"after a slab: patched {res.get('label_patch_ms_256', 0):.1f} ms "
               f"({res.get('label_patch_voxels_256', 0):.0f} voxels) vs full upload "
