@@ -108,7 +108,7 @@ def frames(res, meta, quick, directory):
     def set_variant(v):
         kind, f = v
         st.extrusions.clear()
-        st.plane_2 = p2 if kind == "two" else None
+        st.plane_2 = p2 if kind in ("two", "clipped2") else None
         if kind in ("one", "two"):
             for s, d in ex.items():
                 X.set_extrusion(obj, s, 1, d * f)
@@ -116,7 +116,7 @@ def frames(res, meta, quick, directory):
                     X.set_extrusion(obj, s, 2, d * f)
         obj.data.update_tag()
         bpy.context.view_layer.update()
-    variants = [("clipped", 0.0)] + [("one", f) for f in fracs] + [("two", f) for f in fracs]
+    variants = [("clipped", 0.0), ("clipped2", 0.0)] + [("one", f) for f in fracs] + [("two", f) for f in fracs]
     for v in variants:  # compile, upload, warm up
         set_variant(v)
         H.render()
@@ -143,6 +143,10 @@ def frames(res, meta, quick, directory):
         clipped, times[("one", 1.0)])
     res["two_planes_final_over_one"], res["two_planes_final_over_one_noise"] = _ratios(
         times[("one", 1.0)], times[("two", 1.0)])
+    # how much of that is the scene: the wedge keeps more of the torso to draw, extrusions or not
+    res["two_planes_clipped_over_one"], res["two_planes_clipped_over_one_noise"] = _ratios(
+        clipped, times[("clipped2", 0.0)])
+    res["f12_clipped2_ms"] = 1e3 * float(np.median(times[("clipped2", 0.0)]))
     meta["frames"] = {"volume": f"torso {n}^3 ({hu.shape[::-1]} x, y, z), labels", "image": f"{size}^2",
                       "samples_per_voxel": 1.0, "rounds": rounds, "extrusions_mm": ex, "drag_fractions": fracs,
                       "times_s": {f"{k}@{f}": [round(x, 4) for x in v] for (k, f), v in times.items()}}
@@ -280,7 +284,9 @@ def docs(res, meta):
               f"the drag) {res.get('f12_one_ms', 0):.0f} ms (final state {res.get('f12_one_final_ms', 0):.0f} ms: "
               f"{res.get('edit_final_over_clipped_phong', 0):.2f} ±{res.get('edit_final_over_clipped_phong_noise', 0):.2f}"
               f"x), editing (2 planes) {res.get('f12_two_ms', 0):.0f} ms (final: "
-              f"{res.get('two_planes_final_over_one', 0):.2f} ±{res.get('two_planes_final_over_one_noise', 0):.2f}x one). "
+              f"{res.get('two_planes_final_over_one', 0):.2f} ±{res.get('two_planes_final_over_one_noise', 0):.2f}x one); "
+              f"the two planes' wedge alone, nothing extruded, costs {res.get('two_planes_clipped_over_one', 0):.2f} "
+              f"±{res.get('two_planes_clipped_over_one_noise', 0):.2f}x the one-plane cut (it keeps more to draw). "
               f"Growth: first slab {res.get('grow_first_slab_ms_256', 0):.1f} ms, then "
               f"{res.get('slab_grow_ms_256', 0):.2f} ms per slab (p90 {res.get('slab_grow_ms_256_p90', 0):.2f}, "
               f"median {res.get('slab_grow_voxels_256', 0):.0f} voxels, {res.get('slab_grow_slabs_256', 0):.0f} "
