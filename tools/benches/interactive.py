@@ -106,13 +106,13 @@ def child(kind, path, reps):
                                                   modality="CT")
         t_imp = time.perf_counter() - t0
         bpy.context.view_layer.update()
-        nz, ny, nx = (int(v) for v in obj.data["fabrica_dims"][::-1])
+        nz, ny, nx = (int(v) for v in list(obj.data["fabrica_dims"])[::-1])
         H.frame_camera(obj, (nz, ny, nx), fill=1.25)
         H.setup_render(512, 512, spv=1.0, jitter=False)
         t1 = time.perf_counter()
         first, _, _ = H.render()
         out["import_s"], out["first_f12_s"] = t_imp, first
-        out["import_plus_first_s"] = time.perf_counter() - t0 if False else t_imp + first
+        out["import_plus_first_s"] = t_imp + first
         out["peak_rss_mib"] = _peak_rss_mib()
         out["warm_f12_s"] = [H.render()[0] for _ in range(reps)]
         out["import_timings"] = dict(FAB.addon.importer.timings)
@@ -121,7 +121,7 @@ def child(kind, path, reps):
         obj, _ = FAB.addon.importer.import_volume(bpy.context, path, fmt="nifti", directory=work, name="ct",
                                                   modality="CT")
         bpy.context.view_layer.update()
-        nz, ny, nx = (int(v) for v in obj.data["fabrica_dims"][::-1])
+        nz, ny, nx = (int(v) for v in list(obj.data["fabrica_dims"])[::-1])
         H.frame_camera(obj, (nz, ny, nx), fill=1.25)
         H.setup_render(512, 512, spv=1.0, jitter=False)
         fs = obj.data.fabrica
