@@ -49,7 +49,7 @@ def main(argv=None):
     rows = []
     imgs = {}
     for grid, ev in variants:
-        ds.grid = "AUTO" if grid == "3" else grid  # 3 is not a menu choice: AUTO's answer here is taken below
+        ds.grid = grid
         ds.evaluation = ev
         bpy.context.view_layer.update()
         desc = H.scene_desc()[0]

@@ -102,6 +102,7 @@ if bpy is not None:
                                     "large ones, so a transfer-function edit never waits long"),
                    ("1", "Every Voxel", "Occlusion at every voxel (exact, slowest to rebuild)"),
                    ("2", "Every 2nd Voxel", "8x fewer points, interpolated"),
+                   ("3", "Every 3rd Voxel", "27x fewer points, interpolated"),
                    ("4", "Every 4th Voxel", "64x fewer points, interpolated")],
             description="Spacing of the occlusion volume's points (Occlusion Volume evaluation)")
 
