@@ -4,7 +4,8 @@ vicinity sizes 5, 10, 20, 40, 1 box vs 8 octants, with timings (numpy; no GPU ne
     .venv/bin/python tools/ao_report.py [--n 64] [--points 1500] [--rays 64] [--out out/ao_report.md]
 
 Imports the source tree as the package ``fabrica`` (or the installed extension when FABRICA_ZIP is set and
-the caller installed it); the functions live in addon/effects/dsat.py (``ao_report``, ``format_report``).
+the caller installed it); the functions live in tools/ao_truth.py (``report_item``, ``ao_report``,
+``format_report``), bound to the package with ``ao_truth.bind``.
 """
 import argparse
 import importlib.util
@@ -35,7 +36,11 @@ def main(argv=None):
     a = ap.parse_args(argv)
     sys.path.insert(0, str(ROOT))  # samples/
     fab = load_package()
-    D = fab.addon.effects.dsat
+    for m in ("addon.tf", "addon.render.desc", "addon.render.derived", "addon.render.reference"):
+        importlib.import_module(f"fabrica.{m}")  # what ao_truth uses (register() would load them)
+    sys.path.insert(0, str(ROOT / "tools"))
+    import ao_truth as D
+    D.bind(fab)
     t = time.perf_counter()
     item = D.report_item(a.n)
     rows = D.ao_report(item, sizes=tuple(int(s) for s in a.sizes.split(",")), points=a.points, rays=a.rays)

@@ -96,18 +96,18 @@ def sphere_ao_truth(item, v_zyx, radius, rays=64, step=0.5, seed=0, hemisphere=F
     vol = derived.density_unorm16(item).astype(np.float64) / 65535.0
     P = np.asarray(v_zyx, np.float64)[:, ::-1]  # x y z
     dirs = _fibonacci_dirs(rays, rng)
-    D = np.broadcast_to(dirs, (len(P), rays, 3)).copy()
+    Dr = np.broadcast_to(dirs, (len(P), rays, 3)).copy()  # (not ``D``: that is the dsat module)
     w = np.ones((len(P), rays))
     if hemisphere:
         g = np.stack([trilinear(vol, P + e) - trilinear(vol, P - e) for e in np.eye(3)], axis=-1)
         nrm = -g / np.maximum(np.linalg.norm(g, axis=-1, keepdims=True), 1e-12)
-        cos = np.einsum("prc,pc->pr", D, nrm)
-        D = np.where(cos[..., None] < 0, -D, D)  # fold onto the hemisphere
+        cos = np.einsum("prc,pc->pr", Dr, nrm)
+        Dr = np.where(cos[..., None] < 0, -Dr, Dr)  # fold onto the hemisphere
         w = np.abs(cos)  # cosine weighting
     T = np.ones((len(P), rays))
     r0 = 1.0 if hemisphere else step * 0.5
     for r in np.arange(r0, radius + 1e-9, step):
-        x = P[:, None, :] + r * D
+        x = P[:, None, :] + r * Dr
         a = D.opacity_of(item, trilinear(vol, x))
         T *= 1.0 - opacity_correct(a, step)
     return 1.0 - (w * T).sum(-1) / w.sum(-1)

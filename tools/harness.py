@@ -130,7 +130,7 @@ def repeat(fn, reps=5, warmup=1):
 # ------------------------------------------------------------------------------------------- scenes
 def fresh():
     bpy.ops.wm.read_homefile(use_empty=True)
-    FAB.addon.render.gpu_raycast.clear()
+    FAB.addon.render.gpu_util.clear()
     FAB.addon.render.derived.clear()
 
 

@@ -346,6 +346,9 @@ def main():
 
 
 set_ramp = H.helpers.set_ramp  # the tests' implementation
+import ao_truth  # noqa: E402  (DSAT ground truth and its error report: tool-only, outside the extension)
+
+ao_truth.bind(FAB)
 
 
 def _desc_in_gpu():
@@ -441,7 +444,7 @@ def _pearson(a, b):
 @section("ao", "Ambient occlusion against Monte-Carlo ground truth: DSAT and VOM", order=60)
 def ao_section(ctx):
     import bpy
-    D = FAB.addon.effects.dsat
+    T = ao_truth
     V = FAB.addon.effects.vom
     gr = FAB.addon.render.gpu_raycast
     ref = FAB.addon.render.reference
@@ -451,7 +454,7 @@ def ao_section(ctx):
     points, rays = (600, 32) if ctx.quick else (1500, 64)
 
     def setup(obj, scene):
-        set_ramp(obj, D.REPORT_RAMP, D.REPORT_WINDOW)
+        set_ramp(obj, T.REPORT_RAMP, T.REPORT_WINDOW)
     obj = ctx.scene("torso", preset="CT_SKIN_BONE", setup=setup, size=size, spv=1.0)
     scene = bpy.context.scene
     ds, vo = obj.data.fabrica.dsat, scene.fabrica.vom
@@ -460,7 +463,7 @@ def ao_section(ctx):
     desc, view = _desc_in_gpu()
     item = desc.volumes[0]
     t = time.perf_counter()
-    drows = D.ao_report(item, sizes=sizes, points=points, rays=rays)
+    drows = T.ao_report(item, sizes=sizes, points=points, rays=rays)
     t_report = time.perf_counter() - t
     base_ms = ctx.gpu_time() * 1e3
     for r in drows:
@@ -485,7 +488,9 @@ def ao_section(ctx):
         return d, v, ex
     vdesc, vview, ex = H.in_gpu_context(pass1)
     vitem = vdesc.volumes[0]
-    maps = V.vom_maps(vdesc, vview, [ex])
+    # the reference maps from the GPU's own pass-1 output (vom_maps reads a frame's layers' outputs)
+    layer = ref.RefLayer(vitem, None, None, ex)
+    maps = V.vom_maps(ref.RefFrame(vdesc, vview, [layer], [0]), V.plain(vo))
     pix = _surface_pixels(maps["cov"], points)
     o, dirn, dlen, _, _ = ref.ray_geometry(vitem, vview)
     z = maps["z"][pix[:, 0], pix[:, 1]]
@@ -499,7 +504,7 @@ def ao_section(ctx):
     # compares depths in screen space, so an occluder far in front still darkens; a radius-limited AO misses it)
     far_r = float(max(vitem.array.shape))
     t = time.perf_counter()
-    truth_far = D.sphere_ao_truth(vitem, P[:, ::-1], far_r, rays=rays, step=1.0, hemisphere=True)
+    truth_far = T.sphere_ao_truth(vitem, P[:, ::-1], far_r, rays=rays, step=1.0, hemisphere=True)
     t_far = time.perf_counter() - t
     vrows = []
     for s in sizes:
@@ -511,7 +516,7 @@ def ao_section(ctx):
         dark = 1.0 - out[pix[:, 0], pix[:, 1], 0]
         radius = max(1.0, float(np.median(px_vox)) * (s // 2))
         t = time.perf_counter()
-        truth = D.sphere_ao_truth(vitem, P[:, ::-1], radius, rays=rays, hemisphere=True)
+        truth = T.sphere_ao_truth(vitem, P[:, ::-1], radius, rays=rays, hemisphere=True)
         t_mc = time.perf_counter() - t
         vo.size = (s, s)
         gpu_ms = ctx.gpu_time() * 1e3
@@ -523,11 +528,11 @@ def ao_section(ctx):
                       "overhead": gpu_ms / base2_ms - 1.0, "post_ms": float(V.last_timing.get("total", float("nan"))) * 1e3})
         log(f"VOM {s}px (~{radius:.1f} voxels): MAE {vrows[-1]['mae']:.3f}, r {vrows[-1]['r']:.2f}; frame {gpu_ms:.0f} ms")
     vo.enabled = False
-    a_lo, a_hi = D.REPORT_WINDOW
+    a_lo, a_hi = T.REPORT_WINDOW
 
     L = [f"Torso phantom `torso({n})` {item.array.shape[::-1]}, the DSAT report ramp over {a_lo:g} .. {a_hi:g} HU "
          "(soft tissue transparent, contrast blood translucent, bone opaque), "
-         f"{size}x{size}, 1 sample/voxel, jitter off. Ground truth (`addon.effects.dsat`, seeded): "
+         f"{size}x{size}, 1 sample/voxel, jitter off. Ground truth (`tools/ao_truth.py`, seeded): "
          f"`sphere_ao_truth`, Monte-Carlo ambient occlusion = 1 - mean transmittance of {rays} rays marched through "
          "the trilinear density with the ray caster's TF and opacity correction (full sphere of radius s around a "
          "surface voxel for DSAT, which is what its box measures; cosine-weighted outward hemisphere for the VOM "
