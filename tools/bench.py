@@ -96,6 +96,9 @@ def write_docs(res, meta, to_out):
     if secs:
         L.append(f"- run time {C.fmt(meta.get('seconds', float('nan')), 0)} s: "
                  + ", ".join(f"{k} {v:.0f} s" for k, v in secs.items()) + ".")
+    if not meta.get("interleaved"):
+        L.append("- **This JSON predates the interleaved sections** (no noise floors): the method texts below describe "
+                 "the current bench, not how these numbers were taken.")
     if meta.get("section_errors"):
         L.append("- **sections that failed**: " + "; ".join(f"{k}: {v.splitlines()[-1]}"
                                                            for k, v in meta["section_errors"].items()))
@@ -132,7 +135,7 @@ def main():
         ap.error(f"unknown section(s) {', '.join(sorted(only - {s.NAME for s in SECTIONS}))}")
     t0 = time.time()
     meta = {"machine": C.H.machine_info(), "gpu": C.H.gpu_info(), "date": time.strftime("%Y-%m-%d %H:%M"),
-            "quick": a.quick,
+            "quick": a.quick, "interleaved": True, "rounds": C.rounds(a.quick),
             "import_over_read_512_definition": "importer total / nib.load(p, mmap=False).get_fdata(dtype=np.float32)"}
     res = {}
     meta["section_seconds"] = {}
