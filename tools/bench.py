@@ -58,9 +58,10 @@ def targets_table(res):
     L = ["## Targets",
          "Each target applies to the F12 figure where one exists (`bpy.ops.render.render()`, what the user feels); "
          "the core figure (`render_item` / `render_view`, no target) is beside it. **noise floor** = this run's "
-         "own noise for that comparison (`<key>_noise`: the baseline measured twice in every round, "
-         "|median(A) / median(B) - 1|; for a time, its odd vs even rounds); a verdict whose distance to the target "
-         "is inside it is marked, since a re-run could flip it.", "",
+         "own noise for that comparison (`<key>_noise`: the larger of the baseline measured twice in every round, "
+         "|median(A) / median(B) - 1|, and the ratio's standard error from both sides' spread, 1.25 x 1.48 "
+         "MAD / median / sqrt(n) each; for a time, its odd vs even rounds and its median's standard error); a "
+         "verdict whose distance to the target is inside it is marked, since a re-run could flip it.", "",
          "| key | value | noise floor | target | source | verdict | core figure (no target) |",
          "|---|---|---|---|---|---|---|"]
     for k, (op, tgt, src) in targets.items():

@@ -13,7 +13,8 @@ Adding a section: one new file here and one line in ``SECTIONS`` in tools/bench.
 
 The rule for every overhead or ratio key (common.interleave): the variants alternate within rounds (>= 7 rounds
 in a full run where a frame takes < 1 s), and the key gets a sibling ``<key>_noise``, this run's own noise floor
-for that comparison (the baseline measured twice in every round: |median(A) / median(B) - 1|). Where the F12
+for that comparison (``common.noise``: the larger of the baseline measured twice in every round, |median(A) /
+median(B) - 1|, and the ratio's standard error from both sides' spread). Where the F12
 time (``bpy.ops.render.render``, what the user feels) and a core time (``render_item`` / ``render_view``) both
 exist, the target applies to the F12 key and the core key is kept beside it, labelled as the core figure.
 """

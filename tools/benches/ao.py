@@ -83,9 +83,9 @@ def run(res, meta, quick):
         C.log(f"AO {c}: F12 {res[f'ao_{c}_f12_ms']:.0f} ms, render_view {res[f'ao_{c}_render_view_ms']:.0f} ms")
     for c, key in KEYS.items():
         res[key] = C.ratio(core, c, "phong") - 1.0  # the core figure (render_view), the old key
-        res[f"{key}_noise"] = C.pair_noise(core, "phong")
+        res[f"{key}_noise"] = C.noise(core, c, "phong")
         res[f"{key}_f12"] = C.ratio(f12, c, "phong") - 1.0
-        res[f"{key}_f12_noise"] = C.pair_noise(f12, "phong")
+        res[f"{key}_f12_noise"] = C.noise(f12, c, "phong")
     if vom_t:
         for k in ("table", "shade", "total"):
             res[f"vom_post_{k}_ms"] = float(np.median([t[k] for t in vom_t])) * 1e3
@@ -123,8 +123,9 @@ def docs(res, meta):
          f"AO + external + internal halos, vicinity {vo['size'][0]}x{vo['size'][1]} px (pass 1's RG32F output, then "
          "the maps compute pass into the table, the compute scans and the screen-space pass, all on the GPU). "
          f"Interleaved: one warm-up each (it builds the DSAT table and occlusion and compiles the variants), then "
-         f"{a.get('rounds', a.get('reps'))} rounds of every configuration (Phong twice: the noise floor), the order "
-         "rotated per round; medians. **F12** = `bpy.ops.render.render()`, what the user feels: the targets apply "
+         f"{a.get('rounds', a.get('reps'))} rounds of every configuration (Phong twice), the order rotated per round; "
+         "medians; noise floor of an overhead = the larger of Phong vs Phong again and the ratio's standard error "
+         "from both sides' spread. **F12** = `bpy.ops.render.render()`, what the user feels: the targets apply "
          "to the `_f12` keys. **render_view** = `frame.render_view` (ray march + composite + the effects' post "
          "passes + one read-back) in a GPU context, in rounds of its own: the core figures (the old keys, no "
          "target; Blender's fixed per-render cost is not in them, so their ratios read larger).", "",
@@ -135,8 +136,9 @@ def docs(res, meta):
         ovf = C.pct(g(f"{key}_f12")) if key else ""
         ov = C.pct(g(key)) if key else ""
         L.append(f"| {LABELS[c]} | {C.ms(g(f'ao_{c}_f12_ms'))} | {C.ms(g(f'ao_{c}_render_view_ms'))} | {ovf} | {ov} |")
-    L.append(f"| noise floor (Phong vs Phong again) | | | {C.fmt(g('dsat_overhead_f12_noise', 'n/a'), 3)} | "
-             f"{C.fmt(g('dsat_overhead_noise', 'n/a'), 3)} |")
+    L.append("| noise floors (DSAT / DSAT per sample / VOM) | | | " + " / ".join(
+        C.fmt(g(f"{k}_f12_noise", "n/a"), 3) for k in KEYS.values()) + " | " + " / ".join(
+        C.fmt(g(f"{k}_noise", "n/a"), 3) for k in KEYS.values()) + " |")
     L.append("")
     dl = C.verdict_line("dsat_overhead_f12", res, TARGETS, "t_DSAT / t_Phong - 1, F12")
     dl += C.core_line("dsat_overhead", res, "render_view")

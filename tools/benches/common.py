@@ -231,6 +231,30 @@ def split_noise(ts):
     return abs(med(ts[0::2]) / med(ts[1::2]) - 1.0)
 
 
+def median_se(ts):
+    """Relative standard error of the median of ``ts`` from its own spread: 1.2533 x robust sigma / median / sqrt(n),
+    robust sigma = 1.4826 x the median absolute deviation (a normal distribution's sigma; bursts of load from other
+    jobs do not inflate it the way they inflate the standard deviation)."""
+    ts = np.asarray(list(ts), np.float64)
+    if len(ts) < 2:
+        return float("nan")
+    m = np.median(ts)
+    return float(1.2533 * 1.4826 * np.median(np.abs(ts - m)) / m / np.sqrt(len(ts)))
+
+
+def ratio_se(num, den):
+    """Relative standard error of median(num) / median(den) (independent sides)."""
+    return float(np.hypot(median_se(num), median_se(den)))
+
+
+def noise(times, num, base):
+    """``<key>_noise`` of median(num) / median(base): the larger of the baseline measured twice in every round
+    (``pair_noise``: what two identical configurations read as in this run) and the ratio's standard error from
+    both sides' own spread (``ratio_se``). The first alone is one draw and can come out small by luck when the
+    frames scatter (a loaded machine); the second says how far two medians of such frames may lie apart."""
+    return max(pair_noise(times, base), ratio_se(pooled(times, num), pooled(times, base)))
+
+
 def ms_list(ts):
     return [round(t * 1e3, 2) for t in ts]
 

@@ -144,7 +144,7 @@ def run(res, meta, quick):
         best = min(cand, key=cand.get)
         res[f"dsat_build_s_{key}"] = cand[best]
         # the spread of the faster path's own rounds (odd vs even), for reading the target verdict
-        res[f"dsat_build_s_{key}_noise"] = C.split_noise(b[best])
+        res[f"dsat_build_s_{key}_noise"] = max(C.split_noise(b[best]), C.median_se(b[best]))
         info["faster"] = best
         meta["dsat_build"]["cases"][key] = info
         C.log(f"DSAT build {n}^3: numpy {res[f'dsat_build_numpy_s_{key}']:.3f} s (quantise "
@@ -173,7 +173,7 @@ def docs(res, meta):
          "the table); medians. The render path (`dsat.fill_occlusion`, `dsat.bind`) uses the numpy table and "
          "uploads it bit-exactly (`sat.upload_uint32_texture_gpu`), timed once.", "",
          "| size | rounds | numpy: quantise (s) | numpy: SAT (s) | **numpy total (s)** | + upload of the numpy table (s) | "
-         "**GPU total (s)** | GPU: upload + compute (s) | GPU = numpy | faster | key (s) | odd/even rounds | "
+         "**GPU total (s)** | GPU: upload + compute (s) | GPU = numpy | faster | key (s) | spread | "
          "target | verdict |",
          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for key in ("256", "512"):
@@ -197,8 +197,8 @@ def docs(res, meta):
                  f"{C.verdict(k, res, TARGETS)} |")
     L.append("")
     L.append("`dsat_build_s_256` / `dsat_build_s_512` = the faster of the two paths (the 'faster' column); "
-             "'odd/even rounds' = |median(odd rounds) / median(even rounds) - 1| of that path (its `_noise` key, a "
-             "time's spread, not a comparison's). On llvmpipe the compute build runs on the same CPU cores as "
+             "'spread' = the larger of |median(odd rounds) / median(even rounds) - 1| and the median's "
+             "relative standard error, of that path (its `_noise` key: a time's spread, not a comparison's). On llvmpipe the compute build runs on the same CPU cores as "
              "numpy, plus an upload of the float32 copy and the read-back barrier, so it is not expected to win "
              "here; on a real GPU the scans are bandwidth-bound and the comparison changes. The numpy table still "
              "has to be uploaded for rendering (the '+ upload' column), once per volume: a TF, window or opacity "

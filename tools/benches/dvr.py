@@ -131,8 +131,8 @@ def run(res, meta, quick):
         res[f"{p}_engine_ms"] = C.med_ms(C.pooled(engine, f"fab_{k}"))
         res[f"{p}_render_item_ms"] = C.med_ms(C.pooled(core, f"item_{k}"))
         res[f"{p}_render_view_ms"] = C.med_ms(core[f"view_{k}"])
-        res[f"{p}_f12_noise"] = C.pair_noise(f12, f"fab_{k}")
-        res[f"{p}_render_item_noise"] = C.pair_noise(core, f"item_{k}")
+        res[f"{p}_f12_noise"] = max(C.pair_noise(f12, f"fab_{k}"), C.median_se(C.pooled(f12, f"fab_{k}")))
+        res[f"{p}_render_item_noise"] = max(C.pair_noise(core, f"item_{k}"), C.median_se(C.pooled(core, f"item_{k}")))
         H.save_png(imgs[f"fab_{k}"], OUT / f"dvr_fabrica_spv{k}.png")
         C.log(f"DVR spv {k}: F12 {res[f'{p}_render_op_ms']:.0f} ms, engine {res[f'{p}_engine_ms']:.0f} ms, "
               f"render_item {res[f'{p}_render_item_ms']:.0f} ms, render_view {res[f'{p}_render_view_ms']:.0f} ms")
@@ -150,10 +150,12 @@ def run(res, meta, quick):
             key = f"dvr_vs_vtk_{which}_speedup{sfx}"
             res[key] = v_f12 / res[f"{p}_render_op_ms"]
             # the noise of either side: Fabrica's F12 twice per round, VTK's frames split into odd/even rounds
-            res[f"{key}_noise"] = max(C.pair_noise(f12, f"fab_{k}"), C.split_noise(f12[lb]))
+            res[f"{key}_noise"] = max(C.pair_noise(f12, f"fab_{k}"), C.split_noise(f12[lb]),
+                                      C.ratio_se(f12[lb], C.pooled(f12, f"fab_{k}")))
             kc = f"dvr_vs_vtk_{which}_speedup_core{sfx}"
             res[kc] = v_core / res[f"{p}_render_item_ms"]
-            res[f"{kc}_noise"] = max(C.pair_noise(core, f"item_{k}"), C.split_noise(core[lb]))
+            res[f"{kc}_noise"] = max(C.pair_noise(core, f"item_{k}"), C.split_noise(core[lb]),
+                                     C.ratio_se(core[lb], C.pooled(core, f"item_{k}")))
             if f"{which}_{k}" in vimgs:
                 _vtk_compare(res, vimgs[f"{which}_{k}"], which, k, imgs[f"fab_{k}"])
             C.log(f"VTK {which} spv {k}: {v_f12:.0f} ms; speed-up of Fabrica {res[key]:.2f}x (noise "
@@ -206,19 +208,19 @@ def _disabled_effects(res, meta, obj, obj_fx, R):
     res["dvr_bare_ms"] = C.med_ms(C.pooled(f12, "bare"))
     res["dvr_effects_disabled_ms"] = C.med_ms(f12["disabled"])
     res["disabled_effects_overhead"] = C.ratio(f12, "disabled", "bare") - 1.0
-    res["disabled_effects_overhead_noise"] = C.pair_noise(f12, "bare")
+    res["disabled_effects_overhead_noise"] = C.noise(f12, "disabled", "bare")
     res["disabled_effects_noise_floor"] = C.med(f12["bare" + C.TWIN]) / C.med(f12["bare"]) - 1.0  # signed, as before
     res["dvr_bare_render_view_ms"] = C.med_ms(C.pooled(core, "bare"))
     res["dvr_effects_disabled_render_view_ms"] = C.med_ms(core["disabled"])
     res["disabled_effects_overhead_core"] = C.ratio(core, "disabled", "bare") - 1.0
-    res["disabled_effects_overhead_core_noise"] = C.pair_noise(core, "bare")
+    res["disabled_effects_overhead_core_noise"] = C.noise(core, "disabled", "bare")
     if "on" in configs:
         res["dvr_effects_all_on_ms"] = C.med_ms(f12["on"])
         res["effects_all_on_over_bare"] = C.ratio(f12, "on", "bare")
-        res["effects_all_on_over_bare_noise"] = C.pair_noise(f12, "bare")
+        res["effects_all_on_over_bare_noise"] = C.noise(f12, "on", "bare")
         res["dvr_effects_all_on_render_view_ms"] = C.med_ms(core["on"])
         res["effects_all_on_over_bare_core"] = C.ratio(core, "on", "bare")
-        res["effects_all_on_over_bare_core_noise"] = C.pair_noise(core, "bare")
+        res["effects_all_on_over_bare_core_noise"] = C.noise(core, "on", "bare")
     meta["disabled_effects"] = {"effects_switched": n_on, "shader_compiles_while_enabled": compiled1 - compiled0,
                                 "shader_compiles_after_disabling": compiled2 - compiled1, "rounds": R, "settle": 1,
                                 "f12_ms": {lb: C.ms_list(ts) for lb, ts in f12.items()},
@@ -285,8 +287,9 @@ def docs(res, meta):
              "sample per voxel (> 1: Fabrica is faster); the targets apply to these. The `_core` keys (core "
              "figures, no target) divide VTK's frames of the core rounds by render_item instead. The F12 time "
              "carries Blender's fixed per-render cost (render result, passes), which VTK's Render() does not have. "
-             "Noise floor of a speed-up: the larger of Fabrica's (its frame twice per round: |median(A) / "
-             "median(B) - 1|) and VTK's (its frames split into odd and even rounds).")
+             "Noise floor of a speed-up: the largest of Fabrica's frame twice per round (|median(A) / median(B) - "
+             "1|), VTK's frames split into odd and even rounds, and the ratio's standard error from both sides' "
+             "spread.")
     vtk = meta.get("vtk", {})
     if "error" in vtk:
         L += ["", f"VTK was not measured: {vtk['error']}."]
@@ -318,7 +321,8 @@ def docs(res, meta):
           "enabled; **disabled** = the second, after switching every registered effect on, rendering once and "
           "switching it off again; **all on** = the second with every effect on (for scale). Interleaved: "
           f"{de.get('rounds', '?')} rounds of bare, disabled, all on and bare again (the noise floor), the order "
-          "rotated per round; every timed frame is the second after its switch (the first after switching the "
+          "rotated per round; noise floor = the larger of bare vs. bare again and the ratio's standard error from "
+          "both sides' spread; every timed frame is the second after its switch (the first after switching the "
           "effects off is listed apart below); F12 rounds, then `frame.render_view` rounds in a GPU context.", "",
           f"- effects registered in `addon.effects.ALL`: {', '.join(effs) if effs else 'none yet'}; "
           f"shader variants compiled while they were on: {de.get('shader_compiles_while_enabled', 'n/a')}, "
@@ -326,8 +330,9 @@ def docs(res, meta):
           "(0 = the same variants reused).",
           f"- F12: bare {C.fmt(g('dvr_bare_ms', 'n/a'), 0)} ms, disabled {C.fmt(g('dvr_effects_disabled_ms', 'n/a'), 0)} "
           f"ms: `disabled_effects_overhead` = {C.fmt(g('disabled_effects_overhead', 'n/a'), 3)}, noise floor "
-          f"`disabled_effects_overhead_noise` = {C.fmt(g('disabled_effects_overhead_noise', 'n/a'), 3)} (bare vs. "
-          f"bare again; signed: {C.fmt(g('disabled_effects_noise_floor', 'n/a'), 3)}); target <= "
+          f"`disabled_effects_overhead_noise` = {C.fmt(g('disabled_effects_overhead_noise', 'n/a'), 3)} (the larger "
+          "of bare vs. bare again, signed "
+          f"{C.fmt(g('disabled_effects_noise_floor', 'n/a'), 3)}, and the ratio's standard error); target <= "
           f"{TARGETS['disabled_effects_overhead'][1]:g}: **{C.verdict('disabled_effects_overhead', res, TARGETS)}**.",
           f"- core figure (`frame.render_view`, no target): bare {C.fmt(g('dvr_bare_render_view_ms', 'n/a'), 0)} ms, "
           f"disabled {C.fmt(g('dvr_effects_disabled_render_view_ms', 'n/a'), 0)} ms: "

@@ -178,7 +178,8 @@ def run(res, meta, quick):
         smed = {k: float(np.median([s[k] for s in splits])) for k in splits[0]}
         fdata = C.med(C.pooled(times, "fdata"))
         dataobj = C.med(C.pooled(times, "dataobj"))
-        n_fd, n_do = C.pair_noise(times, "fdata"), C.pair_noise(times, "dataobj")
+        n_fd, n_do = C.noise(times, "import", "fdata"), C.noise(times, "import", "dataobj")
+        n_rd = max(C.pair_noise(times, "dataobj"), C.ratio_se([sp["read"] for sp in splits], C.pooled(times, "dataobj")))
         C.log(f"import {key}: total {med['total']:.2f}s (read {med['read']:.2f}, write_vdb {med['write_vdb']:.2f}, "
               f"object {med['create_object']:.2f}); nib fdata {fdata:.2f}s (noise {n_fd:.3f}), dataobj "
               f"{dataobj:.2f}s (noise {n_do:.3f})")
@@ -198,7 +199,7 @@ def run(res, meta, quick):
         res[f"import_over_read_{key}_dataobj"] = med["total"] / dataobj
         res[f"import_over_read_{key}_dataobj_noise"] = n_do
         res[f"reader_over_nib_{key}"] = smed["read"] / dataobj
-        res[f"reader_over_nib_{key}_noise"] = n_do
+        res[f"reader_over_nib_{key}_noise"] = n_rd
         res[f"{p}_tracemalloc_peak_mib"] = mem["tracemalloc_peak_mib"]
         res[f"{p}_rss_peak_delta_mib"] = mem["rss_peak_delta_mib"]
         res[f"{p}_peak_over_int16_bytes"] = mem["rss_peak_delta_mib"] * 2 ** 20 / nbytes
@@ -236,9 +237,9 @@ def docs(res, meta):
             ("nibabel `get_fdata(float32)` (s)", "nib_get_fdata_f32_{k}_s", 2),
             ("nibabel `asarray(dataobj)` (s)", "nib_asarray_dataobj_{k}_s", 2),
             ("**import / get_fdata(float32)**", "import_over_read_{k}", 2),
-            ("  noise floor (get_fdata twice per round)", "import_over_read_{k}_noise", 3),
+            ("  noise floor", "import_over_read_{k}_noise", 3),
             ("import / asarray(dataobj)", "import_over_read_{k}_dataobj", 2),
-            ("  noise floor (asarray twice per round)", "import_over_read_{k}_dataobj_noise", 3),
+            ("  noise floor", "import_over_read_{k}_dataobj_noise", 3),
             ("Fabrica reader / asarray(dataobj)", "reader_over_nib_{k}", 2),
             ("peak Python allocations, tracemalloc (MiB)", "import_{k}_tracemalloc_peak_mib", 0),
             ("RSS peak above pre-import RSS (MiB)", "import_{k}_rss_peak_delta_mib", 0),
@@ -257,8 +258,9 @@ def docs(res, meta):
              "the import produces). `import_over_read_512_dataobj` divides by "
              "`np.asarray(nib.load(p, mmap=False).dataobj)` instead (native int16, no conversion: the stricter "
              "ratio). `mmap=False` in both: with nibabel's default memory map `asarray(dataobj)` returns without "
-             "reading the voxels, and Fabrica's reader loads with `mmap=False` too. The noise floors are "
-             "|median(first load of the round) / median(second load) - 1| of the denominator. Memory: tracemalloc "
+             "reading the voxels, and Fabrica's reader loads with `mmap=False` too. Noise floor of a ratio: the larger of "
+             "|median(first load of the round) / median(second load) - 1| of the denominator and the ratio's "
+             "standard error from both sides' spread (`common.noise`). Memory: tracemalloc "
              "sees numpy's allocations (and "
              "Python's); the RSS figure also counts OpenVDB's C++ grid and Blender's own load of the grid, measured "
              "in a fresh process (the kernel's peak-RSS mark, reset just before the import, minus the RSS before it; "

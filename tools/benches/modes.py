@@ -99,18 +99,19 @@ def run(res, meta, quick):
         C.log(f"mode {m}: F12 {res[f'{pre}_{k}_f12_ms']:.0f} ms, render_item {res[f'{pre}_{k}_render_item_ms']:.0f} ms")
     for key, (num, den) in RATIOS.items():
         res[key] = C.ratio(core, num, den)  # the core figure (render_item), the old key
-        res[f"{key}_noise"] = C.pair_noise(core, den)
+        res[f"{key}_noise"] = C.noise(core, num, den)
         res[f"{key}_f12"] = C.ratio(f12, num, den)
-        res[f"{key}_f12_noise"] = C.pair_noise(f12, den)
+        res[f"{key}_f12_noise"] = C.noise(f12, num, den)
     res["modes_mip_coverage"] = float(np.mean(imgs["MIP"][..., :3].max(axis=-1) > 8 / 255))
     if peer:
         vt_f12, vt_core = C.med_ms(f12["vtk_mip"]), C.med_ms(core["vtk_mip"])
         res[f"vtk_gpu_mip_{n}_{size}_ms"] = vt_f12
         res[f"vtk_gpu_mip_{n}_{size}_core_rounds_ms"] = vt_core
         res["mip_vs_vtk_gpu_speedup"] = vt_f12 / res[f"{pre}_mip_f12_ms"]
-        res["mip_vs_vtk_gpu_speedup_noise"] = max(C.pair_noise(f12, "MIP"), C.split_noise(f12["vtk_mip"]))
+        res["mip_vs_vtk_gpu_speedup_noise"] = max(C.noise(f12, "vtk_mip", "MIP"), C.split_noise(f12["vtk_mip"]))
         res["mip_vs_vtk_gpu_speedup_core"] = vt_core / res[f"{pre}_mip_render_item_ms"]
-        res["mip_vs_vtk_gpu_speedup_core_noise"] = max(C.pair_noise(core, "MIP"), C.split_noise(core["vtk_mip"]))
+        res["mip_vs_vtk_gpu_speedup_core_noise"] = max(C.noise(core, "vtk_mip", "MIP"),
+                                                       C.split_noise(core["vtk_mip"]))
         meta["modes"]["vtk"] = {"class": peer.info["targets"]["gpu_1"]["class"],
                                 "blend": peer.info["targets"]["gpu_1"]["blend"],
                                 "warmup_ms": peer.info["targets"]["gpu_1"]["warmup"] * 1e3}
@@ -147,7 +148,7 @@ def docs(res, meta):
          f"{p['demip_material_threshold']:g}, sphere weight {p['sphere_weight']:g}. DVR: Blinn-Phong shading "
          f"{'on' if m['dvr_shading'] else 'off'}, empty-space skipping {'on' if m['dvr_ess'] else 'off'}, early "
          "termination 0.99. Interleaved: every mode renders once as a warm-up, then "
-         f"{R} rounds in which every mode renders once (MIP and DVR, the baselines, twice: the noise floor) and "
+         f"{R} rounds in which every mode renders once (MIP and DVR, the baselines, twice) and "
          "VTK's GPU MIP one frame, the order rotated per round; medians. **F12** = `bpy.ops.render.render()` (the "
          "targets apply to it); **render_item** = `gpu_raycast.render_item` alone (one draw + read-back) in a GPU "
          "context, in rounds of its own with VTK again (the core figures).", "",
@@ -165,9 +166,10 @@ def docs(res, meta):
                  f"F12 rounds / core rounds) | {C.ms(vk)} | {C.ms(vkc)} | {C.fmt(vk / mip_f) if mip_f else 'n/a'} | "
                  f"{C.fmt(vkc / mip_i) if vkc and mip_i else 'n/a'} |")
     L.append("")
-    L.append(f"Noise floors (the baseline twice per round): MIP F12 {C.fmt(g('demip_over_mip_f12_noise', 'n/a'), 3)}, "
-             f"render_item {C.fmt(g('demip_over_mip_noise', 'n/a'), 3)}; DVR F12 "
-             f"{C.fmt(g('mida_over_dvr_f12_noise', 'n/a'), 3)}, render_item {C.fmt(g('mida_over_dvr_noise', 'n/a'), 3)}.")
+    L.append("Noise floor of each ratio (`<key>_noise`): the larger of its baseline measured twice per round "
+             "(|median(A) / median(B) - 1|) and the ratio's standard error from both sides' spread. F12 / core: "
+             + "; ".join(f"`{k}` {C.fmt(g(f'{k}_f12_noise', 'n/a'), 3)} / {C.fmt(g(f'{k}_noise', 'n/a'), 3)}"
+                         for k in RATIOS) + ".")
     L.append("")
     dl = C.verdict_line("demip_over_mip_f12", res, TARGETS, "DeMIP F12 / MIP F12")
     dl += (C.core_line("demip_over_mip", res, "render_item") +
@@ -194,8 +196,8 @@ def docs(res, meta):
     L.append(f"- `lmip_over_mip`: F12 {C.fmt(g('lmip_over_mip_f12', 'n/a'))}, core {C.fmt(g('lmip_over_mip', 'n/a'))} "
              "(no target).")
     vl = C.verdict_line("mip_vs_vtk_gpu_speedup", res, TARGETS, "VTK GPU MIP frame / Fabrica MIP F12, frames of the "
-                        "same rounds; >= 2 means Fabrica takes <= 0.5x VTK's time; noise: the larger of Fabrica's "
-                        "MIP twice per round and VTK's odd / even rounds")
+                        "same rounds; >= 2 means Fabrica takes <= 0.5x VTK's time; noise: the largest of Fabrica's "
+                        "MIP twice per round, VTK's odd / even rounds and the ratio's standard error")
     vl += C.core_line("mip_vs_vtk_gpu_speedup_core", res, "VTK's frames of the core rounds / render_item")
     L.append(vl)
     if "vtk" in m:
