@@ -29,10 +29,10 @@ import traceback
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from benches import ao, dsat, dvr, imports, memory, modes  # noqa: E402  (installs the extension, imports bpy)
+from benches import ao, dsat, dvr, imports, interactive, memory, modes, xsection  # noqa: E402  (installs the extension)
 from benches import common as C  # noqa: E402
 
-SECTIONS = [imports, dvr, modes, dsat, ao, memory]
+SECTIONS = [imports, dvr, modes, dsat, ao, memory, interactive, xsection]
 
 
 def all_targets():
