@@ -202,7 +202,7 @@ def _chain(own):
 
 
 def register():
-    for eff in _effects.ALL:
+    for eff in [e for e in _effects.ALL if not getattr(e, "INTERNAL", False)]:
         for c in getattr(eff, "CLASSES", ()):  # property groups an effect's Settings holds (collection items)
             bpy.utils.register_class(tag_on_update(c))
         bpy.utils.register_class(tag_on_update(eff.Settings))
@@ -219,7 +219,7 @@ def unregister():
     del bpy.types.Volume.fabrica
     for c in reversed(_classes):
         bpy.utils.unregister_class(c)
-    for eff in reversed(_effects.ALL):
+    for eff in reversed([e for e in _effects.ALL if not getattr(e, "INTERNAL", False)]):
         bpy.utils.unregister_class(eff.Settings)
         for c in reversed(getattr(eff, "CLASSES", ())):
             bpy.utils.unregister_class(c)

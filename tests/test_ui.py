@@ -35,7 +35,7 @@ def test_panel_properties_exist(fab):
     for owner, name in used:
         rna = scene_rna if owner == "s" else vol_rna
         assert name in rna, f"panel shows {owner}.{name}, which does not exist"
-    for eff in fab.addon.effects.ALL:
+    for eff in [e for e in fab.addon.effects.ALL if not getattr(e, "INTERNAL", False)]:
         parent = scene_rna if getattr(eff, "SCOPE", "volume") == "scene" else vol_rna
         eff_rna = parent[eff.NAME].fixed_type.bl_rna.properties
         for owner, name in _props_used(eff.draw):

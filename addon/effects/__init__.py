@@ -24,6 +24,7 @@ Frame part (render/frame.py, render/reference.py):
     reference_background / a 'background' entry in HOOKS: the composite pass's background chain
     post_gpu(frame, plain) / post_reference(frame, plain): a screen-space pass on the composited frame
 
+Internal parts (INTERNAL = True: meshdepth) have no Settings and no panel; the frame switches them on.
 Scene-scope plain settings are in SceneDesc.effects and, for the ray-march part, copied into every item.
 The list ALL is the registry, in chain order; an effect not listed is not compiled, built or shown.
 ``register(module)`` adds one at run time (tests add dummy effects that way) and ``unregister`` removes it.
@@ -32,9 +33,9 @@ from __future__ import annotations
 
 import os
 
-from . import clip, dsat, vom
+from . import clip, dsat, meshdepth, vom
 
-ALL = [dsat, vom, clip]  # clip: the cross-sections (ch. 7), appended after the earlier effects
+ALL = [meshdepth, dsat, vom, clip]  # clip: the cross-sections (ch. 7), appended after the earlier effects
 
 
 def register(module, index=None):

@@ -107,6 +107,7 @@ class SceneDesc:
     film_transparent: bool = False
     frame: int = 1
     effects: dict = field(default_factory=dict)  # scene-scope effect NAME -> plain settings (e.g. VOM)
+    meshes: list = field(default_factory=list)  # render/meshes.MeshItem: opaque meshes drawn with the volumes
 
 
 # ----------------------------------------------------------------------------------------------- cameras

@@ -101,10 +101,11 @@ def _composite_shader(n, background, bg_parts):
                                 push=push, defines=defines)
 
 
-def composite(desc, view, layers, order):
-    """The composite pass(es): (colour RGBA32F, depth R32F) textures of the frame."""
+def composite(desc, view, layers, order, under=()):
+    """The composite pass(es): (colour RGBA32F, depth R32F) textures of the frame. ``under``: (colour, depth)
+    layers behind all volumes (the opaque meshes, whose depth the volumes' rays stop at)."""
     W, H = view.width, view.height
-    todo = [(layers[i].color, layers[i].depth) for i in order]
+    todo = [(layers[i].color, layers[i].depth) for i in order] + list(under)
     bg_parts = _background_parts(desc)
     while True:
         n = min(len(todo), MAX_LAYERS_PER_PASS)
@@ -132,9 +133,14 @@ def composite(desc, view, layers, order):
 
 def render_frame(desc, view, spv=None):
     """The whole frame on the GPU (Frame with its colour and depth textures)."""
-    layers = [gpu_raycast.march(it, view, desc.settings, spv=spv) for it in desc.volumes]
+    items, under = desc.volumes, []
+    if desc.meshes:  # opaque meshes first: their depth ends the volumes' rays, they go under the volumes
+        from . import meshes
+        mcol, mdep = meshes.raster_gpu(desc.meshes, view, desc.settings)
+        items, under = meshes.with_mesh_depth(desc.volumes, {"texture": mdep}), [(mcol, mdep)]
+    layers = [gpu_raycast.march(it, view, desc.settings, spv=spv) for it in items]
     fr = Frame(desc, view, layers, volume_order(desc.volumes, view))
-    fr.color, fr.depth = composite(desc, view, layers, fr.order)
+    fr.color, fr.depth = composite(desc, view, layers, fr.order, under)
     for eff, st in effects.post_passes(desc):  # screen-space effects, registry order
         eff.post_gpu(fr, st)
     for it in desc.volumes:  # per-volume post passes of render modes (the DeMIP colour-sphere legend)

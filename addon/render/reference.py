@@ -198,11 +198,19 @@ def background(desc, view, shape):
 def render_frame(desc, view=None, spv=None):
     view = view or desc.views[0]
     layers = []
-    for it in desc.volumes:
+    items, mesh = desc.volumes, None
+    if desc.meshes:  # the meshes' own raster (numpy), their depth ends the volumes' rays
+        from . import meshes
+        mesh = meshes.raster_reference(desc.meshes, view, desc.settings)
+        items = meshes.with_mesh_depth(desc.volumes, {"depth": mesh[1]})
+    for it in items:
         ex = {}
         c, d = render_item(it, view, desc.settings, spv=spv, extras=ex)
         layers.append(RefLayer(it, np.asarray(c, np.float32).astype(np.float64), np.asarray(d, np.float32), ex))
     order = volume_order(desc.volumes, view)
+    if mesh is not None:  # opaque, behind every volume
+        layers.append(RefLayer(None, mesh[0], mesh[1]))
+        order = order + [len(layers) - 1]
     C, z, T = composite(layers, order, (view.height, view.width))
     bg = background(desc, view, (view.height, view.width))
     C = C + T[..., None] * bg  # what the layers let through

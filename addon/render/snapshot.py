@@ -131,6 +131,8 @@ def camera_view(engine, depsgraph, name="", width=None, height=None) -> View:
 def snapshot(engine, depsgraph, views=None) -> SceneDesc:
     scene = depsgraph.scene
     views = views if views is not None else [camera_view(engine, depsgraph)]
+    from . import meshes
     return SceneDesc(views=views, volumes=volume_items(depsgraph), settings=render_settings(scene),
                      background=background(scene), film_transparent=scene.render.film_transparent,
-                     frame=scene.frame_current, effects=_effect_settings(scene.fabrica, "scene"))
+                     frame=scene.frame_current, effects=_effect_settings(scene.fabrica, "scene"),
+                     meshes=meshes.mesh_items(depsgraph))

@@ -23,7 +23,7 @@ SPVS = (1.0, 2.0)
 def effect_toggles():
     """(scope, effect, toggle property name) for every registered effect (addon.effects.ALL)."""
     out = []
-    for eff in FAB.addon.effects.ALL:
+    for eff in [e for e in FAB.addon.effects.ALL if not getattr(e, "INTERNAL", False)]:
         scope = getattr(eff, "SCOPE", "volume")
         props = eff.Settings.bl_rna.properties
         names = [p.identifier for p in props if p.type == "BOOLEAN"]
