@@ -1,5 +1,5 @@
 """Fabrica core: data model, readers, VDB I/O, render engine, effects. Registered by the package root."""
-from . import colour, hierarchy, props, region_grow, render  # noqa: F401 (numerics are public submodules)
+from . import colour, compositing, hierarchy, props, region_grow, render  # noqa: F401 (public submodules)
 
 _modules = (props, render)
 

@@ -1,7 +1,7 @@
 """Fabrica operators (import, clipping, extrusion). Each module has register()/unregister()."""
-from . import color_sphere, import_volume, xsection
+from . import color_sphere, compositing, import_volume, xsection
 
-_modules = (import_volume, color_sphere, xsection)  # xsection: clipping planes, Extrude Structure (ch. 7)
+_modules = (import_volume, color_sphere, xsection, compositing)  # xsection: clipping planes, Extrude Structure
 
 
 def register():

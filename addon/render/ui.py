@@ -53,6 +53,7 @@ class FABRICA_PT_render(_FabricaPanel, bpy.types.Panel):
         col.prop(s, "specular")
         col.prop(s, "shininess")
         draw_effects(lay, s, "scene")
+        lay.operator("fabrica.compose_with_eevee", icon="NODE_COMPOSITING")
 
 
 class FABRICA_PT_volume(_VolumePanel, bpy.types.Panel):
