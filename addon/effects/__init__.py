@@ -8,6 +8,8 @@
 
 Ray-march part (render/gpu_raycast.py compiles it; render/reference.py walks the same hooks in numpy):
     DEFINE    the define that marks the effect as compiled into a variant; defines(plain) -> dict (has DEFINE)
+    SETTINGS_DEFINES  optional True: defines(plain, settings) also gets the RenderSettings (e.g. the working
+              colour space its GLSL is compiled for); the numpy hooks find them in RefSample.settings
     MODES     render modes it applies to (default ("DVR",))
     HOOKS     {hook: GLSL function} (or hooks(defines) -> dict) -- the hook table is render/hooks.py
     GLSL      optional source text (default: the file gpu_shaders/effects/<NAME>.glsl)
@@ -30,9 +32,11 @@ from __future__ import annotations
 
 import os
 
-from . import dsat, vom
+from . import dsat, unsharp, vom
 
-ALL = [dsat, vom]
+# unsharp before dsat: unsharp masking works on the Phong colour (thesis 4.2.1), DSAT then subtracts its
+# occlusion from the enhanced colour (eq. 5.15); see docs/unsharp.md
+ALL = [unsharp, dsat, vom]
 
 
 def register(module, index=None):
@@ -59,6 +63,12 @@ def active(item):
 def in_defines(defines):
     """The effects compiled into a shader variant (each effect's DEFINE is among the variant's defines)."""
     return [eff for eff in ALL if getattr(eff, "DEFINE", None) in defines]
+
+
+def defines_for(eff, plain, settings):
+    """An effect's defines for one variant: ``defines(plain)``, or ``defines(plain, settings)`` for an effect that
+    declares ``SETTINGS_DEFINES = True`` (its GLSL depends on a render setting: unsharp's working colour space)."""
+    return eff.defines(plain, settings) if getattr(eff, "SETTINGS_DEFINES", False) else eff.defines(plain)
 
 
 def hooks_of(eff, defines=None):

@@ -3,6 +3,7 @@
     density_unorm16(item)   -> uint16 (nz, ny, nx)      depends on the voxels only
     brick_minmax(item, B)   -> (min, max) per brick     depends on the voxels only (1-voxel apron)
     occupancy(item, B)      -> uint8 per brick          depends on the voxels, the LUT, window and opacity
+    hierarchy_level(item, k) -> float16 level k          depends on the voxels and k only (unsharp masking)
 
 Every builder is keyed by ``item.key`` plus its own parameters; ``stats`` counts builds so tests can check that
 nothing is rebuilt when only the camera moves.
@@ -72,6 +73,20 @@ def value_range(item):
 def density_unorm16(item):
     vmin, vmax = value_range(item)
     return cached(("unorm16", item.key), lambda: quantize_unorm16(item.array, vmin, vmax))
+
+
+def hierarchy_level(item, k):
+    """Level k of the multi-scale hierarchy (thesis 4.1.2; addon/hierarchy.py: each voxel the exact mean of its
+    k^3 block of the unorm16 density, partial blocks at the far edges) normalised to [0, 1] and rounded once to
+    float16: the values the R16F level texture holds. Shape ``hierarchy.level_shape(shape, k)``. Keyed by the
+    volume and k only: a TF, window or camera change never rebuilds it."""
+    from .. import hierarchy
+
+    def build():
+        lv = hierarchy.level(density_unorm16(item), k)  # float32 in unorm16 units (exact mean, rounded once)
+        np.divide(lv, np.float32(65535.0), out=lv)
+        return lv.astype(np.float16)
+    return cached(("level", item.key, int(k)), build)
 
 
 def gradient_half(item):

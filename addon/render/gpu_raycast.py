@@ -91,7 +91,7 @@ def variant_defines(item, settings):
     if item.mode != "DVR":
         d.update(modes.defines(item, settings))
     for eff, st in parts(item):
-        d.update(eff.defines(st))
+        d.update(effects.defines_for(eff, st, settings))  # (settings: effects whose GLSL follows a render setting)
     if needs_labels(item, settings):
         d["USE_LABELS"] = "1"
         if labels.uses_color(item) and item.mode == "DVR":

@@ -94,8 +94,11 @@ def render_item(item, view, settings, spv=None, extras=None):
                 vw = rays.view_world[hz, hy]
                 ndl = np.where(ok, np.abs(np.sum(n * vw, axis=-1)), 1.0)
                 spec = np.where(ok, ndl ** sh, 0.0)
-                col = col * (ka + kd * ndl)[:, None] + ks * spec[:, None]
-            s = RefSample(ph, t[hit], k, v[hit], c[hit], grad, lab[hit], (hz, hy))
+                light = (ka + kd * ndl, ks * spec)
+                col = col * light[0][:, None] + light[1][:, None]
+            else:
+                light = (np.ones(len(ph)), np.zeros(len(ph)))
+            s = RefSample(ph, t[hit], k, v[hit], c[hit], grad, lab[hit], (hz, hy), light, settings)
             for eff, st in shade_hooks:  # the shade chain
                 col = eff.reference_shade(item, st, col, s)
             A = acc[hz, hy, 3]

@@ -46,6 +46,8 @@ class RefSample:
     grad: np.ndarray    # (N, 3)
     label: np.ndarray   # (N,) label ids (0 without labels)
     pixel: tuple        # (rows, cols) of the samples' pixels
+    light: tuple = None      # (A (N,), B (N,)): the sample's lighting, Phong(rgb) = rgb * A + B (unshaded: 1, 0)
+    settings: object = None  # the render's RenderSettings (e.g. the working colour space)
 
 
 def ray_geometry(item, view):

@@ -1,0 +1,103 @@
+/* Volumetric unsharp masking (thesis ch. 4; Python side, the numpy reference and the conventions:
+ * addon/effects/unsharp.py, docs/unsharp.md). Shade hook unsharp_shade, compiled only into variants with
+ * USE_UNSHARP; CIELab in the scene's working colour space (the FAB_LAB_* defines of colour.glsl_defines).
+ *
+ *   UNSHARP_LIGHTEN     eq. 4.4: smoothed signal = L of the Phong colour of the level-k average density
+ *   UNSHARP_DARKEN      eq. 4.5: smoothed signal = L of the unshaded TF colour of the average density
+ *   (both)              eq. 4.6: 0.5 (RGB(U) + RGB(D))
+ *   UNSHARP_HARMONIZE   4.2.3: where the sample is denser than its neighbourhood by more than the threshold (in
+ *                       TF-window units), its hue turns to the complement (a, b) -> (-a, -b) (smoothly over one
+ *                       threshold), then eq. 4.4 emphasises it
+ *   UNSHARP_TWO_LEVELS  the darkening reads its own level (u_unsharp_lv1); else both read u_unsharp_lv0
+ *
+ * u_unsharp_lv0/1: R16F levels of the normalised density, read with texture() at uv = (p + 0.5) * scale
+ * (hierarchy.uv_scale: texel centres at the block centres). u_unsharp_l = (uv scale of lv0, gamma lighten),
+ * u_unsharp_d = (uv scale of the darkening level, gamma darken), u_unsharp_p = (air factor, harmonize threshold).
+ */
+#include "lib/cielab.glsl"
+
+/* eq. 4.4 divides by L: at or below this (Y < 1.1e-6 of white) a sample is black and left as it is */
+#define UNSHARP_L_MIN 1e-3
+
+/* TF colour of a level's average density, with the sample's label colour mixed in like the core does for the
+ * sample (a structure drawn in its own colour is compared with its own colour) */
+vec4 unsharp_classify(float v, FabSample s)
+{
+  vec4 c = fab_classify(v);
+#ifdef USE_LABEL_COLOR
+  vec4 lc = fab_label_row(s.label, LABEL_ROW_COLOR);
+  c.rgb = mix(c.rgb, lc.rgb, lc.w);
+#endif
+  return c;
+}
+
+/* Lab -> RGB, brought into the gamut at constant luminance: a negative component is removed by mixing, in linear
+ * RGB, towards the grey of the same L (Y is linear in RGB, so L stays); no hue turns by clamping */
+vec3 unsharp_rgb(vec3 lab)
+{
+  vec3 rgb = fab_lab_to_rgb_unclamped(lab);
+  float m = min(rgb.r, min(rgb.g, rgb.b));
+  if (m < 0.0) {
+    float g = fab_lab_g_inv(lab.x / 116.0); /* the grey (g, g, g) with this L: Y / Yn = g */
+    rgb = vec3(g) + (g / (g - m)) * (rgb - vec3(g));
+  }
+  return max(rgb, vec3(0.0));
+}
+
+/* the unsharped luminance (eq. 4.1 on L) over L: the factor k of eq. 4.3, with L' kept in [0, max(L, 100)];
+ * exactly 1 where L' = L (no division that a GPU may do as L * (1 / L)) */
+float unsharp_factor(float L, float Ls, float gamma)
+{
+  float Lp = clamp(L + gamma * (L - Ls), 0.0, max(L, 100.0));
+  return Lp == L ? 1.0 : Lp / L;
+}
+
+vec3 unsharp_shade(vec3 col, FabSample s, FabRay ray)
+{
+  vec3 lab = fab_rgb_to_lab(col);
+  float L = lab.x;
+  if (!(L > UNSHARP_L_MIN)) {
+    return col;
+  }
+  float v0 = texture(u_unsharp_lv0, (s.p + 0.5) * u_unsharp_l.xyz).r;
+  float kl = 1.0;
+  float kd = 1.0;
+  float w = 0.0;
+#ifdef UNSHARP_LIGHTEN
+  vec4 cl = unsharp_classify(v0, s);
+#  ifdef USE_SHADING
+  vec3 pl = fab_shade(cl.rgb, s.grad, ray.view_world); /* the Phong colour of the average, the sample's normal */
+#  else
+  vec3 pl = cl.rgb;
+#  endif
+  /* TF opacity 0 at the average: its colour means nothing; a darker one (air factor * L) stands in (4.2.1) */
+  float Ll = cl.a > 0.0 ? fab_rgb_to_lab(pl).x : u_unsharp_p.x * L;
+  kl = unsharp_factor(L, Ll, u_unsharp_l.w);
+#  ifdef UNSHARP_HARMONIZE
+  float thr = max(u_unsharp_p.y, 1e-6);
+  w = smoothstep(thr, 2.0 * thr, (s.v - v0) * u_tf.x);
+#  endif
+#endif
+#ifdef UNSHARP_DARKEN
+#  ifdef UNSHARP_TWO_LEVELS
+  float vd = texture(u_unsharp_lv1, (s.p + 0.5) * u_unsharp_d.xyz).r;
+#  else
+  float vd = v0;
+#  endif
+  vec4 cd = unsharp_classify(vd, s);
+  /* TF opacity 0 at the average: an empty neighbourhood casts no shadow, no darkening */
+  float Ld = cd.a > 0.0 ? fab_rgb_to_lab(cd.rgb).x : L;
+  kd = unsharp_factor(L, Ld, u_unsharp_d.w);
+#endif
+  vec3 hl = vec3(L, lab.yz * (1.0 - 2.0 * w)); /* the harmonic colour (L, -a, -b) where w = 1 */
+  /* where the signal equals its smoothed version (k = 1) the Phong colour stays exactly as it was */
+  vec3 u = (kl == 1.0 && w == 0.0) ? col : unsharp_rgb(kl * hl);
+#if defined(UNSHARP_LIGHTEN) && defined(UNSHARP_DARKEN)
+  vec3 d = (kd == 1.0 && w == 0.0) ? col : unsharp_rgb(kd * hl);
+  return 0.5 * (u + d); /* (4.6) */
+#elif defined(UNSHARP_DARKEN)
+  return (kd == 1.0) ? col : unsharp_rgb(kd * lab);
+#else
+  return u;
+#endif
+}
