@@ -12,7 +12,9 @@ CT_RAMP = [(0.0, (0, 0, 0, 0)), (0.44, (0.9, 0.3, 0.25, 0.0)), (0.5, (0.9, 0.35,
 CT_WINDOW = (-1000.0, 1500.0)
 MODES = {"lighten": dict(lighten=True, darken=False), "darken": dict(lighten=False, darken=True),
          "both": dict(lighten=True, darken=True), "harmonized": dict(lighten=True, darken=False, harmonize=True),
-         "both_same": dict(lighten=True, darken=True, lighten_level=2, darken_level=2)}
+         "both_same": dict(lighten=True, darken=True, lighten_level=2, darken_level=2),
+         "exact": dict(lighten=True, darken=True, exact=True),
+         "exact_same": dict(lighten=True, darken=True, lighten_level=4, darken_level=4, exact=True)}
 
 
 def unsharp(fab, **kw):
@@ -38,7 +40,8 @@ def with_unsharp(fab, desc, **kw):
 
 
 @pytest.mark.parametrize("mode,spv", [("lighten", 1.0), ("darken", 1.0), ("both", 1.0), ("harmonized", 1.0),
-                                      ("both", 1.7), ("both_same", 1.7), ("harmonized", 1.7)])
+                                      ("both", 1.7), ("both_same", 1.7), ("harmonized", 1.7), ("exact", 1.0),
+                                      ("exact_same", 1.7)])
 def test_matches_reference(fab, tmp_out, mode, spv):
     torso_scene(fab, tmp_out, spv=spv)
     desc = with_unsharp(fab, desc_from_scene(fab), **MODES[mode])
@@ -49,7 +52,7 @@ def test_matches_reference(fab, tmp_out, mode, spv):
     plain.volumes[0].effects = {}
     off, _ = gpu_frame(fab, plain)
     print("effect size", np.abs(off - rgba)[..., :3].max(), np.abs(off - rgba)[..., :3].mean())
-    # measured (7 cases): mean <= 1.8e-6, max <= 7.6e-5 (float32 Lab and classification vs float64)
+    # measured (9 cases): mean <= 1.8e-6, max <= 7.6e-5 (float32 Lab and classification vs float64)
     assert e.mean() <= 2e-5 and e.max() <= 1e-3, (e.mean(), e.max())
     assert np.abs(off - rgba)[..., :3].max() > 0.1  # the effect is really there
 
@@ -463,3 +466,19 @@ def test_mni_t1(fab, tmp_out):
     hp, hb = np.std(highpass(imgs["phong"])), np.std(highpass(imgs["both"]))
     print(f"MNI local contrast (std of the L high-pass): Phong {hp:.2f}, unsharp {hb:.2f}")
     assert inner.mean() > 0.3 and hb > 1.2 * hp
+
+
+def test_exact_box_mean_is_close_to_the_levels(fab, tmp_out):
+    """The exact sliding box mean (64 table fetches per level) and the block-aligned level read give nearly the
+    same picture (the level's error is a fraction of the effect); the exact path builds no level."""
+    R = fab.addon.render
+    torso_scene(fab, tmp_out, w=96, h=96)
+    R.derived.clear()
+    base = desc_from_scene(fab)
+    imgs = _render_modes(fab, base, {"phong": None, "level": dict(), "exact": dict(exact=True)}, tmp_out)
+    assert R.derived.stats["level"] == 1 + 1  # the level run's two levels ...
+    d = np.abs(imgs["level"] - imgs["exact"])[..., :3]
+    effect = np.abs(imgs["level"] - imgs["phong"])[..., :3]
+    print(f"level vs exact: mean {d.mean() * 255:.2f}/255, p99 {np.percentile(d, 99) * 255:.1f}/255; "
+          f"the effect: mean {effect.mean() * 255:.2f}/255")
+    assert d.mean() < 0.5 * effect.mean()  # measured 0.34 (torso 40, level 3 + 2, 96^2)

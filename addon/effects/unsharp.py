@@ -80,6 +80,15 @@ if bpy is not None:
                                            description="Density above the neighbourhood average, as a fraction of "
                                                        "the TF window, where the hue starts to turn (fully at "
                                                        "twice this)")
+        evaluation: EnumProperty(
+            name="Neighbourhood", default="LEVEL",
+            items=[("LEVEL", "Hierarchy Level",
+                    "The level-k block means read trilinearly (thesis 4.1.2): 1 texture fetch per level, levels "
+                    "take 1/8 (k = 2) to 1/32768 of the volume's memory"),
+                   ("EXACT", "Exact Box Mean",
+                    "The exact sliding k^3 box mean around every sample from a summed-area table: 64 fetches per "
+                    "level and 4 bytes per voxel (for comparison; docs/unsharp.md)")],
+            description="How the average density of a sample's neighbourhood is computed")
         air: FloatProperty(name="Empty Neighbourhood", default=0.5, min=0.0, max=1.0, subtype="FACTOR",
                            description="Where the average density is transparent in the TF, the lightening "
                                        "compares with this fraction of the sample's luminance (thesis 4.2.1: a "
@@ -95,11 +104,12 @@ def plain(settings) -> dict:
             "lighten_strength": float(settings.lighten_strength), "darken": bool(settings.darken),
             "darken_level": int(settings.darken_level), "darken_strength": float(settings.darken_strength),
             "harmonize": bool(settings.harmonize) and bool(settings.lighten),
-            "harmonize_threshold": float(settings.harmonize_threshold), "air": float(settings.air)}
+            "harmonize_threshold": float(settings.harmonize_threshold), "air": float(settings.air),
+            "exact": settings.evaluation == "EXACT"}
 
 
 DEFAULTS = {"lighten": True, "lighten_level": 3, "lighten_strength": 1.0, "darken": True, "darken_level": 2,
-            "darken_strength": 1.0, "harmonize": False, "harmonize_threshold": 0.1, "air": 0.5}
+            "darken_strength": 1.0, "harmonize": False, "harmonize_threshold": 0.1, "air": 0.5, "exact": False}
 
 
 def draw(layout, settings):
@@ -126,6 +136,7 @@ def draw(layout, settings):
     sub = col.row()
     sub.active = settings.lighten and settings.harmonize
     sub.prop(settings, "harmonize_threshold")
+    box.prop(settings, "evaluation")
     if settings.lighten and settings.darken and settings.lighten_level != settings.darken_level:
         box.label(text="Two levels: two texture fetches per sample", icon="INFO")
 
@@ -153,12 +164,17 @@ def defines(plain, settings=None) -> dict:
         d["UNSHARP_DARKEN"] = "1"
     if len(levels_used(plain)) == 2:
         d["UNSHARP_TWO_LEVELS"] = "1"
+    if plain.get("exact", False):
+        d["UNSHARP_EXACT"] = "1"
     return d
 
 
 def variant_resources(attr, defines):
-    """One level sampler, or two when lightening and darkening read different levels."""
+    """One level sampler, or two when lightening and darkening read different levels (the exact box mean: the
+    summed-area table only)."""
     if attr == "SAMPLERS":
+        if "UNSHARP_EXACT" in defines:
+            return [("UINT_3D", "u_unsharp_sat")]
         s = [("FLOAT_3D", "u_unsharp_lv0")]
         return s + [("FLOAT_3D", "u_unsharp_lv1")] if "UNSHARP_TWO_LEVELS" in defines else s
     return {"PUSH": PUSH, "OUTPUTS": []}[attr]
@@ -176,6 +192,18 @@ def level_texture(item, k):
     return gpu_util.texture(("level", item.key, int(k)), make, depth=lv.shape[0])
 
 
+EXACT_BITS = 16  # the unorm16 density's own resolution: boxes up to 65537 voxels (k <= 40) are exact in uint32
+
+
+def sat_texture(item):
+    """The R32UI summed-area table of the 16-bit density for the exact box means: DSAT's table (the same cache
+    entries, shared when DSAT runs per sample at 16 bits)."""
+    from . import dsat, sat
+    S = dsat.table(item, EXACT_BITS)
+    return gpu_util.texture(("dsat", item.key, EXACT_BITS), lambda: sat.upload_uint32_texture_gpu(S),
+                            depth=S.shape[0])
+
+
 def level_scale(item, k):
     """uv scale (x, y, z) of level k: uv = (p + 0.5) * scale (hierarchy.uv_scale)."""
     scale, _off = hierarchy.uv_scale(k, hierarchy.level_shape(item.array.shape, k))
@@ -187,7 +215,11 @@ def bind(shader, item, plain, view):
     kd = int(plain["darken_level"]) if plain.get("darken", True) else ks[0]
     gpu_util.set_uniform(shader, "u_unsharp_l", (*level_scale(item, ks[0]), float(plain["lighten_strength"])))
     gpu_util.set_uniform(shader, "u_unsharp_d", (*level_scale(item, kd), float(plain["darken_strength"])))
-    gpu_util.set_uniform(shader, "u_unsharp_p", (float(plain["air"]), float(plain["harmonize_threshold"]), 0.0, 0.0))
+    gpu_util.set_uniform(shader, "u_unsharp_p", (float(plain["air"]), float(plain["harmonize_threshold"]),
+                                                 float(ks[0]), float(kd)))
+    if plain.get("exact", False):
+        shader.uniform_sampler("u_unsharp_sat", sat_texture(item))
+        return
     shader.uniform_sampler("u_unsharp_lv0", level_texture(item, ks[0]))
     if len(ks) == 2:
         shader.uniform_sampler("u_unsharp_lv1", level_texture(item, ks[1]))
@@ -211,6 +243,16 @@ def reference_level(item, k):
         lv = hierarchy.level_via_sat(q, k).astype(np.float64)  # exact means (float32-rounded)
         return (lv / 65535.0).astype(np.float16)
     return derived.cached(("level_ref", item.key, int(k)), build)
+
+
+def reference_box_mean(item, k, p):
+    """The exact sliding k^3 box mean (hierarchy.sliding_box_mean) of the 16-bit density the GPU's table holds,
+    normalised, at index-space points p (N, 3)."""
+    from ..render import derived
+    from . import dsat
+    q = dsat.quantized(item, EXACT_BITS)
+    tab = derived.cached(("unsharp_box_ref", item.key, int(k)), lambda: hierarchy.sliding_table(q, k))
+    return hierarchy.sliding_box_mean(q, k, p, table=tab) / 65535.0
 
 
 def _classify(item, v, labels):
@@ -262,8 +304,11 @@ def reference_shade(item, plain, col, s):
     idx = np.nonzero(ok)[0]
     lab, L, p = lab[idx], L[idx], s.p[idx]
     shape = item.array.shape
-    reads = {k: hierarchy.level_trilinear(reference_level(item, k).astype(np.float64), k, p, shape)
-             for k in levels_used(plain)}
+    if plain.get("exact", False):
+        reads = {k: reference_box_mean(item, k, p) for k in levels_used(plain)}
+    else:
+        reads = {k: hierarchy.level_trilinear(reference_level(item, k).astype(np.float64), k, p, shape)
+                 for k in levels_used(plain)}
     n = len(idx)
     kl = np.ones(n)
     kd = np.ones(n)

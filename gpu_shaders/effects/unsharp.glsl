@@ -9,12 +9,41 @@
  *                       TF-window units), its hue turns to the complement (a, b) -> (-a, -b) (smoothly over one
  *                       threshold), then eq. 4.4 emphasises it
  *   UNSHARP_TWO_LEVELS  the darkening reads its own level (u_unsharp_lv1); else both read u_unsharp_lv0
+ *   UNSHARP_EXACT       instead of the levels, the exact sliding k^3 box mean (hierarchy.sliding_box_mean) from
+ *                       the uint32 SAT of the 16-bit density u_unsharp_sat: 64 fetches per level (the report's
+ *                       ground truth on the GPU, docs/unsharp.md)
  *
  * u_unsharp_lv0/1: R16F levels of the normalised density, read with texture() at uv = (p + 0.5) * scale
  * (hierarchy.uv_scale: texel centres at the block centres). u_unsharp_l = (uv scale of lv0, gamma lighten),
- * u_unsharp_d = (uv scale of the darkening level, gamma darken), u_unsharp_p = (air factor, harmonize threshold).
+ * u_unsharp_d = (uv scale of the darkening level, gamma darken), u_unsharp_p = (air factor, harmonize threshold,
+ * k of lv0, k of the darkening level).
  */
 #include "lib/cielab.glsl"
+#ifdef UNSHARP_EXACT
+#include "sat.glsl"
+
+/* The exact sliding k^3 box mean at p: box means B(a) of the boxes a .. a+k-1 per axis (clamped to the volume)
+ * sit at a + (k-1)/2; trilinear between the 8 around p (clamped to [0, n-1], as hierarchy.sliding_box_mean) */
+float unsharp_box_mean(vec3 p, float kf)
+{
+  int k = int(kf + 0.5);
+  ivec3 n = ivec3(u_dims);
+  vec3 t = clamp(p, vec3(0.0), vec3(n - 1)) - 0.5 * float(k - 1);
+  vec3 f = floor(t);
+  vec3 w = t - f;
+  ivec3 a0 = ivec3(f);
+  ivec3 a1 = min(a0 + 1, n - 1);
+  float m[8];
+  for (int i = 0; i < 8; i++) {
+    ivec3 c = ivec3((i & 1) != 0 ? a1.x : a0.x, (i & 2) != 0 ? a1.y : a0.y, (i & 4) != 0 ? a1.z : a0.z);
+    int cnt;
+    uint sum = sat3_box_n(u_unsharp_sat, c, c + k, cnt);
+    m[i] = float(sum) / float(cnt);
+  }
+  float x00 = mix(m[0], m[1], w.x), x10 = mix(m[2], m[3], w.x), x01 = mix(m[4], m[5], w.x), x11 = mix(m[6], m[7], w.x);
+  return mix(mix(x00, x10, w.y), mix(x01, x11, w.y), w.z) * (1.0 / 65535.0);
+}
+#endif
 
 /* eq. 4.4 divides by L: at or below this (Y < 1.1e-6 of white) a sample is black and left as it is */
 #define UNSHARP_L_MIN 1e-3
@@ -59,7 +88,11 @@ vec3 unsharp_shade(vec3 col, FabSample s, FabRay ray)
   if (!(L > UNSHARP_L_MIN)) {
     return col;
   }
+#ifdef UNSHARP_EXACT
+  float v0 = unsharp_box_mean(s.p, u_unsharp_p.z);
+#else
   float v0 = texture(u_unsharp_lv0, (s.p + 0.5) * u_unsharp_l.xyz).r;
+#endif
   float kl = 1.0;
   float kd = 1.0;
   float w = 0.0;
@@ -79,7 +112,9 @@ vec3 unsharp_shade(vec3 col, FabSample s, FabRay ray)
 #  endif
 #endif
 #ifdef UNSHARP_DARKEN
-#  ifdef UNSHARP_TWO_LEVELS
+#  if defined(UNSHARP_TWO_LEVELS) && defined(UNSHARP_EXACT)
+  float vd = unsharp_box_mean(s.p, u_unsharp_p.w);
+#  elif defined(UNSHARP_TWO_LEVELS)
   float vd = texture(u_unsharp_lv1, (s.p + 0.5) * u_unsharp_d.xyz).r;
 #  else
   float vd = v0;
