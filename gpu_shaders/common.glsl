@@ -23,6 +23,7 @@ struct FabSample {
   vec3 grad;   // central-difference gradient in index space (0 when unshaded)
   float gw;    // the gradient texture's w: one voxel-centred scalar an effect may supply (0 otherwise)
   int label;   // label id of the nearest voxel (0 without a label volume in this variant)
+  vec2 light;  // the sample's lighting (A, B): its Phong colour is tf.rgb * A + B (unshaded: (1, 0))
 };
 
 // Ray / axis-aligned box intersection; returns (t_enter, t_exit), empty when x > y.

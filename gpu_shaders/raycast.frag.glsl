@@ -41,7 +41,9 @@ vec3 fab_gradient(vec3 p)
 }
 
 // Blinn-Phong with a headlight (L = V = towards the eye); two-sided; zero gradient -> unlit (ambient+diffuse).
-vec3 fab_shade(vec3 col, vec3 grad, vec3 view_world)
+// fab_light gives the lighting (A, B) with Phong(col) = col * A + B (FabSample.light: effects shade other colours
+// at the sample without recomputing it).
+vec2 fab_light(vec3 grad, vec3 view_world)
 {
   vec3 n = mat3(u_normal_matrix) * grad;
   float len2 = dot(n, n);
@@ -52,7 +54,13 @@ vec3 fab_shade(vec3 col, vec3 grad, vec3 view_world)
     ndl = abs(dot(n, view_world));
     spec = pow(ndl, u_light.w);
   }
-  return col * (u_light.x + u_light.y * ndl) + u_light.z * spec;
+  return vec2(u_light.x + u_light.y * ndl, u_light.z * spec);
+}
+
+vec3 fab_shade(vec3 col, vec3 grad, vec3 view_world)
+{
+  vec2 l = fab_light(grad, view_world);
+  return col * l.x + l.y;
 }
 
 #ifdef USE_LABELS
@@ -160,6 +168,7 @@ void main()
         s.grad = vec3(0.0);
         s.gw = 0.0;
         s.label = label;
+        s.light = vec2(1.0, 0.0);  // unshaded: Phong(col) = col
         float a = fab_opacity_correct(c.a, ray.oc);
         vec3 col = c.rgb;
 #  ifdef USE_SHADING
@@ -170,7 +179,8 @@ void main()
 #    else
         s.grad = fab_gradient(p);
 #    endif
-        col = fab_shade(col, s.grad, ray.view_world);
+        s.light = fab_light(s.grad, ray.view_world);
+        col = col * s.light.x + s.light.y;  // fab_shade(col, s.grad, ray.view_world)
 #  endif
         col = fab_hook_shade(col, s, ray);
         acc.rgb += (1.0 - acc.a) * a * col;

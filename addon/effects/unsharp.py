@@ -264,9 +264,8 @@ def _classify(item, v, labels):
     tfs, tfo = tf_mapping(vmin, vmax, item.window)
     c = lut_lookup(np.asarray(item.lut, np.float64), v * tfs + tfo)
     c[:, 3] = np.clip(c[:, 3] * item.opacity_scale, 0.0, 1.0)
-    if labels_mod.uses_color(item):
-        from ..render.reference_core import label_table
-        lc = labels_mod.reference_table_lookup(label_table(item), labels, labels_mod.ROW_COLOR)
+    if labels_mod.uses_color(item):  # the core rows of the label table are enough for the colour row
+        lc = labels_mod.reference_table_lookup(labels_mod.table(item, []), labels, labels_mod.ROW_COLOR)
         c[:, :3] = c[:, :3] * (1.0 - lc[:, 3:4]) + lc[:, :3] * lc[:, 3:4]
     return c, tfs
 

@@ -60,15 +60,42 @@ vec4 unsharp_classify(float v, FabSample s)
   return c;
 }
 
-/* Lab -> RGB, brought into the gamut at constant luminance: a negative component is removed by mixing, in linear
- * RGB, towards the grey of the same L (Y is linear in RGB, so L stays); no hue turns by clamping */
-vec3 unsharp_rgb(vec3 lab)
+/* Lab works here in g-space: L = 116 gy, a = 500 (gx - gy), b = 200 (gy - gz) with g = f - 4/29 of X/Xn, Y/Yn,
+ * Z/Zn (cielab.glsl), so k * [L, a, b] is k * g and (L, -a, -b) is (2 gy - gx, gy, 2 gy - gz): a luminance alone
+ * costs one cube root, and eqs. 4.4 / 4.5 scale g. */
+/* g(t) = cbrt(t) - 4/29 above (6/29)^3, t * 7.787 below (fab_lab_g), the cube root by two Halley steps from a
+ * bit-level guess (relative error < 1e-7, cheaper than pow on CPU rasterisers) */
+float unsharp_g(float t)
 {
-  vec3 rgb = fab_lab_to_rgb_unclamped(lab);
+  float x = max(t, FAB_LAB_T0);
+  float r = uintBitsToFloat(floatBitsToUint(x) / 3u + 709921077u);
+  float r3 = r * r * r;
+  r *= (r3 + 2.0 * x) / (2.0 * r3 + x);
+  r3 = r * r * r;
+  r *= (r3 + 2.0 * x) / (2.0 * r3 + x);
+  return t > FAB_LAB_T0 ? r - FAB_LAB_4_29 : t * FAB_LAB_LIN;
+}
+
+float unsharp_g_inv(float g)
+{
+  float u = g + FAB_LAB_4_29;
+  return g > FAB_LAB_G0 ? u * u * u : g * (1.0 / FAB_LAB_LIN);
+}
+
+float unsharp_gy(vec3 rgb)
+{
+  return unsharp_g((FAB_LAB_RGB_TO_XYZN * rgb).y);
+}
+
+/* RGB of g-space values, brought into the gamut at constant luminance: a negative component is removed by mixing,
+ * in linear RGB, towards the grey of the same L (Y is linear in RGB, so L stays); no hue turns by clamping */
+vec3 unsharp_rgb(vec3 g)
+{
+  vec3 rgb = FAB_LAB_XYZN_TO_RGB * vec3(unsharp_g_inv(g.x), unsharp_g_inv(g.y), unsharp_g_inv(g.z));
   float m = min(rgb.r, min(rgb.g, rgb.b));
   if (m < 0.0) {
-    float g = fab_lab_g_inv(lab.x / 116.0); /* the grey (g, g, g) with this L: Y / Yn = g */
-    rgb = vec3(g) + (g / (g - m)) * (rgb - vec3(g));
+    float grey = unsharp_g_inv(g.y); /* the grey (grey, grey, grey) with this L: Y / Yn = grey */
+    rgb = vec3(grey) + (grey / (grey - m)) * (rgb - vec3(grey));
   }
   return max(rgb, vec3(0.0));
 }
@@ -83,8 +110,8 @@ float unsharp_factor(float L, float Ls, float gamma)
 
 vec3 unsharp_shade(vec3 col, FabSample s, FabRay ray)
 {
-  vec3 lab = fab_rgb_to_lab(col);
-  float L = lab.x;
+  float gy = unsharp_gy(col);
+  float L = 116.0 * gy;
   if (!(L > UNSHARP_L_MIN)) {
     return col;
   }
@@ -93,18 +120,14 @@ vec3 unsharp_shade(vec3 col, FabSample s, FabRay ray)
 #else
   float v0 = texture(u_unsharp_lv0, (s.p + 0.5) * u_unsharp_l.xyz).r;
 #endif
+  vec4 c0 = unsharp_classify(v0, s);
   float kl = 1.0;
   float kd = 1.0;
   float w = 0.0;
 #ifdef UNSHARP_LIGHTEN
-  vec4 cl = unsharp_classify(v0, s);
-#  ifdef USE_SHADING
-  vec3 pl = fab_shade(cl.rgb, s.grad, ray.view_world); /* the Phong colour of the average, the sample's normal */
-#  else
-  vec3 pl = cl.rgb;
-#  endif
-  /* TF opacity 0 at the average: its colour means nothing; a darker one (air factor * L) stands in (4.2.1) */
-  float Ll = cl.a > 0.0 ? fab_rgb_to_lab(pl).x : u_unsharp_p.x * L;
+  /* the Phong colour of the average (the sample's normal and light: s.light); TF opacity 0 at the average: its
+   * colour means nothing, a darker one (air factor * L) stands in (4.2.1) */
+  float Ll = c0.a > 0.0 ? 116.0 * unsharp_gy(c0.rgb * s.light.x + s.light.y) : u_unsharp_p.x * L;
   kl = unsharp_factor(L, Ll, u_unsharp_l.w);
 #  ifdef UNSHARP_HARMONIZE
   float thr = max(u_unsharp_p.y, 1e-6);
@@ -113,25 +136,29 @@ vec3 unsharp_shade(vec3 col, FabSample s, FabRay ray)
 #endif
 #ifdef UNSHARP_DARKEN
 #  if defined(UNSHARP_TWO_LEVELS) && defined(UNSHARP_EXACT)
-  float vd = unsharp_box_mean(s.p, u_unsharp_p.w);
+  vec4 cd = unsharp_classify(unsharp_box_mean(s.p, u_unsharp_p.w), s);
 #  elif defined(UNSHARP_TWO_LEVELS)
-  float vd = texture(u_unsharp_lv1, (s.p + 0.5) * u_unsharp_d.xyz).r;
+  vec4 cd = unsharp_classify(texture(u_unsharp_lv1, (s.p + 0.5) * u_unsharp_d.xyz).r, s);
 #  else
-  float vd = v0;
+  vec4 cd = c0;
 #  endif
-  vec4 cd = unsharp_classify(vd, s);
-  /* TF opacity 0 at the average: an empty neighbourhood casts no shadow, no darkening */
-  float Ld = cd.a > 0.0 ? fab_rgb_to_lab(cd.rgb).x : L;
+  /* the unshaded TF colour of the average; TF opacity 0 there: an empty neighbourhood casts no shadow */
+  float Ld = cd.a > 0.0 ? 116.0 * unsharp_gy(cd.rgb) : L;
   kd = unsharp_factor(L, Ld, u_unsharp_d.w);
 #endif
-  vec3 hl = vec3(L, lab.yz * (1.0 - 2.0 * w)); /* the harmonic colour (L, -a, -b) where w = 1 */
   /* where the signal equals its smoothed version (k = 1) the Phong colour stays exactly as it was */
-  vec3 u = (kl == 1.0 && w == 0.0) ? col : unsharp_rgb(kl * hl);
+  if (kl == 1.0 && kd == 1.0 && w == 0.0) {
+    return col;
+  }
+  vec3 t = FAB_LAB_RGB_TO_XYZN * col;
+  vec3 g = vec3(unsharp_g(t.x), gy, unsharp_g(t.z));
+  g.xz = gy + (g.xz - gy) * (1.0 - 2.0 * w); /* the harmonic colour (L, -a, -b) where w = 1 */
+  vec3 u = (kl == 1.0 && w == 0.0) ? col : unsharp_rgb(kl * g);
 #if defined(UNSHARP_LIGHTEN) && defined(UNSHARP_DARKEN)
-  vec3 d = (kd == 1.0 && w == 0.0) ? col : unsharp_rgb(kd * hl);
+  vec3 d = (kd == 1.0 && w == 0.0) ? col : unsharp_rgb(kd * g);
   return 0.5 * (u + d); /* (4.6) */
 #elif defined(UNSHARP_DARKEN)
-  return (kd == 1.0) ? col : unsharp_rgb(kd * lab);
+  return unsharp_rgb(kd * g);
 #else
   return u;
 #endif
