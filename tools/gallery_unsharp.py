@@ -1,6 +1,6 @@
 """Gallery strips for volumetric unsharp masking (thesis ch. 4): Phong | lightening | darkening | both | harmonized,
-on the MNI ICBM152 2009a T1 template (tools/mni.py; the MRI_T1_HEAD preset adapted to the template's 0-255 range,
-which shows the cortex and its gyri) and on the CT torso phantom (samples/phantoms.torso).
+on the MNI ICBM152 2009a T1 template (tools/mni.py; the MRI_T1_HEAD preset's stops over the template's 0-255 range,
+colours at 70 %: the cortex and its gyri in mid-tones) and on the CT torso phantom (samples/phantoms.torso).
 
     FABRICA_ZIP=dist/fabrica-0.1.0.zip .venv/bin/python tools/gallery_unsharp.py [--res 512] [--torso 256]
 
@@ -25,8 +25,10 @@ FAB = H.FAB
 GALLERY = H.ROOT / "docs" / "gallery"
 OUT = H.ROOT / "out" / "gallery_unsharp"
 
-# the MRI_T1_HEAD preset's stops over the template's 0..255 (CSF and background clear, grey matter opaque)
+# the MRI_T1_HEAD preset's stops over the template's 0..255 (CSF and background clear, grey matter opaque), its
+# colours at 70 % so that the cortex sits in the mid-tones and lightening has room below white
 MNI_WINDOW = (0.0, 255.0)
+MNI_COLOUR_SCALE = 0.7
 # the demo's torso plate: contrast blood red, kidneys pink, bone ivory (window -200 .. 1200 HU)
 TORSO_RAMP = [
     (0.00, (0.0, 0.0, 0.0, 0.0)), (0.20, (0.6, 0.3, 0.25, 0.0)), (0.235, (0.85, 0.45, 0.40, 0.25)),
@@ -115,11 +117,11 @@ def main():
         obj, _w = FAB.addon.importer.import_volume(bpy.context, t1, modality="MR", preset="MRI_T1_HEAD",
                                                    name="MNI T1", directory=str(work))
         bpy.context.view_layer.update()  # matrix_world is stale until the depsgraph evaluates
-        fs = obj.data.fabrica
-        fs.window_center = 0.5 * (MNI_WINDOW[0] + MNI_WINDOW[1])
-        fs.window_width = MNI_WINDOW[1] - MNI_WINDOW[0]
+        stops = [(p, (r * MNI_COLOUR_SCALE, g * MNI_COLOUR_SCALE, b * MNI_COLOUR_SCALE, a))
+                 for p, (r, g, b, a) in FAB.addon.tf.PRESETS["MRI_T1_HEAD"][4]]
+        H.helpers.set_ramp(obj, stops, MNI_WINDOW)
         shape = tuple(int(v) for v in obj.data["fabrica_dims"])[::-1]
-        H.frame_camera(obj, shape, direction=(0.55, -0.35, 0.75), fill=1.15)  # from above, front left
+        H.frame_camera(obj, shape, direction=(0.55, -0.35, 0.75), fill=1.5)  # from above, front left
         scene_settings(a.res)
         shoot(obj, "mni", a.res)
     if "torso" in only:

@@ -21,6 +21,11 @@ a colour that leaves the gamut is brought back at constant L by mixing with the 
 clamping); k = 1 exactly -> the Phong colour itself (no Lab round trip: a constant volume renders exactly as
 plain Phong).
 
+Evaluation *Exact Box Mean* (``exact``): instead of the level read, the exact sliding k^3 box mean at the sample
+(``hierarchy.sliding_box_mean``) from the uint32 SAT of the 16-bit density (DSAT's table): 64 fetches per level,
+for the error-against-time comparison (tools/report_unsharp.py). The GLSL computes CIELab in g-space (k * Lab is
+k * g, see the shader); the reference below is written in Lab.
+
 Reference (numpy, ``reference_shade``): its own levels (``hierarchy.level_via_sat``: the exact uint32 SAT, 8
 lookups per block, a different algorithm from the GPU path's ``hierarchy.level``), rounded to float16 as stored,
 read with ``hierarchy.level_trilinear`` (exact weights), the LUT through ``sampling.lut_lookup``, Lab through
