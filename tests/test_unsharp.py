@@ -40,7 +40,7 @@ def with_unsharp(fab, desc, **kw):
 
 
 @pytest.mark.parametrize("mode,spv", [("lighten", 1.0), ("darken", 1.0), ("both", 1.0), ("harmonized", 1.0),
-                                      ("both", 1.7), ("both_same", 1.7), ("harmonized", 1.7), ("exact", 1.0),
+                                      ("both", 2.0), ("both_same", 1.7), ("harmonized", 1.7), ("exact", 1.0),
                                       ("exact_same", 1.7)])
 def test_matches_reference(fab, tmp_out, mode, spv):
     torso_scene(fab, tmp_out, spv=spv)
@@ -430,7 +430,7 @@ def test_working_colour_space(fab, tmp_out, space):
     assert np.abs(other - rgba).max() > 1e-3
 
 
-def test_mni_t1(fab, tmp_out):
+def test_mni_t1(fab, tmp_out, tmp_path):
     """The real MRI: the MNI ICBM152 T1 template (197 x 233 x 189, 1 mm) imported like a user would, the MRI T1
     preset over its 0..255 range, lightening 3 + darkening 2: GPU = reference, and the sulci get darker."""
     import sys
@@ -438,7 +438,7 @@ def test_mni_t1(fab, tmp_out):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
     import mni
     obj, _ = fab.addon.importer.import_volume(bpy.context, mni.mni_paths()["t1"], modality="MR",
-                                              preset="MRI_T1_HEAD", name="mni", directory=str(tmp_out))
+                                              preset="MRI_T1_HEAD", name="mni", directory=str(tmp_path))
     bpy.context.view_layer.update()
     fs = obj.data.fabrica
     fs.window_center, fs.window_width = 127.5, 255.0
