@@ -63,38 +63,19 @@ vec4 unsharp_classify(float v, FabSample s)
 /* Lab works here in g-space: L = 116 gy, a = 500 (gx - gy), b = 200 (gy - gz) with g = f - 4/29 of X/Xn, Y/Yn,
  * Z/Zn (cielab.glsl), so k * [L, a, b] is k * g and (L, -a, -b) is (2 gy - gx, gy, 2 gy - gz): a luminance alone
  * costs one cube root, and eqs. 4.4 / 4.5 scale g. */
-/* g(t) = cbrt(t) - 4/29 above (6/29)^3, t * 7.787 below (fab_lab_g), the cube root by two Halley steps from a
- * bit-level guess (relative error < 1e-7, cheaper than pow on CPU rasterisers) */
-float unsharp_g(float t)
-{
-  float x = max(t, FAB_LAB_T0);
-  float r = uintBitsToFloat(floatBitsToUint(x) / 3u + 709921077u);
-  float r3 = r * r * r;
-  r *= (r3 + 2.0 * x) / (2.0 * r3 + x);
-  r3 = r * r * r;
-  r *= (r3 + 2.0 * x) / (2.0 * r3 + x);
-  return t > FAB_LAB_T0 ? r - FAB_LAB_4_29 : t * FAB_LAB_LIN;
-}
-
-float unsharp_g_inv(float g)
-{
-  float u = g + FAB_LAB_4_29;
-  return g > FAB_LAB_G0 ? u * u * u : g * (1.0 / FAB_LAB_LIN);
-}
-
 float unsharp_gy(vec3 rgb)
 {
-  return unsharp_g((FAB_LAB_RGB_TO_XYZN * rgb).y);
+  return fab_lab_g((FAB_LAB_RGB_TO_XYZN * rgb).y);
 }
 
 /* RGB of g-space values, brought into the gamut at constant luminance: a negative component is removed by mixing,
  * in linear RGB, towards the grey of the same L (Y is linear in RGB, so L stays); no hue turns by clamping */
 vec3 unsharp_rgb(vec3 g)
 {
-  vec3 rgb = FAB_LAB_XYZN_TO_RGB * vec3(unsharp_g_inv(g.x), unsharp_g_inv(g.y), unsharp_g_inv(g.z));
+  vec3 rgb = FAB_LAB_XYZN_TO_RGB * vec3(fab_lab_g_inv(g.x), fab_lab_g_inv(g.y), fab_lab_g_inv(g.z));
   float m = min(rgb.r, min(rgb.g, rgb.b));
   if (m < 0.0) {
-    float grey = unsharp_g_inv(g.y); /* the grey (grey, grey, grey) with this L: Y / Yn = grey */
+    float grey = fab_lab_g_inv(g.y); /* the grey (grey, grey, grey) with this L: Y / Yn = grey */
     rgb = vec3(grey) + (grey / (grey - m)) * (rgb - vec3(grey));
   }
   return max(rgb, vec3(0.0));
@@ -151,7 +132,7 @@ vec3 unsharp_shade(vec3 col, FabSample s, FabRay ray)
     return col;
   }
   vec3 t = FAB_LAB_RGB_TO_XYZN * col;
-  vec3 g = vec3(unsharp_g(t.x), gy, unsharp_g(t.z));
+  vec3 g = vec3(fab_lab_g(t.x), gy, fab_lab_g(t.z));
   g.xz = gy + (g.xz - gy) * (1.0 - 2.0 * w); /* the harmonic colour (L, -a, -b) where w = 1 */
   vec3 u = (kl == 1.0 && w == 0.0) ? col : unsharp_rgb(kl * g);
 #if defined(UNSHARP_LIGHTEN) && defined(UNSHARP_DARKEN)

@@ -6,8 +6,7 @@
  *   FAB_LAB_WHITE        vec3  the reference white XYZ (not needed by the functions below)
  * Input RGB is scene linear (never view-transformed). Same formulas as colour.rgb_to_lab / lab_to_rgb:
  * g(t) = f(t) - 4/29, cube root above (6/29)^3, linear below (negative t too: pow never sees t <= 0), so
- * L = 116 g(Y/Yn) has no 116*4/29 - 16 cancellation near black. fab_lab_to_rgb clamps RGB >= 0
- * (fab_lab_to_rgb_unclamped does not).
+ * L = 116 g(Y/Yn) has no 116*4/29 - 16 cancellation near black. fab_lab_to_rgb clamps RGB >= 0.
  */
 #ifndef FAB_LAB_RGB_TO_XYZN
 #error "cielab.glsl needs the defines from addon/colour.py glsl_defines(space)"
@@ -36,16 +35,10 @@ vec3 fab_rgb_to_lab(vec3 rgb)
   return vec3(116.0 * g.y, 500.0 * (g.x - g.y), 200.0 * (g.y - g.z));
 }
 
-/* Lab -> RGB without the clamp (out-of-gamut colours have negative components; colour.lab_to_rgb(clamp=False)) */
-vec3 fab_lab_to_rgb_unclamped(vec3 lab)
+vec3 fab_lab_to_rgb(vec3 lab)
 {
   float gy = lab.x / 116.0;
   vec3 g = vec3(gy + lab.y / 500.0, gy, gy - lab.z / 200.0);
   vec3 t = vec3(fab_lab_g_inv(g.x), fab_lab_g_inv(g.y), fab_lab_g_inv(g.z));
-  return FAB_LAB_XYZN_TO_RGB * t;
-}
-
-vec3 fab_lab_to_rgb(vec3 lab)
-{
-  return max(fab_lab_to_rgb_unclamped(lab), vec3(0.0));
+  return max(FAB_LAB_XYZN_TO_RGB * t, vec3(0.0));
 }
