@@ -205,8 +205,11 @@ def sat_texture(item):
     entries, shared when DSAT runs per sample at 16 bits)."""
     from . import dsat, sat
     S = dsat.table(item, EXACT_BITS)
-    return gpu_util.texture(("dsat", item.key, EXACT_BITS), lambda: sat.upload_uint32_texture_gpu(S),
-                            depth=S.shape[0])
+
+    def make():
+        gpu_util.check_texture_size(S.shape, "the summed-area table of the exact box mean (one more voxel per axis)")
+        return sat.upload_uint32_texture_gpu(S)
+    return gpu_util.texture(("dsat", item.key, EXACT_BITS), make, depth=S.shape[0])
 
 
 def level_scale(item, k):
