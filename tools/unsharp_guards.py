@@ -19,11 +19,12 @@ MUT = [  # (guard, [(file, text, replacement)], pytest -k of the test that must 
                                    (P, "0.0, np.maximum(L, 100.0))", "0.0, 1e30)")], "white_is_never"),
     ("large strengths: gamut at constant L", [(G, "  if (m < 0.0) {", "  if (false) {"),
                                               (P, "    bad = m < 0\n", "    bad = m < -1e30\n")], "large_strengths"),
-    ("constant volume: k = 1 keeps the Phong colour", [(G, "(kl == 1.0 && w == 0.0) ? col : ", ""),
-                                                       (G, "(kd == 1.0 && w == 0.0) ? col : ", ""),
-                                                       (G, "(kd == 1.0) ? col : ", "")], "constant_volume"),
+    ("constant volume: k = 1 keeps the Phong colour", [(G, "  if (kl == 1.0 && kd == 1.0 && w == 0.0) {", "  if (false) {"),
+                                                       (G, "(kl == 1.0 && w == 0.0) ? col : ", ""),
+                                                       (G, "(kd == 1.0 && w == 0.0) ? col : ", "")], "constant_volume"),
     ("1-voxel-thick structures: zero-opacity substitution",
-     [(G, "cl.a > 0.0 ? fab_rgb_to_lab(pl).x : u_unsharp_p.x * L", "fab_rgb_to_lab(pl).x"),
+     [(G, "c0.a > 0.0 ? 116.0 * unsharp_gy(c0.rgb * s.light.x + s.light.y) : u_unsharp_p.x * L",
+       "116.0 * unsharp_gy(c0.rgb * s.light.x + s.light.y)"),
       (P, "np.where(c[:, 3] > 0, colour.rgb_to_lab(phong, space)[:, 0], plain[\"air\"] * L)",
        "colour.rgb_to_lab(phong, space)[:, 0]")], "one_voxel_thick"),
     ("level larger than an axis: ceil level shape in the uv scale",
@@ -45,7 +46,8 @@ for name, edits, test in MUT:
     ok = True
     for f, a, b in edits:
         if a not in cur[f]:
-            print("PATTERN MISSING", name, a[:40]); ok = False
+            print("PATTERN MISSING", name, a[:40])
+            ok = False
         cur[f] = cur[f].replace(a, b)
     for f, s in cur.items():
         open(f, "w").write(s)
