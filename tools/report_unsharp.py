@@ -132,7 +132,7 @@ def main():
     from samples import phantoms
     n = 96 if a.quick else 160
     size = 128 if a.quick else 256
-    rounds = 3 if a.quick else 5
+    rounds = 3 if a.quick else 7
     res = {"machine": H.machine_info(), "load_avg_at_start": os.getloadavg(), "rounds": rounds}
     work = Path(tempfile.mkdtemp(prefix="fabrica-report-unsharp-"))
     # ---- the torso CT phantom: errors at the shaded samples, build and frame times each way, one vs two levels
