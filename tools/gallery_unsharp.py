@@ -45,11 +45,14 @@ CONFIGS = {  # name -> unsharp settings (None: plain Phong)
 
 
 def apply(obj, cfg):
+    """Unsharp masking on ``obj`` with the settings ``cfg`` (None: off); levels may be given as ints."""
+    import bpy
     u = obj.data.fabrica.unsharp
     u.enabled = cfg is not None
     for k, v in (cfg or {}).items():
-        setattr(u, k, v)
+        setattr(u, k, str(v) if k.endswith("_level") else v)
     obj.data.update_tag()
+    bpy.context.view_layer.update()
 
 
 def strip(paths, out, height=256):
@@ -71,11 +74,9 @@ def strip(paths, out, height=256):
 
 
 def shoot(obj, name, res):
-    import bpy
     paths = []
     for c, cfg in CONFIGS.items():
         apply(obj, cfg)
-        bpy.context.view_layer.update()
         t, _te, rgba = H.render()
         p = OUT / f"{name}_{c}.png"
         H.save_png(rgba, p)

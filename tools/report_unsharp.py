@@ -22,6 +22,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import harness as H  # noqa: E402  (installs the extension, imports bpy)
 import numpy as np  # noqa: E402
+from gallery_unsharp import apply, fresh  # noqa: E402  (one set of scene helpers for the unsharp tools)
 
 FAB = H.FAB
 LEVELS = (2, 3, 4, 5, 6, 8, 16, 32)
@@ -29,22 +30,6 @@ LEVELS = (2, 3, 4, 5, 6, 8, 16, 32)
 
 def log(*a):
     print("[report unsharp]", *a, flush=True)
-
-
-def fresh():
-    import bpy
-    bpy.ops.wm.read_homefile(use_empty=True)
-    FAB.addon.render.derived.clear()
-
-
-def apply(obj, cfg):
-    import bpy
-    u = obj.data.fabrica.unsharp
-    u.enabled = cfg is not None
-    for k, v in (cfg or {}).items():
-        setattr(u, k, str(v) if k.endswith("_level") else v)
-    obj.data.update_tag()
-    bpy.context.view_layer.update()
 
 
 def shaded_samples(item, view, spv, ert=0.99):
@@ -124,6 +109,11 @@ def med_ms(ts):
     return float(np.median(ts)) * 1e3
 
 
+def paired(times, c, base="phong"):
+    """Median over rounds of t_c / t_base - 1 (the configurations of a round render back to back)."""
+    return float(np.median(np.asarray(times[c]) / np.asarray(times[base]))) - 1.0
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
@@ -158,10 +148,11 @@ def main():
                    "phong_again": None}
         times, imgs = frame_times(obj, configs, rounds)
         base = med_ms(times["phong"])
-        noise.append(abs(med_ms(times["phong_again"]) / base - 1.0))
+        noise.append(abs(paired(times, "phong_again")))
         ph = np.asarray(imgs["phong"], np.float64)[..., :3]
         lv, ex = (np.asarray(imgs[m], np.float64)[..., :3] for m in ("level", "exact"))
         frames[name] = {"phong_ms": base, "level_ms": med_ms(times["level"]), "exact_ms": med_ms(times["exact"]),
+                        "level_ratio": paired(times, "level"), "exact_ratio": paired(times, "exact"),
                         "noise": noise[-1], "vs_exact_rmse": float(np.sqrt(np.mean((lv - ex) ** 2))),
                         "vs_exact_max": float(np.abs(lv - ex).max()), "effect_mean": float(np.abs(lv - ph).mean())}
         H.save_png(imgs["level"], H.OUT / f"report_unsharp_level_{name}.png")
@@ -219,8 +210,8 @@ def markdown(res):
                  f"{a['level_build_s'] * 1e3:.1f} / {b['level_build_s'] * 1e3:.1f} ms | "
                  f"{a['sat_build_s'] * 1e3:.0f} / {b['sat_build_s'] * 1e3:.0f} ms | {a['level_bytes'] / 1024:.0f} KiB |")
     L += ["", f"Frame time each way (F12, torso, {t['image']}^2, lightening and darkening on level k, or 3 + 2; each row "
-          f"its own interleaved group of Phong, level, exact box mean, Phong again, {res.get('rounds', 5)} rounds, "
-          f"medians; noise = Phong again against Phong, median {t['noise']:.3f}); 'vs exact' = the picture with the "
+          f"its own interleaved group of Phong, level, exact box mean, Phong again, {res.get('rounds', 5)} rounds; "
+          f"ms: medians, %: median of the per-round ratios; noise = Phong again against Phong, median {t['noise']:.3f}); 'vs exact' = the picture with the "
           f"level against the picture with the exact box mean (linear RGB), 'effect' = the level's picture against Phong:",
           "", "| k | Phong ms | level: over Phong | exact: over Phong | noise | level vs exact RMSE | max | effect (mean abs) |",
           "|---|---|---|---|---|---|---|---|"]
@@ -228,8 +219,8 @@ def markdown(res):
         f = fr[k]
         name = "3 + 2 (two levels)" if k == "3_2" else k
         L.append(f"| {name} | {f['phong_ms']:.0f} | {f['level_ms'] - f['phong_ms']:+.0f} ms "
-                 f"({f['level_ms'] / f['phong_ms'] - 1:+.0%}) | {f['exact_ms'] - f['phong_ms']:+.0f} ms "
-                 f"({f['exact_ms'] / f['phong_ms'] - 1:+.0%}) | {f['noise']:.3f} | {f['vs_exact_rmse']:.4f} | "
+                 f"({f['level_ratio']:+.0%}) | {f['exact_ms'] - f['phong_ms']:+.0f} ms "
+                 f"({f['exact_ratio']:+.0%}) | {f['noise']:.3f} | {f['vs_exact_rmse']:.4f} | "
                  f"{f['vs_exact_max']:.3f} | {f['effect_mean']:.4f} |")
     L += ["", "One level against two: 'k = 2' / 'k = 3' rows (both effects on one level: one fetch per sample) against "
           "'3 + 2' (the defaults: two fetches). The exact box mean costs 64 table fetches per level and a 4-byte-per-voxel "

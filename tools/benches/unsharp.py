@@ -2,8 +2,9 @@
 
     unsharp_1level_overhead          F12 of lightening + darkening on ONE level (2) over plain Phong - 1
     unsharp_2level_overhead          F12 with two levels (the defaults: lightening 3, darkening 2) over Phong - 1
-    (each with ``<key>_noise``: plain Phong rendered again, interleaved, against itself; ``<key>_core``: the ray
-    march alone, gpu_raycast.render_item inside one GPU context, interleaved the same way)
+    (medians over >= 7 rounds of the per-round ratio: each round renders Phong, one level, two levels, Phong again
+    back to back; ``<key>_noise``: Phong again against Phong the same way; ``<key>_core``: the ray march alone,
+    gpu_raycast.render_item inside one GPU context, interleaved the same way)
     hierarchy_build_over_import_512  building the levels the default settings use (3 and 2, numpy, exact block
                                      means, float16 as uploaded) for a 512^3 int16 CT / that scan's import time
                                      through addon.importer.import_volume (read NIfTI, write VDB, make the object)
@@ -69,6 +70,12 @@ def med(ts):
     return float(np.median(ts))
 
 
+def paired(times, c, base="phong"):
+    """The median over rounds of t_c / t_base - 1: each round renders every configuration back to back, so a load
+    that drifts between rounds (a shared machine) cancels in the per-round ratio."""
+    return float(np.median(np.asarray(times[c]) / np.asarray(times[base]))) - 1.0
+
+
 # ----------------------------------------------------------------------------------------------- frame cost
 def bench_overhead(res, meta, quick):
     import bpy
@@ -113,14 +120,12 @@ def bench_overhead(res, meta, quick):
                 out[c].append(time.perf_counter() - t0)
         return out
     cores = H.in_gpu_context(core)
-    base, again = med(f12["phong"]), med(f12["phong_again"])
-    noise = abs(again / base - 1.0)
-    cbase, cagain = med(cores["phong"]), med(cores["phong_again"])
+    noise = abs(paired(f12, "phong_again"))
     for key, c in (("unsharp_1level_overhead", "one_level"), ("unsharp_2level_overhead", "two_levels")):
-        res[key] = med(f12[c]) / base - 1.0
+        res[key] = paired(f12, c)
         res[key + "_noise"] = noise
-        res[key + "_core"] = med(cores[c]) / cbase - 1.0
-        res[key + "_core_noise"] = abs(cagain / cbase - 1.0)
+        res[key + "_core"] = paired(cores, c)
+        res[key + "_core_noise"] = abs(paired(cores, "phong_again"))
     for c in CONFIGS:
         res[f"unsharp_{c}_f12_ms"] = med(f12[c]) * 1e3
         res[f"unsharp_{c}_core_ms"] = med(cores[c]) * 1e3
