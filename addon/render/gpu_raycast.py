@@ -174,7 +174,7 @@ def variant_defines(item, settings):
     if item.mode != "DVR":
         d.update(modes.defines(item, settings))
     for eff, st in parts(item):
-        d.update(eff.defines(st))
+        d.update(effects.defines_for(eff, st, settings))  # (settings: effects whose GLSL follows a render setting)
         if hasattr(eff, "item_defines"):  # defines that depend on the volume as well (e.g. its size)
             d.update(eff.item_defines(item, st))
     lazy = not needs_labels(item, settings) and needs_lazy_labels(item)
