@@ -24,6 +24,9 @@ test: build
 
 demo: build
 	FABRICA_ZIP=$(ZIP) $(PY) tools/demo.py
+	FABRICA_ZIP=$(ZIP) $(PY) tools/gallery_xsection.py
+	FABRICA_ZIP=$(ZIP) $(PY) tools/gallery_unsharp.py
+	FABRICA_ZIP=$(ZIP) $(PY) tools/gallery_meshes.py
 
 bench: build
 	$(PY) -m pip install -q -r requirements-bench.txt

@@ -40,7 +40,8 @@ PRESETS = {
         (0.85, (0.95, 0.90, 0.80, 0.9)),
         (1.00, (1.00, 1.00, 0.95, 1.0)),
     ]),
-    "MRI_T1_HEAD": ("MRI T1 Head", "Grey/white matter of a T1 head, scalp faint", 500.0, 1000.0, [
+    # MR intensities have no physical unit: the window spans the scan's own range (None), the stops do the rest
+    "MRI_T1_HEAD": ("MRI T1 Head", "Grey/white matter of a T1 head, scalp faint; window over the scan's range", None, None, [
         (0.00, (0.0, 0.0, 0.0, 0.0)),
         (0.20, (0.45, 0.30, 0.25, 0.0)),
         (0.35, (0.70, 0.55, 0.50, 0.05)),

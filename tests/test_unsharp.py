@@ -482,3 +482,25 @@ def test_exact_box_mean_is_close_to_the_levels(fab, tmp_out):
     print(f"level vs exact: mean {d.mean() * 255:.2f}/255, p99 {np.percentile(d, 99) * 255:.1f}/255; "
           f"the effect: mean {effect.mean() * 255:.2f}/255")
     assert d.mean() < 0.5 * effect.mean()  # measured 0.34 (torso 40, level 3 + 2, 96^2)
+
+
+@pytest.mark.parametrize("k", [2, 3, 5])
+def test_levels_from_slabs_equal_the_whole_volume_level(fab, k):
+    """derived.hierarchy_level quantises k slices at a time (no unorm16 copy of the volume): bit-equal to the level
+    of the whole quantised volume, with partial blocks on every axis (shape not a multiple of k), and equal to it
+    when the reference's unorm16 copy is already cached."""
+    R = fab.addon.render
+    H = fab.addon.hierarchy
+    rng = np.random.default_rng(k)
+    a = (rng.normal(size=(13, 7, 11)) * 300.0 + 40.0).astype(np.float32)
+    a[0, 0, 0], a[-1, -1, -1] = -1000.0, 3000.0
+    item = R.desc.VolumeItem(key=("slabs", k), array=a, index_to_world=np.eye(4), lut=np.zeros((2, 4)),
+                             window=(0.0, 1.0))
+    R.derived.clear()
+    got = R.derived.hierarchy_level(item, k)
+    whole = H.level(R.desc.quantize_unorm16(a, -1000.0, 3000.0), k) / np.float32(65535.0)
+    assert got.shape == H.level_shape(a.shape, k) and got.dtype == np.float16
+    assert np.array_equal(got, whole.astype(np.float16))
+    R.derived.clear()
+    R.derived.density_unorm16(item)
+    assert np.array_equal(R.derived.hierarchy_level(item, k), got)

@@ -84,6 +84,7 @@ def strip(paths, out, height=256):
 
 def main():
     fab = install()
+    import mni  # tools/mni.py: fetches the template into out/data/mni/ on a fresh machine
     from samples import generate
     sample_dir = os.path.join(OUT, "samples")
     t0 = time.perf_counter()
@@ -107,7 +108,7 @@ def main():
     spec = [  # (file, labels, modality, preset, name)
         ("shepp_logan.nii.gz", None, "CT", "CT_SKIN_BONE", "CT Head Phantom"),
         ("torso.nii.gz", "torso_labels.nii.gz", "CT", "CT_BONE", "Torso"),
-        ("mri_head.nii.gz", None, "MR", "MRI_T1_HEAD", "MRI Head"),
+        (mni.mni_paths()["t1"], None, "MR", "MRI_T1_HEAD", "MRI Head"),  # the real MNI ICBM152 T1 (absolute path)
         ("vessels.nii.gz", None, "CT", "CT_ANGIO", "Vessels"),
     ]
     objs = {}
@@ -171,7 +172,7 @@ def main():
     strips = {
         "dvr": [shot("ct_head_phantom", head, lambda fs: set_ramp(head, *head_ramp[1:]),
                      direction=(0.35, 1.0, -0.25)),
-                shot("torso", torso, direction=TORSO_DIR), shot("mri_head", mri, direction=(-0.45, -1.0, 0.2))],
+                shot("torso", torso, direction=TORSO_DIR), shot("mri_head", mri, direction=(0.55, -0.35, 0.75))],
         # the MIP family reads the window as grey levels: 100 .. 500 HU puts the 40 HU background at black
         "mip_family": [shot("vessels_mip", vessels, mode("MIP", **MIPW)),
                        shot("vessels_demip", vessels, mode("DEMIP", **MIPW)),

@@ -90,9 +90,20 @@ def hierarchy_level(item, k):
     from .. import hierarchy
 
     def build():
-        lv = hierarchy.level(density_unorm16(item), k)  # float32 in unorm16 units (exact mean, rounded once)
-        np.divide(lv, np.float32(65535.0), out=lv)
-        return lv.astype(np.float16)
+        k_ = int(k)
+        q = _cache.get(("unorm16", item.key))  # the reference's copy, when it exists
+        nz = item.array.shape[0]
+        out = np.empty(hierarchy.level_shape(item.array.shape, k_), np.float16)
+        if q is None:
+            vmin, vmax = value_range(item)
+        # one slab of k slices at a time: a level block never straddles two slabs, so the values equal the level
+        # of the whole unorm16 volume, without its copy (256 MiB at 512^3; the renderer quantises on the GPU)
+        for b, z in enumerate(range(0, nz, k_)):
+            slab = q[z:z + k_] if q is not None else quantize_unorm16(item.array[z:z + k_], vmin, vmax)
+            lv = hierarchy.level(slab, k_)  # float32 in unorm16 units (exact mean, rounded once)
+            np.divide(lv, np.float32(65535.0), out=lv)
+            out[b:b + 1] = lv
+        return out
     return cached(("level", item.key, int(k)), build)
 
 

@@ -181,7 +181,7 @@ def bench_build(res, meta, quick):
     path = work / "ct.nii"
     write_nifti(path, arr)
     del arr
-    imports, builds, unorm, per_level = [], [], [], {}
+    imports, builds, per_level = [], [], {}
     ks = U.levels_used(U.DEFAULTS)
     for r in range(reps):
         fresh()
@@ -192,9 +192,8 @@ def bench_build(res, meta, quick):
         va = FAB.addon.readback.read_cached(FAB.addon.readback.vdb_path(obj.data))  # what the renderer reads
         item = FAB.addon.render.desc.VolumeItem(key=("bench_hier", r), array=va.array, index_to_world=np.eye(4),
                                                 lut=np.zeros((2, 4)), window=(0.0, 1.0))
-        t0 = time.perf_counter()
-        D.density_unorm16(item)  # the density texture's data: built for every render anyway, not counted
-        unorm.append(time.perf_counter() - t0)
+        # no density_unorm16 first: the renderer quantises on the GPU, so the levels quantise their own slabs and
+        # that time is part of the build
         t0 = time.perf_counter()
         for k in ks:
             t1 = time.perf_counter()
@@ -209,12 +208,11 @@ def bench_build(res, meta, quick):
     res[f"import_s_{n}"] = med(imports)
     res["hierarchy_build_over_import_512" if n == 512 else f"hierarchy_build_over_import_{n}"] = \
         med(builds) / med(imports)
-    res[f"unorm16_s_{n}"] = med(unorm)
     vol_bytes = math.prod(shape) * 2
     res["hierarchy_23_memory_fraction"] = (lv_bytes[2] + lv_bytes[3]) / vol_bytes
     meta["hierarchy_build"] = {"volume": f"{n}^3 int16 CT (Shepp-Logan 256^3 upsampled + 8 HU noise), NIfTI",
                                "levels": ks, "reps": reps, "import_s": imports, "build_s": builds,
-                               "per_level_s": {str(k): v for k, v in per_level.items()}, "unorm16_s": unorm,
+                               "per_level_s": {str(k): v for k, v in per_level.items()},
                                "import_timings_last": dict(FAB.addon.importer.timings),
                                "levels_23_bytes": lv_bytes, "volume_int16_bytes": vol_bytes}
     log(f"{n}^3: import {med(imports):.2f} s, levels {ks} {med(builds):.3f} s "
@@ -265,8 +263,8 @@ def docs(res, meta):
               f"{g('unsharp_1level_overhead_core_noise', float('nan')):.3f}).",
               f"- Hierarchy build: {hb.get('volume', '?')}; levels {hb.get('levels', '?')} (the defaults) in "
               f"{g('hierarchy_build_s_512', float('nan')):.3f} s against an import of "
-              f"{g('import_s_512', float('nan')):.2f} s (median of {hb.get('reps', '?')}); the unorm16 density "
-              f"that every render needs anyway took {g('unorm16_s_512', float('nan')):.3f} s more (not counted).",
+              f"{g('import_s_512', float('nan')):.2f} s (median of {hb.get('reps', '?')}), the 16-bit "
+              f"quantisation of each slab included (the renderer quantises its own copy on the GPU).",
               "- Memory: levels 2 + 3 as uploaded (R16F) over the int16 volume; as float32 they would be twice that.",
               ""]
     return lines
