@@ -4,6 +4,8 @@ implementor. Registered at run time with ``effects.register`` (tests/test_core.p
 - TINT: a second shade effect (after DSAT in the chain): col * tint.rgb + tint.w * v.
 - CUTTER (every mode): interval (keep p.x <= cut), visible (skip a sphere), composited (count the samples) and
   end (mix the colour with its own bgr by a fixed weight, then darken by the sample count).
+- SLAB (every mode): a second implementor of interval (keep p.y >= floor), visible (skip a second sphere),
+  composited (sum the opacities) and end (darken by that sum), so every ray chain has two links with CUTTER.
 - PAPER (scene scope): background (a smooth premultiplied pattern under the picture).
 - GAIN (scene scope): a screen-space post pass (C.rgb * g + b * C.a).
 """
@@ -122,6 +124,90 @@ CUTTER = _module(
     reference_end=_cutter_end)
 
 
+# ------------------------------------------------------------------------------------------------ SLAB
+SLAB_GLSL = """
+float slab_a = 0.0;
+
+void slab_interval(FabRay ray, inout float t0, inout float t1)
+{
+  /* keep the part of the ray with p.y >= u_slab.x (index space) */
+  float oy = ray.o.y, dy = ray.dir.y;
+  if (abs(dy) > 1e-12) {
+    float tc = (u_slab.x - oy) / dy;
+    if (dy > 0.0) {
+      t0 = max(t0, tc);
+    } else {
+      t1 = min(t1, tc);
+    }
+  } else if (oy < u_slab.x) {
+    t1 = t0 - 1.0;
+  }
+}
+
+bool slab_visible(FabRay ray, vec3 p, float t, int label)
+{
+  vec3 d = p - u_slab_hole.xyz;
+  return dot(d, d) >= u_slab_hole.w * u_slab_hole.w;
+}
+
+void slab_composited(FabSample s, float a, vec4 acc, FabRay ray)
+{
+  slab_a += a;
+}
+
+void slab_end(FabRay ray, inout vec4 acc, inout float depth)
+{
+  acc.rgb = acc.rgb / (1.0 + 0.05 * slab_a) + vec3(0.02, 0.0, 0.04) * acc.a;
+}
+"""
+
+
+def _slab_bind(shader, item, plain, view):
+    shader.uniform_float("u_slab", (float(plain["floor"]), 0.0, 0.0, 0.0))
+    shader.uniform_float("u_slab_hole", tuple(float(x) for x in plain["hole"]))
+
+
+def _slab_interval(item, plain, rays, t0, t1):
+    fl = float(plain["floor"])
+    oy, dy = rays.o[..., 1], rays.dirn[..., 1]
+    big = np.abs(dy) > 1e-12
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tc = (fl - oy) / np.where(big, dy, 1.0)
+    t0 = np.where(big & (dy > 0), np.maximum(t0, tc), t0)
+    t1 = np.where(big & (dy < 0), np.minimum(t1, tc), t1)
+    t1 = np.where(~big & (oy < fl), t0 - 1.0, t1)
+    return t0, t1
+
+
+def _slab_visible(item, plain, rays, ii, p, t, label):
+    h = np.asarray(plain["hole"], np.float64)
+    return np.sum((p - h[:3]) ** 2, axis=-1) >= h[3] ** 2
+
+
+def _slab_begin(item, plain, settings, rays):
+    return {"a": np.zeros(rays.t0.shape)}
+
+
+def _slab_composited(state, s, a, acc):
+    np.add.at(state["a"], s.pixel, a)
+
+
+def _slab_end(state, rays, acc, depth):
+    A = acc[..., 3].copy()
+    acc[..., :3] = acc[..., :3] / (1.0 + 0.05 * state["a"])[..., None] + np.array([0.02, 0.0, 0.04]) * A[..., None]
+    return {}
+
+
+SLAB = _module(
+    "slab", SCOPE="volume", DEFINE="USE_TEST_SLAB", MODES=MODES_ALL,
+    HOOKS={"interval": "slab_interval", "visible": "slab_visible", "composited": "slab_composited",
+           "end": "slab_end"},
+    PUSH=[("VEC4", "u_slab"), ("VEC4", "u_slab_hole")], GLSL=SLAB_GLSL,
+    defines=lambda plain: {"USE_TEST_SLAB": "1"}, bind=_slab_bind, reference_interval=_slab_interval,
+    reference_visible=_slab_visible, reference_begin=_slab_begin, reference_composited=_slab_composited,
+    reference_end=_slab_end)
+
+
 # ----------------------------------------------------------------------------------------------- PAPER
 PAPER_GLSL = """
 vec4 paper_background(vec2 px, vec4 bg)
@@ -180,4 +266,4 @@ def _gain_ref(frame, plain):
 
 GAIN = _module("gain", SCOPE="scene", post_gpu=_gain_gpu, post_reference=_gain_ref)
 
-ALL = (TINT, CUTTER, PAPER, GAIN)
+ALL = (TINT, CUTTER, SLAB, PAPER, GAIN)

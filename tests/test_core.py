@@ -19,7 +19,7 @@ CT_WINDOW = (-1000.0, 1500.0)
 
 @pytest.fixture
 def dummies(fab):
-    """The test effects registered after the real ones (chain order: dsat, vom, tint, cutter, paper, gain)."""
+    """The test effects registered after the real ones (chain order: the real ones, then tint, cutter, slab, paper, gain)."""
     DE.FAB = fab
     for m in DE.ALL:
         fab.addon.effects.register(m)
@@ -61,6 +61,9 @@ def _configure(fab, desc, names, mode="DVR"):
     if "cutter" in names:
         fx["cutter"] = {"cut": 0.62 * nx, "hole": (0.4 * nx, 0.35 * item.array.shape[1], 0.5 * item.array.shape[0],
                                                     0.22 * nx)}
+    if "slab" in names:
+        ny = item.array.shape[1]
+        fx["slab"] = {"floor": 0.3 * ny, "hole": (0.62 * nx, 0.6 * ny, 0.45 * item.array.shape[0], 0.2 * nx)}
     desc.effects = {}
     if "vom" in names:
         fx["vom"] = desc.effects["vom"] = _vom_plain(fab)
@@ -118,6 +121,20 @@ def test_two_shade_effects_chain_in_registry_order(fab, tmp_out, dummies):
         E.unregister(DE.TINT)
         E.register(DE.TINT)
     assert np.abs(a - b).max() > 0.01
+
+
+@pytest.mark.parametrize("mode", ["DVR", "MIP"])
+def test_every_ray_hook_chains_two_implementors(fab, tmp_out, dummies, mode):
+    """interval, visible, composited and end with two implementors each (cutter, slab): the GPU chains and the
+    reference's walk agree, and each link acts (the picture differs from either effect alone). Catches a chain
+    that calls one link only or joins the visibility tests with 'or'."""
+    torso_scene(fab, tmp_out)
+    both = _configure(fab, desc_from_scene(fab), ("cutter", "slab"), mode=mode)
+    rgba, _ = gpu_frame(fab, both)
+    compare_covered(fab, rgba, both, min_cover=0.2, mean=3e-5, mx=2e-2, label=f"cutter+slab {mode}")
+    for one in ("cutter", "slab"):
+        alone, _ = gpu_frame(fab, _configure(fab, desc_from_scene(fab), (one,), mode=mode))
+        assert np.abs(rgba - alone).max() > 0.05, one
 
 
 @pytest.mark.parametrize("mode", ["MIP", "MINIP", "LMIP", "MIDA", "DEMIP", "DEMIP_SPHERE"])

@@ -172,7 +172,7 @@ def main():
     strips = {
         "dvr": [shot("ct_head_phantom", head, lambda fs: set_ramp(head, *head_ramp[1:]),
                      direction=(0.35, 1.0, -0.25)),
-                shot("torso", torso, direction=TORSO_DIR), shot("mri_head", mri, direction=(0.55, -0.35, 0.75))],
+                shot("torso", torso, direction=TORSO_DIR), shot("mri_head", mri, direction=(-0.55, 0.35, -0.75))],
         # the MIP family reads the window as grey levels: 100 .. 500 HU puts the 40 HU background at black
         "mip_family": [shot("vessels_mip", vessels, mode("MIP", **MIPW)),
                        shot("vessels_demip", vessels, mode("DEMIP", **MIPW)),
