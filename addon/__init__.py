@@ -1,7 +1,7 @@
 """Fabrica core: data model, readers, VDB I/O, render engine, effects. Registered by the package root."""
-from . import colour, hierarchy, props, region_grow, render  # noqa: F401 (numerics are public submodules)
+from . import caches, colour, hierarchy, props, region_grow, render  # noqa: F401 (numerics are public submodules)
 
-_modules = (props, render)
+_modules = (props, render, caches)  # caches: the preferences and the clean-on-save handler
 
 
 def register():

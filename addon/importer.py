@@ -3,18 +3,26 @@
 ``import_volume(...)`` reads the file (addon/readers), writes the .vdb cache, then creates the Volume datablock,
 object and TF material. Any failure removes everything it created (datablocks and the cache file) and raises a
 FabricaError with the reason; nothing half-made stays behind.
+
+Caches: the .vdb's name is a hash of the source (absolute path, modification time, size; the label file's too)
+and of every option that changes its content, so importing the same source with the same options again reuses
+the file (read back instead of re-read and re-written). The import's options are kept on the datablock
+(``fabrica_import``), so ``reimport`` can rebuild a missing cache from the source and point the datablock at it,
+keeping the user's TF, window and settings. Unused caches are removed by addon/caches.clean.
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
+import json
 import os
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import readback, readers, tf, vdb_io
+from . import caches, readback, readers, tf, vdb_io
 from .errors import FabricaError
 
 DEFAULT_SCALE = 0.01  # Blender units per millimetre: a 200 mm head is 2 units, like the default cube
@@ -25,23 +33,54 @@ def _package():
     return __package__.rsplit(".", 1)[0]
 
 
-def cache_dir():
-    """Beside the .blend when it is saved (//fabrica_cache), else the extension's user folder."""
+def user_cache_dir():
+    """The extension's user folder for caches (shared by every unsaved file of this user)."""
     import bpy
-    if bpy.data.filepath:
-        return os.path.join(os.path.dirname(bpy.path.abspath(bpy.data.filepath)), "fabrica_cache")
     try:
         return bpy.utils.extension_path_user(_package(), path="cache", create=True)
     except (ValueError, TypeError, RuntimeError):  # running from a source checkout, not installed
         return os.path.join(tempfile.gettempdir(), "fabrica_cache")
 
 
+def cache_dir():
+    """Beside the .blend when it is saved (//fabrica_cache), else the extension's user folder."""
+    import bpy
+    if bpy.data.filepath:
+        return os.path.join(os.path.dirname(bpy.path.abspath(bpy.data.filepath)), "fabrica_cache")
+    return user_cache_dir()
+
+
+def _stat(path):
+    try:
+        st = os.stat(path)
+    except (OSError, TypeError):
+        return None
+    if os.path.isdir(path):  # a DICOM / TIFF folder: its files' names, sizes and times
+        try:
+            ents = sorted((e.name, e.stat().st_mtime_ns, e.stat().st_size) for e in os.scandir(path) if e.is_file())
+        except OSError:
+            ents = []
+        return hashlib.sha1(repr(ents).encode()).hexdigest()
+    return (st.st_mtime_ns, st.st_size)
+
+
 def _cache_name(path, name, opts):
-    st = os.stat(path) if os.path.exists(path) else None
-    h = hashlib.sha1(repr((os.path.abspath(path), st and st.st_mtime_ns, st and st.st_size,
-                           sorted(opts.items()))).encode()).hexdigest()[:10]
+    """``<name>-<hash>.vdb``: the hash of the source's identity and every option that changes the content."""
+    lab = opts.get("labels")
+    key = (os.path.abspath(path), _stat(path), lab and os.path.abspath(lab), lab and _stat(lab),
+           sorted((k, repr(v)) for k, v in opts.items()), vdb_io.FORMAT_VERSION)
+    h = hashlib.sha1(repr(key).encode()).hexdigest()[:12]
     safe = "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in name)[:48]
     return f"{safe}-{h}.vdb"
+
+
+def _options(path, fmt, series_uid, frame, raw, spacing, labels_path, name, modality):
+    """The import's options as plain JSON-able values (stored on the datablock for a re-import)."""
+    return {"path": os.path.abspath(path), "fmt": fmt, "series_uid": series_uid, "frame": frame,
+            "raw": dataclasses.asdict(raw) if raw is not None else None,
+            "spacing": list(spacing) if spacing is not None else None,
+            "labels_path": os.path.abspath(labels_path) if labels_path else None, "name": name,
+            "modality": modality}
 
 
 def frame_camera(context, obj, direction=(0.3, 1.0, -0.2), distance=2.6):
@@ -100,6 +139,8 @@ class Prepared:
     labels_ids: object      # the label ids present (for the label list), or None
     warnings: list
     seconds: dict
+    reused: bool = False    # the .vdb existed (same source, same options): not written, never removed on failure
+    options: dict = field(default_factory=dict)  # the import's options (``fabrica_import`` on the datablock)
 
 
 def _note(progress, fraction, text):
@@ -107,15 +148,39 @@ def _note(progress, fraction, text):
         progress(float(fraction), text)
 
 
+def _discard(vdb_file):
+    readback.forget(vdb_file)
+    caches.pending.discard(vdb_file)
+    caches.written.discard(vdb_file)
+    try:
+        if os.path.exists(vdb_file):
+            os.unlink(vdb_file)
+    except OSError:  # never let the clean-up hide the real error
+        pass
+
+
+def _reuse(vdb_file, name, opts, t0):
+    """A Prepared from an existing cache of the same source and options (None if it cannot be read)."""
+    if not os.path.isfile(vdb_file):
+        return None
+    try:
+        va = readback.read_cached(vdb_file)
+    except Exception:  # noqa: BLE001 - a damaged or foreign file: write it again
+        return None
+    if not va.meta or "value_min" not in va.meta or va.meta.get("foreign"):
+        return None
+    ids = None
+    if va.labels is not None and va.labels.size:
+        ids = np.nonzero(np.bincount(va.labels.ravel().astype(np.int64), minlength=1))[0]
+    warnings = list(vdb_io.read_warnings(vdb_file))
+    return Prepared(name, vdb_file, dict(va.meta), va.labels is not None, ids, warnings,
+                    {"read": 0.0, "reuse_vdb": time.perf_counter() - t0}, reused=True, options=opts)
+
+
 def _check(cancelled, vdb_file=None):
     if cancelled is not None and cancelled():
         if vdb_file:
-            readback.forget(vdb_file)
-            if os.path.exists(vdb_file):
-                try:
-                    os.unlink(vdb_file)
-                except OSError:
-                    pass
+            _discard(vdb_file)
         raise ImportCancelled("import cancelled: nothing was created")
 
 
@@ -123,8 +188,32 @@ def prepare(path, *, directory, fmt=None, series_uid=None, frame=None, raw=None,
             name=None, modality=None, progress=None, cancelled=None) -> Prepared:
     """Read the scan (and labels), write its .vdb into ``directory`` and seed the read-back cache. No bpy: it may
     run in a worker thread. ``progress(fraction, text)`` is told of each step; ``cancelled()`` is polled between
-    steps (a cancel after the write removes the file). Raises FabricaError / ImportCancelled, leaving no file."""
+    steps (a cancel after the write removes the file). Raises FabricaError / ImportCancelled, leaving no file.
+    The same source with the same options reuses its existing .vdb (``Prepared.reused``)."""
     t0 = time.perf_counter()
+    name = name or default_name(path)
+    opts = _options(path, fmt, series_uid, frame, raw, spacing, labels_path, name, modality)
+    vdb_file = os.path.join(directory, _cache_name(path, name, {
+        "fmt": fmt, "series": series_uid, "frame": frame, "labels": labels_path, "raw": opts["raw"],
+        "spacing": opts["spacing"], "modality": modality}))
+    caches.pending.add(vdb_file)  # an import owns it until create attaches it: never cleaned meanwhile
+    try:
+        _note(progress, 0.0, f"Looking for a cache of {os.path.basename(os.path.normpath(path))}")
+        prep = _reuse(vdb_file, name, opts, t0)
+        if prep is not None:
+            _check(cancelled)
+            _note(progress, 0.95, "Creating the volume object (the cache of this source was reused)")
+            return prep
+        return _prepare(path, vdb_file, opts, t0, fmt=fmt, series_uid=series_uid, frame=frame, raw=raw,
+                        spacing=spacing, labels_path=labels_path, name=name, modality=modality,
+                        progress=progress, cancelled=cancelled)
+    except BaseException:
+        caches.pending.discard(vdb_file)
+        raise
+
+
+def _prepare(path, vdb_file, opts, t0, *, fmt, series_uid, frame, raw, spacing, labels_path, name, modality,
+             progress, cancelled):
     kw = {}
     if spacing is not None:
         kw["spacing"] = spacing
@@ -151,29 +240,22 @@ def prepare(path, *, directory, fmt=None, series_uid=None, frame=None, raw=None,
                                f"{int(lab.max())})")
         ids = np.nonzero(np.bincount(lab.ravel().astype(np.int64), minlength=1))[0] if lab.size else None
     t1 = time.perf_counter()
-    name = name or default_name(path)
-    vdb_file = os.path.join(directory, _cache_name(path, name, {"fmt": fmt, "series": series_uid, "frame": frame,
-                                                                "labels": labels_path, "t": time.time_ns()}))
     vox = int(np.prod(vol.array.shape))
     _note(progress, 0.4, f"Writing the OpenVDB cache ({vox / 1e6:.0f} M voxels)")
     try:
         dens, labels_written = vdb_io.write_vdb(vdb_file, vol, labels)
+        caches.written.add(vdb_file)  # this session's file: clean may remove it once nothing uses it
         # the first render needs no read-back: the cache holds what the file holds
         readback.seed(vdb_file, dens, vol.affine, vol.meta, labels_written)
         del dens, labels_written
     except BaseException:
-        readback.forget(vdb_file)
-        if os.path.exists(vdb_file):
-            try:
-                os.unlink(vdb_file)
-            except OSError:  # never let the clean-up hide the real error
-                pass
+        _discard(vdb_file)
         raise
     _check(cancelled, vdb_file)
     t2 = time.perf_counter()
     _note(progress, 0.95, "Creating the volume object")
     prep = Prepared(name, vdb_file, dict(vol.meta), labels is not None, ids, list(vol.warnings),
-                    {"read": t1 - t0, "write_vdb": t2 - t1})
+                    {"read": t1 - t0, "write_vdb": t2 - t1}, options=opts)
     del vol, labels
     from . import memory
     memory.trim()  # the reader's array and OpenVDB's grid were freed: give their pages back
@@ -202,6 +284,8 @@ def create(context, prep: Prepared, *, scale=DEFAULT_SCALE, preset="AUTO", colle
         vd["fabrica_dims"] = [int(v) for v in meta["dims"]]
         vd["fabrica_spacing"] = [float(v) for v in meta["spacing"]]
         vd["fabrica_has_labels"] = prep.has_labels
+        if prep.options:
+            vd["fabrica_import"] = json.dumps(prep.options)  # for a re-import (a missing cache)
         obj = bpy.data.objects.new(name, vd)
         created.insert(0, obj)
         for k in ("modality", "units", "source"):
@@ -228,13 +312,13 @@ def create(context, prep: Prepared, *, scale=DEFAULT_SCALE, preset="AUTO", colle
                     bpy.data.materials.remove(idb)
             except ReferenceError:
                 pass
-        readback.forget(vdb_file)
-        try:
-            if os.path.exists(vdb_file):
-                os.unlink(vdb_file)
-        except OSError:  # never let the clean-up hide the real error
-            pass
+        if prep.reused:  # another datablock may use it: keep the file
+            caches.pending.discard(vdb_file)
+        else:
+            _discard(vdb_file)
         raise
+    caches.pending.discard(vdb_file)
+    readback.own(vdb_file, vd)
     sec = dict(prep.seconds, create_object=t3 - t2)
     timings.clear()
     timings.update(sec, total=sum(sec.values()))
@@ -310,3 +394,104 @@ class ImportJob:
     def wait(self, timeout=None):
         self._thread.join(timeout)
         return self.done
+
+
+def stored_options(vol_data):
+    """The import options kept on a volume datablock (older imports: the source path and format only)."""
+    raw = vol_data.get("fabrica_import")
+    if raw:
+        try:
+            return json.loads(raw)
+        except ValueError:
+            pass
+    src = vol_data.get("fabrica_source")
+    if not src:
+        return None
+    fmt = vol_data.get("fabrica_format") or None
+    return {"path": str(src), "fmt": None if fmt in (None, "", "raw") else str(fmt), "name": vol_data.name}
+
+
+def reimport(context, vol_data, directory=None, progress=None):
+    """Rebuild a volume's cache from the source stored on the datablock with the stored options and point the
+    datablock at it; the TF, window, mode, labels and every setting stay. Returns the warnings. Raises
+    FabricaError naming the volume and the reason (nothing changes then)."""
+    import bpy
+    opts = stored_options(vol_data)
+    if not opts:
+        raise FabricaError(f"'{vol_data.name}' has no stored source to re-import from (it was not imported by "
+                           "Fabrica): import the scan again with File > Import > Medical Volume")
+    src = opts["path"]
+    if not os.path.exists(src):
+        raise FabricaError(f"cannot re-import '{vol_data.name}': its source '{src}' is missing; put the scan back "
+                           "there or import it again from where it is now")
+    if opts.get("fmt") is None and str(vol_data.get("fabrica_format", "")) == "raw" and not opts.get("raw"):
+        raise FabricaError(f"cannot re-import '{vol_data.name}': the raw file's layout was not stored; import "
+                           f"'{src}' again with File > Import > Medical Volume")
+    raw = readers.RawOptions(**{k: tuple(v) if isinstance(v, list) else v for k, v in opts["raw"].items()}) \
+        if opts.get("raw") else None
+    prep = prepare(src, directory=directory or cache_dir(), fmt=opts.get("fmt"), series_uid=opts.get("series_uid"),
+                   frame=opts.get("frame"), raw=raw,
+                   spacing=tuple(opts["spacing"]) if opts.get("spacing") else None,
+                   labels_path=opts.get("labels_path"), name=opts.get("name") or vol_data.name,
+                   modality=opts.get("modality"), progress=progress)
+    old = vol_data.filepath
+    try:
+        vol_data.filepath = bpy.path.relpath(prep.vdb_file) if bpy.data.filepath else prep.vdb_file
+        vol_data.grids.unload()
+        if not vol_data.grids.load():
+            raise FabricaError(f"Blender could not load the re-imported grid of '{vol_data.name}': "
+                               f"{vol_data.grids.error_message}")
+    except BaseException:
+        vol_data.filepath = old
+        if prep.reused:
+            caches.pending.discard(prep.vdb_file)
+        else:
+            _discard(prep.vdb_file)
+        raise
+    caches.pending.discard(prep.vdb_file)
+    meta = prep.meta
+    vol_data["fabrica_value_min"] = float(meta["value_min"])
+    vol_data["fabrica_value_max"] = float(meta["value_max"])
+    vol_data["fabrica_dims"] = [int(v) for v in meta["dims"]]
+    vol_data["fabrica_spacing"] = [float(v) for v in meta["spacing"]]
+    vol_data["fabrica_import"] = json.dumps(prep.options)
+    readback.own(prep.vdb_file, vol_data)
+    vol_data.update_tag()
+    return list(prep.warnings)
+
+
+def use_foreign(vol_data, scene_frame=None):
+    """Turn a foreign volume (no Fabrica metadata) on: read its float grid (FabricaError naming the volume and
+    the reason if it cannot be, and the volume stays off), then give it a Fabrica TF over its value range in a
+    material slot of its own (its first material, what Cycles/EEVEE shade it with, stays). A VDB that Fabrica
+    wrote but Blender's own importer loaded gets the importer's metadata and becomes a Fabrica volume.
+    Returns the value range."""
+    fs = vol_data.fabrica
+    was = fs.use_foreign
+    fs.use_foreign = True
+    try:
+        va = readback.read_volume(vol_data, scene_frame)
+        if va is None:
+            raise FabricaError(f"'{vol_data.name}' shows no file at frame {scene_frame} (image sequence): go to a "
+                               "frame of its sequence first")
+    except FabricaError as e:
+        fs.use_foreign = was
+        raise FabricaError(f"Fabrica cannot draw '{vol_data.name}': {e}") from None
+    meta = va.meta or {}
+    lo, hi = float(va.array.min()), float(va.array.max())
+    vol_data["fabrica_value_min"] = lo
+    vol_data["fabrica_value_max"] = hi
+    key = "LINEAR_GREY"
+    if not meta.get("foreign"):  # written by Fabrica: the metadata the importer sets
+        for k in ("modality", "units", "format", "source", "description"):
+            if k in meta:
+                vol_data["fabrica_" + k] = str(meta[k])
+        vol_data["fabrica_dims"] = [int(v) for v in meta["dims"]]
+        vol_data["fabrica_spacing"] = [float(v) for v in meta["spacing"]]
+        vol_data["fabrica_has_labels"] = va.labels is not None
+        key = tf.preset_for_modality(meta.get("modality"))
+    if tf.find_material(vol_data) is None:  # a TF the user already edited (turned off and on again) stays
+        tf.ensure_material(vol_data, key, lo, hi)
+        vol_data.fabrica.preset = key  # the ramp and a window over the values (update callback)
+    vol_data.update_tag()
+    return lo, hi

@@ -45,10 +45,10 @@ def _update_sphere_colours(self, context):
 
 def _update_preset(self, context):
     vol = self.id_data
-    mat = vol.materials[0] if len(vol.materials) else None
+    mat = tf.find_material(vol)  # any slot: a foreign volume keeps its own material in the first one
     vmin = float(vol.get("fabrica_value_min", 0.0))
     vmax = float(vol.get("fabrica_value_max", 1.0))
-    if mat is None or tf.RAMP_NODE not in mat.node_tree.nodes:
+    if mat is None:
         mat = tf.ensure_material(vol, self.preset, vmin, vmax)
     else:
         tf.apply_preset(mat, self.preset)
@@ -82,6 +82,14 @@ class FabricaLabel(bpy.types.PropertyGroup):
 class FabricaVolumeSettings(bpy.types.PropertyGroup):
     enabled: BoolProperty(name="Render with Fabrica", default=True,
                           description="Draw this volume in the Fabrica render engine")
+    # Volumes Fabrica did not import (smoke/fire caches, other tools' VDBs) are foreign: not drawn unless this
+    # is on (readback.renders). Operator fabrica.use_foreign_volume turns it on with a window over the data.
+    use_foreign: BoolProperty(name="Render with Fabrica", default=False,
+                              description="This volume has no Fabrica metadata (a simulation cache or another "
+                                          "tool's VDB): draw its float grid in the Fabrica render engine anyway")
+    grid: StringProperty(name="Grid", default="",
+                         description="Float grid of a foreign volume to draw (empty: 'density', else the first "
+                                     "float grid)")
     opacity_reference: FloatProperty(
         name="Opacity per", default=0.0, min=0.0, soft_max=10.0, precision=3,
         description="Length of tissue (mm) that the ramp's opacity is for; 0 = the scan's smallest voxel spacing. "

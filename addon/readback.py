@@ -2,6 +2,12 @@
 
 ``volume_arrays(obj)`` reads the object's VDB with Blender's bundled openvdb and caches the result per
 (absolute path, modification time, size), so re-rendering, camera moves and TF edits never re-read the file.
+
+Which file: ``data_file(vol)`` resolves what Blender itself would load -- the packed data (extracted once into
+Blender's session temp folder), the current frame's file of an image-sequence volume, or the path. Which volumes:
+``is_fabrica(vol)`` (the importer's ``fabrica_*`` properties) and ``renders(vol)`` -- a foreign volume (a smoke
+cache, another tool's VDB) only when the user turned it on (``use_foreign``). ``prune()`` forgets the arrays of
+files that no live datablock reads any more (a deleted volume, an undone import).
 """
 from __future__ import annotations
 
@@ -27,28 +33,186 @@ class VolumeArrays:
     labels: np.ndarray | None
 
 
+_OWNERS: "dict[str, set]" = {}   # file -> session ids of the volume datablocks that read it (prune)
+_PACKED: "dict[tuple, str]" = {}  # (packed file pointer, size) -> the extracted temporary file
+
+
 def vdb_path(vol_data) -> str:
     import bpy
     return os.path.abspath(bpy.path.abspath(vol_data.filepath, library=vol_data.library))
 
 
-def read_cached(path) -> VolumeArrays:
+def is_fabrica(vol_data) -> bool:
+    """A volume Fabrica imported (the importer sets ``fabrica_dims`` and the other ``fabrica_*`` properties; they
+    travel with the datablock into saved files and evaluated copies). Everything else is foreign."""
+    try:
+        return vol_data.get("fabrica_dims") is not None
+    except (AttributeError, TypeError):
+        return False
+
+
+def renders(vol_data) -> bool:
+    """Whether Fabrica draws this volume: its own scans unless turned off, foreign ones only when turned on."""
+    fs = getattr(vol_data, "fabrica", None)
+    if fs is None or not fs.enabled:
+        return False
+    return is_fabrica(vol_data) or bool(fs.use_foreign)
+
+
+def _uid(vol_data):
+    orig = getattr(vol_data, "original", None) or vol_data
+    uid = getattr(orig, "session_uid", None)
+    return uid if uid is not None else orig.as_pointer()
+
+
+def _missing(vol_data, path):
+    if is_fabrica(vol_data):
+        src = vol_data.get("fabrica_source", "")
+        return (f"the volume file '{path}' of '{vol_data.name}' cannot be read: it is missing (moved or deleted "
+                f"cache). Re-import it from its source{f' ({src})' if src else ''} with Volume properties > "
+                "Fabrica Volume > Re-import from Source, or put the file back")
+    return f"the volume file '{path}' of '{vol_data.name}' cannot be read: it is missing"
+
+
+def _extract_packed(orig, pf):
+    """The packed .vdb as a file openvdb can read (once per packed file, in Blender's session temp folder)."""
+    import bpy
+    key = (pf.as_pointer(), int(pf.size))
+    p = _PACKED.get(key)
+    if p and os.path.isfile(p):
+        return p
+    import hashlib
+    data = pf.data
+    h = hashlib.sha1(data).hexdigest()[:16]
+    d = os.path.join(bpy.app.tempdir or os.path.join(__import__("tempfile").gettempdir(), "fabrica"),
+                     "fabrica_packed")
+    os.makedirs(d, exist_ok=True)
+    p = os.path.join(d, f"{h}.vdb")
+    if not (os.path.isfile(p) and os.path.getsize(p) == len(data)):
+        tmp = p + ".tmp"
+        with open(tmp, "wb") as f:
+            f.write(data)
+        os.replace(tmp, p)
+    _PACKED[key] = p
+    return p
+
+
+def sequence_frame(vol_data, scene_frame):
+    """The file number an image-sequence volume shows at ``scene_frame`` (Blender's volume_sequence_frame:
+    start, duration, offset, and the Clip/Extend/Repeat/Ping-Pong modes), or None outside a Clip range."""
+    dur = int(vol_data.frame_duration)
+    if dur <= 0:
+        return None
+    f = int(scene_frame) - int(vol_data.frame_start) + 1
+    mode = vol_data.sequence_mode
+    if mode == "CLIP":
+        if f < 1 or f > dur:
+            return None
+    elif mode == "EXTEND":
+        f = min(max(f, 1), dur)
+    elif mode == "REPEAT":
+        f %= dur
+        f = dur if f == 0 else f
+    elif mode == "PING_PONG":
+        pp = dur * 2 - 2
+        if pp <= 0:
+            f = 1
+        else:
+            f %= pp
+            f = pp if f == 0 else f
+            if f > dur:
+                f = dur * 2 - f
+    return f + int(vol_data.frame_offset)
+
+
+def _sequence_path(path, number):
+    import re
+    head, base = os.path.split(path)
+    m = re.match(r"^(.*?)(\d+)(\D*)$", base)
+    if m is None:
+        return path
+    return os.path.join(head, f"{m.group(1)}{number:0{len(m.group(2))}d}{m.group(3)}")
+
+
+def data_file(vol_data, scene_frame=None):
+    """The file to read for a Volume datablock (original or evaluated), as Blender loads it: the packed data,
+    the current frame's file of a sequence, or the file path. None: a sequence shows nothing at this frame.
+    Raises FabricaError naming the volume and the reason."""
+    orig = getattr(vol_data, "original", None) or vol_data
+    pf = orig.packed_file
+    if vol_data.is_sequence and pf is not None:
+        raise FabricaError(f"'{vol_data.name}' is a packed image-sequence volume, which Fabrica cannot read: "
+                           "unpack it (File > External Data > Unpack Resources)")
+    if pf is not None:
+        return _extract_packed(orig, pf)
+    path = vdb_path(vol_data)
+    if vol_data.is_sequence:
+        grids = vol_data.grids
+        fp = grids.frame_filepath if grids.is_loaded else ""
+        if fp:
+            path = os.path.abspath(fp)
+        else:
+            if scene_frame is None:
+                import bpy
+                scene_frame = bpy.context.scene.frame_current
+            n = sequence_frame(vol_data, scene_frame)
+            if n is None:
+                return None
+            path = _sequence_path(path, n)
+    if not os.path.isfile(path):
+        raise FabricaError(_missing(vol_data, path))
+    return path
+
+
+def read_volume(vol_data, scene_frame=None):
+    """The arrays of a Volume datablock (original or evaluated): None when a sequence shows nothing now.
+    A foreign volume reads its chosen float grid (``fabrica.grid``; default 'density' or the first)."""
+    path = data_file(vol_data, scene_frame)
+    if path is None:
+        return None
+    fs = getattr(vol_data, "fabrica", None)
+    grid = (fs.grid or None) if (fs is not None and not is_fabrica(vol_data)) else None
+    va = read_cached(path, grid=grid)
+    _OWNERS.setdefault(va.key[0], set()).add(_uid(vol_data))
+    return va
+
+
+def own(path, vol_data):
+    """Record that a datablock reads ``path`` (the importer's seeded entries)."""
+    _OWNERS.setdefault(os.path.abspath(path), set()).add(_uid(vol_data))
+
+
+def prune():
+    """Forget the arrays of files that no live (used) Volume datablock reads any more: a deleted volume, an
+    undone import. Returns the forgotten paths (their derived data can go too: addon/caches.collect)."""
+    import bpy
+    if not _OWNERS:
+        return []
+    alive = {_uid(v) for v in bpy.data.volumes if v.users > 0}
+    dead = [p for p, o in _OWNERS.items() if not (o & alive)]
+    for p in dead:
+        forget(p)
+        del _OWNERS[p]
+    return dead
+
+
+def read_cached(path, grid=None) -> VolumeArrays:
     try:
         st = os.stat(path)
     except OSError as e:
         raise FabricaError(f"the volume file '{path}' cannot be read: {e.strerror}") from None
-    key = (path, st.st_mtime_ns, st.st_size)
+    key = (path, st.st_mtime_ns, st.st_size) + ((grid,) if grid else ())
     hit = _CACHE.get(key)
     if hit is not None:
         _CACHE.move_to_end(key)
         return hit
-    vol, labels = vdb_io.read_vdb(path)
+    vol, labels = vdb_io.read_vdb(path, grid=grid)
     arr = np.ascontiguousarray(vol.array, dtype=np.float32)
     arr.setflags(write=False)
     if labels is not None:
         labels.setflags(write=False)
     va = VolumeArrays(key, arr, vol.affine, dict(vol.meta), labels)
-    for k in [k for k in _CACHE if k[0] == path]:
+    for k in [k for k in _CACHE if k[0] == path and k[3:] == key[3:]]:
         del _CACHE[k]
     _CACHE[key] = va
     while len(_CACHE) > _CACHE_MAX:
@@ -85,7 +249,9 @@ def volume_arrays(obj, depsgraph=None):
     """
     if obj.type != "VOLUME":
         raise FabricaError(f"'{obj.name}' is not a Volume object")
-    va = read_cached(vdb_path(obj.data))
+    va = read_volume(obj.data)
+    if va is None:
+        raise FabricaError(f"'{obj.name}' shows no file at this frame (image sequence)")
     m = np.array(obj.matrix_world, dtype=np.float64) @ va.grid_affine
     return va.array, m, va.meta, va.labels
 
@@ -99,3 +265,4 @@ def forget(path):
 
 def clear_cache():
     _CACHE.clear()
+    _OWNERS.clear()

@@ -107,10 +107,11 @@ def ensure_material(vol_data, preset_key, vmin, vmax):
     nt.links.new(ramp.outputs["Alpha"], pv.inputs["Density"])
     nt.links.new(pv.outputs["Volume"], out.inputs["Volume"])
     apply_preset(mat, preset_key)
-    if len(vol_data.materials) == 0:
+    slots = [i for i, m in enumerate(vol_data.materials) if m and m.node_tree and RAMP_NODE in m.node_tree.nodes]
+    if slots:
+        vol_data.materials[slots[0]] = mat  # replace the old TF material
+    else:  # a new slot: a foreign volume's own material (smoke shading for Cycles/EEVEE) stays first
         vol_data.materials.append(mat)
-    else:
-        vol_data.materials[0] = mat
     return mat
 
 
@@ -133,6 +134,14 @@ def set_window(mat, lo, hi):
     if mr is not None:
         mr.inputs["From Min"].default_value = lo
         mr.inputs["From Max"].default_value = hi
+
+
+def find_material(vol_data):
+    """The volume's Fabrica TF material (in any slot) or None."""
+    for mat in vol_data.materials:
+        if mat and mat.node_tree and RAMP_NODE in mat.node_tree.nodes:
+            return mat
+    return None
 
 
 def find_ramp(vol_data):

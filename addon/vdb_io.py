@@ -80,6 +80,8 @@ def write_vdb(path, vol: VolumeData, labels: np.ndarray | None = None):
     g["fabrica_meta"] = json.dumps(meta)
     g["fabrica_dims"] = json.dumps(list(vol.shape_xyz))
     g["fabrica_format"] = FORMAT_VERSION
+    if getattr(vol, "warnings", None):  # what the reader warned of: a re-used cache says it again
+        g["fabrica_warnings"] = json.dumps([str(w) for w in vol.warnings])
     for k in ("modality", "units", "source"):
         if k in meta:
             g[k] = str(meta[k])
@@ -105,8 +107,14 @@ def write_vdb(path, vol: VolumeData, labels: np.ndarray | None = None):
     return dens, (None if labels is None else np.asarray(labels).astype(np.int32, copy=False))
 
 
+MAX_VOXELS = 1 << 30  # a dense float32 copy of 4 GiB: larger foreign grids get a message, not an out-of-memory
+
+
 def _read_grid(vdb, grid, dtype):
     meta = grid.metadata
+    if not grid.transform.isLinear:
+        raise FabricaError(f"grid '{grid.name}' has a non-linear (frustum) transform: Fabrica renders volumes on a "
+                           "linear voxel grid only (resample it to a linear transform in the tool that wrote it)")
     if meta.get("fabrica_axes") == AXES_KJI and "fabrica_dims" in meta:
         nx, ny, nz = json.loads(meta["fabrica_dims"])
         buf = np.full((nz, ny, nx), grid.background, dtype=dtype)
@@ -121,13 +129,17 @@ def _read_grid(vdb, grid, dtype):
         lo, hi = grid.evalActiveVoxelBoundingBox()
         off = tuple(int(v) for v in lo)
         nx, ny, nz = (int(hi[c]) - int(lo[c]) + 1 for c in range(3))
+    if nx * ny * nz > MAX_VOXELS:
+        raise FabricaError(f"grid '{grid.name}' spans {nx} x {ny} x {nz} voxels ({nx * ny * nz / 1e9:.1f} G): more "
+                           f"than the {MAX_VOXELS / 1e9:.1f} G voxels Fabrica renders densely; crop or resample it")
     buf = np.full((nx, ny, nz), grid.background, dtype=dtype)
     grid.copyToArray(buf, ijk=off)
     return np.ascontiguousarray(buf.transpose(2, 1, 0)), _affine_of(grid, off)
 
 
-def read_vdb(path, with_labels=True):
-    """Read a VDB written by Fabrica (or any VDB with a float grid). Returns (VolumeData, labels or None)."""
+def read_vdb(path, with_labels=True, grid=None):
+    """Read a VDB written by Fabrica (or any VDB with a float grid). Returns (VolumeData, labels or None).
+    ``grid``: the name of the float grid to read (default: 'density', else the first float grid)."""
     vdb = openvdb()
     if not os.path.isfile(path):
         raise FabricaError(f"cannot read '{path}': no such file")
@@ -135,7 +147,14 @@ def read_vdb(path, with_labels=True):
         grids, _file_meta = vdb.readAll(str(path))
     except Exception as e:  # openvdb raises RuntimeError/IOError with its own text
         raise FabricaError(f"cannot read '{path}' as OpenVDB: {e}") from None
-    dens = next((g for g in grids if g.name == DENSITY and g.valueTypeName in ("float", "double")), None)
+    floats = [g for g in grids if g.valueTypeName in ("float", "double")]
+    if grid:
+        dens = next((g for g in floats if g.name == grid), None)
+        if dens is None:
+            raise FabricaError(f"'{path}' has no float grid named '{grid}' (float grids: "
+                               f"{', '.join(g.name for g in floats) or 'none'})")
+    else:
+        dens = next((g for g in floats if g.name == DENSITY), None)
     if dens is None:
         dens = next((g for g in grids if g.valueTypeName in ("float", "double")), None)
     if dens is None:
@@ -146,7 +165,7 @@ def read_vdb(path, with_labels=True):
     if "fabrica_meta" in dens.metadata:
         meta = json.loads(dens.metadata["fabrica_meta"])
     else:
-        meta = {"format": "vdb", "source": str(path), "grid": dens.name}
+        meta = {"format": "vdb", "source": str(path), "grid": dens.name, "foreign": True}  # not Fabrica's
     labels = None
     if with_labels:
         lg = next((g for g in grids if g.name == LABELS and g.valueTypeName.startswith("int")), None)
@@ -157,3 +176,19 @@ def read_vdb(path, with_labels=True):
     else:
         vol = finalize(arr, aff, meta, what=str(path))
     return vol, labels
+
+
+def read_warnings(path):
+    """The reader's warnings stored with a Fabrica VDB (grid metadata only: no voxels are read)."""
+    vdb = openvdb()
+    try:
+        grids = vdb.readAllGridMetadata(str(path))
+    except Exception:  # noqa: BLE001 - an unreadable file has no warnings to give
+        return []
+    for g in grids:
+        if g.name == DENSITY and "fabrica_warnings" in g.metadata:
+            try:
+                return list(json.loads(g.metadata["fabrica_warnings"]))
+            except ValueError:
+                return []
+    return []

@@ -1,7 +1,7 @@
 """Fabrica operators (import, clipping, extrusion). Each module has register()/unregister()."""
-from . import color_sphere, import_volume, xsection
+from . import caches, color_sphere, import_volume, xsection
 
-_modules = (import_volume, color_sphere, xsection)  # xsection: clipping planes, Extrude Structure (ch. 7)
+_modules = (import_volume, color_sphere, xsection, caches)  # caches: clean, re-import, foreign volumes  # xsection: clipping planes, Extrude Structure (ch. 7)
 
 
 def register():

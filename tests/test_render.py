@@ -282,9 +282,9 @@ def test_ortho_rays_exactly_on_face_planes(fab, tmp_out):
     assert np.all(rgba[1:-1, 1:-1, 3] > 0.5)
 
 
-def test_missing_vdb_reports_error_and_keeps_running(fab, tmp_out):
-    """A volume whose .vdb was deleted: F12 reports a clear error through Blender, nothing crashes, and the
-    next render after restoring the file works."""
+def test_missing_vdb_reports_error_and_keeps_running(fab, tmp_out, capfd):
+    """A volume whose .vdb was deleted: F12 reports a clear warning through Blender naming the file, nothing
+    crashes, the frame renders without it (the background), and the next render after restoring the file works."""
     import os
     import shutil
     obj, c, ext = _scene(fab, tmp_out)
@@ -294,9 +294,11 @@ def test_missing_vdb_reports_error_and_keeps_running(fab, tmp_out):
     shutil.move(path, path + ".bak")
     fab.addon.readback.clear_cache()
     try:
-        with pytest.raises(RuntimeError) as e:
-            render()
-        assert "cannot be read" in str(e.value) and os.path.basename(path) in str(e.value)
+        capfd.readouterr()
+        rgba, _ = render()
+        out = capfd.readouterr().out
+        assert "cannot be read" in out and os.path.basename(path) in out and "Re-import" in out, out
+        assert np.allclose(rgba[..., :3], 0.0)  # the world colour: nothing else could be drawn
     finally:
         shutil.move(path + ".bak", path)
     rgba, _ = render()

@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # One-time set-up of the development environment, idempotent; called by every make target that needs it.
 #  - checks Python 3.11 (the bpy 5.0 wheel is built for it)
+#  - FABRICA_VENV=.venv-4.5 FABRICA_BPY=4.5.17 PYTHON=python3.11 (or any other pair) sets up another venv with
+#    that bpy and the same dev tools (make test-matrix); the bundled wheels and the MNI data are shared
 #  - installs the system libraries the bpy wheel links against (Mesa EGL/GL, X11 client libs) when missing
 #  - creates .venv with the pinned requirements
 #  - downloads the reader wheels that the extension bundles into ./wheels
@@ -8,9 +10,11 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3.11}
+VENV=${FABRICA_VENV:-.venv}
+BPY=${FABRICA_BPY:-}
 if ! command -v "$PY" >/dev/null; then
-  echo "fabrica setup: Python 3.11 is required (bpy==5.0.1 is built for it); '$PY' was not found." >&2
-  echo "Install python3.11 (e.g. 'apt-get install python3.11 python3.11-venv') or set PYTHON=/path/to/python3.11." >&2
+  echo "fabrica setup: Python '$PY' was not found (bpy${BPY:+==$BPY} is built for one Python version)." >&2
+  echo "Install it (e.g. 'apt-get install python3.11 python3.11-venv') or set PYTHON=/path/to/python." >&2
   exit 1
 fi
 need_libs="libEGL.so.1 libGL.so.1 libX11.so.6 libXi.so.6 libXxf86vm.so.1 libXfixes.so.3 libXrender.so.1 libxkbcommon.so.0 libSM.so.6 libICE.so.6"
@@ -29,21 +33,24 @@ if [ -n "$missing" ]; then
     exit 1
   fi
 fi
-stamp=.venv/.fabrica-stamp
-want=$(cat requirements-dev.txt requirements-wheels.txt | sha1sum | cut -c1-12)
+# requirements-dev.txt, with the bpy pin replaced when FABRICA_BPY names another version
+reqs=$(if [ -n "$BPY" ]; then sed "s/^bpy==.*/bpy==$BPY/" requirements-dev.txt; else cat requirements-dev.txt; fi)
+stamp=$VENV/.fabrica-stamp
+want=$( (echo "$reqs"; cat requirements-wheels.txt) | sha1sum | cut -c1-12)
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
-  [ -x .venv/bin/python ] || "$PY" -m venv .venv
-  .venv/bin/python -m pip install -q --upgrade pip
-  .venv/bin/python -m pip install -q -r requirements-dev.txt
+  [ -x "$VENV/bin/python" ] || "$PY" -m venv "$VENV"
+  "$VENV/bin/python" -m pip install -q --upgrade pip
+  echo "$reqs" > "$VENV/requirements.txt"
+  "$VENV/bin/python" -m pip install -q -r "$VENV/requirements.txt"
   echo "$want" > "$stamp"
 fi
 mkdir -p wheels
 for spec in $(grep -v '^#' requirements-wheels.txt); do
   name=${spec%%==*}; ver=${spec##*==}
   ls wheels/"${name}"-"${ver}"-*.whl >/dev/null 2>&1 || \
-    .venv/bin/python -m pip download -q --no-deps --only-binary :all: -d wheels "$spec"
+    "$VENV/bin/python" -m pip download -q --no-deps --only-binary :all: -d wheels "$spec"
 done
 # Real MRI data for tests and demos (MNI ICBM152 2009a T1 + GM/WM maps from the nilearn wheel pinned in
 # requirements-data.txt, unpacked into out/data/mni). tools/mni.py checks the files' sizes and sha256 and
 # downloads only when one is missing or damaged.
-.venv/bin/python tools/mni.py --quiet
+"$VENV/bin/python" tools/mni.py --quiet

@@ -17,6 +17,7 @@ def read_vdb_with_labels(path):
 
 def _finish(vol, p):
     meta = dict(vol.meta)
+    meta.pop("foreign", None)  # (vdb_io marks other tools' files; the import makes a Fabrica file of it)
     if meta.get("source") and os.path.abspath(str(meta["source"])) != p:
         meta["original_source"] = meta["source"]
     if meta.get("format") and meta["format"] != "vdb":

@@ -7,6 +7,7 @@ import traceback
 import bpy
 import numpy as np
 
+from .. import caches
 from ..errors import FabricaError
 from . import derived, frame, snapshot
 from .desc import View
@@ -95,7 +96,10 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
                 self.active_view_set(name)
             view = snapshot.camera_view(self, depsgraph, name=name, width=W, height=H)
             if desc is None:
+                caches.collect()  # forget deleted volumes' arrays and textures (inside the GPU context)
                 desc = snapshot.snapshot(self, depsgraph, views=[view])
+                for msg in getattr(desc, "problems", ()):  # unreadable volumes were skipped: say which and why
+                    self.report({"WARNING"}, f"Fabrica: {msg}")
             rgba, depth = frame.render_view(desc, view)
             result = self.begin_result(0, 0, W, H, view=name) if name else self.begin_result(0, 0, W, H)
             layer = result.layers[0]
@@ -163,15 +167,24 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
         coarse = not getattr(self, "_settled", False)
         key = (view_key, coarse)
         if key != getattr(self, "_drawn_key", None):
+            caches.collect()
             self._drawn = viewport_frame(depsgraph, vm, pm, W, H, coarse=coarse).color  # stays on the GPU
             self._drawn_key = key
             viewport_stats["frames"] += 1
+            for msg in last_viewport_problems:  # skipped volumes: once per distinct message
+                if msg not in getattr(self, "_reported", ()):
+                    self.report({"WARNING"}, f"Fabrica viewport: {msg}")
+                    viewport_stats["reports"] += 1
+            self._reported = set(last_viewport_problems)
         gpu.state.blend_set("ALPHA_PREMULT")
         self.bind_display_space_shader(depsgraph.scene)
         from gpu_extras.presets import draw_texture_2d
         draw_texture_2d(self._drawn, (0, 0), W, H)  # a coarse image is scaled up to the region here
         self.unbind_display_space_shader()
         gpu.state.blend_set("NONE")
+
+
+last_viewport_problems = []  # the last viewport frame's skipped volumes (messages)
 
 
 def viewport_frame(depsgraph, view_matrix, window_matrix, width, height, coarse=False):
@@ -185,6 +198,7 @@ def viewport_frame(depsgraph, view_matrix, window_matrix, width, height, coarse=
     w, h = max(1, width // div), max(1, height // div)
     view = View("", view_matrix, window_matrix, w, h)
     desc = snapshot.snapshot(None, depsgraph, views=[view])
+    last_viewport_problems[:] = getattr(desc, "problems", ())  # view_draw reports them
     desc.settings = snapshot.render_settings(scene, viewport=True)
     spv = desc.settings.samples_per_voxel * (0.5 if coarse else 1.0)
     return frame.render_frame(desc, view, spv=spv)

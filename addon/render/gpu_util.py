@@ -77,6 +77,12 @@ def lut_texture(lut):
                             lambda: gpu.types.GPUTexture((lut.shape[0], 1), format="RGBA32F", data=buf(lut)))
 
 
+def drop(predicate):
+    """Free every cached texture whose key satisfies ``predicate(key)`` (a deleted volume's). GPU context only."""
+    for k in [k for k in _tex_cache if predicate(k)]:
+        del _tex_cache[k]
+
+
 def cached_keys():
     return list(_tex_cache)
 

@@ -63,7 +63,10 @@ def label_style(fs) -> dict:
     return {"color": color, "hidden": hidden}
 
 
-def volume_items(depsgraph):
+def volume_items(depsgraph, problems=None):
+    """The volumes Fabrica draws. ``problems`` (a list) collects, per volume that could not be read (a missing
+    or corrupt file), a message naming it and why: that volume is skipped, the rest of the frame renders.
+    Foreign volumes (no Fabrica metadata: smoke caches, other tools' VDBs) are drawn only when turned on."""
     items = []
     # scene-scope effects (VOM) are also given to every item: its ray march compiles their pass-1 part
     scene_fx = _effect_settings(depsgraph.scene.fabrica, "scene")
@@ -73,12 +76,17 @@ def volume_items(depsgraph):
             continue
         vol = obj.data
         fs = getattr(vol, "fabrica", None)
-        if fs is None or not fs.enabled:
+        if fs is None or not readback.renders(vol):
             continue
-        try:
-            va = readback.read_cached(readback.vdb_path(vol))
-        except FabricaError:
-            raise
+        try:  # packed data, the frame's file of a sequence, or the path (readback.data_file)
+            va = readback.read_volume(vol, depsgraph.scene.frame_current)
+        except FabricaError as e:
+            if problems is None:
+                raise
+            problems.append(f"'{obj.name}' not drawn: {e}")
+            continue
+        if va is None:
+            continue  # an image sequence with no file at this frame (Clip mode): nothing to draw
         ramp = tf.find_ramp(vol)
         lut = tf.lut_from_ramp(ramp) if ramp is not None else tf.lut_from_stops(tf.PRESETS["LINEAR_GREY"][4])
         lo = fs.window_center - 0.5 * fs.window_width
@@ -131,6 +139,9 @@ def camera_view(engine, depsgraph, name="", width=None, height=None) -> View:
 def snapshot(engine, depsgraph, views=None) -> SceneDesc:
     scene = depsgraph.scene
     views = views if views is not None else [camera_view(engine, depsgraph)]
-    return SceneDesc(views=views, volumes=volume_items(depsgraph), settings=render_settings(scene),
+    problems = []  # volumes skipped (unreadable): the engine reports them, the frame renders without them
+    desc = SceneDesc(views=views, volumes=volume_items(depsgraph, problems), settings=render_settings(scene),
                      background=background(scene), film_transparent=scene.render.film_transparent,
                      frame=scene.frame_current, effects=_effect_settings(scene.fabrica, "scene"))
+    desc.problems = problems
+    return desc

@@ -25,6 +25,49 @@ class _VolumePanel(_FabricaPanel):
         return context.volume is not None and context.engine in cls.COMPAT_ENGINES
 
 
+def volume_status(vol):
+    """What the volume panel says about a volume: (state, lines). States: 'FOREIGN_OFF' (no Fabrica metadata, not
+    drawn), 'FOREIGN_ON', 'MISSING' (its cache file is gone: re-import), 'OK'."""
+    import os
+    from .. import readback
+    if not readback.is_fabrica(vol):
+        if not vol.fabrica.use_foreign:
+            return "FOREIGN_OFF", ["Not a Fabrica scan: Fabrica does not draw it",
+                                   "(no Fabrica metadata: a simulation cache or another tool's VDB)"]
+        return "FOREIGN_ON", ["Foreign volume drawn by Fabrica (its own material stays for Cycles/EEVEE)"]
+    if vol.packed_file is None and not os.path.isfile(readback.vdb_path(vol)):
+        src = vol.get("fabrica_source", "")
+        return "MISSING", [f"Cache file missing: {os.path.basename(readback.vdb_path(vol))}",
+                           f"Source: {src}" if src else "No source stored"]
+    return "OK", []
+
+
+def draw_status(lay, vol, fs):
+    """The top of the volume panel: on/off, foreign or missing-cache notes and their one-click fixes. Returns
+    False when nothing else applies (a foreign volume that is off)."""
+    state, lines = volume_status(vol)
+    if state == "FOREIGN_OFF":
+        box = lay.box()
+        for i, t in enumerate(lines):
+            box.label(text=t, icon="INFO" if i == 0 else "BLANK1")
+        box.operator("fabrica.use_foreign_volume", icon="CHECKMARK").volume = vol.name
+        return False
+    if state == "FOREIGN_ON":
+        box = lay.box()
+        box.prop(fs, "use_foreign")
+        box.prop_search(fs, "grid", vol, "grids", text="Grid")
+        box.label(text=lines[0], icon="INFO")
+        return True
+    lay.prop(fs, "enabled")
+    if state == "MISSING":
+        box = lay.box()
+        box.alert = True
+        for i, t in enumerate(lines):
+            box.label(text=t, icon="ERROR" if i == 0 else "BLANK1")
+        box.operator("fabrica.reimport_volume", icon="FILE_REFRESH").volume = vol.name
+    return True
+
+
 class FABRICA_PT_render(_FabricaPanel, bpy.types.Panel):
     bl_label = "Fabrica"
     bl_context = "render"
@@ -53,6 +96,7 @@ class FABRICA_PT_render(_FabricaPanel, bpy.types.Panel):
         col.prop(s, "specular")
         col.prop(s, "shininess")
         draw_effects(lay, s, "scene")
+        lay.operator("fabrica.clean_caches", icon="TRASH")
 
 
 class FABRICA_PT_volume(_VolumePanel, bpy.types.Panel):
@@ -63,7 +107,8 @@ class FABRICA_PT_volume(_VolumePanel, bpy.types.Panel):
         fs = vol.fabrica
         lay = self.layout
         lay.use_property_split = True
-        lay.prop(fs, "enabled")
+        if not draw_status(lay, vol, fs):
+            return  # a foreign volume that is off: nothing else applies
         lay.prop(fs, "mode")
         lay.prop(fs, "preset")
         col = lay.column(align=True)
