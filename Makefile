@@ -1,11 +1,16 @@
 # Fabrica developer commands. Every target installs what it needs (tools/setup.sh) on a fresh machine.
 PY := .venv/bin/python
-BLENDER_EXT := .venv/lib/python3.11/site-packages/bpy/5.0/scripts/addons_core/bl_pkg/cli/blender_ext.py
-VALID_TAGS := .venv/lib/python3.11/site-packages/bpy/5.0/scripts/modules/_bpy_internal/extensions/tags.py
+# Blender's own extension tool and tag list, from whichever bpy the dev venv holds (expanded when a recipe runs,
+# after setup made the venv)
+BPY_DIR = $(firstword $(wildcard .venv/lib/python*/site-packages/bpy/[0-9]*/))
+BLENDER_EXT = $(BPY_DIR)scripts/addons_core/bl_pkg/cli/blender_ext.py
+VALID_TAGS = $(BPY_DIR)scripts/modules/_bpy_internal/extensions/tags.py
+# make test-matrix: the oldest supported LTS and the newest bpy the registry serves, bpy:python:venv
+MATRIX := 4.5.17:3.11:.venv-4.5 5.3.1:3.13:.venv-5.3
 VERSION := $(shell sed -n 's/^version = "\(.*\)"/\1/p' blender_manifest.toml)
 ZIP := dist/fabrica-$(VERSION).zip
 
-.PHONY: setup build validate test demo bench report clean
+.PHONY: setup build validate test test-matrix soak demo bench report clean
 
 setup:
 	@bash tools/setup.sh
@@ -21,6 +26,14 @@ validate: setup
 
 test: build
 	FABRICA_ZIP=$(ZIP) $(PY) -m pytest -c tests/pytest.ini -q tests $(PYTEST_ARGS)
+
+# the same zip, the whole suite, on both ends of the supported Blender range (each in its own venv, ~1 GB each)
+test-matrix: build
+	@bash tools/test_matrix.sh $(ZIP) $(MATRIX)
+
+# long runs (issue 13): 200 F12s with random settings, 20 import/delete cycles; memory, datablocks, files
+soak: build
+	FABRICA_ZIP=$(ZIP) $(PY) tools/benches/soak.py $(SOAK_ARGS)
 
 demo: build
 	FABRICA_ZIP=$(ZIP) $(PY) tools/demo.py

@@ -31,6 +31,29 @@ def _norm(p):
     return os.path.realpath(os.path.abspath(p))
 
 
+def _package():
+    return __package__.rsplit(".", 1)[0]
+
+
+def user_cache_dir():
+    """The extension's user folder for caches (shared by every unsaved file of this user)."""
+    import bpy
+    try:
+        return bpy.utils.extension_path_user(_package(), path="cache", create=True)
+    except (ValueError, TypeError, RuntimeError):  # running from a source checkout, not installed
+        import tempfile
+        return os.path.join(tempfile.gettempdir(), "fabrica_cache")
+
+
+def cache_dir():
+    """Where an import writes its .vdb: beside the .blend when it is saved (//fabrica_cache), else the
+    extension's user folder."""
+    import bpy
+    if bpy.data.filepath:
+        return os.path.join(os.path.dirname(bpy.path.abspath(bpy.data.filepath)), "fabrica_cache")
+    return user_cache_dir()
+
+
 def used_files():
     """Absolute real paths of the files the used Volume datablocks of this file point at."""
     import bpy
@@ -43,15 +66,11 @@ def used_files():
 
 def folders():
     """The cache folders of this file: [(path, shared-by-unsaved-files?)]."""
-    from . import importer
     out = []
-    try:
-        user = importer.user_cache_dir()
-    except Exception:  # noqa: BLE001 - running outside an installed extension
-        user = None
+    user = user_cache_dir()
     import bpy
     if bpy.data.filepath:
-        out.append((importer.cache_dir(), False))
+        out.append((cache_dir(), False))
     if user:
         out.append((user, True))
     return out
@@ -145,8 +164,6 @@ def collect():
 
 
 # ------------------------------------------------------------------------------------------ preferences, save
-def _package():
-    return __package__.rsplit(".", 1)[0]
 
 
 def preferences():

@@ -33,21 +33,9 @@ def _package():
     return __package__.rsplit(".", 1)[0]
 
 
-def user_cache_dir():
-    """The extension's user folder for caches (shared by every unsaved file of this user)."""
-    import bpy
-    try:
-        return bpy.utils.extension_path_user(_package(), path="cache", create=True)
-    except (ValueError, TypeError, RuntimeError):  # running from a source checkout, not installed
-        return os.path.join(tempfile.gettempdir(), "fabrica_cache")
-
-
-def cache_dir():
-    """Beside the .blend when it is saved (//fabrica_cache), else the extension's user folder."""
-    import bpy
-    if bpy.data.filepath:
-        return os.path.join(os.path.dirname(bpy.path.abspath(bpy.data.filepath)), "fabrica_cache")
-    return user_cache_dir()
+# where caches go (addon/caches.py owns them; these names stay for scripts and the operators)
+user_cache_dir = caches.user_cache_dir
+cache_dir = caches.cache_dir
 
 
 def _stat(path):

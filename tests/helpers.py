@@ -21,7 +21,31 @@ def install_extension(root):
     r = bpy.ops.extensions.package_install_files(filepath=str(z), repo="user_default", enable_on_install=True)
     if r != {"FINISHED"}:
         raise RuntimeError(f"installing {z} failed: {r}")
-    return importlib.import_module("bl_ext.user_default.fabrica"), Path(z)
+    # package_install_files says FINISHED even when it refuses the zip (e.g. blender_version_min above this
+    # Blender): check that the module really is there and enabled
+    try:
+        mod = importlib.import_module("bl_ext.user_default.fabrica")
+    except ImportError as e:
+        raise RuntimeError(f"installing {z} into Blender {bpy.app.version_string} did not install the extension "
+                           f"(refused: see the messages above): {e}") from None
+    if "bl_ext.user_default.fabrica" not in bpy.context.preferences.addons:
+        raise RuntimeError(f"{z} installed into Blender {bpy.app.version_string} but is not enabled")
+    return mod, Path(z)
+
+
+def set_output(image_settings, kind):
+    """Output format across Blender versions: 'MULTILAYER' (float EXR with every pass) or 'PNG'. Blender 5 has
+    ``media_type`` (IMAGE / MULTI_LAYER_IMAGE); 4.5 has only ``file_format`` (OPEN_EXR_MULTILAYER, PNG)."""
+    s = image_settings
+    if kind == "MULTILAYER":
+        if hasattr(s, "media_type"):
+            s.media_type = "MULTI_LAYER_IMAGE"
+        else:
+            s.file_format = "OPEN_EXR_MULTILAYER"
+    else:
+        if hasattr(s, "media_type"):
+            s.media_type = "IMAGE"
+        s.file_format = "PNG"
 
 
 def add_volume(fab, array, affine, tmpdir, name="vol", preset="LINEAR_GREY", scale=1.0, labels=None,
@@ -96,7 +120,7 @@ def render(path_png=None):
     scene = bpy.context.scene
     base = path_png[:-4] if path_png else os.path.join(bpy.app.tempdir, "fabrica_test")
     s = scene.render.image_settings
-    s.media_type = "MULTI_LAYER_IMAGE"
+    set_output(s, "MULTILAYER")
     s.color_depth = "32"
     scene.render.filepath = base + ".exr"
     r = bpy.ops.render.render(write_still=True)

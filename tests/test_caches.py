@@ -76,6 +76,7 @@ def test_clean_removes_what_no_volume_uses(fab, tmp_path):
     """Delete one of two imports: Clean Unused Caches removes its .vdb and its label-edit sidecar, keeps the
     other's; a second clean finds nothing."""
     C = fab.addon.caches
+    bpy.ops.fabrica.clean_caches()  # what earlier tests of this session left
     a = _import(fab, _scan(tmp_path / "a.nii.gz"))
     b = _import(fab, _scan(tmp_path / "b.nii.gz", seed=3))
     fa, fb = (fab.addon.readback.vdb_path(o.data) for o in (a, b))

@@ -43,6 +43,13 @@ def bradford(src_white, dst_white):
     return np.linalg.inv(BRADFORD) @ np.diag(d / s) @ BRADFORD
 
 
+# Blender 4.5 (the LTS the matrix tests) has one scene-linear space, Linear Rec.709, and neither
+# bpy.data.colorspace nor wm.set_working_color_space (both new in 5.0): those tests need 5.0.
+needs_working_spaces = pytest.mark.skipif(bpy.app.version < (5, 0, 0),
+                                          reason="working colour spaces are new in Blender 5.0")
+
+
+@needs_working_spaces
 def test_working_space_property_and_ids(C):
     cs = bpy.data.colorspace
     prop = cs.bl_rna.properties["working_space"]
@@ -76,9 +83,12 @@ def test_matrices_match_blenders_ocio_config(C):
         m = re.search(r"MatrixTransform\} \{matrix: \[([^\]]+)\]|MatrixTransform> \{matrix: \[([^\]]+)\]", block)
         vals = [float(v) for v in (m.group(1) or m.group(2)).split(",")]
         cfg = np.array(vals).reshape(4, 4)[:3, :3]
-        assert np.abs(C.xyz_to_rgb_matrix(name) - cfg).max() < 1e-6, name
+        # 4.5's config builds XYZ -> Rec.709 from another D65 (differs by 5e-4, like Lindbloom's matrix above)
+        tol = 1e-6 if bpy.app.version >= (5, 0, 0) or name != "Linear Rec.709" else 1e-3
+        assert np.abs(C.xyz_to_rgb_matrix(name) - cfg).max() < tol, name
 
 
+@needs_working_spaces
 def test_matrices_match_blenders_own_conversion(C):
     """mathutils.Color.from_scene_linear_to_xyz_d65 in each working space (float32 colours). ACEScg: Blender
     adapts the ACES white to D65 with Bradford; our Lab uses the ACES white itself (see the module doc)."""

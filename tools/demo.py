@@ -40,8 +40,9 @@ def camera_for(obj, direction=(0.25, -1.0, 0.3), distance=2.6):
 def render_still(path):
     scene = bpy.context.scene
     scene.render.filepath = path
-    scene.render.image_settings.media_type = "IMAGE"
-    scene.render.image_settings.file_format = "PNG"
+    sys.path.insert(0, os.path.join(ROOT, "tests"))
+    import helpers
+    helpers.set_output(scene.render.image_settings, "PNG")  # (Blender 4.5 has no media_type)
     scene.render.image_settings.color_mode = "RGBA" if scene.render.film_transparent else "RGB"
     t = time.perf_counter()
     bpy.ops.render.render(write_still=True)

@@ -541,8 +541,11 @@ def vom_table_gpu(frame, plain):
         if lab:
             sh.uniform_sampler(f"u_voml{j}", frame.layers[i].outputs["out_vom_label"])
     sh.image("vom_img", tex)
-    sh.uniform_int("u_size", (W, H))
-    sh.uniform_float("u_range", (near, far))
+    # (with no volume taking VOM -- every one in a non-DVR mode -- the compiler drops u_range: skip it, the maps
+    # are empty; found by the soak, tools/benches/soak.py)
+    from ..render import gpu_util
+    gpu_util.set_uniform(sh, "u_size", (W, H), kind="int")
+    gpu_util.set_uniform(sh, "u_range", (near, far))
     gpu.compute.dispatch(sh, (W + 1 + 15) // 16, (H + 1 + 15) // 16, 1)
     sat._scan_gpu(tex, (L, H + 1, W + 1), axes=(0, 1))
     return tex
