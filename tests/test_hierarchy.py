@@ -242,7 +242,7 @@ def test_texture_read_on_the_gpu_matches_level_trilinear(H):
     src = f"""
     void main() {{
       vec3 p = texelFetch(u_pts, ivec2(gl_FragCoord.xy), 0).xyz;
-      vec3 uv = p * vec3({', '.join(map(repr, scale))}) + vec3({', '.join(map(repr, offset))});
+      vec3 uv = p * vec3({', '.join(repr(float(v)) for v in scale)}) + vec3({', '.join(repr(float(v)) for v in offset)});
       out_color = vec4(texture(u_level, uv).r, 0.0, 0.0, 1.0);
     }}"""
 
