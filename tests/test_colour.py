@@ -83,8 +83,8 @@ def test_matrices_match_blenders_ocio_config(C):
         m = re.search(r"MatrixTransform\} \{matrix: \[([^\]]+)\]|MatrixTransform> \{matrix: \[([^\]]+)\]", block)
         vals = [float(v) for v in (m.group(1) or m.group(2)).split(",")]
         cfg = np.array(vals).reshape(4, 4)[:3, :3]
-        # 4.5's config builds XYZ -> Rec.709 from another D65 (differs by 5e-4, like Lindbloom's matrix above)
-        tol = 1e-6 if bpy.app.version >= (5, 0, 0) or name != "Linear Rec.709" else 1e-3
+        # 4.5's config builds its XYZ matrices from another D65 (Rec.709 differs by 5e-4, like Lindbloom's above)
+        tol = 1e-6 if bpy.app.version >= (5, 0, 0) else 1e-3
         assert np.abs(C.xyz_to_rgb_matrix(name) - cfg).max() < tol, name
 
 

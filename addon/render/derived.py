@@ -21,6 +21,9 @@ from .desc import quantize_unorm16, tf_mapping
 ESS_BRICK = 8  # occupancy brick edge (voxels): empty-space skipping and the DSAT occlusion pass's work groups
 _cache: "OrderedDict[tuple, object]" = OrderedDict()
 BUDGET = 8 << 30  # bytes of derived arrays kept before the least recently used go (several volumes fit)
+# kinds keyed by the TF (LUT, window, opacity) as well as the voxels: at most this many per volume (key[1]) are
+# kept, the least recently used go (the soak's 200 TF edits grew them without bound: tools/benches/soak.py)
+KEEP_PER_VOLUME = {"occupancy": 4, "dsat_need_count": 4}
 stats = Counter()    # builds per kind (key[0])
 seconds = Counter()  # seconds spent building, per kind
 
@@ -44,6 +47,11 @@ def cached(key, build):
     seconds[key[0]] += time.perf_counter() - t0
     stats[key[0]] += 1
     _cache[key] = val
+    keep = KEEP_PER_VOLUME.get(key[0])
+    if keep is not None:  # TF-keyed data: every TF edit makes one; keep the volume's few most recent
+        same = [k for k in _cache if k[0] == key[0] and k[1] == key[1]]
+        for k in same[:-keep]:
+            del _cache[k]
     total = sum(_nbytes(v) for v in _cache.values())
     while total > BUDGET and len(_cache) > 1:
         _k, old = _cache.popitem(last=False)

@@ -70,10 +70,18 @@ def take(key):
     return hit[0] if hit is not None else None
 
 
+MAX_LUTS = 32  # LUT textures kept (one per TF seen: every TF edit makes one; the least recently used go)
+
+
 def lut_texture(lut):
     import gpu
     lut = np.asarray(lut, dtype=np.float32)
-    return texture(("lut", hash(lut.tobytes())),
+    key = ("lut", hash(lut.tobytes()))
+    if key not in _tex_cache:
+        luts = [k for k in _tex_cache if k[0] == "lut"]
+        for k in luts[:max(0, len(luts) - (MAX_LUTS - 1))]:
+            del _tex_cache[k]
+    return texture(key,
                             lambda: gpu.types.GPUTexture((lut.shape[0], 1), format="RGBA32F", data=buf(lut)))
 
 

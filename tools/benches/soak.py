@@ -49,7 +49,7 @@ TARGETS = {
     "soak_f12_failed": ("<=", 0.0, "every F12 of the soak finishes and draws"),
 }
 FAB = H.FAB
-N_F12, N_WARM, N_CYCLES = 200, 20, 20
+N_F12, N_WARM, N_CYCLES = 200, 60, 20  # warm-up: until the TF-keyed caches are at their caps (32 LUTs, 4 per volume)
 MODES = ("DVR", "MIP", "MINIP", "LMIP", "MIDA", "DEMIP", "DEMIP_SPHERE")
 DATA_KINDS = ("objects", "meshes", "volumes", "materials", "node_groups", "images", "textures", "cameras",
               "lights", "worlds", "collections", "actions")
@@ -128,6 +128,14 @@ def randomise(rng, vols, cam, centre, radius, effs):
     place_camera(cam, centre, radius, rng)
 
 
+def tex_kinds():
+    """Cached texture bytes per kind (the key's first element): which cache grows, if one does."""
+    out = {}
+    for k, (_t, b) in FAB.addon.render.gpu_util._tex_cache.items():
+        out[str(k[0])] = out.get(str(k[0]), 0) + b
+    return out
+
+
 def render_ok():
     eng = FAB.addon.render.engine
     eng.last_result.clear()
@@ -188,6 +196,7 @@ def f12_soak(res, meta, quick, d, seed):
         randomise(rng, vols, cam, centre, radius, effs)
         fails += not render_ok()[0]
     tex0, rss0 = FAB.addon.render.gpu_util.cached_texture_bytes(), rss_mib()
+    kinds0 = tex_kinds()
     n = 30 if quick else N_F12
     times, rss_trace = [], []
     t_all = time.perf_counter()
@@ -201,6 +210,9 @@ def f12_soak(res, meta, quick, d, seed):
             log(f"F12 {i + 1}/{n}: {t * 1000:.0f} ms, RSS {rss_trace[-1]:.0f} MiB, textures "
                 f"{FAB.addon.render.gpu_util.cached_texture_bytes() / 2 ** 20:.1f} MiB")
     tex1, rss1 = FAB.addon.render.gpu_util.cached_texture_bytes(), rss_mib()
+    kinds1 = tex_kinds()
+    meta["tex_kinds_mib"] = {k: [round(kinds0.get(k, 0) / 2 ** 20, 3), round(kinds1.get(k, 0) / 2 ** 20, 3)]
+                             for k in sorted(set(kinds0) | set(kinds1))}
     res["soak_rss_growth"] = (rss1 - rss0) / rss0
     res["soak_gpu_tex_growth"] = (tex1 - tex0) / max(tex0, 1)
     res["soak_f12_failed"] = float(fails)
@@ -291,6 +303,7 @@ def docs(res, meta):
     L += ["", f"RSS after the warm-up {res.get('soak_rss_after_warmup_mib', float('nan')):.0f} MiB, every 25 F12s: "
               f"{f.get('rss_trace_mib', [])} MiB; cached textures {f.get('tex_mib', ['?', '?'])} MiB; F12 median "
               f"{res.get('soak_f12_ms_median', float('nan')):.0f} ms, p95 {res.get('soak_f12_ms_p95', float('nan')):.0f} ms.",
+          f"Cached textures per kind after the warm-up / at the end (MiB): {meta.get('tex_kinds_mib', {})}.",
           f"Import cycles: RSS growth after the first two {res.get('soak_import_rss_growth', float('nan')):+.3f}, "
           f"read-back entries of deleted files {res.get('soak_readback_left', float('nan')):g}, files left "
           f"{im.get('files_left', '?')}.", ""]
