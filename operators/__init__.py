@@ -1,7 +1,8 @@
 """Fabrica operators (import, clipping, extrusion). Each module has register()/unregister()."""
-from . import color_sphere, compositing, import_volume, xsection
+from . import caches, color_sphere, compositing, import_volume, xsection
 
-_modules = (import_volume, color_sphere, xsection, compositing)  # xsection: clipping planes, Extrude Structure
+# xsection: clipping planes, Extrude Structure (ch. 7); caches: clean, re-import, foreign volumes
+_modules = (import_volume, color_sphere, xsection, compositing, caches)
 
 
 def register():
