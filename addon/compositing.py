@@ -26,16 +26,41 @@ def compose_with_eevee(scan_scene, mesh_objects, engine="BLENDER_EEVEE", name=No
     if not meshes:
         raise FabricaError("no mesh objects to render with EEVEE")
     ms = bpy.data.scenes.new(name or f"{scan_scene.name} Meshes")
+    moved = []  # (object, collections it left) to undo a failed set-up: nothing half-made stays behind
+    try:
+        _build(bpy, scan_scene, ms, meshes, engine, moved)
+    except Exception:
+        for o, cols in moved:
+            for c in cols:
+                if o.name not in c.objects:
+                    c.objects.link(o)
+        tree = getattr(ms, "compositing_node_group", None)
+        bpy.data.scenes.remove(ms)
+        if tree is not None and tree.users == 0:
+            bpy.data.node_groups.remove(tree)
+        raise
+    return ms
+
+
+def _build(bpy, scan_scene, ms, meshes, engine, moved):
     cam = scan_scene.camera
     ms.collection.objects.link(cam)
     ms.camera = cam
     for o in meshes:
+        left = []
         for c in list(o.users_collection):
             if c is scan_scene.collection or c.name in scan_scene.collection.children_recursive:
                 c.objects.unlink(o)
+                left.append(c)
+        moved.append((o, left))
         ms.collection.objects.link(o)
     r, q = scan_scene.render, ms.render
-    q.engine = engine
+    try:
+        q.engine = engine
+    except TypeError:  # Blender 4.x names EEVEE Next "BLENDER_EEVEE_NEXT"
+        if engine != "BLENDER_EEVEE":
+            raise
+        q.engine = "BLENDER_EEVEE_NEXT"
     q.resolution_x, q.resolution_y, q.resolution_percentage = r.resolution_x, r.resolution_y, r.resolution_percentage
     q.pixel_aspect_x, q.pixel_aspect_y = r.pixel_aspect_x, r.pixel_aspect_y
     q.film_transparent = True  # the meshes' background is the scan's
@@ -46,8 +71,16 @@ def compose_with_eevee(scan_scene, mesh_objects, engine="BLENDER_EEVEE", name=No
     for sc in (scan_scene, ms):
         for vl in sc.view_layers:
             vl.use_pass_z = True
-    tree = bpy.data.node_groups.new(f"{ms.name} Compositing", "CompositorNodeTree")
-    ms.compositing_node_group = tree
+    if hasattr(ms, "compositing_node_group"):  # Blender 5: the compositor is a node group with an output socket
+        tree = bpy.data.node_groups.new(f"{ms.name} Compositing", "CompositorNodeTree")
+        ms.compositing_node_group = tree
+        out = tree.nodes.new("NodeGroupOutput")
+        tree.interface.new_socket("Image", in_out="OUTPUT", socket_type="NodeSocketColor")
+    else:  # Blender 4.x: the scene's own node tree, written by a Composite node
+        ms.use_nodes = True
+        tree = ms.node_tree
+        tree.nodes.clear()
+        out = tree.nodes.new("CompositorNodeComposite")
     N, L = tree.nodes, tree.links
     rl_scan = N.new("CompositorNodeRLayers")
     rl_scan.scene = scan_scene
@@ -56,12 +89,11 @@ def compose_with_eevee(scan_scene, mesh_objects, engine="BLENDER_EEVEE", name=No
     zc = N.new("CompositorNodeZcombine")
     if "Use Alpha" in zc.inputs:
         zc.inputs["Use Alpha"].default_value = True
-    out = N.new("NodeGroupOutput")
-    tree.interface.new_socket("Image", in_out="OUTPUT", socket_type="NodeSocketColor")
+    elif hasattr(zc, "use_alpha"):  # Blender 4.x: a node property
+        zc.use_alpha = True
     L.new(rl_scan.outputs["Image"], zc.inputs[0])
     L.new(rl_scan.outputs["Depth"], zc.inputs[1])
     L.new(rl_mesh.outputs["Image"], zc.inputs[2])
     L.new(rl_mesh.outputs["Depth"], zc.inputs[3])
     L.new(zc.outputs[0], out.inputs[0])
     rl_scan.location, rl_mesh.location, zc.location, out.location = (-400, 200), (-400, -200), (0, 0), (300, 0)
-    return ms

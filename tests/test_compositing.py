@@ -96,3 +96,22 @@ def test_eevee_meshes_and_fabrica_scan_z_combined(fab, tmp_out):
     away[: H // 4] = True
     assert np.abs(comp[away] - alone[away]).max() < 2e-3
     del a
+
+
+def test_failed_set_up_leaves_nothing(fab, tmp_out):
+    """An engine Blender does not know: the error comes through, no mesh scene or node group is left, and the
+    meshes are back in the scan scene's collections; without a camera or meshes: a clear message."""
+    scan = bpy.context.scene
+    cube = _cube(0.5, (0.0, 0.0, 0.0), "cube")
+    C = fab.addon.compositing
+    import pytest
+    with pytest.raises(fab.addon.errors.FabricaError, match="no camera"):
+        C.compose_with_eevee(scan, [cube])
+    add_camera((0, -4, 0), (0, 0, 0))
+    with pytest.raises(fab.addon.errors.FabricaError, match="no mesh"):
+        C.compose_with_eevee(scan, [scan.camera])
+    scenes, groups = len(bpy.data.scenes), len(bpy.data.node_groups)
+    with pytest.raises(TypeError):
+        C.compose_with_eevee(scan, [cube], engine="NOT_AN_ENGINE")
+    assert len(bpy.data.scenes) == scenes and len(bpy.data.node_groups) == groups
+    assert cube.name in scan.collection.objects and len(cube.users_collection) == 1

@@ -228,13 +228,11 @@ def test_partial_edge_block_shift_bound(H):
     assert H.edge_shift_bound((1, 1, 3), 4) == (0.0, 0.0, 0.0)  # one texel: nothing to interpolate
 
 
-@pytest.mark.skipif(bpy.app.version >= (5, 1, 0),
-                    reason="this test's own fragment probe (tests/gpu_fragment.py) reads zeros on bpy 5.3.1, cause not "
-                           "found yet; the engine's 3D textures are checked there by every GPU-vs-reference test")
-def test_texture_read_on_the_gpu_matches_level_trilinear(H):
-    """The mapping uv = (p + 0.5) / (k L) through a real texture() read (R32F 3D, LINEAR, clamp-to-edge)."""
-    from gpu_fragment import float_texture_2d, float_texture_3d, run_fragment
+def test_texture_read_on_the_gpu_matches_level_trilinear(fab, H):
+    """The mapping uv = (p + 0.5) / (k L) through a real texture() read (R32F 3D, LINEAR, clamp-to-edge), drawn
+    with the engine's own pass helpers (render/gpu_util)."""
     from helpers import in_gpu_context
+    gu = fab.addon.render.gpu_util
     rng = np.random.default_rng(7)
     a = rng.integers(0, 65536, (13, 11, 9)).astype(np.uint16)
     k = 3
@@ -251,9 +249,15 @@ def test_texture_read_on_the_gpu_matches_level_trilinear(H):
     }}"""
 
     def draw(_):
-        pts = float_texture_2d(np.concatenate([p, np.zeros((Hh, W, 1))], -1))
-        tex = float_texture_3d(lv)
-        return run_fragment(src, W, Hh, samplers=[("FLOAT_2D", "u_pts", pts), ("FLOAT_3D", "u_level", tex)])
+        pts = gu.texture_2d(np.concatenate([p, np.zeros((Hh, W, 1))], -1))
+        tex = gu.texture_3d(lv, fmt="R32F")
+        # the 3D sampler first: on bpy 5.1+ (5.3.1 measured) a pass whose first sampler is 2D and second 3D draws
+        # nothing at all (alpha 0), while 3D-then-2D works; the engine's shaders declare the volume first
+        sh = gu.pass_shader("test_level_read", src, [("FLOAT_3D", "u_level"), ("FLOAT_2D", "u_pts")],
+                            [("VEC4", "out_color")])
+        out = gu.new_target(W, Hh, "RGBA32F")
+        gu.draw_pass(sh, (out,), samplers={"u_pts": pts, "u_level": tex})
+        return gu.read(out)
 
     got = in_gpu_context(draw)[..., 0].astype(np.float64)
     want = H.level_trilinear(lv, k, p.astype(np.float32).astype(np.float64))

@@ -408,6 +408,7 @@ def test_with_dsat_and_vom(fab, tmp_out):
     assert np.abs(gpu_frame(fab, only)[0] - rgba).max() > 0.02
 
 
+@pytest.mark.skipif(bpy.app.version < (5, 0, 0), reason="working colour spaces arrived in Blender 5.0")
 @pytest.mark.parametrize("space", ["Linear Rec.2020", "ACEScg"])
 def test_working_colour_space(fab, tmp_out, space):
     """CIELab follows the file's working space (bpy.data.colorspace.working_space): the snapshot carries it, the
