@@ -198,6 +198,8 @@ def _chain(own):
 
 def register():
     for eff in _effects.ALL:
+        for c in getattr(eff, "CLASSES", ()):  # an effect's own property groups, nested in its Settings
+            bpy.utils.register_class(tag_on_update(c))
         bpy.utils.register_class(tag_on_update(eff.Settings))
         target = FabricaSceneSettings if getattr(eff, "SCOPE", "volume") == "scene" else FabricaVolumeSettings
         target.__annotations__[eff.NAME] = PointerProperty(type=eff.Settings)
@@ -214,3 +216,5 @@ def unregister():
         bpy.utils.unregister_class(c)
     for eff in reversed(_effects.ALL):
         bpy.utils.unregister_class(eff.Settings)
+        for c in reversed(getattr(eff, "CLASSES", ())):
+            bpy.utils.unregister_class(c)

@@ -14,6 +14,11 @@
 //   USE_LABEL_HIDE     per-label visibility (row LABEL_ROW_VISIBLE: x < 0.5 = hidden), every mode
 //   USE_SELECTION      selection buffer: out_sel_pos = (index-space position, camera depth) and
 //                      out_sel_label = label id (-1: no sample) of the first visible sample
+//   USE_NORMALS        normal map out_normal = (structure id, packed unit world normal towards the eye) at the
+//                      sample with the largest compositing weight (DVR) or the selected sample (other modes): its
+//                      label and gradient, looked up once per ray; the normal octahedral, 12 + 12 bits in one
+//                      exact float (-1: none); (-1, -1): no sample (render/maps.py)
+//   USE_LABEL_TEXTURE  the label volume for one lookup per ray (fab_label) without USE_LABELS' per-sample fetch
 // Hooks (addon/render/hooks.py has the table): the generated chains fab_hook_<name> call every enabled
 // effect's implementor in registry order; their prototypes, the effects' sources and the chains replace the
 // //@FAB_* lines below.
@@ -55,7 +60,7 @@ vec3 fab_shade(vec3 col, vec3 grad, vec3 view_world)
   return col * (u_light.x + u_light.y * ndl) + u_light.z * spec;
 }
 
-#ifdef USE_LABELS
+#if defined(USE_LABELS) || defined(USE_LABEL_TEXTURE)
 // Label id of the nearest voxel (R16 unorm holds id / 65535 exactly; ids <= 65535).
 int fab_label(vec3 p)
 {
@@ -69,6 +74,36 @@ vec4 fab_label_row(int label, int row)
 {
   int id = clamp(label, 0, u_label_max);
   return texelFetch(u_label_table, ivec2(id & 255, (id >> 8) + row * u_label_rows), 0);
+}
+#endif
+
+#ifdef USE_NORMALS
+// A unit vector in octahedral coordinates, 12 bits each, packed into one float holding an integer < 2^24 (exact).
+float fab_pack_normal(vec3 n)
+{
+  n /= abs(n.x) + abs(n.y) + abs(n.z);
+  vec2 e = n.z >= 0.0 ? n.xy : (1.0 - abs(n.yx)) * vec2(n.x >= 0.0 ? 1.0 : -1.0, n.y >= 0.0 ? 1.0 : -1.0);
+  vec2 q = floor(clamp(e * 0.5 + 0.5, 0.0, 1.0) * 4095.0 + 0.5);
+  return q.x * 4096.0 + q.y;
+}
+
+// The normal map (issue 11) at index-space point p with index-space gradient g: (the label there: 0 without
+// labels; the packed unit world-space normal, turned towards the eye; -1 for a zero gradient -- the same 1e-20
+// cut as fab_shade).
+vec2 fab_normal_at(vec3 p, vec3 g, vec3 view_world)
+{
+  vec3 n = mat3(u_normal_matrix) * g;
+  float len2 = dot(n, n);
+  float pn = -1.0;
+  if (len2 > 1e-20) {
+    n *= inversesqrt(len2);
+    pn = fab_pack_normal(dot(n, view_world) < 0.0 ? -n : n);
+  }
+#  if defined(USE_LABELS) || defined(USE_LABEL_TEXTURE)
+  return vec2(float(fab_label(p)), pn);
+#  else
+  return vec2(0.0, pn);
+#  endif
 }
 #endif
 
@@ -111,6 +146,12 @@ void main()
 #ifdef USE_SELECTION
   vec4 sel_pos = vec4(0.0, 0.0, 0.0, BACKGROUND_DEPTH);
   float sel_label = -1.0;
+#endif
+#ifdef USE_NORMALS
+  vec2 nmap = vec2(-1.0);
+  float n_wmax = 0.0;   // the largest compositing weight so far, and where its sample is
+  vec3 n_pmax = vec3(0.0);
+  vec3 n_gmax = vec3(0.0);  // its gradient (shaded variants: the one Phong used)
 #endif
 #ifndef MODE_DVR
   FabModeState ms;
@@ -173,6 +214,16 @@ void main()
         col = fab_shade(col, s.grad, ray.view_world);
 #  endif
         col = fab_hook_shade(col, s, ray);
+#  ifdef USE_NORMALS
+        float nw = (1.0 - acc.a) * a;  // the weight this sample's colour gets
+        if (nw > n_wmax) {
+          n_wmax = nw;
+          n_pmax = p;
+#    ifdef USE_SHADING
+          n_gmax = s.grad;
+#    endif
+        }
+#  endif
         acc.rgb += (1.0 - acc.a) * a * col;
         acc.a += (1.0 - acc.a) * a;
         if (depth == BACKGROUND_DEPTH && acc.a >= u_depth_opacity) {
@@ -196,8 +247,22 @@ void main()
 #endif
     }
   }
+#if defined(USE_NORMALS) && defined(MODE_DVR)
+  if (n_wmax > 0.0) {  // one label fetch per ray (unshaded: and one gradient)
+#  ifndef USE_SHADING
+    n_gmax = fab_gradient(n_pmax);
+#  endif
+    nmap = fab_normal_at(n_pmax, n_gmax, ray.view_world);
+  }
+#endif
 #ifndef MODE_DVR
   fab_mode_finish(ms, ray, acc, depth);
+#  ifdef USE_NORMALS
+  if (acc.a > 0.0) {  // the selected sample (the selection buffer's)
+    vec3 pn = o + fab_mode_selected(ms) * ray.dir;
+    nmap = fab_normal_at(pn, fab_gradient(pn), ray.view_world);
+  }
+#  endif
 #  ifdef USE_SELECTION
   if (acc.a > 0.0) {
     float ts = fab_mode_selected(ms);
@@ -217,5 +282,8 @@ void main()
 #ifdef USE_SELECTION
   out_sel_pos = sel_pos;
   out_sel_label = sel_label;
+#endif
+#ifdef USE_NORMALS
+  out_normal = nmap;
 #endif
 }

@@ -7,13 +7,15 @@
     draw(layout, settings)                               its panel section (render/ui.py)
 
 Ray-march part (render/gpu_raycast.py compiles it; render/reference.py walks the same hooks in numpy):
-    DEFINE    the define that marks the effect as compiled into a variant; defines(plain) -> dict (has DEFINE)
+    DEFINE    the define that marks the effect as compiled into a variant; defines(plain) -> dict (has DEFINE);
+              an effect without ray-march code of its own (the finish) has no DEFINE and defines() -> {}
     MODES     render modes it applies to (default ("DVR",))
     HOOKS     {hook: GLSL function} (or hooks(defines) -> dict) -- the hook table is render/hooks.py
     GLSL      optional source text (default: the file gpu_shaders/effects/<NAME>.glsl)
     SAMPLERS  [(sampler type, name)]; PUSH [(type, name)]; OUTPUTS [(GLSL type, output name, texture format)]
     variant_resources(attr, defines)   optional: SAMPLERS/PUSH/OUTPUTS that only some of its variants use
-    needs(plain) -> set                optional core features: {"labels"} (the label volume in FabSample.label)
+    needs(plain) -> set                optional core features: {"labels"} (the label volume in FabSample.label),
+                                       "selection" (selection buffer), "normals" (normal map; render/maps.py)
     LABEL_ROWS, label_row(item, plain, name, n_ids)   optional per-label table rows (render/labels.py)
     gradient_w(item, plain) -> (key, make) | None      optional: a voxel-centred scalar in the gradient's w
     bind(shader, item, plain, view)    its push constants and samplers for one draw (GPU context)
@@ -21,6 +23,13 @@ Ray-march part (render/gpu_raycast.py compiles it; render/reference.py walks the
 Frame part (render/frame.py, render/reference.py):
     reference_background / a 'background' entry in HOOKS: the composite pass's background chain
     post_gpu(frame, plain) / post_reference(frame, plain): a screen-space pass on the composited frame
+    uses_background(plain) -> bool     optional: whether this plain settings' variant is in the background chain
+    wants_front(plain) -> bool         optional: its post pass reads frame.extra["front"] (the composite before the
+                                       background); needs "normals" gives frame.extra["normal"] (render/maps.py)
+    prepare_background(plain, view)    optional: GPU work its background needs, done before the composite pass
+    CLASSES, UI_CLASSES                optional: its own PropertyGroups (registered before Settings, props.py) and
+                                       UI classes (UIList, operators; ui.py)
+    plain(settings)["warnings"]        optional: messages the engine reports (a file that could not be read...)
 
 Scene-scope plain settings are in SceneDesc.effects and, for the ray-march part, copied into every item.
 The list ALL is the registry, in chain order; an effect not listed is not compiled, built or shown.
@@ -87,5 +96,23 @@ def post_passes(desc):
 
 
 def background_parts(desc):
-    """Scene-scope parts implementing the background hook: [(module, plain)] in the order of ALL."""
-    return [(e, st) for e, st in scene_parts(desc, "reference_background") if "background" in hooks_of(e)]
+    """Scene-scope parts implementing the background hook: [(module, plain)] in the order of ALL (a part whose
+    ``uses_background(plain)`` is false -- e.g. the finish without its canvas -- is left out)."""
+    return [(e, st) for e, st in scene_parts(desc, "reference_background") if "background" in hooks_of(e)
+            and getattr(e, "uses_background", lambda _st: True)(st)]
+
+
+def wants_front(desc):
+    """Whether a post pass of the frame reads the composite of the volumes before the background."""
+    return any(getattr(e, "wants_front", lambda _st: False)(st) for e, st in post_passes(desc))
+
+
+def warnings(desc):
+    """Messages the scene's and the volumes' effect settings carry for the engine to report (plain["warnings"])."""
+    out = []
+    for plain in list((getattr(desc, "effects", None) or {}).values()) + [
+            st for it in getattr(desc, "volumes", ()) for st in (it.effects or {}).values()]:
+        for msg in (plain.get("warnings") or ()) if isinstance(plain, dict) else ():
+            if msg not in out:
+                out.append(msg)
+    return out

@@ -35,6 +35,7 @@ class RenderSettings:
     seed: int = 0
     gradients: str = "AUTO"  # 'AUTO' | 'PRECOMPUTED' | 'ON_THE_FLY'
     selection: bool = False  # write the selection buffer (first visible sample's position and label per pixel)
+    normals: bool = False  # write the normal map (+ selection buffer) for the Normal / Structure passes (render/maps.py)
     working_space: str = "Linear Rec.709"  # the scene's working colour space (bpy.data.colorspace.working_space)
 
 

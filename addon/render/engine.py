@@ -8,7 +8,7 @@ import bpy
 import numpy as np
 
 from ..errors import FabricaError
-from . import frame, snapshot
+from . import frame, maps, snapshot
 from .desc import View
 
 last_stats = {}
@@ -37,6 +37,8 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
         self.register_pass(scene, renderlayer, "Combined", 4, "RGBA", "COLOR")
         if renderlayer.use_pass_z:
             self.register_pass(scene, renderlayer, "Depth", 1, "Z", "VALUE")
+        for name, channels, chan_id, kind in maps.render_passes(scene, renderlayer):  # Normal, Structure (issue 11)
+            self.register_pass(scene, renderlayer, name, channels, chan_id, kind)
 
     def render(self, depsgraph):
         try:
@@ -62,7 +64,10 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
             view = snapshot.camera_view(self, depsgraph, name=name, width=W, height=H)
             if desc is None:
                 desc = snapshot.snapshot(self, depsgraph, views=[view])
-            rgba, depth = frame.render_view(desc, view)
+                desc.settings.normals = maps.requested(scene, depsgraph.view_layer)  # the map passes (issue 11)
+                self._report_warnings(desc)
+            passes = {} if desc.settings.normals else None
+            rgba, depth = frame.render_view(desc, view, passes=passes)
             result = self.begin_result(0, 0, W, H, view=name) if name else self.begin_result(0, 0, W, H)
             layer = result.layers[0]
             # foreach_set copies the buffer straight into the pass (assigning .rect converts element by element:
@@ -70,12 +75,27 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
             layer.passes["Combined"].rect.foreach_set(np.ascontiguousarray(rgba, dtype=np.float32).ravel())
             if "Depth" in layer.passes:
                 layer.passes["Depth"].rect.foreach_set(np.ascontiguousarray(depth, dtype=np.float32).ravel())
+            for pname, arr in (passes or {}).items():  # the finish's maps as render passes (render/maps.py)
+                if pname in layer.passes:
+                    layer.passes[pname].rect.foreach_set(np.ascontiguousarray(arr, dtype=np.float32).ravel())
+            for pname, _c, _i, _k in maps.PASSES:
+                last_result.pop(pname, None)
             last_result.update({"Combined": rgba, "Depth": depth if "Depth" in layer.passes else None,
-                                "view": name})
+                                "view": name, **(passes or {})})
             last_views[name] = rgba
             last_views_depth[name] = depth
             self.end_result(result)
         last_stats.update(seconds=time.perf_counter() - t0, width=W, height=H, views=len(names))
+
+    def _report_warnings(self, desc):
+        """Report the effects' warnings (e.g. a lit-sphere file that could not be read: the render fell back)
+        through Blender's report system, each message once per change."""
+        from .. import effects
+        msgs = effects.warnings(desc)
+        if msgs and msgs != getattr(self, "_reported", None):
+            for m in msgs:
+                self.report({"WARNING"}, m)
+        self._reported = msgs
 
     # ------------------------------------------------------------------ viewport
     # A drawn image is kept with the key it was drawn for (view matrices, region size, data version, quality);
@@ -115,7 +135,9 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
         coarse = not getattr(self, "_settled", False)
         key = (view_key, coarse)
         if key != getattr(self, "_drawn_key", None):
-            self._drawn = viewport_frame(depsgraph, vm, pm, W, H, coarse=coarse).color  # stays on the GPU
+            fr = viewport_frame(depsgraph, vm, pm, W, H, coarse=coarse)
+            self._drawn = fr.color  # stays on the GPU
+            self._report_warnings(fr.desc)
             self._drawn_key = key
         gpu.state.blend_set("ALPHA_PREMULT")
         self.bind_display_space_shader(depsgraph.scene)

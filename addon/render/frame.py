@@ -4,8 +4,10 @@ then the screen-space post passes -- all on the GPU; the image is read back once
 
 Order of a frame:
     1. gpu_raycast.march(item) per volume                   -> Layer (colour, depth, extra outputs)
-    2. composite pass: layers front to back (volume_order), then the background chain under them
-    3. post passes: scene-scope effects' post_gpu (registry order), then per-volume mode passes (the legend)
+    2. composite pass: layers front to back (volume_order), then the background chain under them (the background
+       parts' prepare_background first; with a post pass that wants it, also extra["front"]: the layers alone)
+    3. the normal / structure map, nearest by depth (render/maps.py), when a volume writes one
+    4. post passes: scene-scope effects' post_gpu (registry order), then per-volume mode passes (the legend)
 The numpy reference (render/reference.py) does the same steps with its own code.
 """
 from __future__ import annotations
@@ -14,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import gpu_raycast, gpu_util, hooks, modes, shaders
+from . import gpu_raycast, gpu_util, hooks, maps, modes, shaders
 from .. import effects
 
 MAX_LAYERS_PER_PASS = 6
@@ -52,7 +54,8 @@ def volume_order(items, view):
 
 _COMPOSITE_SRC = """
 // Composite pass: premultiplied layers front to back (u_c0 nearest), then the background chain under them.
-// Depth: the nearest over the layers. Defines: N_LAYERS (0..6), USE_BACKGROUND (the last pass of a frame).
+// Depth: the nearest over the layers. Defines: N_LAYERS (0..6), USE_BACKGROUND (the last pass of a frame),
+// USE_FRONT (also out_front = the layers alone, before the background: a post pass asked for it).
 //@FAB_BACKGROUND
 void main()
 {
@@ -60,6 +63,9 @@ void main()
   vec4 C = vec4(0.0);
   float z = BACKGROUND_DEPTH;
 //@FAB_LAYERS
+#ifdef USE_FRONT
+  out_front = C;
+#endif
 #ifdef USE_BACKGROUND
   vec4 bg = u_film_transparent != 0 ? vec4(0.0) : vec4(u_world.rgb, 1.0);
   bg = fab_hook_background(gl_FragCoord.xy, bg);
@@ -75,7 +81,7 @@ def _background_parts(desc):
     return effects.background_parts(desc)
 
 
-def _composite_shader(n, background, bg_parts):
+def _composite_shader(n, background, bg_parts, front=False):
     fx = [e for e, _st in bg_parts]
     src = _COMPOSITE_SRC.replace("//@FAB_LAYERS", "".join(
         f"  {{ vec4 c = texelFetch(u_c{i}, px, 0); C += (1.0 - C.a) * c; z = min(z, texelFetch(u_d{i}, px, 0).r); }}\n"
@@ -96,22 +102,35 @@ def _composite_shader(n, background, bg_parts):
             push += list(getattr(e, "BACKGROUND_PUSH", ()))
             if hasattr(e, "background_defines"):
                 defines.update(e.background_defines(st))
+    outs = [("VEC4", "out_color"), ("FLOAT", "out_depth")]
+    if front:  # the finish's lit spheres need the volumes without the background (issue 11)
+        defines["USE_FRONT"] = "1"
+        outs.append(("VEC4", "out_front"))
     key = ("composite", n, background, tuple(e.NAME for e in fx))
-    return gpu_util.pass_shader(key, src, samplers, [("VEC4", "out_color"), ("FLOAT", "out_depth")],
-                                push=push, defines=defines)
+    return gpu_util.pass_shader(key, src, samplers, outs, push=push, defines=defines)
 
 
-def composite(desc, view, layers, order):
-    """The composite pass(es): (colour RGBA32F, depth R32F) textures of the frame."""
+def composite(desc, view, layers, order, extra=None):
+    """The composite pass(es): (colour RGBA32F, depth R32F) textures of the frame. With ``extra`` (a dict) and a
+    post pass that asks for it (effects.wants_front), also ``extra["front"]``: the layers before the background."""
     W, H = view.width, view.height
     todo = [(layers[i].color, layers[i].depth) for i in order]
     bg_parts = _background_parts(desc)
+    want_front = extra is not None and effects.wants_front(desc)
+    if want_front and len(todo) == 1:  # one volume: the layer is the composite before the background
+        extra["front"] = todo[0][0]
+        want_front = False
+    for e, st in bg_parts:  # GPU work a background needs, outside any draw (the finish bakes its paper)
+        if hasattr(e, "prepare_background"):
+            e.prepare_background(st, view)
     while True:
         n = min(len(todo), MAX_LAYERS_PER_PASS)
         last = len(todo) <= MAX_LAYERS_PER_PASS
-        sh = _composite_shader(n, last, bg_parts if last else [])
+        front = want_front and last
+        sh = _composite_shader(n, last, bg_parts if last else [], front)
         col = gpu_util.new_target(W, H, "RGBA32F")
         dep = gpu_util.new_target(W, H, "R32F")
+        targets = (col, dep) + ((gpu_util.new_target(W, H, "RGBA32F"),) if front else ())
         samplers = {}
         for i, (c, d) in enumerate(todo[:n]):
             samplers[f"u_c{i}"] = c
@@ -124,8 +143,10 @@ def composite(desc, view, layers, order):
                 for e, st in bg_parts:
                     if hasattr(e, "bind_background"):
                         e.bind_background(shader, st, view)
-        gpu_util.draw_pass(sh, (col, dep), samplers=samplers, uniforms=uniforms, bind=bind)
+        gpu_util.draw_pass(sh, targets, samplers=samplers, uniforms=uniforms, bind=bind)
         if last:
+            if front:
+                extra["front"] = targets[2]
             return col, dep
         todo = [(col, dep)] + todo[n:]
 
@@ -134,7 +155,9 @@ def render_frame(desc, view, spv=None):
     """The whole frame on the GPU (Frame with its colour and depth textures)."""
     layers = [gpu_raycast.march(it, view, desc.settings, spv=spv) for it in desc.volumes]
     fr = Frame(desc, view, layers, volume_order(desc.volumes, view))
-    fr.color, fr.depth = composite(desc, view, layers, fr.order)
+    fr.color, fr.depth = composite(desc, view, layers, fr.order, extra=fr.extra)
+    if maps.wanted(desc):  # the normal / structure maps, nearest by depth (render/maps.py, issue 11)
+        maps.merge_gpu(fr)
     for eff, st in effects.post_passes(desc):  # screen-space effects, registry order
         eff.post_gpu(fr, st)
     for it in desc.volumes:  # per-volume post passes of render modes (the DeMIP colour-sphere legend)
@@ -143,7 +166,10 @@ def render_frame(desc, view, spv=None):
     return fr
 
 
-def render_view(desc, view, spv=None):
-    """The frame read back: (premultiplied RGBA (H, W, 4) float32, depth (H, W) float32), row 0 = bottom."""
+def render_view(desc, view, spv=None, passes=None):
+    """The frame read back: (premultiplied RGBA (H, W, 4) float32, depth (H, W) float32), row 0 = bottom. With a
+    dict ``passes``, the frame's map passes ("Normal", "Structure": render/maps.py) are read back into it."""
     fr = render_frame(desc, view, spv=spv)
+    if passes is not None:
+        passes.update(maps.read_passes(fr))
     return gpu_util.read(fr.color), gpu_util.read(fr.depth)

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import derived, gpu_util, hooks, labels, modes, shaders
+from . import derived, gpu_util, hooks, labels, maps, modes, shaders
 from .. import effects
 from .desc import BACKGROUND_DEPTH, index_to_mm, opacity_reference_mm, rays_for, tf_mapping, use_gradient_texture
 
@@ -67,9 +67,9 @@ def parts(item):
 def needs_labels(item, settings):
     if item.labels is None:
         return False
-    if labels.uses_color(item) or labels.uses_hide(item) or getattr(settings, "selection", False):
+    if labels.uses_color(item) or labels.uses_hide(item):
         return True
-    return any("labels" in (e.needs(st) if hasattr(e, "needs") else ()) for e, st in parts(item))
+    return bool({"labels", "selection"} & maps.core_needs(item, settings))  # effects' needs + settings.selection
 
 
 def label_rows(item):
@@ -102,8 +102,13 @@ def variant_defines(item, settings):
         if "USE_LABEL_COLOR" in d or "USE_LABEL_HIDE" in d or len(rows) > len(labels.CORE_ROWS):
             d["USE_LABEL_TABLE"] = "1"
             d.update({f"LABEL_ROW_{n}": str(i) for n, i in rows.items()})
-    if getattr(settings, "selection", False):
+    need = maps.core_needs(item, settings)
+    if "selection" in need:  # settings.selection, or an effect's needs (the finish's maps: issue 11)
         d["USE_SELECTION"] = "1"
+    if "normals" in need:  # the normal map (render/maps.py); its structure id: one label fetch per ray
+        d["USE_NORMALS"] = "1"
+        if item.labels is not None and "USE_LABELS" not in d:
+            d["USE_LABEL_TEXTURE"] = "1"
     return d
 
 
@@ -119,8 +124,9 @@ def effect_resources(eff, attr, defines):
 
 def outputs(defines):
     """Extra fragment outputs [(type, name, texture format)] of a variant (colour slots 2, ...): the selection
-    buffer, then the effects' in registry order."""
+    buffer, the normal map, then the effects' in registry order."""
     out = list(SELECTION_OUTPUTS) if "USE_SELECTION" in defines else []
+    out += list(maps.NORMAL_OUTPUTS) if "USE_NORMALS" in defines else []
     return out + [o for e in effects.in_defines(defines) for o in effect_resources(e, "OUTPUTS", defines)]
 
 
@@ -128,7 +134,7 @@ def core_samplers(defines):
     s = [("FLOAT_3D", "u_density"), ("FLOAT_2D", "u_lut"), ("FLOAT_3D", "u_occupancy")]
     if "USE_GRADIENT_TEX" in defines:
         s.append(("FLOAT_3D", "u_gradient"))
-    if "USE_LABELS" in defines:
+    if "USE_LABELS" in defines or "USE_LABEL_TEXTURE" in defines:
         s.append(("FLOAT_3D", "u_labels"))
     if "USE_LABEL_TABLE" in defines:
         s.append(("FLOAT_2D", "u_label_table"))
@@ -271,7 +277,7 @@ def march(item, view, settings, spv=None):
     samplers = {"u_density": dens, "u_lut": lut_texture(item.lut),
                 "u_occupancy": occupancy_texture(item) if "USE_ESS" in defines else dens}
     table_info = (1, 0)
-    if "USE_LABELS" in defines:
+    if "USE_LABELS" in defines or "USE_LABEL_TEXTURE" in defines:
         samplers["u_labels"] = labels.labels_texture(item)
     if "USE_LABEL_TABLE" in defines:
         tex, rows, mx = labels.table_texture(item, parts(item))

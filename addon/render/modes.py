@@ -352,7 +352,9 @@ def reference_item(item, view, settings, spv=None, extras=None):
         out[~anys] = 0.0
         tsel = np.where(dset, td, tm)
     ex = {}
-    if getattr(settings, "selection", False):
+    from .maps import core_needs
+    need = core_needs(item, settings)
+    if "selection" in need:
         covered = out[..., 3] > 0
         ps = o + tsel[..., None] * dirn
         pos = np.zeros((H, W, 4))
@@ -362,6 +364,13 @@ def reference_item(item, view, settings, spv=None, extras=None):
         lab = np.full((H, W), -1.0)
         lab[covered] = sample_labels(item, ps[covered])
         ex["out_sel_pos"], ex["out_sel_label"] = pos.astype(np.float32), lab.astype(np.float32)
+    if "normals" in need:  # the selected sample's normal (central differences) and label (render/maps.py)
+        from .reference_core import normal_at
+        drawn = out[..., 3] > 0
+        nacc = np.full((H, W, 2), -1.0)
+        if drawn.any():
+            nacc[drawn] = normal_at(item, vol, None, (o + tsel[..., None] * dirn)[drawn], rays.view_world[drawn])
+        ex["out_normal"] = nacc.astype(np.float32)
     for eff, state in trackers:  # the end chain (after the selection, as on the GPU)
         ex.update(eff.reference_end(state, rays, out, depth) or {})
     if extras is not None:

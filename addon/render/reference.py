@@ -19,9 +19,10 @@ import numpy as np
 
 from .. import effects
 from . import labels as labels_mod
-from . import modes
+from . import maps, modes
 from .desc import BACKGROUND_DEPTH, quantize_unorm16, tf_mapping, use_gradient_texture
-from .reference_core import RefRays, RefSample, label_table, make_rays, ray_geometry, sample_labels, visible  # noqa: F401
+from .reference_core import (RefRays, RefSample, label_table, make_rays, normal_at, ray_geometry,  # noqa: F401
+                             sample_labels, visible)
 from .sampling import box_intersect, gradient_volume, lut_lookup, opacity_correct, ray_steps, trilinear  # noqa: F401
 
 
@@ -51,6 +52,11 @@ def render_item(item, view, settings, spv=None, extras=None):
     depth = np.full((H, W), BACKGROUND_DEPTH)
     sel_pos, sel_label = _selection_init((H, W))
     sel_pos[..., 3] = BACKGROUND_DEPTH
+    need = maps.core_needs(item, settings)
+    nacc = np.full((H, W, 2), -1.0) if "normals" in need else None  # the normal map (render/maps.py)
+    if nacc is not None:
+        nwmax = np.zeros((H, W))
+        npos = np.zeros((H, W, 3))
     nsteps = ray_steps(rays.t0, rays.t1, step)
     active = nsteps > 0
     ka, kd, ks, sh = settings.ambient, settings.diffuse, settings.specular, settings.shininess
@@ -99,6 +105,11 @@ def render_item(item, view, settings, spv=None, extras=None):
             for eff, st in shade_hooks:  # the shade chain
                 col = eff.reference_shade(item, st, col, s)
             A = acc[hz, hy, 3]
+            if nacc is not None:  # the normal map's sample: the largest compositing weight (first of equals)
+                wfull = (1 - A) * a
+                top = wfull > nwmax[hz, hy]
+                nwmax[hz[top], hy[top]] = wfull[top]
+                npos[hz[top], hy[top]] = ph[top]
             acc[hz, hy, :3] += ((1 - A) * a)[:, None] * col
             A_new = A + (1 - A) * a
             acc[hz, hy, 3] = A_new
@@ -117,9 +128,13 @@ def render_item(item, view, settings, spv=None, extras=None):
     out = {}
     for eff, state in trackers:  # the end chain
         out.update(eff.reference_end(state, rays, acc, depth) or {})
-    if getattr(settings, "selection", False):
+    if "selection" in need:
         out["out_sel_pos"] = sel_pos.astype(np.float32)
         out["out_sel_label"] = sel_label.astype(np.float32)
+    if nacc is not None:
+        got = nwmax > 0
+        nacc[got] = normal_at(item, vol, gvol, npos[got], rays.view_world[got])
+        out["out_normal"] = nacc.astype(np.float32)
     if extras is not None:
         extras.update(out)
     return acc, depth
@@ -201,9 +216,13 @@ def render_frame(desc, view=None, spv=None):
         layers.append(RefLayer(it, np.asarray(c, np.float32).astype(np.float64), np.asarray(d, np.float32), ex))
     order = volume_order(desc.volumes, view)
     C, z, T = composite(layers, order, (view.height, view.width))
+    front = C.copy()  # the volumes alone, before the background (finish: frame.extra["front"])
     bg = background(desc, view, (view.height, view.width))
     C = C + T[..., None] * bg  # what the layers let through
     fr = RefFrame(desc, view, layers, order, C, z)
+    fr.extra["front"] = front
+    if maps.wanted(desc):  # the normal / structure maps of the finish (render/maps.py)
+        maps.merge_reference(fr)
     for eff, st in effects.post_passes(desc):  # the same post passes as frame.render_frame, in numpy
         eff.post_reference(fr, st)
     for it in desc.volumes:

@@ -10,8 +10,9 @@ import numpy as np
 
 from .. import effects
 from . import labels as labels_mod
+from . import normals
 from .desc import index_to_mm, opacity_reference_mm, pixel_ndc, rays_for
-from .sampling import box_intersect
+from .sampling import box_intersect, trilinear
 
 
 @dataclass
@@ -98,3 +99,19 @@ def visible(item, rays, ii, p, t, label, table=None):
     return ok
 
 
+def normal_at(item, vol, gvol, p, view_world):
+    """The normal map at index-space points p (N, 3): (the label there, 0 without labels; the packed unit world
+    normal of the gradient -- the precomputed field when ``gvol`` is given, else central differences -- turned
+    towards the eye, -1 for a zero gradient) (N, 2) (render/maps.py)."""
+    if gvol is not None:
+        g = np.stack([trilinear(gvol[ax], p) for ax in range(3)], -1)
+    else:
+        g = np.stack([0.5 * (trilinear(vol, p + e) - trilinear(vol, p - e)) for e in np.eye(3)], -1)
+    n = g @ np.linalg.inv(np.asarray(item.index_to_world, np.float64)[:3, :3])
+    l2 = np.sum(n * n, axis=-1)
+    ok = l2 > 1e-20
+    n = np.where(ok[:, None], n / np.sqrt(np.where(ok, l2, 1.0))[:, None], 1.0)
+    n *= np.where(np.sum(n * view_world, axis=-1) < 0, -1.0, 1.0)[:, None]
+    packed = np.where(ok, normals.pack_normals(n), -1.0)
+    lab = labels_mod.nearest_label(item.labels, p) if item.labels is not None else np.zeros(len(p))
+    return np.stack([np.asarray(lab, np.float64), packed], axis=-1)

@@ -162,11 +162,15 @@ _classes = (FABRICA_PT_render, FABRICA_PT_volume, FABRICA_UL_labels, FABRICA_PT_
             FABRICA_PT_volume_info)
 
 
+def _effect_ui_classes():
+    return [c for eff in effects.ALL for c in getattr(eff, "UI_CLASSES", ())]  # e.g. the finish's sphere list
+
+
 def register():
-    for c in _classes:
+    for c in _classes + tuple(_effect_ui_classes()):
         bpy.utils.register_class(c)
 
 
 def unregister():
-    for c in reversed(_classes):
+    for c in reversed(_classes + tuple(_effect_ui_classes())):
         bpy.utils.unregister_class(c)
