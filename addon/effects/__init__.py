@@ -39,9 +39,9 @@ from __future__ import annotations
 
 import os
 
-from . import dsat, vom
+from . import dsat, finish, vom
 
-ALL = [dsat, vom]
+ALL = [dsat, vom, finish]  # finish (issue 11) last: its post pass finishes what VOM has shaded
 
 
 def register(module, index=None):
