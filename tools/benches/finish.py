@@ -1,0 +1,165 @@
+"""Bench section: the illustrative finish's frame overhead (issue 11; thesis Table 7.1 "Final": "almost negligible").
+
+Scene: the synthetic CT torso (n^3 x 3/4, 1.25x anisotropic, labels), the gallery's plate ramp, shaded DVR, 512^2,
+1 sample per voxel, jitter off. Configurations, rendered with F12 (bpy.ops.render.render(), the whole engine path
+including the read-back and the render passes) and **interleaved**: each renders once as a warm-up (shader
+variants, textures, sphere stack, paper), then every round renders each configuration once, so load from other
+jobs hits all alike:
+
+- ``phong``: no finish; ``phong_b``: the same again (A/A: its ratio to ``phong`` is the noise of the method);
+- ``finish``: contours + lit spheres (one per structure: bone, vessels, kidneys, the default) + the paper canvas;
+- ``contours``, ``spheres``, ``canvas``: each alone (where the time goes).
+
+Keys: ``finish_overhead`` = median(finish) / median(phong) - 1 (target <= 0.05), ``finish_overhead_noise`` =
+|median(phong_b) / median(phong) - 1|, the parts' ``finish_<part>_overhead`` (+ ``_noise``: the same A/A figure),
+medians in ms, ``finish_rounds``.
+
+Standalone: ``FABRICA_ZIP=dist/fabrica-0.1.0.zip .venv/bin/python tools/benches/finish.py [--quick]`` prints the
+numbers and the markdown lines and writes out/bench/finish.json.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import harness as H  # noqa: E402  (installs the extension, imports bpy)
+
+import numpy as np  # noqa: E402
+
+NAME = "finish"
+TARGETS = {
+    "finish_overhead": ("<=", 0.05, "issue 11: contours + lit spheres + canvas together, F12, interleaved"),
+}
+RAMP = [  # tools/gallery_finish.py's torso plate (window -200 .. 1200 HU)
+    (0.00, (0.0, 0.0, 0.0, 0.0)), (0.20, (0.6, 0.3, 0.25, 0.0)), (0.235, (0.85, 0.45, 0.40, 0.25)),
+    (0.27, (0.85, 0.45, 0.40, 0.25)), (0.30, (0.80, 0.08, 0.06, 0.7)), (0.40, (0.85, 0.10, 0.08, 0.8)),
+    (0.45, (0.9, 0.8, 0.65, 0.0)), (0.55, (0.95, 0.90, 0.80, 0.8)), (1.00, (1.0, 1.0, 0.95, 1.0))]
+SPHERES = {2: "basic_bright", 3: "basic_bright", 4: "red_wax", 5: "red_wax", 6: "clay_brown"}
+CONFIGS = ("phong", "phong_b", "finish", "contours", "spheres", "canvas")
+
+
+def log(*a):
+    print("[bench finish]", *a, flush=True)
+
+
+def _apply(c):
+    import bpy
+    f = bpy.context.scene.fabrica.finish
+    f.enabled = c not in ("phong", "phong_b")
+    f.contours = c in ("finish", "contours")
+    f.lit_spheres = c in ("finish", "spheres")
+    f.canvas = c in ("finish", "canvas")
+    bpy.context.view_layer.update()
+
+
+def run(res, meta, quick):
+    import bpy
+    from samples import phantoms
+    n = 128 if quick else 256
+    size = 256 if quick else 512
+    reps = 3 if quick else 13
+    hu, labels, aff, _ = phantoms.torso(n)
+    work = Path(tempfile.mkdtemp(prefix="fabrica-bench-finish-"))
+    bpy.ops.wm.read_homefile(use_empty=True)
+    obj = H.add_volume(hu, aff, work, name="torso", labels=labels.astype(np.int32))
+    H.helpers.set_ramp(obj, RAMP, (-200.0, 1200.0))
+    H.frame_camera(obj, hu.shape, direction=(0.35, -1.0, 0.15), fill=1.2)
+    H.setup_render(size, size, spv=1.0, jitter=False, world=(0.8, 0.79, 0.76))
+    f = bpy.context.scene.fabrica.finish
+    for lid, m in SPHERES.items():
+        it = f.spheres.add()
+        it.label_id, it.matcap = lid, m
+    log(f"torso({n}) {hu.shape[::-1]} at {size}^2, {reps} interleaved rounds of {', '.join(CONFIGS)}")
+    times = {c: [] for c in CONFIGS}
+    imgs = {}
+    for c in CONFIGS:  # warm-up
+        _apply(c)
+        H.render()
+    for _ in range(reps):
+        for c in CONFIGS:
+            _apply(c)
+            t, _te, rgba = H.render()
+            times[c].append(t)
+            imgs[c] = rgba
+    for c in CONFIGS:
+        H.save_png(imgs[c], H.OUT / f"finish_{c}.png")
+    med = {c: float(np.median(times[c])) for c in CONFIGS}
+    noise = abs(med["phong_b"] / med["phong"] - 1.0)
+    res["finish_overhead"] = med["finish"] / med["phong"] - 1.0
+    res["finish_overhead_noise"] = noise
+    for part in ("contours", "spheres", "canvas"):
+        res[f"finish_{part}_overhead"] = med[part] / med["phong"] - 1.0
+        res[f"finish_{part}_overhead_noise"] = noise
+    for c in CONFIGS:
+        res[f"finish_{c}_f12_ms"] = med[c] * 1e3
+    res["finish_rounds"] = reps
+    ratios = np.array(times["finish"]) / np.array(times["phong"])
+    meta["finish"] = {"volume": f"torso({n}) int16 HU {hu.shape[::-1]}, labels", "image": [size, size],
+                      "spv": 1.0, "rounds": reps, "f12_ms": {c: [round(t * 1e3, 1) for t in times[c]] for c in CONFIGS},
+                      "per_round_ratio_finish_over_phong": [round(float(r), 4) for r in ratios],
+                      "per_round_ratio_iqr": [round(float(np.percentile(ratios, q)), 4) for q in (25, 75)],
+                      "spheres": SPHERES}
+    try:
+        meta["finish"]["load_avg_1min"] = os.getloadavg()[0]
+    except OSError:
+        pass
+    _apply("phong")
+    shutil.rmtree(work, ignore_errors=True)
+    log(", ".join(f"{c} {med[c] * 1e3:.0f} ms" for c in CONFIGS))
+    log(f"finish_overhead {res['finish_overhead']:+.3f} (noise {noise:.3f})")
+
+
+def _verdict(key, res):
+    op, tgt, _ = TARGETS[key]
+    v = res.get(key)
+    if v is None:
+        return "not measured"
+    return "met" if (v <= tgt if op == "<=" else v >= tgt) else "MISSED"
+
+
+def docs(res, meta):
+    """Markdown lines for docs/bench.md."""
+    m = meta.get("finish", {})
+    g = res.get
+    L = ["## Illustrative finish (issue 11)", ""]
+    if "finish_overhead" not in res:
+        return L + ["Not measured in this run.", ""]
+    L.append(f"{m.get('volume', 'torso')} at {m.get('image', ['?'])[0]}^2, 1 sample per voxel, F12 "
+             f"(`bpy.ops.render.render()`), {m.get('rounds')} interleaved rounds after a warm-up; medians.")
+    L.append("")
+    L.append("| configuration | F12 ms | overhead vs Phong |")
+    L.append("|---|---|---|")
+    for c in CONFIGS:
+        ov = "" if c == "phong" else f"{g(f'finish_{c}_f12_ms') / g('finish_phong_f12_ms') - 1.0:+.1%}"
+        L.append(f"| {c} | {g(f'finish_{c}_f12_ms'):.0f} | {ov} |")
+    L.append("")
+    L.append(f"- `finish_overhead` = {g('finish_overhead'):.3f} (`finish_overhead_noise` = "
+             f"{g('finish_overhead_noise'):.3f}, the A/A ratio of two identical Phong configurations; per-round "
+             f"ratio IQR {m.get('per_round_ratio_iqr')}; target <= 0.05): **{_verdict('finish_overhead', res)}**.")
+    L.append("")
+    return L
+
+
+def main(argv=None):
+    import argparse
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    a = ap.parse_args(argv)
+    res, meta = {}, {"machine": H.machine_info(), "date": time.strftime("%Y-%m-%d %H:%M")}
+    run(res, meta, a.quick)
+    try:
+        meta["load_avg_1min_at_end"] = os.getloadavg()[0]
+    except OSError:
+        pass
+    (H.OUT / "finish.json").write_text(json.dumps({"meta": meta, **res}, indent=1) + "\n")
+    print("\n".join(docs(res, meta)))
+
+
+if __name__ == "__main__":
+    main()
