@@ -777,14 +777,17 @@ BATCH = textwrap.dedent("""
 
 
 def test_finish_in_a_batch_render(fab, tmp_out):
-    """A saved file with the finish rendered by a separate headless process (`blender -b file.blend -f 1` path):
-    the frame equals the reference."""
+    """A saved file with the finish rendered by a separate headless process (`blender -b file.blend -f 1` path),
+    one structure's sphere file missing: the process reports it, exits cleanly (a cached error once kept the
+    render's GPU textures alive past Blender's exit: SIGSEGV) and its frame equals the reference's fall-back."""
     torso_scene(fab, tmp_out)
     f = bpy.context.scene.fabrica.finish
     f.enabled = True
     for lid, src in SPHERES.items():
         it = f.spheres.add()
         it.label_id, it.matcap = lid, src.split(":")[1]
+    it = f.spheres.add()
+    it.label_id, it.matcap, it.path = 7, "FILE", str(tmp_out / "gone.exr")
     bpy.context.view_layer.update()
     blend = tmp_out / "finish.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(blend), copy=True)
@@ -793,7 +796,8 @@ def test_finish_in_a_batch_render(fab, tmp_out):
     out = tmp_out / "batch_finish.exr"
     r = subprocess.run([sys.executable, str(script), str(blend), str(out)], env=dict(os.environ),
                        capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0 and out.exists(), r.stderr[-2000:]
+    assert r.returncode == 0 and out.exists(), (r.returncode, r.stderr[-2000:])
+    assert "Warning: Lit sphere 'gone.exr'" in r.stdout, r.stdout[-2000:]
     img = _read_exr(out)
     desc = desc_from_scene(fab)
     ref, _ = fab.addon.render.reference.render(desc)
@@ -829,3 +833,43 @@ def test_panel_lists_previews_and_operators(fab, tmp_out):
             if f'"{name}"' in inspect.getsource(fn):
                 assert name in sphere_rna
     assert "use_pass_normal" in bpy.types.ViewLayer.bl_rna.properties
+
+
+# ------------------------------------------------------------------------------------------------ real MRI
+MNI_RAMP = [(0.00, (0.0, 0.0, 0.0, 0.0)), (0.45, (0.80, 0.55, 0.50, 0.0)), (0.55, (0.85, 0.55, 0.50, 0.15)),
+            (0.76, (0.85, 0.60, 0.55, 0.15)), (0.83, (0.95, 0.93, 0.88, 1.0)), (1.00, (1.0, 0.98, 0.94, 1.0))]
+
+
+def test_finish_on_the_mni_brain_with_grey_and_white_matter(fab, tmp_out):
+    """The MNI ICBM152 T1 with its grey / white matter labels (tools/mni.py), grey matter a translucent shell over
+    opaque white matter, each with its own sphere: GPU = reference; both structures own pixels of the map (the
+    largest-weight sample's label), and each gets its own sphere."""
+    import nibabel as nib
+    sys.path.insert(0, str(os.path.join(os.path.dirname(__file__), "..", "tools")))
+    import mni
+    paths = mni.mni_paths()
+    lab, laff = mni.mni_labels()
+    lp = tmp_out / "mni_labels.nii.gz"
+    nib.save(nib.Nifti1Image(lab, laff), str(lp))
+    obj, _ = fab.addon.importer.import_volume(bpy.context, paths["t1"], labels_path=str(lp), modality="MR",
+                                              directory=str(tmp_out))
+    bpy.context.view_layer.update()
+    set_ramp(obj, MNI_RAMP, (0.0, 255.0))
+    M = np.array(obj.matrix_world) @ fab.addon.readback.read_cached(fab.addon.readback.vdb_path(obj.data)).grid_affine
+    c = M @ np.array([98.0, 116.0, 94.0, 1.0])
+    add_camera(tuple(c[:3] + np.array([-2.6, -0.9, 1.2])), tuple(c[:3]))
+    setup_render(40, 40, spv=1.0, world=(0.8, 0.79, 0.76))
+    bpy.context.view_layer.update()
+    p = plain(fab, label_spheres={1: "matcap:clay_warm", 2: "matcap:pearl"})
+    desc = with_finish(desc_from_scene(fab), p)
+    (rgba, _d, m), = gpu_frames(fab, [desc])
+    save_png(rgba, tmp_out / "mni_finish.png")
+    compare_covered(fab, rgba, desc, min_cover=0.2, mean=3e-5, mx=5e-3, label="MNI")
+    ids, counts = np.unique(m["structure"][m["structure"] >= 0], return_counts=True)
+    share = dict(zip(ids.astype(int), counts / counts.sum()))
+    assert share.get(1, 0) > 0.1 and share.get(2, 0) > 0.1, share
+    # each structure's sphere acts: white matter with grey matter's sphere would differ
+    alt = with_finish(desc_from_scene(fab), plain(fab, label_spheres={1: "matcap:clay_warm", 2: "matcap:clay_warm"}))
+    (rgba2, _d2, _m2), = gpu_frames(fab, [alt])
+    wm = m["structure"] == 2
+    assert np.abs(rgba[wm] - rgba2[wm]).max() > 0.05 and np.abs(rgba[~wm] - rgba2[~wm]).max() < 1e-6

@@ -238,10 +238,12 @@ def load_sphere(source, space=None):
                 rgb = rgb @ T.T.astype(np.float32)
             hit = np.clip(rgb, -65504.0, 65504.0).astype(np.float16).astype(np.float32)
         except FabricaError as e:
-            hit = e
+            # cache the message, not the exception: its traceback would keep every caller's frame (and the GPU
+            # textures in them) alive until interpreter exit, after Blender's GPU backend is gone
+            hit = FabricaError(str(e))
         _sphere_cache[key] = hit
     if isinstance(hit, FabricaError):
-        raise hit
+        raise FabricaError(str(hit))
     return hit
 
 
@@ -331,10 +333,12 @@ def load_canvas(path, space=None):
             T = space_matrix(space)
             hit = (rgb @ T.T.astype(np.float32) if T is not None else rgb).astype(np.float32)
         except FabricaError as e:
-            hit = e
+            # cache the message, not the exception: its traceback would keep every caller's frame (and the GPU
+            # textures in them) alive until interpreter exit, after Blender's GPU backend is gone
+            hit = FabricaError(str(e))
         _canvas_cache[key] = hit
     if isinstance(hit, FabricaError):
-        raise hit
+        raise FabricaError(str(hit))
     return hit
 
 
