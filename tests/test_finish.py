@@ -367,7 +367,7 @@ def test_contours_on_an_analytic_luminance_step(fab, tmp_out):
     assert np.abs(iso_a - iso_b).max() > 0.2 and min(iso_a.min(), iso_b.min()) > 0  # a strong RGB step
     iso = _canvas_image(tmp_out / "iso.exr", iso_a, iso_b)
     desc = _empty_desc(fab, 40, 20)
-    cases = [("step", step, w, 10.0) for w in (1.0, 2.0, 3.0, 4.5)] + [("flat", flat, 2.0, 10.0),
+    cases = [("step", step, w, 10.0) for w in (1.0, 2.0, 3.0, 4.0, 4.5)] + [("flat", flat, 2.0, 10.0),
                                                                        ("flat", flat, 2.0, 0.0), ("iso", iso, 2.0, 0.5)]
     descs = []
     for _n, path, width, thr in cases:
@@ -387,18 +387,18 @@ def test_contours_on_an_analytic_luminance_step(fab, tmp_out):
         s = width / 2.0
         x = np.arange(40, dtype=np.float64)
 
-        def L_at(t):  # L of the bilinear read of the colour (texel centres at integers, clamp to edge)
-            f = np.clip(t - 19.0, 0.0, 1.0)[:, None]
-            return C.rgb_to_lab(dark * (1 - f) + light * f)[:, 0]
+        L0, L1 = (float(C.rgb_to_lab(np.asarray(c, np.float64))[0]) for c in (dark, light))
+
+        def L_at(t):  # the bilinear read of the L image (texel centres at integers, clamp to edge)
+            return L0 + (L1 - L0) * np.clip(t - 19.0, 0.0, 1.0)
         g = np.abs(L_at(x + s) - L_at(x - s)) / 100.0  # (1 + 2 + 1) (right - left) / 4
         edge = np.clip((g - thr / 100.0) / (thr / 100.0), 0.0, 1.0)
         want = (1 - edge)[None, :, None] * canvas[..., :3] + edge[None, :, None] * np.array(plain(fab)["contour_color"])
         err = np.abs(rgba[..., :3] - want).max()
         assert err < 2e-5, (width, err)
         assert np.array_equal(rgba[:, edge == 0], canvas[:, edge == 0])  # untouched where no edge
-        # a line as wide as asked: 2 px for width 1 and 2, 4 for 3 (two partial), 5 for 4.5 (the outer taps of
-        # the 9-column band mix less than 10 L of the step)
-        assert (edge > 0).sum() == {1.0: 2, 2.0: 2, 3.0: 4, 4.5: 5}[width], (width, edge)
+        # a line as wide as asked: 2 px for width 1 and 2, 4 for 3 (two partial), 6 for 4.5 (two partial)
+        assert (edge > 0).sum() == {1.0: 2, 2.0: 2, 3.0: 4, 4.0: 4, 4.5: 6}[width], (width, edge)
 
 
 # ------------------------------------------------------------------------------------------------ extreme cases

@@ -1,7 +1,8 @@
 """Illustrative finish (thesis 7.2.4, eq. 7.1): contours on CIELab L, lit spheres per structure, a canvas.
 
 Three finishes, each compiled and run only when it is on (docs/finish.md has the whole model and the numbers).
-The post pass (``gpu_shaders/effects/finish.frag.glsl``, one full-screen pass for spheres and contours) computes
+The post pass (``gpu_shaders/effects/finish.frag.glsl``: with contours a pass for L, then one full-screen pass for
+spheres and contours) computes
 eq. 7.1, ``Color = (w Phong + (1 - w) LS(Normal)) * int_contour``, on the frame the earlier passes left:
 
 - **Lit spheres**: ``S = w F.rgb + (1 - w) F.a LS(N)`` (premultiplied) with F the volumes' composite before the
@@ -882,18 +883,20 @@ def lit_spheres_numpy(front, normal, view, plain, spheres, pixels=None):
 
 def contour_edges(color, depth, plain, space):
     """The contour strength (H, W) in float64: Sobel on the CIELab L of ``color`` (and ln depth with depth
-    contours), taps at +-width/2 pixels: the colour (depth) read bilinearly with clamp to edge, then its L (ln)."""
+    contours), taps at +-width/2 pixels reading the L (ln depth) image bilinearly with clamp to edge."""
     from .. import colour
     color = np.asarray(color, np.float64)
     H, W = color.shape[:2]
     s = 0.5 * float(plain["width"])
     X, Y = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
     use_d = bool(plain.get("depth_contours"))
-    z = np.asarray(depth, np.float64)[..., None] if use_d else None
+    Lz = colour.rgb_to_lab(color[..., :3], space)[..., :1] / 100.0  # L once per pixel, then read bilinearly
+    if use_d:
+        Lz = np.concatenate([Lz, np.log(np.maximum(np.asarray(depth, np.float64), 1e-30))[..., None]], axis=-1)
 
-    def tap(dx, dy):  # the colour and the depth read bilinearly, then L and ln taken
-        L = colour.rgb_to_lab(bilinear(color[..., :3], X + dx * s, Y + dy * s), space)[..., 0] / 100.0
-        return (L, np.log(np.maximum(bilinear(z, X + dx * s, Y + dy * s)[..., 0], 1e-30)) if use_d else None)
+    def tap(dx, dy):
+        t = bilinear(Lz, X + dx * s, Y + dy * s)
+        return (t[..., 0], t[..., 1] if use_d else None)
     k = {(dx, dy): tap(dx, dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1) if (dx, dy) != (0, 0)}
 
     def sobel(i):
@@ -978,32 +981,42 @@ def post_gpu(frame, plain):
     if not (use_s or use_c):
         return
     W, H = frame.size
+    src = shaders.load_source("effects/finish.frag.glsl")
     defs = dict(colour.glsl_defines(space))
     samplers = [("FLOAT_2D", "u_color")]
     bound = {"u_color": frame.color}
     mx = 0
     uniforms = {}
-    if use_s:
-        defs["FIN_SPHERES"] = "1"
-        samplers += _SPHERE_SAMPLERS
+    if use_s:  # the sphere textures first: creating the array texture right after a draw crashed llvmpipe
         arr, tab, mx = _sphere_textures(spheres)
-        bound.update({"u_front": frame.extra["front"], "u_normal": frame.extra["normal"], "u_spheres": arr,
-                      "u_sphere_of": tab})
-        uniforms.update(_view_uniforms(frame, plain["weight"], mx))
-    if use_c:
+    if use_c:  # pass 1: L / 100 (and ln depth) of the frame, once per pixel
+        depth = bool(plain.get("depth_contours"))
+        ldefs = dict(defs, FIN_PASS_L="1", **({"FIN_DEPTH": "1"} if depth else {}))
+        lsh = gpu_util.pass_shader("finish_l", src, [("FLOAT_2D", "u_color")] + (
+            [("FLOAT_2D", "u_depth")] if depth else []), [("VEC2" if depth else "FLOAT", "out_lz")], defines=ldefs)
+        lz = gpu_util.new_target(W, H, "RG32F" if depth else "R32F")
+        # bind only declared samplers: binding a name the shader lacks corrupted Blender's memory (a crash later)
+        gpu_util.draw_pass(lsh, (lz,), samplers=dict(u_color=frame.color, **({"u_depth": frame.depth} if depth else {})))
         defs["FIN_CONTOURS"] = "1"
-        s_px = 0.5 * float(plain["width"])
-        if s_px == int(s_px):
-            defs["FIN_TAPS_INTEGER"] = "1"
-        if plain.get("depth_contours"):
+        if depth:
             defs["FIN_DEPTH"] = "1"
-            samplers.append(("FLOAT_2D", "u_depth"))
-            bound["u_depth"] = frame.depth
+        s_px = 0.5 * float(plain["width"])
+        if s_px == 1.0:  # the default width 2: four gathers instead of eight fetches
+            defs["FIN_TAPS_GATHER"] = "1"
+        elif s_px == int(s_px):
+            defs["FIN_TAPS_INTEGER"] = "1"
+        samplers.append(("FLOAT_2D", "u_lz"))
+        bound["u_lz"] = frame.extra["finish_lz"] = lz  # alive until the frame ends (the draw may run later)
         uniforms.update({"u_fin_contour": (float(plain["threshold"]) / 100.0, s_px, float(plain["strength"]),
                                            float(plain["depth_threshold"])),
                          "u_fin_contour_col": (*map(float, plain["contour_color"]), 0.0)})
-    sh = gpu_util.pass_shader("finish", shaders.load_source("effects/finish.frag.glsl"), samplers,
-                              [("VEC4", "out_color")], push=_PUSH, defines=defs)
+    if use_s:
+        defs["FIN_SPHERES"] = "1"
+        samplers += _SPHERE_SAMPLERS
+        bound.update({"u_front": frame.extra["front"], "u_normal": frame.extra["normal"], "u_spheres": arr,
+                      "u_sphere_of": tab})
+        uniforms.update(_view_uniforms(frame, plain["weight"], mx))
+    sh = gpu_util.pass_shader("finish", src, samplers, [("VEC4", "out_color")], push=_PUSH, defines=defs)
     out = gpu_util.new_target(W, H, "RGBA32F")
     gpu_util.draw_pass(sh, (out,), samplers=bound, uniforms=uniforms)
     frame.color = out
