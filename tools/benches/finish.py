@@ -12,7 +12,8 @@ jobs hits all alike:
 
 Keys: ``finish_overhead`` = median(finish) / median(phong) - 1 (target <= 0.05), ``finish_overhead_noise`` =
 |median(phong_b) / median(phong) - 1|, the parts' ``finish_<part>_overhead`` (+ ``_noise``: the same A/A figure),
-medians in ms, ``finish_rounds``.
+``finish_overhead_min`` (+ ``_noise``): the same from each configuration's fastest round (robuster against other
+jobs' bursts), medians in ms, ``finish_rounds``.
 
 Standalone: ``FABRICA_ZIP=dist/fabrica-0.1.0.zip .venv/bin/python tools/benches/finish.py [--quick]`` prints the
 numbers and the markdown lines and writes out/bench/finish.json.
@@ -63,7 +64,7 @@ def run(res, meta, quick):
     from samples import phantoms
     n = 128 if quick else 256
     size = 256 if quick else 512
-    reps = 3 if quick else 13
+    reps = 3 if quick else 15
     hu, labels, aff, _ = phantoms.torso(n)
     work = Path(tempfile.mkdtemp(prefix="fabrica-bench-finish-"))
     bpy.ops.wm.read_homefile(use_empty=True)
@@ -99,6 +100,10 @@ def run(res, meta, quick):
     for c in CONFIGS:
         res[f"finish_{c}_f12_ms"] = med[c] * 1e3
     res["finish_rounds"] = reps
+    # the same from the fastest round of each (less sensitive to other jobs' load bursts on a shared machine)
+    mn = {c: float(np.min(times[c])) for c in CONFIGS}
+    res["finish_overhead_min"] = mn["finish"] / mn["phong"] - 1.0
+    res["finish_overhead_min_noise"] = abs(mn["phong_b"] / mn["phong"] - 1.0)
     ratios = np.array(times["finish"]) / np.array(times["phong"])
     meta["finish"] = {"volume": f"torso({n}) int16 HU {hu.shape[::-1]}, labels", "image": [size, size],
                       "spv": 1.0, "rounds": reps, "f12_ms": {c: [round(t * 1e3, 1) for t in times[c]] for c in CONFIGS},
@@ -142,6 +147,11 @@ def docs(res, meta):
     L.append(f"- `finish_overhead` = {g('finish_overhead'):.3f} (`finish_overhead_noise` = "
              f"{g('finish_overhead_noise'):.3f}, the A/A ratio of two identical Phong configurations; per-round "
              f"ratio IQR {m.get('per_round_ratio_iqr')}; target <= 0.05): **{_verdict('finish_overhead', res)}**.")
+    if "finish_overhead_min" in res:
+        L.append(f"- From each configuration's fastest round: `finish_overhead_min` = {g('finish_overhead_min'):.3f} "
+                 f"(`finish_overhead_min_noise` = {g('finish_overhead_min_noise'):.3f}).")
+    if "load_avg_1min" in m:
+        L.append(f"- Load average (1 min) at the end: {m['load_avg_1min']:.2f} on {os.cpu_count()} cores.")
     L.append("")
     return L
 
