@@ -211,7 +211,7 @@ def _chain(own):
 
 def register():
     for eff in [e for e in _effects.ALL if not getattr(e, "INTERNAL", False)]:
-        for c in getattr(eff, "CLASSES", ()):  # property groups an effect's Settings holds (collection items)
+        for c in getattr(eff, "CLASSES", ()):  # an effect's own property groups, nested in its Settings
             bpy.utils.register_class(tag_on_update(c))
         bpy.utils.register_class(tag_on_update(eff.Settings))
         target = FabricaSceneSettings if getattr(eff, "SCOPE", "volume") == "scene" else FabricaVolumeSettings
