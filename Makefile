@@ -6,7 +6,7 @@ BPY_DIR = $(firstword $(wildcard .venv/lib/python*/site-packages/bpy/[0-9]*/))
 BLENDER_EXT = $(BPY_DIR)scripts/addons_core/bl_pkg/cli/blender_ext.py
 VALID_TAGS = $(BPY_DIR)scripts/modules/_bpy_internal/extensions/tags.py
 # make test-matrix: the oldest supported LTS and the newest bpy the registry serves, bpy:python:venv
-MATRIX := 4.5.17:3.11:.venv-4.5 5.3.1:3.13:.venv-5.3
+MATRIX := 4.5.0:3.11:.venv-4.5.0 5.3.1:3.13:.venv-5.3
 VERSION := $(shell sed -n 's/^version = "\(.*\)"/\1/p' blender_manifest.toml)
 ZIP := dist/fabrica-$(VERSION).zip
 
@@ -40,6 +40,7 @@ demo: build
 	FABRICA_ZIP=$(ZIP) $(PY) tools/gallery_xsection.py
 	FABRICA_ZIP=$(ZIP) $(PY) tools/gallery_unsharp.py
 	FABRICA_ZIP=$(ZIP) $(PY) tools/gallery_meshes.py
+	FABRICA_ZIP=$(ZIP) $(PY) tools/gallery_finish.py
 
 bench: build
 	$(PY) -m pip install -q -r requirements-bench.txt

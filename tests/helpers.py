@@ -34,18 +34,18 @@ def install_extension(root):
 
 
 def set_output(image_settings, kind):
-    """Output format across Blender versions: 'MULTILAYER' (float EXR with every pass) or 'PNG'. Blender 5 has
-    ``media_type`` (IMAGE / MULTI_LAYER_IMAGE); 4.5 has only ``file_format`` (OPEN_EXR_MULTILAYER, PNG)."""
+    """Output format across Blender versions: 'MULTILAYER' (float EXR with every pass) or a single-image format ('PNG', 'OPEN_EXR'). Blender 5 has
+    ``media_type`` (IMAGE / MULTI_LAYER_IMAGE); 4.5 has only ``file_format`` (OPEN_EXR_MULTILAYER, PNG, OPEN_EXR)."""
     s = image_settings
     if kind == "MULTILAYER":
         if hasattr(s, "media_type"):
             s.media_type = "MULTI_LAYER_IMAGE"
         else:
             s.file_format = "OPEN_EXR_MULTILAYER"
-    else:
+    else:  # a single image: 'PNG', 'OPEN_EXR', ...
         if hasattr(s, "media_type"):
             s.media_type = "IMAGE"
-        s.file_format = "PNG"
+        s.file_format = kind
 
 
 def add_volume(fab, array, affine, tmpdir, name="vol", preset="LINEAR_GREY", scale=1.0, labels=None,

@@ -11,13 +11,13 @@ import numpy as np
 import pytest
 
 from helpers import (add_camera, add_volume, compare_covered, desc_from_scene, gpu_frame, in_gpu_context, render,
-                     save_png, set_ramp, setup_render)
+                     save_png, set_output, set_ramp, setup_render)
 
 CT_RAMP = [(0.0, (0, 0, 0, 0)), (0.44, (0.9, 0.3, 0.25, 0.0)), (0.5, (0.9, 0.35, 0.3, 0.4)),
            (0.56, (1.0, 0.9, 0.8, 0.7)), (0.7, (1.0, 0.95, 0.85, 1.0)), (1.0, (1, 1, 1, 1.0))]
 CT_WINDOW = (-1000.0, 1500.0)
 # one sphere per structure: ribs + spine (bone), heart + aorta (vessels), kidneys; the rest the default
-SPHERES = {2: "matcap:basic_bright", 3: "matcap:basic_bright", 4: "matcap:red_wax", 5: "matcap:red_wax",
+SPHERES = {2: "matcap:pearl", 3: "matcap:pearl", 4: "matcap:resin", 5: "matcap:resin",
            6: "matcap:clay_brown"}
 
 
@@ -176,21 +176,27 @@ def test_each_finish_compiles_only_what_it_needs(fab, tmp_out):
 
 # ------------------------------------------------------------------------------------------------ render passes
 def _compositor_output(pass_name, path):
-    """The scene's compositor: Render Layers' ``pass_name`` into the group output; F12 writes it as a float EXR."""
+    """The scene's compositor: Render Layers' ``pass_name`` into the output (Blender 5: the node group's output;
+    4.x: the scene's node tree and a Composite node); F12 writes it as a float EXR."""
     sc = bpy.context.scene
-    ng = bpy.data.node_groups.new("fabrica_test_comp", "CompositorNodeTree")
-    sc.compositing_node_group = ng
+    if hasattr(sc, "compositing_node_group"):
+        ng = bpy.data.node_groups.new("fabrica_test_comp", "CompositorNodeTree")
+        sc.compositing_node_group = ng
+        ng.interface.new_socket("Image", in_out="OUTPUT", socket_type="NodeSocketColor")
+        out = ng.nodes.new("NodeGroupOutput")
+    else:
+        sc.use_nodes = True
+        ng = sc.node_tree
+        ng.nodes.clear()
+        out = ng.nodes.new("CompositorNodeComposite")
     rl = ng.nodes.new("CompositorNodeRLayers")
     rl.scene = sc
-    ng.interface.new_socket("Image", in_out="OUTPUT", socket_type="NodeSocketColor")
-    out = ng.nodes.new("NodeGroupOutput")
     ng.links.new(rl.outputs[pass_name], out.inputs[0])
     s = sc.render.image_settings
-    s.media_type = "IMAGE"
-    s.file_format = "OPEN_EXR"
+    set_output(s, "OPEN_EXR")
     s.color_depth = "32"
     sc.render.filepath = str(path)
-    return rl
+    return rl, out
 
 
 def _read_exr(path):
@@ -217,7 +223,7 @@ def test_normal_and_structure_passes_reach_the_compositor(fab, tmp_out):
         s.label_id, s.matcap = lid, src.split(":")[1]
     sc.view_layers[0].use_pass_normal = True  # the toggle the finish's panel shows
     bpy.context.view_layer.update()
-    rl = _compositor_output("Normal", tmp_out / "normal.exr")
+    rl, out = _compositor_output("Normal", tmp_out / "normal.exr")
     assert {"Normal", "Structure"} <= {o.name for o in rl.outputs if o.enabled}
     assert bpy.ops.render.render(write_still=True) == {"FINISHED"}
     got = _read_exr(tmp_out / "normal.exr")[..., :3]
@@ -231,8 +237,7 @@ def test_normal_and_structure_passes_reach_the_compositor(fab, tmp_out):
     assert np.percentile(cos, 1) > 0.999, np.percentile(cos, 1)
     assert np.abs(got[~has]).max() == 0.0
     assert np.array_equal(eng.last_result["Normal"], got.astype(np.float32))
-    ng = sc.compositing_node_group
-    ng.links.new(rl.outputs["Structure"], ng.nodes["Group Output"].inputs[0])
+    rl.id_data.links.new(rl.outputs["Structure"], out.inputs[0])
     sc.render.filepath = str(tmp_out / "structure.exr")
     assert bpy.ops.render.render(write_still=True) == {"FINISHED"}
     st = _read_exr(tmp_out / "structure.exr")[..., 0]
@@ -469,7 +474,7 @@ def test_4k_frame(fab, tmp_out):
     R = fab.addon.render
     F = fin(fab)
     ball_scene(fab, tmp_out, w=3840, h=2160, n=16, radius=5.0)
-    p = plain(fab, label_spheres={}, default_sphere="matcap:red_wax")
+    p = plain(fab, label_spheres={}, default_sphere="matcap:resin")
     desc = with_finish(desc_from_scene(fab), p)
 
     def run(dg):
@@ -563,7 +568,7 @@ def test_bad_sphere_and_canvas_files_report_and_fall_back(fab, tmp_out, capfd):
     f = bpy.context.scene.fabrica.finish
     f.enabled = True
     for lid, matcap, path in ((6, "FILE", str(tmp_out / "missing.exr")), (4, "FILE", str(junk)),
-                              (2, "basic_bright", "")):
+                              (2, "pearl", "")):
         it = f.spheres.add()
         it.label_id, it.matcap, it.path = lid, matcap, path
     f.default_matcap, f.default_path = "FILE", str(tmp_out / "no_default.exr")
@@ -597,15 +602,20 @@ def test_sphere_sources_read_like_blender(fab, tmp_out):
     import OpenImageIO as oiio
     F = fin(fab)
     R = fab.addon.render
-    path = F.source_path("matcap:red_wax")
+    path = F.source_path("matcap:resin")
     inp = oiio.ImageInput.open(path)
     sp = inp.spec()
     px = np.asarray(inp.read_image(0, 0, 0, sp.nchannels, "float")).reshape(sp.height, sp.width, sp.nchannels)
     names = list(sp.channelnames)
     inp.close()
-    want = px[..., [names.index(f"diffuse.{c}") for c in "RGB"]] + px[..., [names.index(f"specular.{c}") for c in "RGB"]]
+    if "diffuse.R" in names:  # Blender 5's matcaps are multilayer (diffuse + specular)
+        want = px[..., [names.index(f"diffuse.{c}") for c in "RGB"]]
+        if "specular.R" in names:
+            want = want + px[..., [names.index(f"specular.{c}") for c in "RGB"]]
+    else:  # Blender 4.5's are plain RGB(A)
+        want = px[..., [names.index(c) for c in "RGB"]]
     want = want[::-1]
-    got = F.load_sphere("matcap:red_wax")
+    got = F.load_sphere("matcap:resin")
     assert got.shape == (F.SPHERE_RES, F.SPHERE_RES, 3)
     k = 512 // F.SPHERE_RES  # the resampling to SPHERE_RES is a k x k box at the new centres (bilinear there)
     box = want.reshape(F.SPHERE_RES, k, F.SPHERE_RES, k, 3).mean(axis=(1, 3)) if k == 2 else want
@@ -624,7 +634,7 @@ def test_sphere_sources_read_like_blender(fab, tmp_out):
     assert abs(float(s8[F.SPHERE_RES // 2, -1, 0]) - lin) < 2e-3 and float(s8[F.SPHERE_RES // 2, 0, 0]) == 0.0
     # the centred 20 x 20 square of columns 5..24: the step (column 15) sits at its middle
     assert abs(int(np.argmax(s8[F.SPHERE_RES // 2, :, 0] > lin / 2)) - F.SPHERE_RES // 2) <= 1
-    g = np.full((8, 8), 0.25, np.float32)
+    g = np.full((8, 8, 1), 0.25, np.float32)  # (h, w, 1): Blender 4.5's OpenImageIO writes a 2D array wrongly
     p1 = tmp_out / "grey.exr"
     o = oiio.ImageOutput.create(str(p1))
     o.open(str(p1), oiio.ImageSpec(8, 8, 1, "float"))
@@ -814,11 +824,11 @@ def test_panel_lists_previews_and_operators(fab, tmp_out):
     F = fin(fab)
     items = F.matcap_items(None, bpy.context)
     ids = [i[0] for i in items]
-    assert "clay_studio" in ids and "red_wax" in ids and ids[-1] == "FILE" and len(ids) >= 20
+    assert "clay_studio" in ids and "resin" in ids and ids[-1] == "FILE" and len(ids) >= 20
     assert all(isinstance(i[3], (int, str)) for i in items)
     st = bpy.context.scene.fabrica.finish
     assert st.default_matcap == "clay_studio"
-    assert isinstance(F.sphere_preview("matcap:red_wax"), int)
+    assert isinstance(F.sphere_preview("matcap:resin"), int)
     assert F.sphere_preview(str(tmp_out / "nothing.exr")) == 0  # a bad file: no icon, no error
     obj = torso_scene(fab, tmp_out)
     assert bpy.ops.fabrica.finish_spheres_from_labels() == {"FINISHED"}
@@ -860,7 +870,7 @@ def test_finish_on_the_mni_brain_with_grey_and_white_matter(fab, tmp_out):
     add_camera(tuple(c[:3] + np.array([-2.6, -0.9, 1.2])), tuple(c[:3]))
     setup_render(40, 40, spv=1.0, world=(0.8, 0.79, 0.76))
     bpy.context.view_layer.update()
-    p = plain(fab, label_spheres={1: "matcap:clay_warm", 2: "matcap:pearl"})
+    p = plain(fab, label_spheres={1: "matcap:clay_brown", 2: "matcap:pearl"})
     desc = with_finish(desc_from_scene(fab), p)
     (rgba, _d, m), = gpu_frames(fab, [desc])
     save_png(rgba, tmp_out / "mni_finish.png")
@@ -869,7 +879,7 @@ def test_finish_on_the_mni_brain_with_grey_and_white_matter(fab, tmp_out):
     share = dict(zip(ids.astype(int), counts / counts.sum()))
     assert share.get(1, 0) > 0.1 and share.get(2, 0) > 0.1, share
     # each structure's sphere acts: white matter with grey matter's sphere would differ
-    alt = with_finish(desc_from_scene(fab), plain(fab, label_spheres={1: "matcap:clay_warm", 2: "matcap:clay_warm"}))
+    alt = with_finish(desc_from_scene(fab), plain(fab, label_spheres={1: "matcap:clay_brown", 2: "matcap:clay_brown"}))
     (rgba2, _d2, _m2), = gpu_frames(fab, [alt])
     wm = m["structure"] == 2
     assert np.abs(rgba[wm] - rgba2[wm]).max() > 0.05 and np.abs(rgba[~wm] - rgba2[~wm]).max() < 1e-6
