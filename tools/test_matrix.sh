@@ -7,15 +7,15 @@ set -uo pipefail
 cd "$(dirname "$0")/.."
 zip=$1
 shift
+runs() { "$1" -c 'import sys' >/dev/null 2>&1; }  # a pyenv shim exists on PATH even when its version is not active
 find_python() {
-  local want=$1
+  local want=$1 p
   case "$want" in
-    */*|python*) command -v "$want" && return 0 ;;
+    */*|python*) p=$(command -v "$want") && runs "$p" && { echo "$p"; return 0; } ;;
   esac
-  command -v "python$want" 2>/dev/null && return 0
-  local p
+  p=$(command -v "python$want" 2>/dev/null) && runs "$p" && { echo "$p"; return 0; }
   for p in "${PYENV_ROOT:-$HOME/.pyenv}"/versions/"$want"*/bin/python"$want"; do
-    [ -x "$p" ] && { echo "$p"; return 0; }
+    [ -x "$p" ] && runs "$p" && { echo "$p"; return 0; }
   done
   return 1
 }
