@@ -51,6 +51,8 @@ def run_fragment(main_source, width, height, samplers=(), defines=None, library=
         shader.bind()
         for _, name, tex in samplers:
             shader.uniform_sampler(name, tex)
+        if len(samplers) > 1:  # Blender 5.1+: the first declared sampler bound last (see gpu_util.draw_pass)
+            shader.uniform_sampler(samplers[0][1], samplers[0][2])
         batch.draw(shader)
         buf = fb.read_color(0, 0, width, height, 4, 0, "FLOAT")
     buf.dimensions = width * height * 4

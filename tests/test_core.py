@@ -431,3 +431,23 @@ def test_gpu_density_quantisation_equals_the_reference_bit_for_bit(fab, tmp_out,
     want = R.desc.quantize_unorm16(a, float(a.min()), float(a.max())).astype(np.int64)
     assert want.min() == 0 and want.max() == 65535
     assert np.array_equal(got, want), np.count_nonzero(got != want)
+
+
+@pytest.mark.parametrize("order", [("u_a", "u_b", "u_c"), ("u_b", "u_a", "u_c"), ("u_c", "u_b", "u_a")])
+def test_pass_samplers_bind_by_name(fab, order):
+    """A full-screen pass with several samplers and no push constants reads each texture through its own name,
+    whatever the declaration order (Blender 5.1+ put the last-bound texture in the first sampler's unit too:
+    gpu_util.draw_pass binds that sampler last)."""
+    from helpers import in_gpu_context
+    gu = fab.addon.render.gpu_util
+    src = ("void main() { ivec2 p = ivec2(0); out_v = vec4(texelFetch(u_a, p, 0).r, texelFetch(u_b, p, 0).r, "
+           "texelFetch(u_c, p, 0).r, 1.0); }")
+
+    def draw(_):
+        tex = {n: gu.texture_2d(np.full((2, 2, 1), v, np.float32), "R32F")
+               for n, v in (("u_a", 1.0), ("u_b", 2.0), ("u_c", 3.0))}
+        sh = gu.pass_shader(("test_bind", order), src, [("FLOAT_2D", n) for n in order], [("VEC4", "out_v")])
+        out = gu.new_target(2, 2, "RGBA32F")
+        gu.draw_pass(sh, (out,), samplers=tex)
+        return gu.read(out)[0, 0]
+    assert np.array_equal(in_gpu_context(draw), [1.0, 2.0, 3.0, 1.0])

@@ -251,8 +251,8 @@ def test_texture_read_on_the_gpu_matches_level_trilinear(fab, H):
     def draw(_):
         pts = gu.texture_2d(np.concatenate([p, np.zeros((Hh, W, 1))], -1))
         tex = gu.texture_3d(lv, fmt="R32F")
-        # the 3D sampler first: on bpy 5.1+ (5.3.1 measured) a pass whose first sampler is 2D and second 3D draws
-        # nothing at all (alpha 0), while 3D-then-2D works; the engine's shaders declare the volume first
+        # (on bpy 5.1+ a pass without push constants put the last-bound texture in the first sampler's unit as
+        # well: a 2D texture in a 3D sampler drew nothing; gpu_util.draw_pass binds the first sampler last)
         sh = gu.pass_shader("test_level_read", src, [("FLOAT_3D", "u_level"), ("FLOAT_2D", "u_pts")],
                             [("VEC4", "out_color")])
         out = gu.new_target(W, Hh, "RGBA32F")

@@ -116,6 +116,7 @@ def release():
     _tex_cache.clear()
     _batch.clear()
     _keep.clear()
+    _first_sampler.clear()
     shaders.clear()
     for fn in _release_hooks:  # modules that keep compiled passes or state of their own (on_release)
         fn()
@@ -199,6 +200,12 @@ def draw_pass(shader, targets, samplers=None, uniforms=None, bind=None):
             set_uniform(shader, k, v)
         for k, t in (samplers or {}).items():
             shader.uniform_sampler(k, t)
+        first = _first_sampler.get(id(shader))
+        if first is not None and samplers and first in samplers and len(samplers) > 1:
+            # Blender 5.1+ (measured on 5.3.1, llvmpipe): in a shader without push constants the texture bound
+            # last also lands in the first declared sampler's unit; binding that sampler last makes every unit
+            # right (tests/test_core.py: test_pass_samplers_bind_by_name). Only a name the caller bound.
+            shader.uniform_sampler(first, samplers[first])
         if bind is not None:
             bind(shader)
         fullscreen(shader).draw(shader)
@@ -230,7 +237,13 @@ def pass_shader(key, source, samplers, outputs, push=(), defines=None, typedefs=
         info.vertex_source(FULLSCREEN_VERT)
         info.fragment_source(source)
         return info
-    return shaders.get_shader((key,) + tuple(sorted(defs.items())), make_info)
+    sh = shaders.get_shader((key,) + tuple(sorted(defs.items())), make_info)
+    if samplers:
+        _first_sampler[id(sh)] = samplers[0][1]
+    return sh
+
+
+_first_sampler = {}  # id(pass shader) -> its first declared sampler (draw_pass binds it last); cleared on release
 
 
 _NCH = {"R8": 1, "R16": 1, "R16F": 1, "R32F": 1, "RG16F": 2, "RG32F": 2, "RGBA8": 4, "RGBA16F": 4,
