@@ -10,15 +10,22 @@ import pytest
 
 
 def _props_used(fn):
-    """(owner variable, property name) of every `x.prop(owner, "name")` call in fn's source."""
+    """(owner variable, property name) of every `x.prop(owner, "name")` call in fn's source, of every call of the
+    panel helper `toggled(layout, owner, "flag", "name", ...)` (addon/effects/common.py: its names) and, for a draw
+    decorated with `@section`, the section's toggle (on the draw's settings argument)."""
     tree = ast.parse(inspect.getsource(fn).strip() if not inspect.getsource(fn).startswith(" ")
                      else "if True:\n" + inspect.getsource(fn))
     out = []
+    if hasattr(fn, "toggle"):  # @section drew the box and its toggle
+        out.append((list(inspect.signature(fn).parameters)[1], fn.toggle))
     for node in ast.walk(tree):
         if isinstance(node, ast.Call) and getattr(node.func, "attr", "") == "prop" and len(node.args) >= 2:
             owner, name = node.args[0], node.args[1]
             if isinstance(owner, ast.Name) and isinstance(name, ast.Constant):
                 out.append((owner.id, name.value))
+        elif (isinstance(node, ast.Call) and getattr(node.func, "id", "") == "toggled" and len(node.args) >= 3
+              and isinstance(node.args[1], ast.Name)):
+            out.extend((node.args[1].id, a.value) for a in node.args[2:] if isinstance(a, ast.Constant))
     return out
 
 

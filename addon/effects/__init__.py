@@ -5,6 +5,7 @@
     Settings  bpy PropertyGroup with its user controls (thesis values as defaults); DEFAULTS: its plain defaults
     enabled(settings) -> bool, plain(settings) -> dict   read by render/snapshot.py into the SceneDesc
     draw(layout, settings)                               its panel section (render/ui.py)
+              (effects/common.py: bpy and the property types for Settings, the panel helpers @section, toggled)
 
 Ray-march part (render/gpu_raycast.py compiles it; render/reference.py walks the same hooks in numpy):
     DEFINE    the define that marks the effect as compiled into a variant; defines(plain) -> dict (has DEFINE);

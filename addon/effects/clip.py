@@ -43,14 +43,9 @@ not the index-space coefficients the GPU gets).
 
 import numpy as np
 
-try:  # the numpy model is pure numpy; only the settings need bpy
-    import bpy
-    from bpy.props import (BoolProperty, CollectionProperty, FloatProperty, FloatVectorProperty, IntProperty,
-                           PointerProperty, StringProperty)
-except ImportError:  # pragma: no cover
-    bpy = None
-
 from ..errors import FabricaError
+from .common import (BoolProperty, CollectionProperty, FloatProperty, FloatVectorProperty, IntProperty,
+                     PointerProperty, StringProperty, bpy, section)
 from ..render import gpu_util
 
 NAME = "clip"
@@ -153,11 +148,8 @@ DEFAULTS = {"planes": [], "extrusions": [], "ghost": False, "ghost_opacity": 0.1
             "overlap": True, "overlap_color": (0.15, 0.8, 0.25, 0.6)}
 
 
-def draw(layout, settings):
-    box = layout.box()
-    box.prop(settings, "enabled")
-    if not settings.enabled:
-        return
+@section
+def draw(box, settings):
     col = box.column(align=True)
     col.prop(settings, "plane_1")
     col.prop(settings, "plane_2")

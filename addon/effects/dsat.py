@@ -46,13 +46,8 @@ from __future__ import annotations
 
 import numpy as np
 
-try:  # the reference functions are pure numpy; only the UI needs bpy
-    import bpy
-    from bpy.props import BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty
-except ImportError:  # pragma: no cover
-    bpy = None
-
 from . import sat
+from .common import BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty, bpy, section
 from ..render import gpu_util
 
 NAME = "dsat"
@@ -122,11 +117,8 @@ DEFAULTS = {"size": 16, "octants": True, "all_samples": False, "min_opacity": 0.
             "color": (0.6, 0.6, 0.6), "volume": True, "grid": "AUTO"}
 
 
-def draw(layout, settings):
-    box = layout.box()
-    box.prop(settings, "enabled")
-    if not settings.enabled:
-        return
+@section
+def draw(box, settings):
     col = box.column(align=True)
     col.prop(settings, "size")
     col.prop(settings, "vicinity")

@@ -49,14 +49,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-try:  # the reference is pure numpy; the settings and the UI need bpy
-    import bpy
-    from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, FloatVectorProperty,
-                           IntProperty, StringProperty)
-except ImportError:  # pragma: no cover
-    bpy = None
-
 from ..errors import FabricaError
+from .common import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, FloatVectorProperty,
+                     IntProperty, StringProperty, bpy, section, toggled)
 from ..render import gpu_util
 
 NAME = "finish"
@@ -574,28 +569,14 @@ def plain(settings) -> dict:
     return p
 
 
-def draw(layout, settings):
-    box = layout.box()
-    box.prop(settings, "enabled")
-    if not settings.enabled:
-        return
-    col = box.column(align=True)
-    col.prop(settings, "contours")
-    sub = col.column(align=True)
-    sub.active = settings.contours
-    sub.prop(settings, "contour_threshold")
-    sub.prop(settings, "contour_width")
-    sub.prop(settings, "contour_strength")
-    sub.prop(settings, "contour_color")
-    sub.prop(settings, "depth_contours")
+@section
+def draw(box, settings):
+    sub = toggled(box, settings, "contours", "contour_threshold", "contour_width", "contour_strength",
+                  "contour_color", "depth_contours")
     row = sub.row()
     row.active = settings.depth_contours
     row.prop(settings, "depth_threshold")
-    col = box.column(align=True)
-    col.prop(settings, "lit_spheres")
-    sub = col.column(align=True)
-    sub.active = settings.lit_spheres
-    sub.prop(settings, "sphere_weight")
+    sub = toggled(box, settings, "lit_spheres", "sphere_weight")
     sub.label(text="Default Sphere")
     sub.template_icon_view(settings, "default_matcap", show_labels=True, scale=4.0, scale_popup=4.0)
     if settings.default_matcap == "FILE":
@@ -611,10 +592,7 @@ def draw(layout, settings):
     if 0 <= settings.spheres_index < len(settings.spheres):
         draw_sphere_item(sub, settings.spheres[settings.spheres_index])
     draw_passes(sub)
-    col = box.column(align=True)
-    col.prop(settings, "canvas")
-    sub = col.column(align=True)
-    sub.active = settings.canvas
+    sub = toggled(box, settings, "canvas")
     sub.prop(settings, "canvas_kind", expand=True)
     if settings.canvas_kind == "IMAGE":
         sub.prop(settings, "canvas_path")

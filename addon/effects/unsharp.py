@@ -35,13 +35,8 @@ from __future__ import annotations
 
 import numpy as np
 
-try:  # the reference functions are pure numpy; only the UI needs bpy
-    import bpy
-    from bpy.props import BoolProperty, EnumProperty, FloatProperty
-except ImportError:  # pragma: no cover
-    bpy = None
-
 from .. import colour, hierarchy
+from .common import BoolProperty, EnumProperty, FloatProperty, bpy, section, toggled
 from ..render import gpu_util
 
 NAME = "unsharp"
@@ -117,24 +112,10 @@ DEFAULTS = {"lighten": True, "lighten_level": 3, "lighten_strength": 1.0, "darke
             "darken_strength": 1.0, "harmonize": False, "harmonize_threshold": 0.1, "air": 0.5, "exact": False}
 
 
-def draw(layout, settings):
-    box = layout.box()
-    box.prop(settings, "enabled")
-    if not settings.enabled:
-        return
-    col = box.column(align=True)
-    col.prop(settings, "lighten")
-    sub = col.column(align=True)
-    sub.active = settings.lighten
-    sub.prop(settings, "lighten_level")
-    sub.prop(settings, "lighten_strength")
-    sub.prop(settings, "air")
-    col = box.column(align=True)
-    col.prop(settings, "darken")
-    sub = col.column(align=True)
-    sub.active = settings.darken
-    sub.prop(settings, "darken_level")
-    sub.prop(settings, "darken_strength")
+@section
+def draw(box, settings):
+    toggled(box, settings, "lighten", "lighten_level", "lighten_strength", "air")
+    toggled(box, settings, "darken", "darken_level", "darken_strength")
     col = box.column(align=True)
     col.active = settings.lighten
     col.prop(settings, "harmonize")

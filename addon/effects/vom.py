@@ -48,13 +48,9 @@ import time
 
 import numpy as np
 
-try:  # the reference is pure numpy; only the UI needs bpy
-    import bpy
-    from bpy.props import BoolProperty, FloatProperty, FloatVectorProperty, IntProperty, IntVectorProperty
-except ImportError:  # pragma: no cover
-    bpy = None
-
 from . import sat
+from .common import (BoolProperty, FloatProperty, FloatVectorProperty, IntProperty, IntVectorProperty, bpy, section,
+                     toggled)
 from ..render import gpu_util
 
 NAME = "vom"
@@ -130,19 +126,11 @@ DEFAULTS = {"opacity": 0.95, "size": (21, 21), "ao": True, "factor_vic": 2.0, "c
             "halo_threshold": 0.05, "label": 0}
 
 
-def draw(layout, settings):
-    box = layout.box()
-    box.prop(settings, "enabled")
-    if not settings.enabled:
-        return
+@section
+def draw(box, settings):
     box.prop(settings, "opacity")
     box.prop(settings, "size")
-    col = box.column(align=True)
-    col.prop(settings, "ao")
-    sub = col.column(align=True)
-    sub.active = settings.ao
-    sub.prop(settings, "factor_vic")
-    sub.prop(settings, "color_vic")
+    toggled(box, settings, "ao", "factor_vic", "color_vic")
     col = box.column(align=True)
     col.prop(settings, "halo_external")
     col.prop(settings, "halo_internal")

@@ -2,6 +2,7 @@
 import bpy
 
 from .. import effects
+from ..effects.common import toggled
 
 
 def draw_effects(layout, owner, scope):
@@ -144,12 +145,7 @@ class FABRICA_PT_volume(_VolumePanel, bpy.types.Panel):
                 row = lay.row(align=True)
                 row.prop(fs, "sphere_object")
                 row.operator("fabrica.add_color_sphere", text="", icon="ADD")
-                col = lay.column(align=True)
-                col.prop(fs, "sphere_legend")
-                sub = col.column(align=True)
-                sub.active = fs.sphere_legend
-                sub.prop(fs, "sphere_legend_corner")
-                sub.prop(fs, "sphere_legend_size")
+                toggled(lay, fs, "sphere_legend", "sphere_legend_corner", "sphere_legend_size")
         from .. import tf
         mat = vol.materials[0] if len(vol.materials) else None
         if mat and mat.node_tree and tf.RAMP_NODE in mat.node_tree.nodes:
