@@ -223,21 +223,8 @@ def level_from_sat(table, shape, k):
         raise ValueError(f"expected a uint32 table of shape {tuple(int(n) + 1 for n in shape)}, got {S.dtype} {S.shape}")
     lo = [np.arange(0, int(n), k, dtype=np.int64) for n in shape]
     hi = [np.minimum(x + k, int(n)) for x, n in zip(lo, shape)]
-    acc = np.zeros(tuple(len(x) for x in lo), np.uint32)
-    for corner in range(8):
-        ix = []
-        neg = 0
-        for ax in range(3):
-            if corner >> ax & 1:
-                ix.append(hi[ax])
-            else:
-                ix.append(lo[ax])
-                neg ^= 1
-        v = S[np.ix_(*ix)]
-        if neg:
-            np.subtract(acc, v, out=acc)
-        else:
-            np.add(acc, v, out=acc)
+    from .effects import sat as _sat  # lazy: keeps this module importable without the effects package
+    acc = _sat.corner_sum(S, lo, hi, np.zeros(tuple(len(x) for x in lo), np.uint32), lambda ix: np.ix_(*ix))
     return _means(acc, _counts(shape, k))
 
 
@@ -365,21 +352,8 @@ def _sat_exact(a, k):
 
 def _box_sums(S, kind, lo, hi):
     """Sums of half-open boxes lo <= (z, y, x) < hi (already clamped), 8 signed lookups; float64 result."""
-    acc = np.zeros(lo[0].shape, np.uint32 if kind == "u32" else S.dtype)
-    for corner in range(8):
-        ix = []
-        neg = 0
-        for ax in range(3):
-            if corner >> ax & 1:
-                ix.append(hi[ax])
-            else:
-                ix.append(lo[ax])
-                neg ^= 1
-        v = S[tuple(ix)]
-        if neg:
-            np.subtract(acc, v, out=acc)
-        else:
-            np.add(acc, v, out=acc)
+    from .effects import sat as _sat
+    acc = _sat.corner_sum(S, lo, hi, np.zeros(lo[0].shape, np.uint32 if kind == "u32" else S.dtype))
     return acc.astype(np.float64)
 
 

@@ -177,22 +177,33 @@ def _box_sum_nd(sat, lo, hi, ndim: int, bits=None):
     counts = np.prod(hi_c - lo_c, axis=-1)
     if bits is not None and counts.size:
         check_box(int(counts.max()), bits)
-    acc = np.zeros(lo_c.shape[:-1], np.uint32)
+    acc = corner_sum(sat, [lo_c[..., ax] for ax in range(ndim)], [hi_c[..., ax] for ax in range(ndim)],
+                     np.zeros(lo_c.shape[:-1], np.uint32))
+    return acc.astype(np.int64), counts
+
+
+def corner_sum(S, lo, hi, acc, take=tuple):
+    """The 2^d-corner inclusion-exclusion of the table ``S`` over boxes [lo, hi), added into ``acc`` (in place;
+    returned). ``lo``, ``hi``: d per-axis index arrays (already clamped); the corner with bit ``ax`` set takes
+    ``hi[ax]`` on that axis, else ``lo[ax]``, and counts with the sign of its number of ``lo`` axes.
+    ``take(indices)`` makes S's index from the per-axis arrays (``tuple``: elementwise; ``lambda i: np.ix_(*i)``:
+    their outer product). In acc's dtype: uint32 wraps mod 2^32 (the exact sum of any box whose sum is < 2^32)."""
+    ndim = len(lo)
     for corner in range(1 << ndim):
         idx = []
         neg = 0
         for ax in range(ndim):
             if corner >> ax & 1:
-                idx.append(hi_c[..., ax])
+                idx.append(hi[ax])
             else:
-                idx.append(lo_c[..., ax])
+                idx.append(lo[ax])
                 neg ^= 1
-        val = sat[tuple(idx)]
+        val = S[take(idx)]
         if neg:
             np.subtract(acc, val, out=acc)
         else:
             np.add(acc, val, out=acc)
-    return acc.astype(np.int64), counts
+    return acc
 
 
 def box_sum3d(sat, lo, hi, bits=None):
