@@ -319,15 +319,21 @@ def build_sat3d_gpu(q):
     i.e. at most 24 bits) is uploaded as float32 *values* (exact), one compute pass converts it to uint into the
     zero-padded R32UI image, then one pass per axis (x, y, z) where each invocation prefix-sums one line.
     """
+    return _build_gpu(q, "a 3D array", axes=(0, 1, 2))
+
+
+def _build_gpu(q, what, axes):
+    """Upload ``q`` (3D, values < 2^MAX_BITS) as float32 values, convert it into a zero-padded R32UI table and
+    prefix-sum that along ``axes`` (0 = x, 1 = y, 2 = z). ``what``: the shape expected, for the error message."""
     a = np.asarray(q)
     if a.ndim != 3:
-        raise ValueError(f"expected a 3D array, got shape {a.shape}")
+        raise ValueError(f"expected {what}, got shape {a.shape}")
     if a.size and int(a.max()) >= (1 << MAX_BITS):
         raise ValueError(f"GPU SAT build needs values < 2^{MAX_BITS}")
     src = _upload_r32f(a.astype(np.float32))
     tex = _convert_to_table(src, a.shape, bitpattern=False, pad=1)
     del src
-    _scan_gpu(tex, tuple(d + 1 for d in a.shape))
+    _scan_gpu(tex, tuple(d + 1 for d in a.shape), axes=axes)
     return tex
 
 
@@ -352,16 +358,7 @@ def build_sat2d_layers_gpu(q):
 
     Layer 0 is zero and layer ``l + 1`` equals ``sat2d_uint32(q[l])`` bit for bit (the zero-padded convert pass of
     ``build_sat3d_gpu``, then the x and y scans only). Values < 2^24. GPU context only."""
-    a = np.asarray(q)
-    if a.ndim != 3:
-        raise ValueError(f"expected a stack (L, ny, nx), got shape {a.shape}")
-    if a.size and int(a.max()) >= (1 << MAX_BITS):
-        raise ValueError(f"GPU SAT build needs values < 2^{MAX_BITS}")
-    src = _upload_r32f(a.astype(np.float32))
-    tex = _convert_to_table(src, a.shape, bitpattern=False, pad=1)
-    del src
-    _scan_gpu(tex, tuple(d + 1 for d in a.shape), axes=(0, 1))
-    return tex
+    return _build_gpu(q, "a stack (L, ny, nx)", axes=(0, 1))
 
 
 def upload_uint32_texture_gpu(arr):
