@@ -8,6 +8,7 @@ import os
 import numpy as np
 
 from ..errors import FabricaError
+from ..volume import finalize
 
 
 def lib(module, package=None):
@@ -71,6 +72,17 @@ def spacing3(spacing, what="spacing"):
     if len(sp) != 3 or not all(math.isfinite(v) and v > 0 for v in sp):
         raise FabricaError(f"{what} must be three positive numbers (sx, sy, sz) in mm, got {spacing!r}")
     return sp
+
+
+def finalized(loaded, what="{source}", no_spacing=None):
+    """A reader's ``load`` result (array, affine, meta) as a VolumeData (``volume.finalize``). ``what`` names the
+    data in its messages (``{source}``: meta's source path). ``no_spacing``: the format's name when the caller gave
+    no spacing and 1 mm was assumed (the volume carries a warning saying so)."""
+    arr, aff, meta = loaded
+    vol = finalize(arr, aff, meta, what=what.format(source=meta["source"]))
+    if no_spacing:
+        vol.warnings.append(f"{no_spacing} files carry no voxel spacing: 1 x 1 x 1 mm was assumed")
+    return vol
 
 
 def pick_frame(extra_shape, frame, what, axis_names=None):

@@ -13,8 +13,7 @@ import os
 import numpy as np
 
 from ..errors import FabricaError
-from ..volume import finalize
-from ._common import apply_scaling, as_native, check_path, io_failure, lib
+from ._common import apply_scaling, as_native, check_path, finalized, io_failure, lib
 
 SKIP_NAMES = {"dicomdir"}
 
@@ -322,5 +321,4 @@ def load(path, series_uid=None):
 
 
 def read(path, series_uid=None):
-    arr, aff, meta = load(path, series_uid)
-    return finalize(arr, aff, meta, what=f"DICOM series in '{meta['source']}'")
+    return finalized(load(path, series_uid), what="DICOM series in '{source}'")

@@ -10,9 +10,9 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import FabricaError
-from ..volume import RAS_TO_LPS, finalize
-from ._common import (apply_scaling, as_native, check_path, io_failure, lib, modality_from_text, pick_frame,
-                      units_for)
+from ..volume import RAS_TO_LPS
+from ._common import (apply_scaling, as_native, check_path, finalized, io_failure, lib, modality_from_text,
+                      pick_frame, units_for)
 
 UNIT_TO_MM = {"meter": 1000.0, "mm": 1.0, "micron": 1e-3, "unknown": 1.0}
 INTENT_LABEL = 1002
@@ -92,5 +92,4 @@ def load(path, frame=None):
 
 
 def read(path, frame=None):
-    arr, aff, meta = load(path, frame)
-    return finalize(arr, aff, meta, what=meta["source"])
+    return finalized(load(path, frame))

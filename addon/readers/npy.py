@@ -4,8 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import FabricaError
-from ..volume import finalize
-from ._common import as_native, check_path, io_failure, spacing3
+from ._common import as_native, check_path, finalized, io_failure, spacing3
 
 
 def load(path, spacing=None):
@@ -31,8 +30,4 @@ def load(path, spacing=None):
 
 
 def read(path, spacing=None):
-    arr, aff, meta = load(path, spacing)
-    vol = finalize(arr, aff, meta, what=meta["source"])
-    if spacing is None:
-        vol.warnings.append(".npy files carry no voxel spacing: 1 x 1 x 1 mm was assumed")
-    return vol
+    return finalized(load(path, spacing), no_spacing=".npy" if spacing is None else None)

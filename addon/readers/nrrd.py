@@ -10,8 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import FabricaError
-from ..volume import finalize
-from ._common import as_native, check_path, io_failure, lib, modality_from_text, pick_frame, units_for
+from ._common import as_native, check_path, finalized, io_failure, lib, modality_from_text, pick_frame, units_for
 
 # sign flips that take each space to LPS
 SPACE_TO_LPS = {
@@ -120,5 +119,4 @@ def load(path, frame=None):
 
 
 def read(path, frame=None):
-    arr, aff, meta = load(path, frame)
-    return finalize(arr, aff, meta, what=meta["source"])
+    return finalized(load(path, frame))

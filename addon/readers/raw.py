@@ -7,8 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import FabricaError
-from ..volume import finalize
-from ._common import check_path, io_failure, spacing3
+from ._common import check_path, finalized, io_failure, spacing3
 
 DTYPES = ("uint8", "int8", "uint16", "int16", "uint32", "int32", "float32", "float64")
 
@@ -86,5 +85,4 @@ def load(path, opts, spacing=None):
 
 
 def read(path, opts, spacing=None):
-    arr, aff, meta = load(path, opts, spacing)
-    return finalize(arr, aff, meta, what=meta["source"])
+    return finalized(load(path, opts, spacing))

@@ -9,8 +9,7 @@ import re
 import numpy as np
 
 from ..errors import FabricaError
-from ..volume import finalize
-from ._common import as_native, check_path, io_failure, lib, spacing3
+from ._common import as_native, check_path, finalized, io_failure, lib, spacing3
 
 TIFF_EXT = (".tif", ".tiff")
 
@@ -82,8 +81,4 @@ def load(path, spacing=None):
 
 
 def read(path, spacing=None):
-    arr, aff, meta = load(path, spacing)
-    vol = finalize(arr, aff, meta, what=meta["source"])
-    if spacing is None:
-        vol.warnings.append("TIFF files carry no voxel spacing: 1 x 1 x 1 mm was assumed")
-    return vol
+    return finalized(load(path, spacing), no_spacing="TIFF" if spacing is None else None)
