@@ -296,9 +296,7 @@ def _shader():
     info.image(0, "R16", "FLOAT_3D", "u_labels_img", qualifiers={"WRITE"})
     info.push_constant("INT", "u_count")
     info.compute_source(_PATCH_SRC)
-    sh, err, log = shaders._capture_stderr(lambda: gpu.shader.create_from_info(info))
-    if err is not None:
-        raise RuntimeError(f"the label patch pass failed to compile: {log[-2000:]}")
+    sh = shaders.compile_pass(info, "the label patch pass")
     _patch_shader.append(sh)
     return sh
 

@@ -450,10 +450,7 @@ def _occ_shader(target_fmt, octants):
     info.push_constant("FLOAT", "u_inv_levels")
     info.push_constant("VEC4", "u_tf")  # scale, offset, opacity scale, LUT size
     info.compute_source(shaders.load_source("effects/dsat_occ.comp.glsl"))
-    sh, err, log = shaders._capture_stderr(lambda: gpu.shader.create_from_info(info))
-    if err is not None:
-        raise RuntimeError(f"DSAT occlusion pass failed to compile: {log[-2000:]}")
-    cache[key] = sh
+    sh = cache[key] = shaders.compile_pass(info, "DSAT occlusion pass")
     return sh
 
 

@@ -502,10 +502,7 @@ def _maps_shader(n, label):
     fetch = "".join(f"  VOM_TAKE(u_vom{i}, z)\n" for i in range(n))
     fetchl = "".join(f"  VOM_TAKE(u_voml{i}, zl)\n" for i in range(n)) if label else ""
     info.compute_source(src.replace("//@VOM_FETCH", fetch, 1).replace("//@VOM_FETCH_LABEL", fetchl, 1))
-    sh, err, log = shaders._capture_stderr(lambda: gpu.shader.create_from_info(info))
-    if err is not None:
-        raise RuntimeError(f"VOM maps pass failed to compile: {log[-2000:]}")
-    _maps_shaders[key] = sh
+    sh = _maps_shaders[key] = shaders.compile_pass(info, "VOM maps pass")
     return sh
 
 

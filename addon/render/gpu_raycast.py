@@ -95,10 +95,7 @@ def _compute_shader(name, source, declare):
         info.local_group_size(8, 8, 8)
         declare(info)
         info.compute_source(shaders.load_source(source))
-        sh, err, log = shaders._capture_stderr(lambda: gpu.shader.create_from_info(info))
-        if err is not None:
-            raise RuntimeError(f"compute pass {name} failed to compile: {log[-2000:]}")
-        _compute[name] = sh
+        sh = _compute[name] = shaders.compile_pass(info, f"compute pass {name}")
     return sh
 
 

@@ -64,6 +64,16 @@ def _capture_stderr(fn):
     return res, err, log
 
 
+def compile_pass(info, what):
+    """Compile the GPUShaderCreateInfo ``info`` of one of Fabrica's own passes (compute passes and the like, cached
+    by their callers); a compile error raises RuntimeError "<what> failed to compile: <the compiler's log tail>"."""
+    import gpu
+    sh, err, log = _capture_stderr(lambda: gpu.shader.create_from_info(info))
+    if err is not None:
+        raise RuntimeError(f"{what} failed to compile: {log[-2000:]}")
+    return sh
+
+
 def get_shader(key, make_info):
     """Cached compile. ``key`` identifies the variant; ``make_info()`` returns the GPUShaderCreateInfo."""
     global compile_count
