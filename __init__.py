@@ -1,12 +1,4 @@
 """Fabrica: illustrative medical volume rendering for Blender (extension package root)."""
 from . import addon, operators
 
-
-def register():
-    addon.register()
-    operators.register()
-
-
-def unregister():
-    operators.unregister()
-    addon.unregister()
+register, unregister = addon.registrar((addon, operators))  # operators are unregistered first
