@@ -46,20 +46,30 @@ class FABRICA_OT_clean_caches(bpy.types.Operator):
         return {"FINISHED"}
 
 
-class FABRICA_OT_reimport_volume(bpy.types.Operator):
-    """Rebuild this volume's cache from its source scan with the options it was imported with (the transfer
-    function, window and settings stay)"""
-    bl_idname = "fabrica.reimport_volume"
-    bl_label = "Re-import from Source"
+class _VolumeOperator:
+    """An operator on one volume datablock: the one its ``volume`` names, else the context's (``_volume``); without
+    one it reports "<what>: no volume given and none is active". ``run(context, vol)`` does the work."""
     bl_options = {"REGISTER", "UNDO"}
+    what = ""
 
     volume: StringProperty(name="Volume", default="", description="Volume datablock (empty: the active one)")
 
     def execute(self, context):
         vol = _volume(context, self.volume)
         if vol is None:
-            self.report({"ERROR"}, "Re-import: no volume given and none is active")
+            self.report({"ERROR"}, f"{self.what}: no volume given and none is active")
             return {"CANCELLED"}
+        return self.run(context, vol)
+
+
+class FABRICA_OT_reimport_volume(_VolumeOperator, bpy.types.Operator):
+    """Rebuild this volume's cache from its source scan with the options it was imported with (the transfer
+    function, window and settings stay)"""
+    bl_idname = "fabrica.reimport_volume"
+    bl_label = "Re-import from Source"
+    what = "Re-import"
+
+    def run(self, context, vol):
         try:
             warnings = importer.reimport(context, vol)
         except (FabricaError, OSError) as e:
@@ -73,20 +83,14 @@ class FABRICA_OT_reimport_volume(bpy.types.Operator):
         return {"FINISHED"}
 
 
-class FABRICA_OT_use_foreign_volume(bpy.types.Operator):
+class FABRICA_OT_use_foreign_volume(_VolumeOperator, bpy.types.Operator):
     """Draw this volume (it has no Fabrica metadata: a simulation cache or another tool's VDB) with Fabrica: reads
     its float grid and adds a transfer function over its values (its own material stays for Cycles/EEVEE)"""
     bl_idname = "fabrica.use_foreign_volume"
     bl_label = "Render with Fabrica"
-    bl_options = {"REGISTER", "UNDO"}
+    what = "Render with Fabrica"
 
-    volume: StringProperty(name="Volume", default="", description="Volume datablock (empty: the active one)")
-
-    def execute(self, context):
-        vol = _volume(context, self.volume)
-        if vol is None:
-            self.report({"ERROR"}, "Render with Fabrica: no volume given and none is active")
-            return {"CANCELLED"}
+    def run(self, context, vol):
         try:
             lo, hi = importer.use_foreign(vol, context.scene.frame_current)
         except FabricaError as e:
