@@ -480,47 +480,46 @@ if bpy is not None:
             row.label(text=item.matcap if item.matcap != "FILE" else os.path.basename(item.path) or "(no file)",
                       icon_value=sphere_preview(src) or 0)
 
-    class FABRICA_OT_finish_sphere_add(bpy.types.Operator):
-        bl_idname = "fabrica.finish_sphere_add"
-        bl_label = "Add Lit Sphere"
-        bl_description = "Give a structure (label id) its own lit sphere"
+    class _SpheresOperator:
+        """An edit of the scene's per-structure sphere list: ``edit(context, st)`` with st the finish settings."""
         bl_options = {"REGISTER", "UNDO"}
 
         def execute(self, context):
-            st = context.scene.fabrica.finish
+            self.edit(context, context.scene.fabrica.finish)
+            return {"FINISHED"}
+
+    class FABRICA_OT_finish_sphere_add(_SpheresOperator, bpy.types.Operator):
+        bl_idname = "fabrica.finish_sphere_add"
+        bl_label = "Add Lit Sphere"
+        bl_description = "Give a structure (label id) its own lit sphere"
+
+        def edit(self, context, st):
             used = {s.label_id for s in st.spheres}
             it = st.spheres.add()
             it.label_id = next(i for i in range(1, 65536) if i not in used)
             st.spheres_index = len(st.spheres) - 1
-            return {"FINISHED"}
 
-    class FABRICA_OT_finish_sphere_remove(bpy.types.Operator):
+    class FABRICA_OT_finish_sphere_remove(_SpheresOperator, bpy.types.Operator):
         bl_idname = "fabrica.finish_sphere_remove"
         bl_label = "Remove Lit Sphere"
         bl_description = "The structure goes back to the default sphere"
-        bl_options = {"REGISTER", "UNDO"}
 
-        def execute(self, context):
-            st = context.scene.fabrica.finish
+        def edit(self, context, st):
             if 0 <= st.spheres_index < len(st.spheres):
                 st.spheres.remove(st.spheres_index)
                 st.spheres_index = max(0, st.spheres_index - 1)
-            return {"FINISHED"}
 
-    class FABRICA_OT_finish_spheres_from_labels(bpy.types.Operator):
+    class FABRICA_OT_finish_spheres_from_labels(_SpheresOperator, bpy.types.Operator):
         bl_idname = "fabrica.finish_spheres_from_labels"
         bl_label = "Spheres for the Structures"
         bl_description = "Add a lit-sphere row for every structure of the scene's volumes that has none"
-        bl_options = {"REGISTER", "UNDO"}
 
-        def execute(self, context):
-            st = context.scene.fabrica.finish
+        def edit(self, context, st):
             used = {s.label_id for s in st.spheres}
             for lid, _name in scene_structures(context):
                 if lid not in used:
                     st.spheres.add().label_id = lid
                     used.add(lid)
-            return {"FINISHED"}
 
     CLASSES = (FinishSphere,)
     UI_CLASSES = (FABRICA_UL_finish_spheres, FABRICA_OT_finish_sphere_add, FABRICA_OT_finish_sphere_remove,
