@@ -214,33 +214,42 @@ def _file_key(path):
         return (path, None, None)
 
 
+def _cached_image(cache, path, space, load):
+    """``load()`` cached in ``cache`` by file (path, mtime, size) and space -- a FabricaError too: a bad file fails
+    again with the same message, without being read again, until it changes."""
+    key = _file_key(path) + (space,)
+    hit = cache.get(key)
+    if hit is None:
+        try:
+            hit = load()
+        except FabricaError as e:
+            # cache the message, not the exception: its traceback would keep every caller's frame (and the GPU
+            # textures in them) alive until interpreter exit, after Blender's GPU backend is gone
+            hit = FabricaError(str(e))
+        cache[key] = hit
+    if isinstance(hit, FabricaError):
+        raise FabricaError(str(hit))
+    return hit
+
+
 def load_sphere(source, space=None):
     """The lit colour (diffuse + specular) of a sphere source: float32 (SPHERE_RES, SPHERE_RES, 3), rows bottom
     first, in the working space, rounded to float16 (what the RGBA16F texture array holds). A non-square image
     gives its centred square. Cached by file (path, mtime, size); FabricaError for a bad file."""
     path = source_path(source)
-    key = _file_key(path) + (space,)
-    hit = _sphere_cache.get(key)
-    if hit is None:
-        try:
-            a, names, is_float = read_image(path, "Lit sphere")
-            rgb = _rgb_of(a, names, is_float, "Lit sphere", path)
-            h, w = rgb.shape[:2]
-            m = min(h, w)
-            rgb = rgb[(h - m) // 2:(h - m) // 2 + m, (w - m) // 2:(w - m) // 2 + m]
-            rgb = resample(rgb, SPHERE_RES, SPHERE_RES)
-            T = space_matrix(space)
-            if T is not None:
-                rgb = rgb @ T.T.astype(np.float32)
-            hit = np.clip(rgb, -65504.0, 65504.0).astype(np.float16).astype(np.float32)
-        except FabricaError as e:
-            # cache the message, not the exception: its traceback would keep every caller's frame (and the GPU
-            # textures in them) alive until interpreter exit, after Blender's GPU backend is gone
-            hit = FabricaError(str(e))
-        _sphere_cache[key] = hit
-    if isinstance(hit, FabricaError):
-        raise FabricaError(str(hit))
-    return hit
+
+    def load():
+        a, names, is_float = read_image(path, "Lit sphere")
+        rgb = _rgb_of(a, names, is_float, "Lit sphere", path)
+        h, w = rgb.shape[:2]
+        m = min(h, w)
+        rgb = rgb[(h - m) // 2:(h - m) // 2 + m, (w - m) // 2:(w - m) // 2 + m]
+        rgb = resample(rgb, SPHERE_RES, SPHERE_RES)
+        T = space_matrix(space)
+        if T is not None:
+            rgb = rgb @ T.T.astype(np.float32)
+        return np.clip(rgb, -65504.0, 65504.0).astype(np.float16).astype(np.float32)
+    return _cached_image(_sphere_cache, path, space, load)
 
 
 @dataclass
@@ -316,26 +325,16 @@ _canvas_cache = {}
 
 def load_canvas(path, space=None):
     """A canvas image as linear RGB float32 (H, W, 3), rows bottom first, at most CANVAS_MAX on its long side."""
-    key = _file_key(path) + (space,)
-    hit = _canvas_cache.get(key)
-    if hit is None:
-        try:
-            a, names, is_float = read_image(path, "Canvas image")
-            rgb = _rgb_of(a, names, is_float, "Canvas image", path)
-            h, w = rgb.shape[:2]
-            if max(h, w) > CANVAS_MAX:
-                f = CANVAS_MAX / max(h, w)
-                rgb = resample(rgb, max(1, round(w * f)), max(1, round(h * f)))
-            T = space_matrix(space)
-            hit = (rgb @ T.T.astype(np.float32) if T is not None else rgb).astype(np.float32)
-        except FabricaError as e:
-            # cache the message, not the exception: its traceback would keep every caller's frame (and the GPU
-            # textures in them) alive until interpreter exit, after Blender's GPU backend is gone
-            hit = FabricaError(str(e))
-        _canvas_cache[key] = hit
-    if isinstance(hit, FabricaError):
-        raise FabricaError(str(hit))
-    return hit
+    def load():
+        a, names, is_float = read_image(path, "Canvas image")
+        rgb = _rgb_of(a, names, is_float, "Canvas image", path)
+        h, w = rgb.shape[:2]
+        if max(h, w) > CANVAS_MAX:
+            f = CANVAS_MAX / max(h, w)
+            rgb = resample(rgb, max(1, round(w * f)), max(1, round(h * f)))
+        T = space_matrix(space)
+        return (rgb @ T.T.astype(np.float32) if T is not None else rgb).astype(np.float32)
+    return _cached_image(_canvas_cache, path, space, load)
 
 
 def canvas_source(plain):
