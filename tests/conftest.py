@@ -3,6 +3,7 @@
 Every test starts from a fresh empty file (autouse fixture ``fresh_file``). The installed package is the
 ``fab`` fixture (``bl_ext.user_default.fabrica``); tests never import the source tree directly.
 """
+import importlib
 import os
 import tempfile
 from pathlib import Path
@@ -28,6 +29,12 @@ FAB, _ZIP = install_extension(ROOT)
 @pytest.fixture(scope="session")
 def fab():
     return FAB
+
+
+@pytest.fixture(scope="session")
+def FabricaError(fab):
+    """The installed package's error class (the one its messages to the user are raised as)."""
+    return importlib.import_module(fab.__name__ + ".addon.errors").FabricaError
 
 
 @pytest.fixture(autouse=True)

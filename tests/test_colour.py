@@ -33,11 +33,6 @@ def C(fab):
     return importlib.import_module(fab.__name__ + ".addon.colour")
 
 
-@pytest.fixture(scope="module")
-def FabricaError(fab):
-    return importlib.import_module(fab.__name__ + ".addon.errors").FabricaError
-
-
 def bradford(src_white, dst_white):
     s, d = BRADFORD @ src_white, BRADFORD @ dst_white
     return np.linalg.inv(BRADFORD) @ np.diag(d / s) @ BRADFORD

@@ -14,11 +14,6 @@ def R(fab):
     return importlib.import_module(fab.__name__ + ".addon.region_grow")
 
 
-@pytest.fixture(scope="module")
-def FabricaError(fab):
-    return importlib.import_module(fab.__name__ + ".addon.errors").FabricaError
-
-
 def mm_distance(M, p0, n):
     """Independent geometry for the brute force: map voxel centres and the plane to mm, perpendicular distance."""
     M = np.asarray(M, float)

@@ -14,11 +14,6 @@ def sat(fab):
     return importlib.import_module(fab.__name__ + ".addon.effects.sat")
 
 
-@pytest.fixture(scope="module")
-def FabricaError(fab):
-    return importlib.import_module(fab.__name__ + ".addon.errors").FabricaError
-
-
 def random_boxes(rng, shape, n, max_extent, margin=4):
     """Boxes [lo, hi) of random size, many crossing the borders (clamped) and some empty/inverted."""
     shape = np.asarray(shape)
