@@ -300,3 +300,23 @@ def two_blobs(n=32):
         d = np.sqrt((x - bx) ** 2 + (y - c) ** 2 + (z - bz) ** 2)
         arr = np.maximum(arr, 100 * np.clip(1.5 - d / 3.0, 0, 1))
     return arr.astype(np.float32)
+
+
+def batch_render(blend, out, commands, script):
+    """Render the saved file ``blend`` in a separate headless Blender process (the `blender -b file.blend` path):
+    the script ``script`` (a path, written here) enables the installed extension, opens the file, sets the
+    render output path to ``out`` and runs ``commands`` (Python source, ``scene`` bound). Returns the finished
+    process (its output captured as text)."""
+    import subprocess
+    import sys
+    import textwrap
+    head = textwrap.dedent("""
+        import sys, bpy
+        bpy.ops.preferences.addon_enable(module="bl_ext.user_default.fabrica")
+        bpy.ops.wm.open_mainfile(filepath=sys.argv[1])
+        scene = bpy.context.scene
+        scene.render.filepath = sys.argv[2]
+    """)
+    script.write_text(head + textwrap.dedent(commands))
+    return subprocess.run([sys.executable, str(script), str(blend), str(out)], env=dict(os.environ),
+                          capture_output=True, text=True, timeout=300)

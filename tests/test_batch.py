@@ -1,26 +1,18 @@
 """A background batch render (`blender -b file.blend -a` equivalent) of a 3-frame camera orbit."""
 import math
 import os
-import subprocess
-import sys
-import textwrap
 
 import bpy
 import numpy as np
 
-from helpers import add_camera, add_volume, desc_from_scene, set_ramp, setup_render, srgb
+from helpers import add_camera, add_volume, batch_render, desc_from_scene, set_ramp, setup_render, srgb
 
-SCRIPT = textwrap.dedent("""
-    import sys, bpy
-    bpy.ops.preferences.addon_enable(module="bl_ext.user_default.fabrica")
-    bpy.ops.wm.open_mainfile(filepath=sys.argv[1])
-    scene = bpy.context.scene
-    scene.render.filepath = sys.argv[2]
+SCRIPT = """
     scene.render.image_settings.file_format = "PNG"
     scene.frame_start, scene.frame_end = 1, 3
     assert scene.render.engine == "FABRICA", scene.render.engine
     bpy.ops.render.render(animation=True)
-""")
+"""
 
 
 def test_batch_orbit_three_frames(fab, tmp_out):
@@ -49,12 +41,8 @@ def test_batch_orbit_three_frames(fab, tmp_out):
             k.interpolation = "CONSTANT"
     blend = tmp_out / "orbit.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(blend), copy=True)
-    script = tmp_out / "batch.py"
-    script.write_text(SCRIPT)
     out = tmp_out / "frame_"
-    env = dict(os.environ)
-    r = subprocess.run([sys.executable, str(script), str(blend), str(out)], env=env, capture_output=True,
-                       text=True, timeout=300)
+    r = batch_render(blend, out, SCRIPT, tmp_out / "batch.py")
     assert r.returncode == 0, r.stderr[-2000:]
     imgs = []
     for f in (1, 2, 3):

@@ -2,16 +2,14 @@
 CIELab L, lit spheres per structure, the canvas. GPU (real shaders in a real render) against the numpy reference,
 analytic cases, extreme cases, bad files, render passes, viewport and batch."""
 import os
-import subprocess
 import sys
-import textwrap
 
 import bpy
 import numpy as np
 import pytest
 
-from helpers import (add_camera, add_volume, compare_covered, desc_from_scene, gpu_frame, in_gpu_context, render,
-                     save_png, set_output, set_ramp, setup_render)
+from helpers import (add_camera, add_volume, batch_render, compare_covered, desc_from_scene, gpu_frame, in_gpu_context,
+                     render, save_png, set_output, set_ramp, setup_render)
 
 CT_RAMP = [(0.0, (0, 0, 0, 0)), (0.44, (0.9, 0.3, 0.25, 0.0)), (0.5, (0.9, 0.35, 0.3, 0.4)),
            (0.56, (1.0, 0.9, 0.8, 0.7)), (0.7, (1.0, 0.95, 0.85, 1.0)), (1.0, (1, 1, 1, 1.0))]
@@ -55,6 +53,17 @@ def torso_scene(fab, tmp_out, n=32, w=48, h=48, mode="DVR", transparent=False, d
     setup_render(w, h, spv=1.3, transparent=transparent, world=(0.55, 0.6, 0.65))
     bpy.context.view_layer.update()
     return obj
+
+
+def torso_with_spheres(fab, tmp_out):
+    """``torso_scene`` with the finish on and the lit spheres of SPHERES per structure; its finish settings."""
+    torso_scene(fab, tmp_out)
+    f = bpy.context.scene.fabrica.finish
+    f.enabled = True
+    for lid, src in SPHERES.items():
+        it = f.spheres.add()
+        it.label_id, it.matcap = lid, src.split(":")[1]
+    return f
 
 
 def gpu_frames(fab, descs):
@@ -214,13 +223,8 @@ def test_normal_and_structure_passes_reach_the_compositor(fab, tmp_out):
     map. Toggle off: no such pass; the toggle alone turns both on without the finish."""
     R = fab.addon.render
     eng = R.engine
-    torso_scene(fab, tmp_out)
+    f = torso_with_spheres(fab, tmp_out)
     sc = bpy.context.scene
-    f = sc.fabrica.finish
-    f.enabled = True
-    for lid, src in SPHERES.items():
-        s = f.spheres.add()
-        s.label_id, s.matcap = lid, src.split(":")[1]
     sc.view_layers[0].use_pass_normal = True  # the toggle the finish's panel shows
     bpy.context.view_layer.update()
     rl, out = _compositor_output("Normal", tmp_out / "normal.exr")
@@ -747,12 +751,7 @@ def test_finish_in_the_viewport(fab, tmp_out):
     """The viewport path (view_draw's frame) with every finish, including the paper at the viewport's size and
     the coarse navigation image: = the reference for the viewport's view; the warnings reach the report too."""
     R = fab.addon.render
-    torso_scene(fab, tmp_out)
-    f = bpy.context.scene.fabrica.finish
-    f.enabled = True
-    for lid, src in SPHERES.items():
-        it = f.spheres.add()
-        it.label_id, it.matcap = lid, src.split(":")[1]
+    torso_with_spheres(fab, tmp_out)
     bpy.context.view_layer.update()
     cam = bpy.context.scene.camera
     vm = np.linalg.inv(np.array(cam.matrix_world))
@@ -773,39 +772,26 @@ def test_finish_in_the_viewport(fab, tmp_out):
     assert np.abs(corner - paper[:3, :3]).max() < 2e-5
 
 
-BATCH = textwrap.dedent("""
-    import sys, bpy
-    bpy.ops.preferences.addon_enable(module="bl_ext.user_default.fabrica")
-    bpy.ops.wm.open_mainfile(filepath=sys.argv[1])
-    scene = bpy.context.scene
-    scene.render.filepath = sys.argv[2]
+BATCH = """
     scene.render.image_settings.file_format = "OPEN_EXR"
     scene.render.image_settings.color_depth = "32"
     assert scene.render.engine == "FABRICA" and scene.fabrica.finish.enabled
     bpy.ops.render.render(write_still=True)
-""")
+"""
 
 
 def test_finish_in_a_batch_render(fab, tmp_out):
     """A saved file with the finish rendered by a separate headless process (`blender -b file.blend -f 1` path),
     one structure's sphere file missing: the process reports it, exits cleanly (a cached error once kept the
     render's GPU textures alive past Blender's exit: SIGSEGV) and its frame equals the reference's fall-back."""
-    torso_scene(fab, tmp_out)
-    f = bpy.context.scene.fabrica.finish
-    f.enabled = True
-    for lid, src in SPHERES.items():
-        it = f.spheres.add()
-        it.label_id, it.matcap = lid, src.split(":")[1]
+    f = torso_with_spheres(fab, tmp_out)
     it = f.spheres.add()
     it.label_id, it.matcap, it.path = 7, "FILE", str(tmp_out / "gone.exr")
     bpy.context.view_layer.update()
     blend = tmp_out / "finish.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(blend), copy=True)
-    script = tmp_out / "batch_finish.py"
-    script.write_text(BATCH)
     out = tmp_out / "batch_finish.exr"
-    r = subprocess.run([sys.executable, str(script), str(blend), str(out)], env=dict(os.environ),
-                       capture_output=True, text=True, timeout=300)
+    r = batch_render(blend, out, BATCH, tmp_out / "batch_finish.py")
     assert r.returncode == 0 and out.exists(), (r.returncode, r.stderr[-2000:])
     assert "Warning: Lit sphere 'gone.exr'" in r.stdout, r.stdout[-2000:]
     img = _read_exr(out)
