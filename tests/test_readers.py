@@ -33,6 +33,19 @@ def rot_x():
     return np.array([[1.0, 0, 0], [0, C, -S], [0, S, C]])
 
 
+def oblique_nifti(a, rot, sp, org, sform=True):
+    """A NIfTI image of the (z, y, x) array ``a`` with the index -> RAS affine ``rot @ diag(sp)`` + ``org`` as its
+    qform and, unless ``sform`` is False, its sform too (else sform code 0)."""
+    import nibabel as nib
+    A = np.eye(4)
+    A[:3, :3] = rot @ np.diag(sp)
+    A[:3, 3] = org
+    img = nib.Nifti1Image(a.transpose(2, 1, 0), A)
+    img.header.set_sform(A if sform else None, code=1 if sform else 0)
+    img.header.set_qform(A, code=1)
+    return img
+
+
 def ras_to_lps(p):
     return np.array([-p[0], -p[1], p[2]])
 
@@ -63,12 +76,7 @@ def test_nifti_oblique_flipped_anisotropic(R, tmp_path, ext):
     import nibabel as nib
     a = phantom(np.int16)
     rot, sp, org = rot_z(), np.array([0.7, -0.9, 2.5]), np.array([10.0, -20.0, 30.0])  # y flipped
-    A = np.eye(4)
-    A[:3, :3] = rot @ np.diag(sp)
-    A[:3, 3] = org
-    img = nib.Nifti1Image(a.transpose(2, 1, 0), A)
-    img.header.set_sform(A, code=1)
-    img.header.set_qform(A, code=1)
+    img = oblique_nifti(a, rot, sp, org)
     img.header["descrip"] = b"CT abdomen phantom"
     p = tmp_path / ("vol" + ext)
     nib.save(img, str(p))
@@ -89,12 +97,7 @@ def test_nifti_qform_microns_and_scaling(R, tmp_path):
     import nibabel as nib
     a = phantom(np.int16)
     rot, sp_um, org_um = rot_x(), np.array([700.0, 900.0, -2500.0]), np.array([-5000.0, 1000.0, 2000.0])
-    A = np.eye(4)
-    A[:3, :3] = rot @ np.diag(sp_um)
-    A[:3, 3] = org_um
-    img = nib.Nifti1Image(a.transpose(2, 1, 0), A)
-    img.header.set_sform(None, code=0)
-    img.header.set_qform(A, code=1)
+    img = oblique_nifti(a, rot, sp_um, org_um, sform=False)
     img.header.set_xyzt_units("micron", "sec")
     img.header.set_slope_inter(2.0, -100.0)
     p = tmp_path / "q.nii"
