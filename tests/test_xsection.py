@@ -135,14 +135,20 @@ def test_pick_matches_the_reference_selection_buffer(fab, tmp_out):
         X(fab).pick(obj, view, bg[0], bg[1], use_gpu=False)
 
 
-def test_pick_plane_rules(fab, tmp_out):
-    """On the cut face: that plane; on an extruded part in both planes' reach: both (Space toggles); on the uncut
-    outside: not on a section."""
+def _ribs_out_of_two_planes(fab, tmp_out):
+    """The torso cut by two planes (a wedge) with the ribs (label 2) extruded 110 mm out of both."""
     obj, c, *_ = torso(fab, tmp_out, n=36, w=48, h=48)
     cut(obj, c, normal=(0.8, -1.0, 0.0), slot=1)
     cut(obj, c, normal=(-0.8, -1.0, 0.0), slot=2)
     extrude(obj, 2, 1, 110.0)
     extrude(obj, 2, 2, 110.0)
+    return obj
+
+
+def test_pick_plane_rules(fab, tmp_out):
+    """On the cut face: that plane; on an extruded part in both planes' reach: both (Space toggles); on the uncut
+    outside: not on a section."""
+    obj = _ribs_out_of_two_planes(fab, tmp_out)
     _x, _y, pk = find_pixel(fab, obj, 2, planes=2)
     assert set(pk.planes) == {1, 2} and all(d > 0 for d in pk.distances.values())
     _x, _y, pk = find_pixel(fab, obj, None, on_section=True, planes=1)  # a structure on one cut face
@@ -252,11 +258,7 @@ def test_escape_and_right_click_restore_everything(fab, tmp_out):
 def test_space_switches_the_plane(fab, tmp_out):
     """A pick in the overlap of both planes' extrusions: the drag moves plane 1's distance, Space hands it to
     plane 2 (plane 1's back to what it was), release keeps plane 2's."""
-    obj, c, *_ = torso(fab, tmp_out, n=36, w=48, h=48)
-    cut(obj, c, normal=(0.8, -1.0, 0.0), slot=1)
-    cut(obj, c, normal=(-0.8, -1.0, 0.0), slot=2)
-    extrude(obj, 2, 1, 110.0)
-    extrude(obj, 2, 2, 110.0)
+    obj = _ribs_out_of_two_planes(fab, tmp_out)
     x, y, pk = find_pixel(fab, obj, 2, planes=2)
     first = pk.planes[0]
     second = [s for s in pk.planes if s != first][0]
@@ -418,15 +420,20 @@ def _unchanged(fab, obj, before):
     assert X(fab).snapshot_state(bpy.data.objects[obj.name]) == before
 
 
+def _click_refused(fab, obj, x, y, match):
+    """A click of the Extrude tool at pixel (x, y) fails with a message matching ``match`` and changes nothing."""
+    before = X(fab).snapshot_state(obj)
+    with pytest.raises(RuntimeError, match=match):
+        drive(fab, [ev("LEFTMOUSE", "PRESS", x, y), ev("LEFTMOUSE", "RELEASE", x, y)])
+    _unchanged(fab, obj, before)
+
+
 def test_bad_pick_on_background(fab, tmp_out):
     obj, c, *_ = torso(fab, tmp_out)
     cut(obj, c)
     desc, it, pos, lab = ref_selection(fab, obj)
     y, x = np.argwhere(lab < 0)[0]
-    before = X(fab).snapshot_state(obj)
-    with pytest.raises(RuntimeError, match="background"):
-        drive(fab, [ev("LEFTMOUSE", "PRESS", x, y), ev("LEFTMOUSE", "RELEASE", x, y)])
-    _unchanged(fab, obj, before)
+    _click_refused(fab, obj, x, y, "background")
 
 
 def test_bad_plane_parallel_to_the_view(fab, tmp_out):
@@ -435,10 +442,7 @@ def test_bad_plane_parallel_to_the_view(fab, tmp_out):
     toward = np.array(cam.location) - c
     emp = cut(obj, c, normal=tuple(toward), name="Facing Plane")
     x, y, pk = find_pixel(fab, obj, 3)
-    before = X(fab).snapshot_state(obj)
-    with pytest.raises(RuntimeError, match="Facing Plane.*parallel to the view"):
-        drive(fab, [ev("LEFTMOUSE", "PRESS", x, y), ev("LEFTMOUSE", "RELEASE", x, y)])
-    _unchanged(fab, obj, before)
+    _click_refused(fab, obj, x, y, "Facing Plane.*parallel to the view")
 
 
 def test_bad_plane_outside_the_volume(fab, tmp_out):
