@@ -41,31 +41,89 @@ TINT = _module(
     defines=lambda plain: {"USE_TEST_TINT": "1"}, bind=_tint_bind, reference_shade=_tint_ref)
 
 
+# ------------------------------------------------------------------ CUTTER and SLAB: the per-ray hook chain
+RAY_HOOKS = ("interval", "visible", "composited", "end")
+
+
+def _ray_chain_effect(name, define, half_space, hole, glsl, **refs):
+    """A volume-scope test effect of every mode implementing the per-ray hooks RAY_HOOKS: GLSL functions
+    <name>_<hook>, numpy implementors reference_<hook>. Its interval hook keeps the half-space ``half_space`` =
+    (plain key, GLSL uniform, axis, keep_below): p[axis] <= plain[key] (keep_below) or >= it, the uniform's x
+    holding plain[key]; its visible hook skips the sphere plain["hole"] (centre xyz, radius w; GLSL uniform
+    ``hole``). ``glsl``: its own state and its composited and end hooks; ``refs``: their numpy implementors
+    (reference_begin makes the per-ray state)."""
+    key, uniform, axis, keep_below = half_space
+
+    def bind(shader, item, plain, view):
+        shader.uniform_float(uniform, (float(plain[key]), 0.0, 0.0, 0.0))
+        shader.uniform_float(hole, tuple(float(x) for x in plain["hole"]))
+
+    def interval(item, plain, rays, t0, t1):
+        return _interval(rays, t0, t1, axis, float(plain[key]), keep_below)
+    src = _interval_glsl(name, "xyz"[axis], uniform + ".x", keep_below) + _visible_glsl(name, hole) + glsl
+    return _module(name, SCOPE="volume", DEFINE=define, MODES=MODES_ALL,
+                   HOOKS={h: f"{name}_{h}" for h in RAY_HOOKS}, PUSH=[("VEC4", uniform), ("VEC4", hole)], GLSL=src,
+                   defines=lambda plain: {define: "1"}, bind=bind, reference_interval=interval,
+                   reference_visible=_outside_hole, **refs)
+
+
+def _interval_glsl(name, axis, bound, keep_below):
+    """GLSL of the hook <name>_interval: keep the part of the ray with p.<axis> <= bound (``keep_below``) or
+    >= bound (index space; ``bound`` a GLSL expression)."""
+    leave, enter = "t1 = min(t1, tc);", "t0 = max(t0, tc);"
+    return f"""
+void {name}_interval(FabRay ray, inout float t0, inout float t1)
+{{
+  /* keep the part of the ray with p.{axis} {"<=" if keep_below else ">="} {bound} (index space) */
+  float o = ray.o.{axis}, d = ray.dir.{axis};
+  if (abs(d) > 1e-12) {{
+    float tc = ({bound} - o) / d;
+    if (d > 0.0) {{
+      {leave if keep_below else enter}
+    }} else {{
+      {enter if keep_below else leave}
+    }}
+  }} else if (o {">" if keep_below else "<"} {bound}) {{
+    t1 = t0 - 1.0;
+  }}
+}}
+"""
+
+
+def _interval(rays, t0, t1, axis, bound, keep_below):
+    """numpy of ``_interval_glsl``: [t0, t1] of each ray cut to where p[axis] <= bound (keep_below) or >= bound."""
+    o, d = rays.o[..., axis], rays.dirn[..., axis]
+    big = np.abs(d) > 1e-12
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tc = (bound - o) / np.where(big, d, 1.0)
+    enters = d < 0 if keep_below else d > 0
+    leaves = d > 0 if keep_below else d < 0
+    t0 = np.where(big & enters, np.maximum(t0, tc), t0)
+    t1 = np.where(big & leaves, np.minimum(t1, tc), t1)
+    t1 = np.where(~big & ((o > bound) if keep_below else (o < bound)), t0 - 1.0, t1)
+    return t0, t1
+
+
+def _visible_glsl(name, hole):
+    """GLSL of the hook <name>_visible: samples outside the sphere ``hole`` (a vec4 uniform: centre, radius)."""
+    return f"""
+bool {name}_visible(FabRay ray, vec3 p, float t, int label)
+{{
+  vec3 d = p - {hole}.xyz;
+  return dot(d, d) >= {hole}.w * {hole}.w;
+}}
+"""
+
+
+def _outside_hole(item, plain, rays, ii, p, t, label):
+    """numpy of ``_visible_glsl``: samples outside the sphere plain["hole"] (centre xyz, radius w)."""
+    h = np.asarray(plain["hole"], np.float64)
+    return np.sum((p - h[:3]) ** 2, axis=-1) >= h[3] ** 2
+
+
 # ---------------------------------------------------------------------------------------------- CUTTER
 CUTTER_GLSL = """
 int cutter_n = 0;
-
-void cutter_interval(FabRay ray, inout float t0, inout float t1)
-{
-  /* keep the part of the ray with p.x <= u_cut.x (index space) */
-  float ox = ray.o.x, dx = ray.dir.x;
-  if (abs(dx) > 1e-12) {
-    float tc = (u_cut.x - ox) / dx;
-    if (dx > 0.0) {
-      t1 = min(t1, tc);
-    } else {
-      t0 = max(t0, tc);
-    }
-  } else if (ox > u_cut.x) {
-    t1 = t0 - 1.0;
-  }
-}
-
-bool cutter_visible(FabRay ray, vec3 p, float t, int label)
-{
-  vec3 d = p - u_hole.xyz;
-  return dot(d, d) >= u_hole.w * u_hole.w;
-}
 
 void cutter_composited(FabSample s, float a, vec4 acc, FabRay ray)
 {
@@ -77,27 +135,6 @@ void cutter_end(FabRay ray, inout vec4 acc, inout float depth)
   acc.rgb = mix(acc.rgb, acc.bgr, 0.3) / (1.0 + 0.01 * float(cutter_n));
 }
 """
-
-
-def _cutter_bind(shader, item, plain, view):
-    shader.uniform_float("u_cut", (float(plain["cut"]), 0.0, 0.0, 0.0))
-    shader.uniform_float("u_hole", tuple(float(x) for x in plain["hole"]))
-
-
-def _cutter_interval(item, plain, rays, t0, t1):
-    cut = float(plain["cut"])
-    ox, dx = rays.o[..., 0], rays.dirn[..., 0]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        tc = (cut - ox) / np.where(np.abs(dx) > 1e-12, dx, 1.0)
-    t0 = np.where((np.abs(dx) > 1e-12) & (dx < 0), np.maximum(t0, tc), t0)
-    t1 = np.where((np.abs(dx) > 1e-12) & (dx > 0), np.minimum(t1, tc), t1)
-    t1 = np.where((np.abs(dx) <= 1e-12) & (ox > cut), t0 - 1.0, t1)
-    return t0, t1
-
-
-def _cutter_visible(item, plain, rays, ii, p, t, label):
-    h = np.asarray(plain["hole"], np.float64)
-    return np.sum((p - h[:3]) ** 2, axis=-1) >= h[3] ** 2
 
 
 def _cutter_begin(item, plain, settings, rays):
@@ -114,41 +151,14 @@ def _cutter_end(state, rays, acc, depth):
     return {}
 
 
-CUTTER = _module(
-    "cutter", SCOPE="volume", DEFINE="USE_TEST_CUTTER", MODES=MODES_ALL,
-    HOOKS={"interval": "cutter_interval", "visible": "cutter_visible", "composited": "cutter_composited",
-           "end": "cutter_end"},
-    PUSH=[("VEC4", "u_cut"), ("VEC4", "u_hole")], GLSL=CUTTER_GLSL,
-    defines=lambda plain: {"USE_TEST_CUTTER": "1"}, bind=_cutter_bind, reference_interval=_cutter_interval,
-    reference_visible=_cutter_visible, reference_begin=_cutter_begin, reference_composited=_cutter_composited,
-    reference_end=_cutter_end)
+CUTTER = _ray_chain_effect(
+    "cutter", "USE_TEST_CUTTER", ("cut", "u_cut", 0, True), "u_hole", CUTTER_GLSL,
+    reference_begin=_cutter_begin, reference_composited=_cutter_composited, reference_end=_cutter_end)
 
 
 # ------------------------------------------------------------------------------------------------ SLAB
 SLAB_GLSL = """
 float slab_a = 0.0;
-
-void slab_interval(FabRay ray, inout float t0, inout float t1)
-{
-  /* keep the part of the ray with p.y >= u_slab.x (index space) */
-  float oy = ray.o.y, dy = ray.dir.y;
-  if (abs(dy) > 1e-12) {
-    float tc = (u_slab.x - oy) / dy;
-    if (dy > 0.0) {
-      t0 = max(t0, tc);
-    } else {
-      t1 = min(t1, tc);
-    }
-  } else if (oy < u_slab.x) {
-    t1 = t0 - 1.0;
-  }
-}
-
-bool slab_visible(FabRay ray, vec3 p, float t, int label)
-{
-  vec3 d = p - u_slab_hole.xyz;
-  return dot(d, d) >= u_slab_hole.w * u_slab_hole.w;
-}
 
 void slab_composited(FabSample s, float a, vec4 acc, FabRay ray)
 {
@@ -160,28 +170,6 @@ void slab_end(FabRay ray, inout vec4 acc, inout float depth)
   acc.rgb = acc.rgb / (1.0 + 0.05 * slab_a) + vec3(0.02, 0.0, 0.04) * acc.a;
 }
 """
-
-
-def _slab_bind(shader, item, plain, view):
-    shader.uniform_float("u_slab", (float(plain["floor"]), 0.0, 0.0, 0.0))
-    shader.uniform_float("u_slab_hole", tuple(float(x) for x in plain["hole"]))
-
-
-def _slab_interval(item, plain, rays, t0, t1):
-    fl = float(plain["floor"])
-    oy, dy = rays.o[..., 1], rays.dirn[..., 1]
-    big = np.abs(dy) > 1e-12
-    with np.errstate(divide="ignore", invalid="ignore"):
-        tc = (fl - oy) / np.where(big, dy, 1.0)
-    t0 = np.where(big & (dy > 0), np.maximum(t0, tc), t0)
-    t1 = np.where(big & (dy < 0), np.minimum(t1, tc), t1)
-    t1 = np.where(~big & (oy < fl), t0 - 1.0, t1)
-    return t0, t1
-
-
-def _slab_visible(item, plain, rays, ii, p, t, label):
-    h = np.asarray(plain["hole"], np.float64)
-    return np.sum((p - h[:3]) ** 2, axis=-1) >= h[3] ** 2
 
 
 def _slab_begin(item, plain, settings, rays):
@@ -198,14 +186,9 @@ def _slab_end(state, rays, acc, depth):
     return {}
 
 
-SLAB = _module(
-    "slab", SCOPE="volume", DEFINE="USE_TEST_SLAB", MODES=MODES_ALL,
-    HOOKS={"interval": "slab_interval", "visible": "slab_visible", "composited": "slab_composited",
-           "end": "slab_end"},
-    PUSH=[("VEC4", "u_slab"), ("VEC4", "u_slab_hole")], GLSL=SLAB_GLSL,
-    defines=lambda plain: {"USE_TEST_SLAB": "1"}, bind=_slab_bind, reference_interval=_slab_interval,
-    reference_visible=_slab_visible, reference_begin=_slab_begin, reference_composited=_slab_composited,
-    reference_end=_slab_end)
+SLAB = _ray_chain_effect(
+    "slab", "USE_TEST_SLAB", ("floor", "u_slab", 1, False), "u_slab_hole", SLAB_GLSL,
+    reference_begin=_slab_begin, reference_composited=_slab_composited, reference_end=_slab_end)
 
 
 # ----------------------------------------------------------------------------------------------- PAPER
