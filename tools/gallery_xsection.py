@@ -68,16 +68,8 @@ def fresh():
 
 
 def torso(n, size, d, labels=True):
-    import bpy
-    from samples import phantoms
-    hu, lab, aff, _ = phantoms.torso(n)
-    obj = H.add_volume(hu.astype(np.float32), aff, d, name="torso", labels=lab.astype(np.int32) if labels else None)
-    H.helpers.set_ramp(obj, CT_RAMP, CT_WINDOW)
-    c, r = H.volume_box_world(obj, hu.shape)
-    v = np.array([0.45, -1.0, 0.35])
-    H.add_camera(tuple(c + v / np.linalg.norm(v) * r * 1.9), tuple(c), clip=(r * 0.3, r * 6))
-    H.setup_render(size, size, spv=2.0, jitter=True)
-    bpy.context.view_layer.update()
+    obj, c, hu, lab, _aff = H.torso_scene(n, d, CT_RAMP, CT_WINDOW, (0.45, -1.0, 0.35), 1.9, 0.3, size, 2.0,
+                                          labels=labels)
     return obj, c, hu, lab
 
 

@@ -152,6 +152,23 @@ def volume_box_world(obj, shape):
     return c, float(np.linalg.norm(w - c, axis=1).max())
 
 
+def torso_scene(n, directory, ramp, window, direction, distance, near, size, spv, name="torso", labels=True):
+    """The CT torso phantom (samples.phantoms.torso(n), with its label volume unless ``labels`` is False) imported
+    into the current file, the transfer function ``ramp`` over ``window``, a camera looking at its centre from
+    ``direction`` at ``distance`` bounding radii (clip range ``near`` .. 6 radii) and F12 at size^2, ``spv``
+    samples per voxel, jittered. Returns (object, centre, hu, labels, affine)."""
+    from samples import phantoms
+    hu, lab, aff, _ = phantoms.torso(n)
+    obj = add_volume(hu.astype(np.float32), aff, directory, name=name, labels=lab.astype(np.int32) if labels else None)
+    helpers.set_ramp(obj, ramp, window)
+    c, r = volume_box_world(obj, hu.shape)
+    d = np.asarray(direction, float)
+    add_camera(tuple(c + d / np.linalg.norm(d) * r * distance), tuple(c), clip=(r * near, r * 6))
+    setup_render(size, size, spv=spv, jitter=True)
+    bpy.context.view_layer.update()
+    return obj, c, hu, lab, aff
+
+
 def frame_camera(obj, shape, direction=(0.45, -1.0, 0.35), fill=0.95, lens=50.0):
     """A perspective camera looking at the volume's centre from ``direction`` with its bounding sphere filling
     ``fill`` of the (square) image. Returns (camera, dict with position/target/up/fov in Blender units)."""

@@ -68,18 +68,8 @@ def _plane(name, point, normal):
 
 
 def _torso(n, directory, labels=True, size=512):
-    import bpy
-    from samples import phantoms
-    hu, lab, aff, _meta = phantoms.torso(n)
-    obj = H.add_volume(hu.astype(np.float32), aff, directory, name=f"torso{n}", labels=lab.astype(np.int32)
-                       if labels else None)
-    H.helpers.set_ramp(obj, CT_RAMP, CT_WINDOW)
-    c, r = H.volume_box_world(obj, hu.shape)
-    d = np.array([0.35, -1.0, 0.3])
-    H.add_camera(tuple(c + d / np.linalg.norm(d) * r * 2.6), tuple(c), clip=(r * 0.5, r * 6))
-    H.setup_render(size, size, spv=1.0, jitter=True)
-    bpy.context.view_layer.update()
-    return obj, c, hu, lab, aff
+    return H.torso_scene(n, directory, CT_RAMP, CT_WINDOW, (0.35, -1.0, 0.3), 2.6, 0.5, size, 1.0, name=f"torso{n}",
+                         labels=labels)
 
 
 def _ratios(a, b):
