@@ -209,6 +209,30 @@ def render_times(reps=5, warmup=1):
     return float(np.median(ops)), float(np.median(engs)), ops, rgba
 
 
+def frame_times(names, rounds, apply):
+    """F12 of each configuration, interleaved: ``apply(name)`` switches to one of ``names``; each renders once
+    untimed (shader variants, derived data, textures), then every round renders all of them back to back in the
+    same order. Returns ({name: [seconds]}, {name: the last picture})."""
+    times = {c: [] for c in names}
+    imgs = {}
+    for c in names:
+        apply(c)
+        render()
+    for _ in range(rounds):
+        for c in names:
+            apply(c)
+            t, _te, rgba = render()
+            times[c].append(t)
+            imgs[c] = rgba
+    return times, imgs
+
+
+def paired(times, c, base):
+    """The median over rounds of t_c / t_base - 1 (``frame_times``: each round renders every configuration back to
+    back, so a load that drifts between rounds -- a shared machine -- cancels in the per-round ratio)."""
+    return float(np.median(np.asarray(times[c]) / np.asarray(times[base]))) - 1.0
+
+
 # ------------------------------------------------------------------------------- GPU context for the core
 def scene_desc(depsgraph=None):
     """The SceneDesc and the camera View the engine would build for the active camera."""

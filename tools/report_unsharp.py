@@ -89,29 +89,12 @@ def level_errors(item, points, ks):
     return rows
 
 
-def frame_times(obj, configs, rounds):
-    """F12 of each configuration, interleaved: {name: [seconds]} and the last picture of each."""
-    times = {c: [] for c in configs}
-    imgs = {}
-    for c, cfg in configs.items():
-        apply(obj, cfg)
-        H.render()
-    for _ in range(rounds):
-        for c, cfg in configs.items():
-            apply(obj, cfg)
-            t, _te, rgba = H.render()
-            times[c].append(t)
-            imgs[c] = rgba
-    return times, imgs
-
-
 def med_ms(ts):
     return float(np.median(ts)) * 1e3
 
 
 def paired(times, c, base="phong"):
-    """Median over rounds of t_c / t_base - 1 (the configurations of a round render back to back)."""
-    return float(np.median(np.asarray(times[c]) / np.asarray(times[base]))) - 1.0
+    return H.paired(times, c, base)
 
 
 def main():
@@ -146,7 +129,7 @@ def main():
                    "level": dict(lighten=True, darken=True, lighten_level=kl, darken_level=kd, evaluation="LEVEL"),
                    "exact": dict(lighten=True, darken=True, lighten_level=kl, darken_level=kd, evaluation="EXACT"),
                    "phong_again": None}
-        times, imgs = frame_times(obj, configs, rounds)
+        times, imgs = H.frame_times(configs, rounds, lambda c: apply(obj, configs[c]))
         base = med_ms(times["phong"])
         noise.append(abs(paired(times, "phong_again")))
         ph = np.asarray(imgs["phong"], np.float64)[..., :3]

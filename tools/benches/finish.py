@@ -77,17 +77,7 @@ def run(res, meta, quick):
         it = f.spheres.add()
         it.label_id, it.matcap = lid, m
     log(f"torso({n}) {hu.shape[::-1]} at {size}^2, {reps} interleaved rounds of {', '.join(CONFIGS)}")
-    times = {c: [] for c in CONFIGS}
-    imgs = {}
-    for c in CONFIGS:  # warm-up
-        _apply(c)
-        H.render()
-    for _ in range(reps):
-        for c in CONFIGS:
-            _apply(c)
-            t, _te, rgba = H.render()
-            times[c].append(t)
-            imgs[c] = rgba
+    times, imgs = H.frame_times(CONFIGS, reps, _apply)
     for c in CONFIGS:
         H.save_png(imgs[c], H.OUT / f"finish_{c}.png")
     med = {c: float(np.median(times[c])) for c in CONFIGS}

@@ -71,9 +71,7 @@ def med(ts):
 
 
 def paired(times, c, base="phong"):
-    """The median over rounds of t_c / t_base - 1: each round renders every configuration back to back, so a load
-    that drifts between rounds (a shared machine) cancels in the per-round ratio."""
-    return float(np.median(np.asarray(times[c]) / np.asarray(times[base]))) - 1.0
+    return H.paired(times, c, base)
 
 
 # ----------------------------------------------------------------------------------------------- frame cost
@@ -90,17 +88,7 @@ def bench_overhead(res, meta, quick):
     H.frame_camera(obj, hu.shape, fill=1.25)
     H.setup_render(size, size, spv=2.0, jitter=False)
     log(f"overhead: torso({n}) {hu.shape[::-1]}, CT_SKIN_BONE, {size}^2, 2 samples/voxel, {rounds} rounds")
-    f12 = {c: [] for c in CONFIGS}
-    imgs = {}
-    for c, cfg in CONFIGS.items():  # warm-up: variants, levels, textures
-        apply(obj, cfg)
-        H.render()
-    for _ in range(rounds):
-        for c, cfg in CONFIGS.items():
-            apply(obj, cfg)
-            t, _te, rgba = H.render()
-            f12[c].append(t)
-            imgs[c] = rgba
+    f12, imgs = H.frame_times(CONFIGS, rounds, lambda c: apply(obj, CONFIGS[c]))
     # the ray march alone (one draw + read-back), interleaved inside one GPU context
     descs = {}
     for c, cfg in CONFIGS.items():
