@@ -233,6 +233,29 @@ def paired(times, c, base):
     return float(np.median(np.asarray(times[c]) / np.asarray(times[base]))) - 1.0
 
 
+def run_parts(meta, prefix, parts, log=print):
+    """A bench section's parts [(name, fn(directory))], in order, in one temporary folder ``prefix``... (removed
+    afterwards), each one's duration logged; the machine's load (``uptime``) before and after into ``meta``."""
+    meta["uptime_start"] = os.popen("uptime").read().strip()
+    with tempfile.TemporaryDirectory(prefix=prefix) as d:
+        for name, fn in parts:
+            log(name)
+            t0 = time.perf_counter()
+            fn(d)
+            log(f"{name}: {time.perf_counter() - t0:.1f} s")
+    meta["uptime_end"] = os.popen("uptime").read().strip()
+
+
+def target_verdict(targets, res, key):
+    """'met', '**missed**' or 'not measured' for the measured ``res[key]`` against its entry (op, target, source)
+    in a bench section's ``targets``."""
+    op, tgt, _src = targets[key]
+    v = res.get(key)
+    if v is None:
+        return "not measured"
+    return "met" if (v <= tgt if op == "<=" else v >= tgt) else "**missed**"
+
+
 # ------------------------------------------------------------------------------- GPU context for the core
 def scene_desc(depsgraph=None):
     """The SceneDesc and the camera View the engine would build for the active camera."""

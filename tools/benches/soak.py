@@ -30,7 +30,6 @@ import json
 import math
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -271,24 +270,13 @@ def import_soak(res, meta, quick, d):
 
 def run(res, meta, quick):
     seed = int(meta.get("seed", 13))
-    meta["uptime_start"] = os.popen("uptime").read().strip()
-    with tempfile.TemporaryDirectory(prefix="fabrica-soak-") as d:
-        for name, fn in (("f12", lambda: f12_soak(res, meta, quick, d, seed)),
-                         ("import", lambda: import_soak(res, meta, quick, d))):
-            t0 = time.perf_counter()
-            log(name)
-            fn()
-            log(f"{name}: {time.perf_counter() - t0:.1f} s")
-    meta["uptime_end"] = os.popen("uptime").read().strip()
+    H.run_parts(meta, "fabrica-soak-", [("f12", lambda d: f12_soak(res, meta, quick, d, seed)),
+                                        ("import", lambda d: import_soak(res, meta, quick, d))], log)
 
 
 def docs(res, meta):
     def met(k):
-        op, tgt, _src = TARGETS[k]
-        v = res.get(k)
-        if v is None:
-            return "not measured"
-        return "met" if (v <= tgt if op == "<=" else v >= tgt) else "**missed**"
+        return H.target_verdict(TARGETS, res, k)
     f = meta.get("f12", {})
     im = meta.get("import", {})
     L = ["## Long runs (issue 13)", "",

@@ -24,7 +24,6 @@ ratio is the median of the per-round ratios and ``<key>_noise`` half their inter
 from __future__ import annotations
 
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -242,24 +241,14 @@ def growth_1m(res, meta, quick, directory):
 
 
 def run(res, meta, quick):
-    import tempfile
-    meta["uptime_start"] = os.popen("uptime").read().strip()
-    with tempfile.TemporaryDirectory(prefix="fabrica-xsection-") as d:
-        for name, fn in (("growth_1m", growth_1m), ("growth_256", growth_256), ("frames", frames)):
-            log(name)
-            t0 = time.perf_counter()
-            fn(res, meta, quick, d)
-            log(f"{name}: {time.perf_counter() - t0:.1f} s")
-    meta["uptime_end"] = os.popen("uptime").read().strip()
+    H.run_parts(meta, "fabrica-xsection-", [(name, lambda d, fn=fn: fn(res, meta, quick, d))
+                                            for name, fn in (("growth_1m", growth_1m), ("growth_256", growth_256),
+                                                             ("frames", frames))], log)
 
 
 def docs(res, meta):
     def met(k):
-        op, tgt, _src = TARGETS[k]
-        v = res.get(k)
-        if v is None:
-            return "not measured"
-        return "met" if (v <= tgt if op == "<=" else v >= tgt) else "**missed**"
+        return H.target_verdict(TARGETS, res, k)
     fr = meta.get("frames", {})
     lines = ["## Adaptive cross-sections (thesis ch. 7)", "",
              f"F12 of the torso ({fr.get('volume', '?')}) at {fr.get('image', '?')}, 1 sample per voxel, "
