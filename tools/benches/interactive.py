@@ -70,23 +70,6 @@ def write_nifti(path, arr, spacing):
     nib.save(img, str(path))
 
 
-def _peak_rss_mib():
-    with open("/proc/self/status") as f:
-        for ln in f:
-            if ln.startswith("VmHWM:"):
-                return int(ln.split()[1]) / 1024.0
-    return float("nan")
-
-
-def _reset_peak():
-    try:
-        with open("/proc/self/clear_refs", "w") as f:
-            f.write("5")
-        return True
-    except OSError:
-        return False
-
-
 # ------------------------------------------------------------------------------------------------ children
 def child(kind, path, reps):
     sys.path.insert(0, str(HERE.parents[1]))
@@ -99,8 +82,8 @@ def child(kind, path, reps):
     if kind in ("first", "import"):
         import gc
         gc.collect()
-        _reset_peak()
-        out["rss_start_mib"] = _peak_rss_mib()
+        H.reset_peak_rss()
+        out["rss_start_mib"] = H.peak_rss_mib()
         t0 = time.perf_counter()
         obj, _ = FAB.addon.importer.import_volume(bpy.context, path, fmt="nifti", directory=work, name="ct",
                                                   modality="CT")
@@ -113,7 +96,7 @@ def child(kind, path, reps):
         first, _, _ = H.render()
         out["import_s"], out["first_f12_s"] = t_imp, first
         out["import_plus_first_s"] = t_imp + first
-        out["peak_rss_mib"] = _peak_rss_mib()
+        out["peak_rss_mib"] = H.peak_rss_mib()
         out["warm_f12_s"] = [H.render()[0] for _ in range(reps)]
         out["import_timings"] = dict(FAB.addon.importer.timings)
         del t1
