@@ -480,11 +480,13 @@ if bpy is not None:
                       icon_value=sphere_preview(src) or 0)
 
     class _SpheresOperator:
-        """An edit of the scene's per-structure sphere list: ``edit(context, st)`` with st the finish settings."""
+        """An edit of the scene's per-structure sphere list: ``edit(context, st, used)`` with st the finish settings
+        and used the label ids that have a row (before the edit)."""
         bl_options = {"REGISTER", "UNDO"}
 
         def execute(self, context):
-            self.edit(context, context.scene.fabrica.finish)
+            st = context.scene.fabrica.finish
+            self.edit(context, st, {s.label_id for s in st.spheres})
             return {"FINISHED"}
 
     class FABRICA_OT_finish_sphere_add(_SpheresOperator, bpy.types.Operator):
@@ -492,8 +494,7 @@ if bpy is not None:
         bl_label = "Add Lit Sphere"
         bl_description = "Give a structure (label id) its own lit sphere"
 
-        def edit(self, context, st):
-            used = {s.label_id for s in st.spheres}
+        def edit(self, context, st, used):
             it = st.spheres.add()
             it.label_id = next(i for i in range(1, 65536) if i not in used)
             st.spheres_index = len(st.spheres) - 1
@@ -503,7 +504,7 @@ if bpy is not None:
         bl_label = "Remove Lit Sphere"
         bl_description = "The structure goes back to the default sphere"
 
-        def edit(self, context, st):
+        def edit(self, context, st, used):
             if 0 <= st.spheres_index < len(st.spheres):
                 st.spheres.remove(st.spheres_index)
                 st.spheres_index = max(0, st.spheres_index - 1)
@@ -513,8 +514,7 @@ if bpy is not None:
         bl_label = "Spheres for the Structures"
         bl_description = "Add a lit-sphere row for every structure of the scene's volumes that has none"
 
-        def edit(self, context, st):
-            used = {s.label_id for s in st.spheres}
+        def edit(self, context, st, used):
             for lid, _name in scene_structures(context):
                 if lid not in used:
                     st.spheres.add().label_id = lid
