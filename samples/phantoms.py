@@ -172,6 +172,19 @@ def _marker_meta(aff, scale, centre_ph, radius_ph, value):
             "where": "patient left-anterior-superior, on the outer surface of the head"}
 
 
+def _in_bead(X, Y, Z, centre_ph):
+    """The marker bead (radius _SL_MARKER_RADIUS around centre_ph, phantom coordinates) at the points X, Y, Z."""
+    return (X - centre_ph[0]) ** 2 + (Y - centre_ph[1]) ** 2 + (Z - centre_ph[2]) ** 2 <= _SL_MARKER_RADIUS ** 2
+
+
+def _head_meta(modality, units, description, aff, scale, centre_ph, marker_value, **more):
+    """The meta of a Shepp-Logan head: modality, units, description, its marker bead (``marker_value`` at
+    centre_ph), ``more`` (the tissue values...) and the phantom's scale."""
+    return {"modality": modality, "units": units, "description": description,
+            "marker": _marker_meta(aff, scale, centre_ph, _SL_MARKER_RADIUS, marker_value), **more,
+            "phantom_scale_mm": float(scale)}
+
+
 def _supersampled(fn, X1, Y1, Z1, k0, k1, antialias):
     """fn(X, Y, Z) -> float32 slab; with antialias, the mean over 2x2x2 sub-voxel positions (partial-volume
     effect of a real scanner: smooth edges instead of voxel terraces in gradient-shaded renders)."""
@@ -206,21 +219,14 @@ def shepp_logan_3d(n=128, spacing=None, antialias=False):
         hu = np.full(np.broadcast_shapes(X.shape, Y.shape, Z.shape), -1000.0, np.float32)
         for e, add in zip(SHEPP_LOGAN_MODIFIED, _SL_HU):
             hu[_ellipsoid_q(X, Y, Z, e) <= 1.0] += add
-        bead = (X - mc[0]) ** 2 + (Y - mc[1]) ** 2 + (Z - mc[2]) ** 2 <= _SL_MARKER_RADIUS ** 2
-        hu[bead] = CT_MARKER_HU
+        hu[_in_bead(X, Y, Z, mc)] = CT_MARKER_HU
         return hu
     for k0, k1 in _slabs(out.shape):
         out[k0:k1] = np.rint(_supersampled(slab, X1, Y1, Z1, k0, k1, antialias)).astype(np.int16)
-    meta = {
-        "modality": "CT", "units": "HU",
-        "description": "3D modified Shepp-Logan head phantom in HU (air -1000, skull 1200, brain 35, "
-                       "ventricles 5, lesions 70) with a 2000 HU marker bead at the patient's "
-                       "left-anterior-superior",
-        "marker": _marker_meta(aff, scale, mc, _SL_MARKER_RADIUS, CT_MARKER_HU),
-        "hu": {"air": -1000, "skull": 1200, "brain": 35, "ventricles": 5, "lesions": 70},
-        "phantom_scale_mm": float(scale),
-    }
-    return out, aff, meta
+    return out, aff, _head_meta(
+        "CT", "HU", "3D modified Shepp-Logan head phantom in HU (air -1000, skull 1200, brain 35, ventricles 5, "
+        "lesions 70) with a 2000 HU marker bead at the patient's left-anterior-superior", aff, scale, mc, CT_MARKER_HU,
+        hu={"air": -1000, "skull": 1200, "brain": 35, "ventricles": 5, "lesions": 70})
 
 
 def mri_head(n=128, seed=0, spacing=None, antialias=False):
@@ -260,8 +266,7 @@ def mri_head(n=128, seed=0, spacing=None, antialias=False):
         s[_ellipsoid_q(X, Y, Z, SHEPP_LOGAN_MODIFIED[4]) <= 1.0] = 600.0
         for e in SHEPP_LOGAN_MODIFIED[5:]:
             s[_ellipsoid_q(X, Y, Z, e) <= 1.0] = 900.0
-        bead = (X - mc[0]) ** 2 + (Y - mc[1]) ** 2 + (Z - mc[2]) ** 2 <= _SL_MARKER_RADIUS ** 2
-        s[bead] = MR_MARKER_VALUE
+        s[_in_bead(X, Y, Z, mc)] = MR_MARKER_VALUE
         s *= (1.0 + 0.04 * Z).astype(np.float32)  # a mild receive-coil bias field along z
         return s
     for k0, k1 in _slabs(out.shape):
@@ -270,17 +275,12 @@ def mri_head(n=128, seed=0, spacing=None, antialias=False):
         re = s + _noise(rng, shape, sigma)
         im = _noise(rng, shape, sigma)
         out[k0:k1] = np.rint(np.sqrt(re * re + im * im)).astype(np.uint16)
-    meta = {
-        "modality": "MR", "units": "",
-        "description": "T1-like MR head on the Shepp-Logan geometry: scalp fat bright, skull and CSF dark, "
-                       "gray 520 / white 780, bright lesions, a bright skin marker at the patient's "
-                       "left-anterior-superior; Rician noise",
-        "marker": _marker_meta(aff, scale, mc, _SL_MARKER_RADIUS, MR_MARKER_VALUE),
-        "intensities": {"air": 0, "skin": 350, "fat": 800, "skull": 60, "csf": 120, "gray": 520,
-                        "white": 780, "deep_gray": 600, "lesions": 900},
-        "seed": int(seed), "phantom_scale_mm": float(scale),
-    }
-    return out, aff, meta
+    return out, aff, _head_meta(
+        "MR", "", "T1-like MR head on the Shepp-Logan geometry: scalp fat bright, skull and CSF dark, gray 520 / "
+        "white 780, bright lesions, a bright skin marker at the patient's left-anterior-superior; Rician noise",
+        aff, scale, mc, MR_MARKER_VALUE, intensities={"air": 0, "skin": 350, "fat": 800, "skull": 60, "csf": 120,
+                                                      "gray": 520, "white": 780, "deep_gray": 600, "lesions": 900},
+        seed=int(seed))
 
 
 # ------------------------------------------------------------------------------------------------ torso
