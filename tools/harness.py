@@ -152,6 +152,23 @@ def volume_box_world(obj, shape):
     return c, float(np.linalg.norm(w - c, axis=1).max())
 
 
+def torso_scene(n, directory, ramp, window, direction, distance, near, size, spv, name="torso", labels=True):
+    """The CT torso phantom (samples.phantoms.torso(n), with its label volume unless ``labels`` is False) imported
+    into the current file, the transfer function ``ramp`` over ``window``, a camera looking at its centre from
+    ``direction`` at ``distance`` bounding radii (clip range ``near`` .. 6 radii) and F12 at size^2, ``spv``
+    samples per voxel, jittered. Returns (object, centre, hu, labels, affine)."""
+    from samples import phantoms
+    hu, lab, aff, _ = phantoms.torso(n)
+    obj = add_volume(hu.astype(np.float32), aff, directory, name=name, labels=lab.astype(np.int32) if labels else None)
+    helpers.set_ramp(obj, ramp, window)
+    c, r = volume_box_world(obj, hu.shape)
+    d = np.asarray(direction, float)
+    add_camera(tuple(c + d / np.linalg.norm(d) * r * distance), tuple(c), clip=(r * near, r * 6))
+    setup_render(size, size, spv=spv, jitter=True)
+    bpy.context.view_layer.update()
+    return obj, c, hu, lab, aff
+
+
 def frame_camera(obj, shape, direction=(0.45, -1.0, 0.35), fill=0.95, lens=50.0):
     """A perspective camera looking at the volume's centre from ``direction`` with its bounding sphere filling
     ``fill`` of the (square) image. Returns (camera, dict with position/target/up/fov in Blender units)."""
@@ -190,6 +207,53 @@ def render_times(reps=5, warmup=1):
         ops.append(t)
         engs.append(te)
     return float(np.median(ops)), float(np.median(engs)), ops, rgba
+
+
+def frame_times(names, rounds, apply):
+    """F12 of each configuration, interleaved: ``apply(name)`` switches to one of ``names``; each renders once
+    untimed (shader variants, derived data, textures), then every round renders all of them back to back in the
+    same order. Returns ({name: [seconds]}, {name: the last picture})."""
+    times = {c: [] for c in names}
+    imgs = {}
+    for c in names:
+        apply(c)
+        render()
+    for _ in range(rounds):
+        for c in names:
+            apply(c)
+            t, _te, rgba = render()
+            times[c].append(t)
+            imgs[c] = rgba
+    return times, imgs
+
+
+def paired(times, c, base):
+    """The median over rounds of t_c / t_base - 1 (``frame_times``: each round renders every configuration back to
+    back, so a load that drifts between rounds -- a shared machine -- cancels in the per-round ratio)."""
+    return float(np.median(np.asarray(times[c]) / np.asarray(times[base]))) - 1.0
+
+
+def run_parts(meta, prefix, parts, log=print):
+    """A bench section's parts [(name, fn(directory))], in order, in one temporary folder ``prefix``... (removed
+    afterwards), each one's duration logged; the machine's load (``uptime``) before and after into ``meta``."""
+    meta["uptime_start"] = os.popen("uptime").read().strip()
+    with tempfile.TemporaryDirectory(prefix=prefix) as d:
+        for name, fn in parts:
+            log(name)
+            t0 = time.perf_counter()
+            fn(d)
+            log(f"{name}: {time.perf_counter() - t0:.1f} s")
+    meta["uptime_end"] = os.popen("uptime").read().strip()
+
+
+def target_verdict(targets, res, key):
+    """'met', '**missed**' or 'not measured' for the measured ``res[key]`` against its entry (op, target, source)
+    in a bench section's ``targets``."""
+    op, tgt, _src = targets[key]
+    v = res.get(key)
+    if v is None:
+        return "not measured"
+    return "met" if (v <= tgt if op == "<=" else v >= tgt) else "**missed**"
 
 
 # ------------------------------------------------------------------------------- GPU context for the core

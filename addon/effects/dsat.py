@@ -46,13 +46,8 @@ from __future__ import annotations
 
 import numpy as np
 
-try:  # the reference functions are pure numpy; only the UI needs bpy
-    import bpy
-    from bpy.props import BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty
-except ImportError:  # pragma: no cover
-    bpy = None
-
 from . import sat
+from .common import BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty, bpy, section
 from ..render import gpu_util
 
 NAME = "dsat"
@@ -122,11 +117,8 @@ DEFAULTS = {"size": 16, "octants": True, "all_samples": False, "min_opacity": 0.
             "color": (0.6, 0.6, 0.6), "volume": True, "grid": "AUTO"}
 
 
-def draw(layout, settings):
-    box = layout.box()
-    box.prop(settings, "enabled")
-    if not settings.enabled:
-        return
+@section
+def draw(box, settings):
     col = box.column(align=True)
     col.prop(settings, "size")
     col.prop(settings, "vicinity")
@@ -458,10 +450,7 @@ def _occ_shader(target_fmt, octants):
     info.push_constant("FLOAT", "u_inv_levels")
     info.push_constant("VEC4", "u_tf")  # scale, offset, opacity scale, LUT size
     info.compute_source(shaders.load_source("effects/dsat_occ.comp.glsl"))
-    sh, err, log = shaders._capture_stderr(lambda: gpu.shader.create_from_info(info))
-    if err is not None:
-        raise RuntimeError(f"DSAT occlusion pass failed to compile: {log[-2000:]}")
-    cache[key] = sh
+    sh = cache[key] = shaders.compile_pass(info, "DSAT occlusion pass")
     return sh
 
 

@@ -49,14 +49,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-try:  # the reference is pure numpy; the settings and the UI need bpy
-    import bpy
-    from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, FloatVectorProperty,
-                           IntProperty, StringProperty)
-except ImportError:  # pragma: no cover
-    bpy = None
-
 from ..errors import FabricaError
+from .common import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, FloatVectorProperty,
+                     IntProperty, StringProperty, bpy, section, toggled)
 from ..render import gpu_util
 
 NAME = "finish"
@@ -219,33 +214,42 @@ def _file_key(path):
         return (path, None, None)
 
 
+def _cached_image(cache, path, space, load):
+    """``load()`` cached in ``cache`` by file (path, mtime, size) and space -- a FabricaError too: a bad file fails
+    again with the same message, without being read again, until it changes."""
+    key = _file_key(path) + (space,)
+    hit = cache.get(key)
+    if hit is None:
+        try:
+            hit = load()
+        except FabricaError as e:
+            # cache the message, not the exception: its traceback would keep every caller's frame (and the GPU
+            # textures in them) alive until interpreter exit, after Blender's GPU backend is gone
+            hit = FabricaError(str(e))
+        cache[key] = hit
+    if isinstance(hit, FabricaError):
+        raise FabricaError(str(hit))
+    return hit
+
+
 def load_sphere(source, space=None):
     """The lit colour (diffuse + specular) of a sphere source: float32 (SPHERE_RES, SPHERE_RES, 3), rows bottom
     first, in the working space, rounded to float16 (what the RGBA16F texture array holds). A non-square image
     gives its centred square. Cached by file (path, mtime, size); FabricaError for a bad file."""
     path = source_path(source)
-    key = _file_key(path) + (space,)
-    hit = _sphere_cache.get(key)
-    if hit is None:
-        try:
-            a, names, is_float = read_image(path, "Lit sphere")
-            rgb = _rgb_of(a, names, is_float, "Lit sphere", path)
-            h, w = rgb.shape[:2]
-            m = min(h, w)
-            rgb = rgb[(h - m) // 2:(h - m) // 2 + m, (w - m) // 2:(w - m) // 2 + m]
-            rgb = resample(rgb, SPHERE_RES, SPHERE_RES)
-            T = space_matrix(space)
-            if T is not None:
-                rgb = rgb @ T.T.astype(np.float32)
-            hit = np.clip(rgb, -65504.0, 65504.0).astype(np.float16).astype(np.float32)
-        except FabricaError as e:
-            # cache the message, not the exception: its traceback would keep every caller's frame (and the GPU
-            # textures in them) alive until interpreter exit, after Blender's GPU backend is gone
-            hit = FabricaError(str(e))
-        _sphere_cache[key] = hit
-    if isinstance(hit, FabricaError):
-        raise FabricaError(str(hit))
-    return hit
+
+    def load():
+        a, names, is_float = read_image(path, "Lit sphere")
+        rgb = _rgb_of(a, names, is_float, "Lit sphere", path)
+        h, w = rgb.shape[:2]
+        m = min(h, w)
+        rgb = rgb[(h - m) // 2:(h - m) // 2 + m, (w - m) // 2:(w - m) // 2 + m]
+        rgb = resample(rgb, SPHERE_RES, SPHERE_RES)
+        T = space_matrix(space)
+        if T is not None:
+            rgb = rgb @ T.T.astype(np.float32)
+        return np.clip(rgb, -65504.0, 65504.0).astype(np.float16).astype(np.float32)
+    return _cached_image(_sphere_cache, path, space, load)
 
 
 @dataclass
@@ -321,26 +325,16 @@ _canvas_cache = {}
 
 def load_canvas(path, space=None):
     """A canvas image as linear RGB float32 (H, W, 3), rows bottom first, at most CANVAS_MAX on its long side."""
-    key = _file_key(path) + (space,)
-    hit = _canvas_cache.get(key)
-    if hit is None:
-        try:
-            a, names, is_float = read_image(path, "Canvas image")
-            rgb = _rgb_of(a, names, is_float, "Canvas image", path)
-            h, w = rgb.shape[:2]
-            if max(h, w) > CANVAS_MAX:
-                f = CANVAS_MAX / max(h, w)
-                rgb = resample(rgb, max(1, round(w * f)), max(1, round(h * f)))
-            T = space_matrix(space)
-            hit = (rgb @ T.T.astype(np.float32) if T is not None else rgb).astype(np.float32)
-        except FabricaError as e:
-            # cache the message, not the exception: its traceback would keep every caller's frame (and the GPU
-            # textures in them) alive until interpreter exit, after Blender's GPU backend is gone
-            hit = FabricaError(str(e))
-        _canvas_cache[key] = hit
-    if isinstance(hit, FabricaError):
-        raise FabricaError(str(hit))
-    return hit
+    def load():
+        a, names, is_float = read_image(path, "Canvas image")
+        rgb = _rgb_of(a, names, is_float, "Canvas image", path)
+        h, w = rgb.shape[:2]
+        if max(h, w) > CANVAS_MAX:
+            f = CANVAS_MAX / max(h, w)
+            rgb = resample(rgb, max(1, round(w * f)), max(1, round(h * f)))
+        T = space_matrix(space)
+        return (rgb @ T.T.astype(np.float32) if T is not None else rgb).astype(np.float32)
+    return _cached_image(_canvas_cache, path, space, load)
 
 
 def canvas_source(plain):
@@ -485,47 +479,46 @@ if bpy is not None:
             row.label(text=item.matcap if item.matcap != "FILE" else os.path.basename(item.path) or "(no file)",
                       icon_value=sphere_preview(src) or 0)
 
-    class FABRICA_OT_finish_sphere_add(bpy.types.Operator):
+    class _SpheresOperator:
+        """An edit of the scene's per-structure sphere list: ``edit(context, st, used)`` with st the finish settings
+        and used the label ids that have a row (before the edit)."""
+        bl_options = {"REGISTER", "UNDO"}
+
+        def execute(self, context):
+            st = context.scene.fabrica.finish
+            self.edit(context, st, {s.label_id for s in st.spheres})
+            return {"FINISHED"}
+
+    class FABRICA_OT_finish_sphere_add(_SpheresOperator, bpy.types.Operator):
         bl_idname = "fabrica.finish_sphere_add"
         bl_label = "Add Lit Sphere"
         bl_description = "Give a structure (label id) its own lit sphere"
-        bl_options = {"REGISTER", "UNDO"}
 
-        def execute(self, context):
-            st = context.scene.fabrica.finish
-            used = {s.label_id for s in st.spheres}
+        def edit(self, context, st, used):
             it = st.spheres.add()
             it.label_id = next(i for i in range(1, 65536) if i not in used)
             st.spheres_index = len(st.spheres) - 1
-            return {"FINISHED"}
 
-    class FABRICA_OT_finish_sphere_remove(bpy.types.Operator):
+    class FABRICA_OT_finish_sphere_remove(_SpheresOperator, bpy.types.Operator):
         bl_idname = "fabrica.finish_sphere_remove"
         bl_label = "Remove Lit Sphere"
         bl_description = "The structure goes back to the default sphere"
-        bl_options = {"REGISTER", "UNDO"}
 
-        def execute(self, context):
-            st = context.scene.fabrica.finish
+        def edit(self, context, st, used):
             if 0 <= st.spheres_index < len(st.spheres):
                 st.spheres.remove(st.spheres_index)
                 st.spheres_index = max(0, st.spheres_index - 1)
-            return {"FINISHED"}
 
-    class FABRICA_OT_finish_spheres_from_labels(bpy.types.Operator):
+    class FABRICA_OT_finish_spheres_from_labels(_SpheresOperator, bpy.types.Operator):
         bl_idname = "fabrica.finish_spheres_from_labels"
         bl_label = "Spheres for the Structures"
         bl_description = "Add a lit-sphere row for every structure of the scene's volumes that has none"
-        bl_options = {"REGISTER", "UNDO"}
 
-        def execute(self, context):
-            st = context.scene.fabrica.finish
-            used = {s.label_id for s in st.spheres}
+        def edit(self, context, st, used):
             for lid, _name in scene_structures(context):
                 if lid not in used:
                     st.spheres.add().label_id = lid
                     used.add(lid)
-            return {"FINISHED"}
 
     CLASSES = (FinishSphere,)
     UI_CLASSES = (FABRICA_UL_finish_spheres, FABRICA_OT_finish_sphere_add, FABRICA_OT_finish_sphere_remove,
@@ -574,28 +567,14 @@ def plain(settings) -> dict:
     return p
 
 
-def draw(layout, settings):
-    box = layout.box()
-    box.prop(settings, "enabled")
-    if not settings.enabled:
-        return
-    col = box.column(align=True)
-    col.prop(settings, "contours")
-    sub = col.column(align=True)
-    sub.active = settings.contours
-    sub.prop(settings, "contour_threshold")
-    sub.prop(settings, "contour_width")
-    sub.prop(settings, "contour_strength")
-    sub.prop(settings, "contour_color")
-    sub.prop(settings, "depth_contours")
+@section
+def draw(box, settings):
+    sub = toggled(box, settings, "contours", "contour_threshold", "contour_width", "contour_strength",
+                  "contour_color", "depth_contours")
     row = sub.row()
     row.active = settings.depth_contours
     row.prop(settings, "depth_threshold")
-    col = box.column(align=True)
-    col.prop(settings, "lit_spheres")
-    sub = col.column(align=True)
-    sub.active = settings.lit_spheres
-    sub.prop(settings, "sphere_weight")
+    sub = toggled(box, settings, "lit_spheres", "sphere_weight")
     sub.label(text="Default Sphere")
     sub.template_icon_view(settings, "default_matcap", show_labels=True, scale=4.0, scale_popup=4.0)
     if settings.default_matcap == "FILE":
@@ -611,10 +590,7 @@ def draw(layout, settings):
     if 0 <= settings.spheres_index < len(settings.spheres):
         draw_sphere_item(sub, settings.spheres[settings.spheres_index])
     draw_passes(sub)
-    col = box.column(align=True)
-    col.prop(settings, "canvas")
-    sub = col.column(align=True)
-    sub.active = settings.canvas
+    sub = toggled(box, settings, "canvas")
     sub.prop(settings, "canvas_kind", expand=True)
     if settings.canvas_kind == "IMAGE":
         sub.prop(settings, "canvas_path")
