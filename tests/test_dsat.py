@@ -141,6 +141,46 @@ def test_gpu_coarse_grid_equals_reference(fab, tmp_out, grid):
     assert len(J) > 100 and err.max() < 6e-4, err.max()
 
 
+@pytest.mark.parametrize("grid", ["2", "4"])
+def test_coarse_grid_upsampled_into_gradient_w(fab, tmp_out, grid):
+    """With precomputed gradients a coarse grid is interpolated at every needed voxel into the gradient texture's
+    w (dsat_upsample.comp.glsl), so the frame reads occ with the gradient, fetching nothing of its own: w equals
+    the reference's trilinear interpolation of the exact grid values (each rounded to half, as stored) to half
+    rounding, the xyz gradients are untouched, and the variant declares no occlusion sampler."""
+    R = fab.addon.render
+    D = fab.addon.effects.dsat
+    obj = torso_scene(fab, tmp_out, n=40, size=8)
+    obj.data.fabrica.dsat.grid = grid
+    desc = desc_from_scene(fab)
+    item = desc.volumes[0]
+    plain = item.effects["dsat"]
+    r = D.grid_step(item, plain)
+    assert r == int(grid)
+    defines = R.gpu_raycast.variant_defines(item, desc.settings)
+    assert "USE_GRADIENT_TEX" in defines and "DSAT_OCC_GRID" in defines
+    assert D.variant_resources("SAMPLERS", defines) == []  # no u_dsat_occ: the hook reads s.gw
+    nz, ny, nx = item.array.shape
+    ups = D.stats["occ_upsamples"]
+
+    def run(dg):
+        plain_tex = R.gpu_util.read_3d(R.gpu_raycast.gradient_texture(item), (nz, ny, nx), channels=4)
+        tex = R.gpu_raycast.gradient_texture(item, D.gradient_w(item, plain))
+        return plain_tex, R.gpu_util.read_3d(tex, (nz, ny, nx), channels=4)
+    before, after = in_gpu_context(run)
+    assert D.stats["occ_upsamples"] == ups + 1
+    need = D.needed_bricks(item).astype(bool)
+    B = R.derived.ESS_BRICK
+    vox = np.argwhere(np.repeat(np.repeat(np.repeat(need, B, 0), B, 1), B, 2)[:nz, :ny, :nx])
+    assert len(vox) / item.array.size > 0.05
+    gidx, gwt = D._trilinear_corners(vox[:, ::-1] / r, D.grid_dims(item, r))
+    occ_g = D.occlusion(item, plain, r * gidx.reshape(-1, 3), centred=True).reshape(gidx.shape[:2])
+    want = np.sum(gwt * D._half(occ_g), axis=1)
+    got = after[..., 3][tuple(vox.T)]
+    err = np.abs(got - want)
+    assert want.max() > 0.3 and err.max() < 6e-4, err.max()  # half rounding of values <= 1: 2^-12
+    assert np.array_equal(after[..., :3], before[..., :3])  # the gradients themselves are untouched
+
+
 @pytest.mark.parametrize("octants,gradients", [(True, True), (False, True), (True, False)])
 def test_gpu_occlusion_volume_equals_reference_where_read(fab, tmp_out, octants, gradients):
     """The GPU compute pass's occlusion (in the gradient texture's w, or its own R16F volume) equals the reference's

@@ -2,7 +2,8 @@
 
 For the torso phantom (CT ramp, DSAT defaults: vicinity 16, 8 octants) at 512^2: the occlusion volume on grids of
 step r = 1, 2, 3, 4 (Auto picks r from a point budget) and the per-sample evaluation. Columns: points per TF edit,
-the GPU occlusion pass (median, synchronised by a read-back of one texel), the F12 right after a TF edit and an
+the GPU occlusion pass (median, synchronised by a read-back of one texel), at r > 1 the pass that upsamples the
+grid into the gradient texture's w (so frames fetch nothing extra), the F12 right after a TF edit and an
 unchanged F12 (interleaved), and the picture's error against the step-1 volume on the covered pixels (mean / p99 /
 max of |RGB| in linear units), plus the occlusion's own error at the shaded samples (numpy, against step 1).
 
@@ -72,6 +73,18 @@ def main(argv=None):
                 del key
             return ts
         t_pass = H.in_gpu_context(pass_time) if ev == "VOLUME" else [0.0]
+
+        def upsample_time(dg):  # r > 1 with precomputed gradients: the grid into the gradient's w (grid cached)
+            g = R.gpu_raycast.gradient_texture(item)
+            D.occlusion_texture(item, plain)
+            ts = []
+            for _ in range(a.reps):
+                t = time.perf_counter()
+                D.upsample_into_gradient_w(item, plain, g)
+                R.gpu_util.read_3d(g, (1, 1, 1), channels=4)
+                ts.append(time.perf_counter() - t)
+            return ts
+        t_up = H.in_gpu_context(upsample_time) if ev == "VOLUME" and r > 1 else [0.0]
         # F12 after a TF edit vs unchanged, interleaved
         t_edit, t_same = [], []
         H.render()
@@ -83,6 +96,7 @@ def main(argv=None):
         imgs[(grid, ev)] = img
         pts = int(np.prod(D.grid_dims(item, r))) if ev == "VOLUME" else 0
         rows.append({"grid": grid, "eval": ev, "r": r, "points": pts, "pass_ms": float(np.median(t_pass)) * 1e3,
+                     "up_ms": float(np.median(t_up)) * 1e3,
                      "edit_ms": float(np.median(t_edit)) * 1e3, "same_ms": float(np.median(t_same)) * 1e3})
     base = imgs[("1", "VOLUME")]
     cov = base[..., :3].max(-1) > 1e-4
@@ -91,11 +105,11 @@ def main(argv=None):
         row.update(mean=float(d.mean()), p99=float(np.percentile(d, 99)), max=float(d.max()))
     L = [f"### DSAT occlusion grid: error against run time (torso({a.n}) {hu.shape[::-1]}, 512x512, vicinity 16, "
          f"{a.reps} interleaved rounds; one run, load average {H.machine_info().get('load_avg_1min_at_start', 0):.1f})",
-         "", "| evaluation | step r | points per TF edit | GPU pass (ms) | F12 after a TF edit (ms) | unchanged F12 (ms) "
-         "| edit / unchanged | picture error vs step 1: mean | p99 | max |", "|---|---|---|---|---|---|---|---|---|---|"]
+         "", "| evaluation | step r | points per TF edit | GPU pass (ms) | upsampling into w (ms) | F12 after a TF edit (ms) | unchanged F12 (ms) "
+         "| edit / unchanged | picture error vs step 1: mean | p99 | max |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for row in rows:
         name = "per sample (27 fetches, exact split-corner model)" if row["eval"] == "PER_SAMPLE" else "volume"
-        L.append(f"| {name} | {row['r'] or '-'} | {row['points']:,} | {row['pass_ms']:.0f} | {row['edit_ms']:.0f} | "
+        L.append(f"| {name} | {row['r'] or '-'} | {row['points']:,} | {row['pass_ms']:.0f} | {row['up_ms']:.0f} | {row['edit_ms']:.0f} | "
                  f"{row['same_ms']:.0f} | {row['edit_ms'] / row['same_ms']:.2f} | {row['mean']:.2e} | "
                  f"{row['p99']:.2e} | {row['max']:.2e} |")
     out = Path(a.out)

@@ -49,6 +49,7 @@ import numpy as np
 from . import sat
 from .common import BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty, bpy, section
 from ..render import gpu_util
+from ..render.desc import use_gradient_texture
 
 NAME = "dsat"
 SCOPE = "volume"
@@ -154,16 +155,17 @@ def defines(plain) -> dict:
 
 
 def item_defines(item, plain) -> dict:
-    """Defines that depend on the volume too: a coarse occlusion grid (step > 1) lives in its own texture."""
+    """Defines that depend on the volume too: a coarse occlusion grid (step > 1; read from its own texture only
+    without precomputed gradients)."""
     if plain.get("volume", False) and grid_step(item, plain) > 1:
         return {"DSAT_OCC_GRID": "1"}
     return {}
 
 
 def variant_resources(attr, defines):
-    """The occlusion-volume variant reads the gradient texture's w (shaded with precomputed gradients) or its own
-    R16F volume u_dsat_occ, never the table."""
-    own = OCC_DEFINE in defines and ("DSAT_OCC_GRID" in defines or "USE_GRADIENT_TEX" not in defines)
+    """The occlusion-volume variant reads the gradient texture's w (shaded with precomputed gradients, any grid
+    step) or its own R16F volume u_dsat_occ, never the table."""
+    own = OCC_DEFINE in defines and "USE_GRADIENT_TEX" not in defines
     if attr == "SAMPLERS":
         if OCC_DEFINE in defines:
             return OCC_SAMPLERS if own else []
@@ -317,6 +319,11 @@ def split_corner(p_xyz):
     return c[..., ::-1]
 
 
+def _half(x):
+    """float16 as a texture stores it (round to nearest), back in float64."""
+    return np.asarray(x).astype(np.float16).astype(np.float64)
+
+
 def smoothstep(e0, e1, x):
     t = np.clip((x - e0) / (e1 - e0), 0.0, 1.0)
     return t * t * (3.0 - 2.0 * t)
@@ -353,9 +360,19 @@ def reference_shade(item, plain, col, s):
         return col
     if plain.get("volume"):  # the occlusion grid: exact occ at the 8 points read, float16 as stored, trilinear
         r = grid_step(item, plain)
-        idx, w = _trilinear_corners(s.p[mask] / r, grid_dims(item, r))  # grid indices (z, y, x)
-        occ_v = occlusion(item, plain, r * idx.reshape(-1, 3), centred=True).reshape(idx.shape[:2])
-        occ = np.sum(w * occ_v.astype(np.float16).astype(np.float64), axis=1)
+        p = s.p[mask]
+        if r > 1 and item.shading and use_gradient_texture(item, s.settings):  # the grid upsampled into the gradient's w first
+            nz, ny, nx = item.array.shape
+            vidx, vw = _trilinear_corners(p, (nx, ny, nz))  # the voxels (z, y, x) the sample reads w from
+            vox, inv = np.unique(vidx.reshape(-1, 3), axis=0, return_inverse=True)
+            gidx, gwt = _trilinear_corners(vox[:, ::-1] / r, grid_dims(item, r))
+            occ_g = occlusion(item, plain, r * gidx.reshape(-1, 3), centred=True).reshape(gidx.shape[:2])
+            occ_vox = _half(np.sum(gwt * _half(occ_g), axis=1))  # the w the upsampling pass stores
+            occ = np.sum(vw * occ_vox[inv.reshape(-1)].reshape(vw.shape), axis=1)
+        else:
+            idx, w = _trilinear_corners(p / r, grid_dims(item, r))  # grid indices (z, y, x)
+            occ_v = occlusion(item, plain, r * idx.reshape(-1, 3), centred=True).reshape(idx.shape[:2])
+            occ = np.sum(w * _half(occ_v), axis=1)
     else:
         occ = occlusion(item, plain, split_corner(s.p[mask]), centred=False)
     dark = smoothstep(plain["min_dark"], 0.99, occ)
@@ -400,7 +417,7 @@ def grid_map(item, r):
 
 # ----------------------------------------------------------------------------------------------- GPU
 OCC_BRICK = 8  # the compute pass's work group: 8^3 points
-stats = {"occ_passes": 0, "occ_points": 0}
+stats = {"occ_passes": 0, "occ_points": 0, "occ_upsamples": 0}
 
 
 def occlusion_key(item, plain):
@@ -501,10 +518,52 @@ def fill_occlusion(item, plain, target, r=1):
 
 
 def gradient_w(item, plain):
-    """At step 1 the occlusion rides in the gradient texture's w: (key, fill(texture)) for gpu_raycast."""
-    if not plain.get("volume") or grid_step(item, plain) > 1:
+    """With precomputed gradients the occlusion rides in the gradient texture's w: (key, fill(texture)) for
+    gpu_raycast. Step 1: the compute pass writes eq. 5.13 into w. A coarse grid (step > 1): the pass fills the
+    R16F grid, then upsample_into_gradient_w interpolates it at every needed voxel into w, so a shaded sample
+    fetches nothing extra in either case (docs/dsat.md: what the two passes cost on a TF edit)."""
+    if not plain.get("volume"):
         return None
-    return occlusion_key(item, plain), lambda tex: fill_occlusion(item, plain, tex)
+    r = grid_step(item, plain)
+    if r == 1:
+        return occlusion_key(item, plain), lambda tex: fill_occlusion(item, plain, tex)
+    return occlusion_key(item, plain) + (r,), lambda tex: upsample_into_gradient_w(item, plain, tex)
+
+
+def upsample_into_gradient_w(item, plain, gradient_tex):
+    """The coarse grid (built or cached by occlusion_texture), trilinearly at every voxel of the needed bricks,
+    into the gradient texture's w (dsat_upsample.comp.glsl: one invocation per grid cell writes its r^3 voxels;
+    exact weights, rounded to half)."""
+    import gpu
+    from ..render import progress, shaders
+    r = grid_step(item, plain)
+    grid = occlusion_texture(item, plain)
+    need = needed_bricks(item)
+    need_tex = gpu_util.texture(("dsat_need", item.key, hash(need.tobytes())), lambda: gpu_util.texture_3d(need, "R8"),
+                                depth=need.shape[0], replaces=lambda k: k[:2] == ("dsat_need", item.key))
+    sh = _occ_shaders.get("dsat_upsample")
+    if sh is None:
+        info = gpu.types.GPUShaderCreateInfo()
+        info.local_group_size(OCC_BRICK, OCC_BRICK, OCC_BRICK)
+        info.sampler(0, "FLOAT_3D", "u_grid_occ")
+        info.sampler(1, "FLOAT_3D", "u_needed")
+        info.image(0, "RGBA16F", "FLOAT_3D", "occ_img", qualifiers={"READ", "WRITE"})
+        info.push_constant("IVEC3", "u_dims")
+        info.push_constant("INT", "u_step")
+        info.compute_source(shaders.load_source("effects/dsat_upsample.comp.glsl"))
+        sh = _occ_shaders["dsat_upsample"] = shaders.compile_pass(info, "DSAT occlusion upsampling pass")
+    nz, ny, nx = item.array.shape
+    progress.note("Interpolating the ambient occlusion")
+    sh.bind()
+    sh.uniform_sampler("u_grid_occ", grid)
+    sh.uniform_sampler("u_needed", need_tex)
+    sh.image("occ_img", gradient_tex)
+    sh.uniform_int("u_dims", (nx, ny, nz))
+    sh.uniform_int("u_step", int(r))
+    mx, my, mz = grid_dims(item, r)  # one invocation per grid cell
+    g = OCC_BRICK
+    gpu.compute.dispatch(sh, -(-mx // g), -(-my // g), -(-mz // g))
+    stats["occ_upsamples"] += 1
 
 
 def occlusion_texture(item, plain):
@@ -525,7 +584,7 @@ def prepare(item, plain, view, defines):
     """Before the draw binds its shader: build / fill the textures this draw reads (the occlusion pass is a compute
     dispatch with samplers of its own, which must not run between the ray march's bind and draw)."""
     if plain.get("volume"):
-        if "DSAT_OCC_GRID" in defines or "USE_GRADIENT_TEX" not in defines:
+        if "USE_GRADIENT_TEX" not in defines:  # else the core's gradient_w fill has built it
             occlusion_texture(item, plain)
     else:
         bits = bits_for(plain)
@@ -539,7 +598,7 @@ def bind(shader, item, plain, view):
     gpu_util.set_uniform(shader, "u_dsat_min_dark", float(plain["min_dark"]))
     gpu_util.set_uniform(shader, "u_dsat_color", tuple(float(c) for c in plain["color"]))
     if plain.get("volume"):
-        try:  # a coarse grid, or the variant without precomputed gradients: its own R16F texture
+        try:  # the variant without precomputed gradients: its own R16F texture (any step)
             shader.uniform_from_name("u_dsat_occ")
         except ValueError:
             return  # in the gradient texture's w (filled by the core through gradient_w)

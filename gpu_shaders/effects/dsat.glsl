@@ -4,8 +4,8 @@
  * maps a box mean back to the normalised density that fab_classify() takes (the same TF window/LUT as the ray
  * caster). Box sums are exact: the bit depth is chosen on the Python side for the largest box queried.
  * Occlusion-volume variant (DSAT_OCC_VOLUME): occ was computed at grid points (every r-th voxel centre) by
- * dsat_occ.comp.glsl and is read trilinearly: at r = 1 from the gradient texture's w (s.gw), else (DSAT_OCC_GRID,
- * or without precomputed gradients) from its own R16F grid u_dsat_occ. */
+ * dsat_occ.comp.glsl. With precomputed gradients it is read from the gradient texture's w (s.gw; at r > 1 the grid
+ * is first interpolated at every voxel by dsat_upsample.comp.glsl); without them from its own R16F grid u_dsat_occ. */
 #ifndef DSAT_OCC_VOLUME
 #include "sat.glsl"
 
@@ -28,8 +28,10 @@ vec3 dsat_shade(vec3 col, FabSample s, FabRay ray)
     return col;
   }
 #endif
-#if defined(DSAT_OCC_VOLUME) && defined(USE_GRADIENT_TEX) && !defined(DSAT_OCC_GRID)
-  float occ = s.gw; /* occ at the voxel centres, interpolated with the gradient: no fetch of its own */
+#if defined(DSAT_OCC_VOLUME) && defined(USE_GRADIENT_TEX)
+  /* occ at the voxel centres (step 1: eq. 5.13; a coarse grid: upsampled by dsat_upsample.comp.glsl), interpolated
+   * with the gradient: no fetch of its own */
+  float occ = s.gw;
 #elif defined(DSAT_OCC_VOLUME)
   /* its own R16F grid (points every r voxels; r = 1 without precomputed gradients): uv = p * scale + offset */
   float occ = texture(u_dsat_occ, s.p * u_dsat_grid_scale.xyz + u_dsat_grid_offset.xyz).r;

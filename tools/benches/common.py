@@ -379,9 +379,11 @@ def texture_inventory(item, settings, W, H):
     defines = gr.variant_defines(item, settings)
     nz, ny, nx = item.array.shape
     add("density", "R16", (nx, ny, nz), "cached per volume", "density")
-    # DSAT's occlusion volume rides in the gradient texture's w, unless the variant gives it a texture of its own:
-    # no precomputed gradients, or a coarse occlusion grid (DSAT_OCC_GRID, where dsat has grid_step)
-    occ_own = "DSAT_OCC_VOLUME" in defines and ("DSAT_OCC_GRID" in defines or "USE_GRADIENT_TEX" not in defines)
+    # DSAT's occlusion volume rides in the gradient texture's w, unless the variant gives it a texture of its own
+    # (no precomputed gradients); a coarse grid (DSAT_OCC_GRID) is its own R16F texture either way (with gradients
+    # it is upsampled into w, and kept cached)
+    occ_own = "DSAT_OCC_VOLUME" in defines and "USE_GRADIENT_TEX" not in defines
+    occ_grid = "DSAT_OCC_VOLUME" in defines and "DSAT_OCC_GRID" in defines  # its R16F grid stays cached
     if "USE_GRADIENT_TEX" in defines:
         w = " (w: DSAT's occlusion, filled in place)" if "DSAT_OCC_VOLUME" in defines and not occ_own else ""
         add("gradients" + w, "RGBA16F", (nx, ny, nz), "cached per volume", "gradient")
@@ -403,7 +405,7 @@ def texture_inventory(item, settings, W, H):
             bz, by, bx = D.needed_bricks(item).shape
             add("DSAT needed bricks (occupancy dilated by one brick)", "R8", (bx, by, bz), "cached per volume + TF",
                 "dsat_need")
-            if occ_own:
+            if occ_own or occ_grid:
                 r = D.grid_step(item, plain) if "DSAT_OCC_GRID" in defines else 1
                 dims = D.grid_dims(item, r) if r > 1 else (nx, ny, nz)
                 add(f"DSAT occlusion volume (grid step {r})", "R16F", dims,
