@@ -485,6 +485,33 @@ def test_exact_box_mean_is_close_to_the_levels(fab, tmp_out):
     assert d.mean() < 0.5 * effect.mean()  # measured 0.34 (torso 40, level 3 + 2, 96^2)
 
 
+@pytest.mark.parametrize("ks,cap", [((2, 3), None), ((3, 2, 5), None), ((2, 3), 1)])
+def test_levels_built_together_equal_each_alone(fab, ks, cap):
+    """derived.hierarchy_levels builds the missing levels in one pass (slabs of lcm(ks) slices, each quantised
+    once): bit-equal to each level built alone, partial blocks on every axis; with slabs over the size cap it
+    builds them one by one; a level already built is reused, not rebuilt."""
+    R = fab.addon.render
+    rng = np.random.default_rng(len(ks))
+    a = (rng.normal(size=(17, 7, 11)) * 300.0 + 40.0).astype(np.float32)
+    item = R.desc.VolumeItem(key=("joint", ks), array=a, index_to_world=np.eye(4), lut=np.zeros((2, 4)),
+                             window=(0.0, 1.0))
+    R.derived.clear()
+    alone = {k: R.derived.hierarchy_level(item, k).copy() for k in ks}
+    R.derived.clear()
+    old = R.derived.LEVEL_SLAB_VOXELS
+    try:
+        if cap is not None:
+            R.derived.LEVEL_SLAB_VOXELS = cap
+        got = R.derived.hierarchy_levels(item, ks)
+    finally:
+        R.derived.LEVEL_SLAB_VOXELS = old
+    assert sorted(got) == sorted(ks) and R.derived.stats["level"] == len(ks)
+    for k in ks:
+        assert np.array_equal(got[k], alone[k]), k
+    R.derived.hierarchy_levels(item, ks)
+    assert R.derived.stats["level"] == len(ks)
+
+
 @pytest.mark.parametrize("k", [2, 3, 5])
 def test_levels_from_slabs_equal_the_whole_volume_level(fab, k):
     """derived.hierarchy_level quantises k slices at a time (no unorm16 copy of the volume): bit-equal to the level

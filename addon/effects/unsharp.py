@@ -209,6 +209,8 @@ def bind(shader, item, plain, view):
     if plain.get("exact", False):
         shader.uniform_sampler("u_unsharp_sat", sat_texture(item))
         return
+    from ..render import derived
+    derived.hierarchy_levels(item, ks)  # both levels in one pass over the volume when neither is built yet
     shader.uniform_sampler("u_unsharp_lv0", level_texture(item, ks[0]))
     if len(ks) == 2:
         shader.uniform_sampler("u_unsharp_lv1", level_texture(item, ks[1]))

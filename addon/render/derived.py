@@ -5,12 +5,14 @@
     brick_minmax(item, B)   -> (min, max) per brick     depends on the voxels only (1-voxel apron)
     occupancy(item, B)      -> uint8 per brick          depends on the voxels, the LUT, window and opacity
     hierarchy_level(item, k) -> float16 level k          depends on the voxels and k only (unsharp masking)
+    hierarchy_levels(item, ks) -> {k: level}           the same, the missing ones built in one pass
 
 Every builder is keyed by ``item.key`` plus its own parameters; ``stats`` counts builds so tests can check that
 nothing is rebuilt when only the camera moves.
 """
 from __future__ import annotations
 
+import math
 import time
 from collections import Counter, OrderedDict
 
@@ -95,24 +97,71 @@ def hierarchy_level(item, k):
     k^3 block of the unorm16 density, partial blocks at the far edges) normalised to [0, 1] and rounded once to
     float16: the values the R16F level texture holds. Shape ``hierarchy.level_shape(shape, k)``. Keyed by the
     volume and k only: a TF, window or camera change never rebuilds it."""
-    from .. import hierarchy
+    return cached(("level", item.key, int(k)), lambda: _build_levels(item, [int(k)])[int(k)])
 
-    def build():
-        k_ = int(k)
-        q = _cache.get(("unorm16", item.key))  # the reference's copy, when it exists
-        nz = item.array.shape[0]
-        out = np.empty(hierarchy.level_shape(item.array.shape, k_), np.float16)
-        if q is None:
-            vmin, vmax = value_range(item)
-        # one slab of k slices at a time: a level block never straddles two slabs, so the values equal the level
-        # of the whole unorm16 volume, without its copy (256 MiB at 512^3; the renderer quantises on the GPU)
-        for b, z in enumerate(range(0, nz, k_)):
-            slab = q[z:z + k_] if q is not None else quantize_unorm16(item.array[z:z + k_], vmin, vmax)
-            lv = hierarchy.level(slab, k_)  # float32 in unorm16 units (exact mean, rounded once)
+
+def hierarchy_levels(item, ks):
+    """{k: hierarchy_level(item, k)} for several levels; the missing ones are built in one pass over the volume
+    (each slab quantised once for all of them, not once per level)."""
+    ks = sorted({int(k) for k in ks})
+    missing = [k for k in ks if ("level", item.key, k) not in _cache]
+    if len(missing) > 1:
+        built = {}
+
+        def build_all():
+            built.update(_build_levels(item, missing))
+            return built[missing[0]]
+        cached(("level", item.key, missing[0]), build_all)
+        for k in missing[1:]:
+            cached(("level", item.key, k), lambda k=k: built[k])
+    return {k: hierarchy_level(item, k) for k in ks}
+
+
+LEVEL_SLAB_VOXELS = 1 << 25  # at most ~32 M voxels (64 MiB of unorm16) per slab of a joint build
+
+
+def _build_levels(item, ks):
+    from .. import hierarchy
+    nz, ny, nx = item.array.shape
+    L = math.lcm(*ks)
+    if len(ks) > 1 and L * ny * nx > LEVEL_SLAB_VOXELS:  # slabs of lcm(ks) slices would be too large
+        return {k: _build_levels(item, [k])[k] for k in ks}
+    q = _cache.get(("unorm16", item.key))  # the reference's copy, when it exists
+    out = {k: np.empty(hierarchy.level_shape(item.array.shape, k), np.float16) for k in ks}
+    if q is None:
+        vmin, vmax = value_range(item)
+    # one slab of lcm(ks) slices at a time: a level block never straddles two slabs, so the values equal the level
+    # of the whole unorm16 volume, without its copy (256 MiB at 512^3; the renderer quantises on the GPU). Slabs
+    # are independent and write disjoint rows: numpy releases the GIL, so worker threads share them out.
+
+    def one(z):
+        slab = q[z:z + L] if q is not None else quantize_unorm16(item.array[z:z + L], vmin, vmax)
+        for k in ks:
+            lv = hierarchy.level(slab, k)  # float32 in unorm16 units (exact mean, rounded once)
             np.divide(lv, np.float32(65535.0), out=lv)
-            out[b:b + 1] = lv
-        return out
-    return cached(("level", item.key, int(k)), build)
+            out[k][z // k:z // k + lv.shape[0]] = lv
+    parallel_map(one, range(0, nz, L), work=item.array.size)
+    return out
+
+
+PARALLEL_MIN_VOXELS = 1 << 22  # below ~4 M voxels threads cost more than they give
+
+
+def parallel_map(fn, args, work=None):
+    """fn(a) for every a, on up to os.cpu_count() threads when ``work`` (voxels) is large enough (numpy releases
+    the GIL in its loops); in order and on this thread otherwise. fn's results are dropped; an exception in any
+    call is raised here."""
+    import os
+    args = list(args)
+    n = min(os.cpu_count() or 1, 4, len(args))
+    if n <= 1 or (work is not None and work < PARALLEL_MIN_VOXELS):
+        for a in args:
+            fn(a)
+        return
+    from concurrent.futures import ThreadPoolExecutor
+    with ThreadPoolExecutor(max_workers=n, thread_name_prefix="fabrica-build") as ex:
+        for f in [ex.submit(fn, a) for a in args]:
+            f.result()
 
 
 def brick_minmax(item, brick):

@@ -218,12 +218,12 @@ def quantize_unorm16(array, vmin, vmax):
     constant volume maps to 0. Returns uint16. Works in slabs, so no float64 or float32 copy of the volume."""
     a = np.asarray(array)
     v0, k = unorm16_scale(vmin, vmax)
-    out = np.zeros(a.shape, np.uint16)
     if k == 0:
-        return out
+        return np.zeros(a.shape, np.uint16)
+    out = np.empty(a.shape, np.uint16)
     flat_in = a.reshape(a.shape[0], -1) if a.ndim > 1 else a.reshape(1, -1)
     flat_out = out.reshape(flat_in.shape)
-    step = max(1, (1 << 22) // max(1, flat_in.shape[1]))  # ~4M values (16 MB) at a time
+    step = max(1, (1 << 18) // max(1, flat_in.shape[1]))  # ~256 K values (1 MB, cache-sized) at a time
     buf = np.empty((min(step, flat_in.shape[0]), flat_in.shape[1]), np.float32)
     for s in range(0, flat_in.shape[0], step):
         x = flat_in[s:s + step]
@@ -231,8 +231,7 @@ def quantize_unorm16(array, vmin, vmax):
         np.subtract(x, v0, out=t, dtype=np.float32)
         np.multiply(t, k, out=t)
         np.rint(t, out=t)
-        np.clip(t, 0, 65535, out=t)
-        flat_out[s:s + step] = t
+        np.clip(t, 0, 65535, out=flat_out[s:s + step], casting="unsafe")  # integers in range: the cast is exact
     return out
 
 
