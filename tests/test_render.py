@@ -424,3 +424,27 @@ def test_builds_are_reported_while_rendering(fab, tmp_out):
     assert any("ambient occlusion" in n for n in first) and any("gradients" in n for n in first), first
     render()
     assert not any(n.startswith(("Building", "Uploading", "Computing")) for n in P.notes), P.notes
+
+
+@pytest.mark.parametrize("threads", [False, True])
+def test_brick_minmax_equals_brute_force(fab, threads):
+    """The empty-space bricks' min / max (over each brick and its 1-voxel apron, quantised) equal a brute-force
+    loop over the bricks, with partial bricks on every axis, on one thread and shared out to worker threads."""
+    R = fab.addon.render
+    D = R.derived
+    rng = np.random.default_rng(7)
+    a = (rng.normal(size=(21, 10, 19)) * 400.0).astype(np.float32)
+    item = R.desc.VolumeItem(key=("bricks", threads), array=a, index_to_world=np.eye(4), lut=np.zeros((2, 4)),
+                             window=(0.0, 1.0))
+    D.clear()
+    old = D.PARALLEL_MIN_VOXELS
+    D.PARALLEL_MIN_VOXELS = 0 if threads else 1 << 62
+    try:
+        lo, hi = D.brick_minmax(item, 8)
+    finally:
+        D.PARALLEL_MIN_VOXELS = old
+    q = R.desc.quantize_unorm16(a, float(a.min()), float(a.max()))
+    assert lo.shape == hi.shape == (3, 2, 3)
+    for b in np.ndindex(lo.shape):
+        sl = tuple(slice(max(0, i * 8 - 1), min(n, i * 8 + 9)) for i, n in zip(b, a.shape))
+        assert lo[b] == q[sl].min() and hi[b] == q[sl].max(), b

@@ -167,7 +167,8 @@ def parallel_map(fn, args, work=None):
 def brick_minmax(item, brick):
     """Per brick of ``brick``^3 voxels the min / max of the quantised density over the brick and a 1-voxel apron
     (a sample in brick b interpolates voxels b*B-1 .. (b+1)*B), as uint16. Computed on the float data (the
-    quantisation is monotone, so the quantised extremes are the extremes' quantisation): no unorm16 copy."""
+    quantisation is monotone, so the quantised extremes are the extremes' quantisation): no unorm16 copy. One
+    layer of bricks at a time (its planes read once), the layers shared out to worker threads."""
     def build():
         a = item.array
         nz, ny, nx = a.shape
@@ -182,11 +183,16 @@ def brick_minmax(item, brick):
                 sl[axis] = slice(max(0, b * brick - 1), min(n, b * brick + brick + 1))
                 out.append(op(x[tuple(sl)], axis=axis, keepdims=True))
             return np.concatenate(out, axis=axis)
-        lo_f = win(win(win(a, 0, np.min), 1, np.min), 2, np.min)
-        hi_f = win(win(win(a, 0, np.max), 1, np.max), 2, np.max)
+        lo_f = np.empty((bz, by, bx), a.dtype)
+        hi_f = np.empty((bz, by, bx), a.dtype)
+
+        def layer(b):
+            planes = a[max(0, b * brick - 1):min(nz, b * brick + brick + 1)]
+            lo_f[b] = win(win(planes.min(axis=0, keepdims=True), 1, np.min), 2, np.min)[0]
+            hi_f[b] = win(win(planes.max(axis=0, keepdims=True), 1, np.max), 2, np.max)[0]
+        parallel_map(layer, range(bz), work=a.size)
         vmin, vmax = value_range(item)
         lo, hi = quantize_unorm16(lo_f, vmin, vmax), quantize_unorm16(hi_f, vmin, vmax)
-        assert lo.shape == (bz, by, bx)
         return lo, hi
     return cached(("bricks", item.key, brick), build)
 
