@@ -22,6 +22,7 @@ lut_texture = gpu_util.lut_texture
 
 # ----------------------------------------------------------------------------------------------- textures
 SLAB_VOXELS = 1 << 23  # float voxels uploaded per slab when building the density texture (32 MB)
+DENSITY_RUN = 4  # voxels along x per invocation of the density build (512^3 on llvmpipe: 1.0-1.2 s -> 0.75-0.97 s)
 
 
 def density_texture(item):
@@ -36,6 +37,7 @@ def density_texture(item):
         nz, ny, nx = a.shape
         tex = gpu.types.GPUTexture((nx, ny, nz), format="R16")
         sh = _compute_shader("density", "density_build.comp.glsl", lambda info: (
+            info.define("DENSITY_RUN", str(DENSITY_RUN)),
             info.image(0, "R32F", "FLOAT_3D", "src_img", qualifiers={"READ"}),
             info.image(1, "R16", "FLOAT_3D", "dst_img", qualifiers={"WRITE"}),
             info.push_constant("IVEC3", "u_dims"), info.push_constant("INT", "u_z0"),
@@ -52,7 +54,7 @@ def density_texture(item):
             sh.uniform_int("u_dims", (nx, ny, slab.shape[0]))
             sh.uniform_int("u_z0", z0)
             sh.uniform_float("u_quant", (float(v0), float(k)))
-            gpu.compute.dispatch(sh, -(-nx // 8), -(-ny // 8), -(-slab.shape[0] // 8))
+            gpu.compute.dispatch(sh, -(-nx // (8 * DENSITY_RUN)), -(-ny // 8), -(-slab.shape[0] // 8))
             del src
         return tex
     return gpu_util.texture(("density", item.key), make, depth=item.array.shape[0])
