@@ -78,6 +78,22 @@ def test_quantize(sat, FabricaError):
         sat.quantize_densities(x, 5.0, 5.0, 8)
 
 
+@pytest.mark.parametrize("bits", [8, 16, 24])
+def test_table_built_plane_by_plane_equals_quantise_then_sat(sat, bits):
+    """sat3d_uint32_quantized (the render path's DSAT table, no quantised copy of the volume) equals
+    sat3d_uint32(quantize_densities(...)) bit for bit: NaN and out-of-range voxels, a shape of odd sizes, and at
+    24 bits sums that wrap around 2^32 (the wrap-around is the same)."""
+    rng = np.random.default_rng(bits)
+    x = rng.normal(500, 900, (9, 13, 11)).astype(np.float32)
+    x[0, 0, :3] = [np.nan, -1e9, 1e9]
+    want = sat.sat3d_uint32(sat.quantize_densities(x, -1024.0, 3071.0, bits)[0])
+    got = sat.sat3d_uint32_quantized(x, -1024.0, 3071.0, bits)
+    assert got.dtype == np.uint32 and got.shape == (10, 14, 12)
+    assert np.array_equal(got, want)
+    if bits == 24:
+        assert int(want.max()) < int(sat.quantize_densities(x, -1024.0, 3071.0, bits)[0].astype(np.int64).sum())
+
+
 # ------------------------------------------------------------------------------------------------ 3D exactness
 def test_random_boxes_3d_exact(sat):
     rng = np.random.default_rng(0)

@@ -218,9 +218,17 @@ def quantized(item, bits):
 
 
 def table(item, bits):
-    """The exclusive uint32 density SAT (nz+1, ny+1, nx+1) the GPU reads, cached by (volume key, bits) only."""
+    """The exclusive uint32 density SAT (nz+1, ny+1, nx+1) the GPU reads, cached by (volume key, bits) only. Built
+    plane by plane from the float data (sat.sat3d_uint32_quantized): no quantised copy of the volume is made or
+    kept (the reference's ``quantized`` builds its own when it runs)."""
     from ..render import derived
-    return derived.cached(("dsat", item.key, int(bits)), lambda: sat.sat3d_uint32(quantized(item, bits)))
+    vmin, vmax = derived.value_range(item)
+
+    def build():
+        if not vmax > vmin:
+            return np.zeros(tuple(n + 1 for n in item.array.shape), np.uint32)
+        return sat.sat3d_uint32_quantized(item.array, vmin, vmax, bits)
+    return derived.cached(("dsat", item.key, int(bits)), build)
 
 
 # ----------------------------------------------------------------------------------------------- numpy model

@@ -150,6 +150,28 @@ def sat3d_uint32(q):
     return _sat_nd(q, 3)
 
 
+def sat3d_uint32_quantized(array, lo: float, hi: float, bits: int):
+    """``sat3d_uint32(quantize_densities(array, lo, hi, bits)[0])`` without the volume-sized quantised copy: one
+    plane at a time, quantised (the same function), summed along y and x while it is in cache and added to the
+    previous plane of the table. Equal bit for bit (uint32 wrap-around included); the volume is read once and the
+    table written once (three in-place cumulative sums over the whole table read and wrote it three times)."""
+    a = np.asarray(array)
+    if a.ndim != 3:
+        raise ValueError(f"expected a 3D array, got shape {a.shape}")
+    nz, ny, nx = a.shape
+    s = np.empty((nz + 1, ny + 1, nx + 1), np.uint32)
+    s[0] = 0
+    s[:, 0, :] = 0
+    s[:, :, 0] = 0
+    plane = np.empty((ny, nx), np.uint32)
+    for k in range(nz):
+        quantize_densities(a[k:k + 1], lo, hi, bits, out=plane.reshape(1, ny, nx))
+        np.cumsum(plane, axis=1, dtype=np.uint32, out=plane)
+        np.cumsum(plane, axis=0, dtype=np.uint32, out=plane)
+        np.add(s[k, 1:, 1:], plane, out=s[k + 1, 1:, 1:])
+    return s
+
+
 def sat2d_uint32(q):
     """Exclusive 2D SAT with zero pad, uint32: ``S[j, i] = sum(q[:j, :i])``; ``q`` is ``(ny, nx)``."""
     return _sat_nd(q, 2)

@@ -44,8 +44,8 @@ def _layer(tex, z, ny1, nx1):
 
 def build_rounds(item, bits, n_rounds):
     """Inside one GPU context, interleaved per round: the numpy build exactly as rendering does it
-    (``dsat.table(item, bits)`` = ``sat.sat3d_uint32(dsat.quantized(item, bits))``, its derived-data cache emptied
-    first) and the GPU build (the same quantisation + ``sat.build_sat3d_gpu``: float32 upload as R32F, a convert
+    (``dsat.table(item, bits)`` = ``sat.sat3d_uint32_quantized``: each plane quantised, summed and added to the
+    table, no quantised copy of the volume; its derived-data cache emptied first) and the GPU build (the same quantisation + ``sat.build_sat3d_gpu``: float32 upload as R32F, a convert
     pass into the zero-padded R32UI image, one compute scan per axis), timed until the table's last layer is read
     back (it depends on every pass). The last GPU table is compared with numpy's on the last and middle layer; the
     render path's bit-exact upload of the numpy table (``sat.upload_uint32_texture_gpu``) is timed once."""
@@ -62,20 +62,15 @@ def build_rounds(item, bits, n_rounds):
         _layer(sat.build_sat3d_gpu(small), 8, 9, 9)
         derived.value_range(item)  # the value range is cached per volume before any build
         nz1, ny1, nx1 = (n + 1 for n in item.array.shape)
-        out = {"numpy": [], "numpy_quantise": [], "numpy_sat": [], "gpu": [], "gpu_quantise": [], "gpu_build": []}
+        out = {"numpy": [], "gpu": [], "gpu_quantise": [], "gpu_build": []}
         state = {}
 
         def numpy_build():
             forget()
             t0 = time.perf_counter()
-            q = D.quantized(item, bits)  # cached by the render path's derived data ...
-            t1 = time.perf_counter()
-            S = D.table(item, bits)  # ... so this is sat3d_uint32 of it, through the render path's own call
+            S = D.table(item, bits)  # the render path's own call: quantised and summed plane by plane
             t2 = time.perf_counter()
-            out["numpy_quantise"].append(t1 - t0)
-            out["numpy_sat"].append(t2 - t1)
             state["table"] = S
-            del q
             return t2 - t0
 
         def gpu_build():
@@ -93,7 +88,7 @@ def build_rounds(item, bits, n_rounds):
             return t2 - t0
         times = C.interleave({"numpy": numpy_build, "gpu": gpu_build}, n_rounds)
         out["numpy"], out["gpu"] = times["numpy"], times["gpu"]
-        for k in ("numpy_quantise", "numpy_sat", "gpu_quantise", "gpu_build"):
+        for k in ("gpu_quantise", "gpu_build"):
             out[k] = out[k][1:]  # the warm-up run of each is not timed
         table = state["table"]
         tex, top = state.pop("gpu")
@@ -129,11 +124,9 @@ def run(res, meta, quick):
             meta["dsat_build"]["cases"][key] = info
             C.log(f"DSAT build {n}^3 failed: {e}")
             continue
-        info.update({k: b[k] for k in ("numpy", "numpy_quantise", "numpy_sat", "gpu", "gpu_build", "equal",
+        info.update({k: b[k] for k in ("numpy", "gpu", "gpu_build", "equal",
                                        "upload_numpy_table", "table_mib")})
         res[f"dsat_build_numpy_s_{key}"] = C.med(b["numpy"])
-        res[f"dsat_build_numpy_quantise_s_{key}"] = C.med(b["numpy_quantise"])
-        res[f"dsat_build_numpy_sat_s_{key}"] = C.med(b["numpy_sat"])
         res[f"dsat_build_gpu_s_{key}"] = C.med(b["gpu"])
         res[f"dsat_build_gpu_compute_s_{key}"] = C.med(b["gpu_build"])
         res[f"dsat_upload_numpy_table_s_{key}"] = b["upload_numpy_table"]
@@ -147,8 +140,8 @@ def run(res, meta, quick):
         res[f"dsat_build_s_{key}_noise"] = max(C.split_noise(b[best]), C.median_se(b[best]))
         info["faster"] = best
         meta["dsat_build"]["cases"][key] = info
-        C.log(f"DSAT build {n}^3: numpy {res[f'dsat_build_numpy_s_{key}']:.3f} s (quantise "
-              f"{res[f'dsat_build_numpy_quantise_s_{key}']:.3f}, SAT {res[f'dsat_build_numpy_sat_s_{key}']:.3f}); GPU "
+        C.log(f"DSAT build {n}^3: numpy {res[f'dsat_build_numpy_s_{key}']:.3f} s (quantised and summed plane by "
+              f"plane); GPU "
               f"{res[f'dsat_build_gpu_s_{key}']:.3f} s, equal to numpy: {b['equal']}; numpy table upload "
               f"{b['upload_numpy_table']:.3f} s")
         del item
@@ -164,18 +157,19 @@ def docs(res, meta):
          f"The exclusive uint32 summed-area table ((n+1)^3) of the densities quantised to {d['bits']} bits over "
          "the volume's value range, from a float32 CT-like volume (the Shepp-Logan head resampled, 8 HU noise; "
          "the build does not depend on the content). **numpy** = the render path's own `dsat.table(item, bits)` "
-         "= `sat.sat3d_uint32(dsat.quantized(item, bits))` (its derived-data cache emptied before each run; "
-         "`dsat.quantized` and then `dsat.table`, which finds the quantised volume cached, timed apart). **GPU** = the same quantisation + "
+         "= `sat.sat3d_uint32_quantized` (each plane quantised, summed along y and x and added to the previous "
+         "plane of the table: no quantised copy of the volume; its derived-data cache emptied before each run). "
+         "**GPU** = the same quantisation (of the whole volume) + "
          "`sat.build_sat3d_gpu` (float32 upload as R32F, one convert pass into the zero-padded R32UI image, one "
          "compute scan per axis), timed until the table's last layer has been read back (it depends on every "
          "pass); checked bit-equal to numpy on the last and the middle layer. Both inside one GPU-context "
          "RenderEngine, interleaved: one untimed run of each, then rounds of numpy and GPU (rounds per size in "
          "the table); medians. The render path (`dsat.fill_occlusion`, `dsat.bind`) uses the numpy table and "
          "uploads it bit-exactly (`sat.upload_uint32_texture_gpu`), timed once.", "",
-         "| size | rounds | numpy: quantise (s) | numpy: SAT (s) | **numpy total (s)** | + upload of the numpy table (s) | "
+         "| size | rounds | **numpy total (s)** | + upload of the numpy table (s) | "
          "**GPU total (s)** | GPU: upload + compute (s) | GPU = numpy | faster | key (s) | spread | "
          "target | verdict |",
-         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+         "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for key in ("256", "512"):
         c = d["cases"].get(key)
         if not c:
@@ -183,11 +177,10 @@ def docs(res, meta):
         n = c["n"]
         k = f"dsat_build_s_{key}"
         if "error" in c:
-            L.append(f"| {n}^3 | build failed: {c['error']} | | | | | | | | | | | | |")
+            L.append(f"| {n}^3 | build failed: {c['error']} | | | | | | | | | | |")
             continue
         eq = g(f"dsat_build_gpu_equal_{key}")
-        L.append(f"| {n}^3 | {c.get('rounds', '?')} | {C.fmt(g(f'dsat_build_numpy_quantise_s_{key}', 'n/a'), 3)} | "
-                 f"{C.fmt(g(f'dsat_build_numpy_sat_s_{key}', 'n/a'), 3)} | "
+        L.append(f"| {n}^3 | {c.get('rounds', '?')} | "
                  f"{C.fmt(g(f'dsat_build_numpy_s_{key}', 'n/a'), 3)} | "
                  f"{C.fmt(g(f'dsat_upload_numpy_table_s_{key}', 'n/a'), 3)} | "
                  f"{C.fmt(g(f'dsat_build_gpu_s_{key}', 'n/a'), 3)} | "
