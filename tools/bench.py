@@ -75,10 +75,18 @@ def targets_table(res):
 
 def write_docs(res, meta, to_out):
     out = {"meta": meta}
-    out.update({k: (round(v, 5) if isinstance(v, float) else v) for k, v in sorted(res.items())})
     path_json, path_md = C.DOCS / "bench.json", C.DOCS / "bench.md"
     if to_out:
         path_json, path_md = C.OUT / "bench.json", C.OUT / "bench.md"
+    elif path_json.exists():  # the long runs (`make soak`, docs/soak.md) are not part of this run: keep them
+        try:
+            old = json.loads(path_json.read_text())
+        except ValueError:
+            old = {}
+        res = dict({k: v for k, v in old.items() if k.startswith("soak_")}, **res)
+        if "soak" in old.get("meta", {}) and "soak" not in meta:
+            meta["soak"] = old["meta"]["soak"]
+    out.update({k: (round(v, 5) if isinstance(v, float) else v) for k, v in sorted(res.items())})
     path_json.write_text(json.dumps(out, indent=1) + "\n")
     m = meta["machine"]
     L = ["# Fabrica benchmark", "",

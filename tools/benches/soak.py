@@ -7,7 +7,9 @@
   camera (an orbit at a random angle and distance). A warm-up renders every mode and every effect combination
   once first (so each shader variant is compiled before the measurement starts), then ``N_WARM`` random F12s.
   - ``soak_rss_growth``: (RSS after the soak - RSS after the warm-up) / RSS after the warm-up (glibc heap trimmed
-    before each reading, as the engine does after builds);
+    before each reading, as the engine does after builds); both readings in one *probe* state (the same seeded
+    random settings rendered once at each end), so a cache entry whose size depends on the last frame's settings
+    (e.g. DSAT's occlusion grid step, one entry per volume) is the same at both ends;
   - ``soak_gpu_tex_growth``: the same for the bytes of Fabrica's cached GPU textures
     (addon/render/gpu_util.cached_texture_bytes);
   - ``soak_f12_failed``: F12s that did not finish or drew nothing.
@@ -194,6 +196,14 @@ def f12_soak(res, meta, quick, d, seed):
     for _ in range(n_warm):  # warm-up 2: random settings
         randomise(rng, vols, cam, centre, radius, effs)
         fails += not render_ok()[0]
+    # growth is measured in one probe state (the same random settings, rendered once, at both ends): a cache
+    # entry whose size depends on the last frame's settings (DSAT's grid step, one per volume) is then the same
+    # size at both ends, and only what the frames in between left behind shows as growth
+
+    def probe():
+        randomise(np.random.default_rng(seed + 1000), vols, cam, centre, radius, effs)
+        return render_ok()[0]
+    fails += not probe()
     tex0, rss0 = FAB.addon.render.gpu_util.cached_texture_bytes(), rss_mib()
     kinds0 = tex_kinds()
     n = 30 if quick else N_F12
@@ -208,8 +218,11 @@ def f12_soak(res, meta, quick, d, seed):
             rss_trace.append(round(rss_mib(), 1))
             log(f"F12 {i + 1}/{n}: {t * 1000:.0f} ms, RSS {rss_trace[-1]:.0f} MiB, textures "
                 f"{FAB.addon.render.gpu_util.cached_texture_bytes() / 2 ** 20:.1f} MiB")
+    tex_last = FAB.addon.render.gpu_util.cached_texture_bytes()
+    fails += not probe()
     tex1, rss1 = FAB.addon.render.gpu_util.cached_texture_bytes(), rss_mib()
     kinds1 = tex_kinds()
+    res["soak_gpu_tex_last_frame_mib"] = tex_last / 2 ** 20  # after the last random frame (settings-dependent)
     meta["tex_kinds_mib"] = {k: [round(kinds0.get(k, 0) / 2 ** 20, 3), round(kinds1.get(k, 0) / 2 ** 20, 3)]
                              for k in sorted(set(kinds0) | set(kinds1))}
     res["soak_rss_growth"] = (rss1 - rss0) / rss0
@@ -289,9 +302,11 @@ def docs(res, meta):
         v = res.get(k)
         L.append(f"| `{k}` | {'-' if v is None else f'{v:.4g}'} | {op} {tgt:g} ({src}) | {met(k)} |")
     L += ["", f"RSS after the warm-up {res.get('soak_rss_after_warmup_mib', float('nan')):.0f} MiB, every 25 F12s: "
-              f"{f.get('rss_trace_mib', [])} MiB; cached textures {f.get('tex_mib', ['?', '?'])} MiB; F12 median "
+              f"{f.get('rss_trace_mib', [])} MiB; cached textures in the probe state {f.get('tex_mib', ['?', '?'])} MiB "
+              f"(after the last random frame {res.get('soak_gpu_tex_last_frame_mib', float('nan')):.2f} MiB); F12 median "
               f"{res.get('soak_f12_ms_median', float('nan')):.0f} ms, p95 {res.get('soak_f12_ms_p95', float('nan')):.0f} ms.",
-          f"Cached textures per kind after the warm-up / at the end (MiB): {meta.get('tex_kinds_mib', {})}.",
+          f"Cached textures per kind in the probe state after the warm-up / at the end (MiB): "
+          f"{meta.get('tex_kinds_mib', {})}.",
           f"Import cycles: RSS growth after the first two {res.get('soak_import_rss_growth', float('nan')):+.3f}, "
           f"read-back entries of deleted files {res.get('soak_readback_left', float('nan')):g}, files left "
           f"{im.get('files_left', '?')}.", ""]
