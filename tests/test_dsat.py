@@ -168,6 +168,7 @@ def test_coarse_grid_upsampled_into_gradient_w(fab, tmp_out, grid):
         return plain_tex, R.gpu_util.read_3d(tex, (nz, ny, nx), channels=4)
     before, after = in_gpu_context(run)
     assert D.stats["occ_upsamples"] == ups + 1
+    assert not [k for k in R.gpu_util.cached_keys() if k[:2] == ("dsat_occ", item.key)]  # w holds it: grid dropped
     need = D.needed_bricks(item).astype(bool)
     B = R.derived.ESS_BRICK
     vox = np.argwhere(np.repeat(np.repeat(np.repeat(need, B, 0), B, 1), B, 2)[:nz, :ny, :nx])

@@ -534,8 +534,15 @@ def gradient_w(item, plain):
         return None
     r = grid_step(item, plain)
     if r == 1:
-        return occlusion_key(item, plain), lambda tex: fill_occlusion(item, plain, tex)
+        def fill(tex):
+            fill_occlusion(item, plain, tex)
+            _drop_grids(item)  # a grid an earlier frame left (another step, or shading off) is superseded
+        return occlusion_key(item, plain), fill
     return occlusion_key(item, plain) + (r,), lambda tex: upsample_into_gradient_w(item, plain, tex)
+
+
+def _drop_grids(item):
+    gpu_util.drop(lambda k: k[:2] == ("dsat_occ", item.key))
 
 
 def upsample_into_gradient_w(item, plain, gradient_tex):
@@ -572,6 +579,8 @@ def upsample_into_gradient_w(item, plain, gradient_tex):
     g = OCC_BRICK
     gpu.compute.dispatch(sh, -(-mx // g), -(-my // g), -(-mz // g))
     stats["occ_upsamples"] += 1
+    del grid
+    _drop_grids(item)  # w holds it now: the grid is rebuilt only if the gradient texture itself is
 
 
 def occlusion_texture(item, plain):

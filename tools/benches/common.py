@@ -381,7 +381,7 @@ def texture_inventory(item, settings, W, H):
     add("density", "R16", (nx, ny, nz), "cached per volume", "density")
     # DSAT's occlusion volume rides in the gradient texture's w, unless the variant gives it a texture of its own
     # (no precomputed gradients); a coarse grid (DSAT_OCC_GRID) is its own R16F texture either way (with gradients
-    # it is upsampled into w, and kept cached)
+    # it is upsampled into w and dropped)
     occ_own = "DSAT_OCC_VOLUME" in defines and "USE_GRADIENT_TEX" not in defines
     occ_grid = "DSAT_OCC_VOLUME" in defines and "DSAT_OCC_GRID" in defines  # its R16F grid stays cached
     if "USE_GRADIENT_TEX" in defines:
@@ -408,8 +408,12 @@ def texture_inventory(item, settings, W, H):
             if occ_own or occ_grid:
                 r = D.grid_step(item, plain) if "DSAT_OCC_GRID" in defines else 1
                 dims = D.grid_dims(item, r) if r > 1 else (nx, ny, nz)
-                add(f"DSAT occlusion volume (grid step {r})", "R16F", dims,
-                    "cached per volume + bits + vicinity + TF", "dsat_occ")
+                if occ_own:
+                    add(f"DSAT occlusion volume (grid step {r})", "R16F", dims,
+                        "cached per volume + bits + vicinity + TF", "dsat_occ")
+                else:
+                    add(f"DSAT occlusion grid (step {r}, upsampled into the gradients' w)", "R16F", dims,
+                        "transient, a TF edit only")
     add("march: colour target", "RGBA32F", (W, H), "per frame")
     add("march: depth target", "R32F", (W, H), "per frame")
     for _t, name, fmt in gr.outputs(defines):
