@@ -489,6 +489,13 @@ def release():
 gpu_util.on_release(release)
 
 
+def _needed_texture(item):
+    """The needed bricks (needed_bricks) as an R8 texture, cached per volume and brick mask."""
+    need = needed_bricks(item)
+    return gpu_util.texture(("dsat_need", item.key, hash(need.tobytes())), lambda: gpu_util.texture_3d(need, "R8"),
+                            depth=need.shape[0], replaces=lambda k: k[:2] == ("dsat_need", item.key))
+
+
 def fill_occlusion(item, plain, target, r=1):
     """Run the compute pass: occ at every point (step r) of the needed bricks into ``target`` (the RGBA16F
     gradient texture's w in place when r = 1, or an R16F grid)."""
@@ -498,9 +505,7 @@ def fill_occlusion(item, plain, target, r=1):
     bits = bits_for(dict(plain, volume=True))
     S = table(item, bits)
     tab = gpu_util.texture(("dsat", item.key, bits), lambda: sat.upload_uint32_texture_gpu(S), depth=S.shape[0])
-    need = needed_bricks(item)
-    need_tex = gpu_util.texture(("dsat_need", item.key, hash(need.tobytes())), lambda: gpu_util.texture_3d(need, "R8"),
-                                depth=need.shape[0], replaces=lambda k: k[:2] == ("dsat_need", item.key))
+    need_tex = _needed_texture(item)
     vmin, vmax = derived.value_range(item)
     tfs, tfo = tf_mapping(vmin, vmax, item.window)
     sh = _occ_shader(str(target.format), plain.get("octants", True))
@@ -553,9 +558,7 @@ def upsample_into_gradient_w(item, plain, gradient_tex):
     from ..render import progress, shaders
     r = grid_step(item, plain)
     grid = occlusion_texture(item, plain)
-    need = needed_bricks(item)
-    need_tex = gpu_util.texture(("dsat_need", item.key, hash(need.tobytes())), lambda: gpu_util.texture_3d(need, "R8"),
-                                depth=need.shape[0], replaces=lambda k: k[:2] == ("dsat_need", item.key))
+    need_tex = _needed_texture(item)
     sh = _occ_shaders.get("dsat_upsample")
     if sh is None:
         info = gpu.types.GPUShaderCreateInfo()
