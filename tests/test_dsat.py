@@ -182,6 +182,31 @@ def test_coarse_grid_upsampled_into_gradient_w(fab, tmp_out, grid):
     assert np.array_equal(after[..., :3], before[..., :3])  # the gradients themselves are untouched
 
 
+def test_coarse_grid_error_against_step_one_is_bounded(fab, tmp_out):
+    """The coarse occlusion grid (Auto picks r = 2-4 on large scans so TF edits stay cheap) against the step-1
+    occlusion volume, in the picture: the difference on the covered pixels stays a fraction of the effect itself
+    and grows with r (docs/error-vs-time.md measures it at 256^3)."""
+    obj = torso_scene(fab, tmp_out, n=64, size=16, w=96, h=96)  # half-size 8: Auto allows r up to 4
+    d = obj.data.fabrica.dsat
+    imgs = {}
+    for g in ("1", "2", "4"):
+        d.grid = g
+        imgs[g], _ = render(str(tmp_out / f"dsat_grid_{g}.png"))
+    d.enabled = False
+    off, _ = render()
+    cov = imgs["1"][..., 3] > 0.05
+    assert cov.mean() > 0.2, cov.mean()
+    effect = np.abs(off - imgs["1"])[..., :3].max(-1)[cov]
+    err = {g: np.abs(imgs[g] - imgs["1"])[..., :3].max(-1)[cov] for g in ("2", "4")}
+    print({g: (float(e.mean()), float(np.percentile(e, 99)), float(e.max())) for g, e in err.items()},
+          "effect", float(effect.mean()))
+    # measured (torso 64, vicinity 16, 96^2): effect mean 1.5e-3; r = 2 mean 2.0e-4, p99 4.5e-3; r = 4 mean 4.8e-4,
+    # p99 1.1e-2 (at vicinity 8, beyond Auto's r <= s/2, r = 4 was 45 % of the effect: why Auto stops there)
+    assert effect.mean() > 1e-3
+    assert err["2"].mean() < 0.25 * effect.mean() and err["2"].mean() < err["4"].mean() < 0.5 * effect.mean()
+    assert np.percentile(err["4"], 99) < 0.03
+
+
 @pytest.mark.parametrize("octants,gradients", [(True, True), (False, True), (True, False)])
 def test_gpu_occlusion_volume_equals_reference_where_read(fab, tmp_out, octants, gradients):
     """The GPU compute pass's occlusion (in the gradient texture's w, or its own R16F volume) equals the reference's
