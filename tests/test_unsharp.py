@@ -488,7 +488,7 @@ def test_exact_box_mean_is_close_to_the_levels(fab, tmp_out):
 @pytest.mark.parametrize("ks,cap", [((2, 3), None), ((3, 2, 5), None), ((2, 3), 1)])
 def test_levels_built_together_equal_each_alone(fab, ks, cap):
     """derived.hierarchy_levels builds the missing levels in one pass (slabs of lcm(ks) slices, each quantised
-    once): bit-equal to each level built alone, partial blocks on every axis; with slabs over the size cap it
+    once, on worker threads): bit-equal to each level built alone, partial blocks on every axis; with slabs over the size cap it
     builds them one by one; a level already built is reused, not rebuilt."""
     R = fab.addon.render
     rng = np.random.default_rng(len(ks))
@@ -498,13 +498,14 @@ def test_levels_built_together_equal_each_alone(fab, ks, cap):
     R.derived.clear()
     alone = {k: R.derived.hierarchy_level(item, k).copy() for k in ks}
     R.derived.clear()
-    old = R.derived.LEVEL_SLAB_VOXELS
+    old, old_par = R.derived.LEVEL_SLAB_VOXELS, R.derived.PARALLEL_MIN_VOXELS
     try:
         if cap is not None:
             R.derived.LEVEL_SLAB_VOXELS = cap
+        R.derived.PARALLEL_MIN_VOXELS = 0  # the slabs on worker threads, as for a large scan
         got = R.derived.hierarchy_levels(item, ks)
     finally:
-        R.derived.LEVEL_SLAB_VOXELS = old
+        R.derived.LEVEL_SLAB_VOXELS, R.derived.PARALLEL_MIN_VOXELS = old, old_par
     assert sorted(got) == sorted(ks) and R.derived.stats["level"] == len(ks)
     for k in ks:
         assert np.array_equal(got[k], alone[k]), k
