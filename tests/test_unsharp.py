@@ -488,8 +488,8 @@ def test_exact_box_mean_is_close_to_the_levels(fab, tmp_out):
 @pytest.mark.parametrize("ks,cap", [((2, 3), None), ((3, 2, 5), None), ((2, 3), 1)])
 def test_levels_built_together_equal_each_alone(fab, ks, cap):
     """derived.hierarchy_levels builds the missing levels in one pass (slabs of lcm(ks) slices, each quantised
-    once, on worker threads): bit-equal to each level built alone, partial blocks on every axis; with slabs over the size cap it
-    builds them one by one; a level already built is reused, not rebuilt."""
+    once, on worker threads): bit-equal to each level built alone, partial blocks on every axis; with slabs over
+    the size cap it builds them one by one; a level already built is reused, not rebuilt."""
     R = fab.addon.render
     rng = np.random.default_rng(len(ks))
     a = (rng.normal(size=(17, 7, 11)) * 300.0 + 40.0).astype(np.float32)
