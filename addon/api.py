@@ -216,11 +216,11 @@ def set_mode(obj, mode, **settings):
 
 
 def _effect(name):
-    from . import effects
-    for eff in effects.ALL:
-        if eff.NAME == name and not getattr(eff, "INTERNAL", False):
+    from .render import effect as effects
+    for eff in effects.user_effects():
+        if eff.NAME == name:
             return eff
-    names = [e.NAME for e in effects.ALL if not getattr(e, "INTERNAL", False)]
+    names = [e.NAME for e in effects.user_effects()]
     raise FabricaError(f"unknown effect '{name}' (effects: {', '.join(names)})")
 
 
@@ -228,7 +228,7 @@ def effect_settings(name, obj=None, scene=None):
     """The settings of effect ``name``: the scene's for scene-wide effects ('vom', 'finish'), the volume's
     otherwise ('clip', 'dsat', 'unsharp'; ``obj`` required)."""
     eff = _effect(name)
-    if getattr(eff, "SCOPE", "volume") == "scene":
+    if eff.SCOPE == "scene":
         return getattr((scene or _bpy().context.scene).fabrica, name)
     if obj is None:
         raise FabricaError(f"the effect '{name}' belongs to a volume: give the volume object")

@@ -215,11 +215,11 @@ def _chain(own):
 
 
 def register():
-    for eff in [e for e in _effects.ALL if not getattr(e, "INTERNAL", False)]:
-        for c in getattr(eff, "CLASSES", ()):  # an effect's own property groups, nested in its Settings
+    for eff in _effects.user_effects():
+        for c in eff.CLASSES:  # an effect's own property groups, nested in its Settings
             bpy.utils.register_class(tag_on_update(c))
         bpy.utils.register_class(tag_on_update(eff.Settings))
-        target = FabricaSceneSettings if getattr(eff, "SCOPE", "volume") == "scene" else FabricaVolumeSettings
+        target = FabricaSceneSettings if eff.SCOPE == "scene" else FabricaVolumeSettings
         target.__annotations__[eff.NAME] = PointerProperty(type=eff.Settings)
     for c in _classes:
         bpy.utils.register_class(tag_on_update(c))
@@ -232,7 +232,7 @@ def unregister():
     del bpy.types.Volume.fabrica
     for c in reversed(_classes):
         bpy.utils.unregister_class(c)
-    for eff in reversed([e for e in _effects.ALL if not getattr(e, "INTERNAL", False)]):
+    for eff in reversed(_effects.user_effects()):
         bpy.utils.unregister_class(eff.Settings)
-        for c in reversed(getattr(eff, "CLASSES", ())):
+        for c in reversed(eff.CLASSES):
             bpy.utils.unregister_class(c)

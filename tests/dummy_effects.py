@@ -17,11 +17,9 @@ MODES_ALL = ("DVR", "MIP", "MINIP", "LMIP", "MIDA", "DEMIP", "DEMIP_SPHERE")
 
 
 def _module(name, **attrs):
-    m = types.ModuleType(f"fabrica_test_{name}")
-    m.NAME = name
-    for k, v in attrs.items():
-        setattr(m, k, v)
-    return m
+    """The spec of a test effect: made into an instance of the installed package's ``render.effect.Effect``
+    (through its ``make``, which refuses names outside the interface) by ``build(fab)``."""
+    return types.SimpleNamespace(name=name, attrs=attrs)
 
 
 # ------------------------------------------------------------------------------------------------ TINT
@@ -38,7 +36,7 @@ TINT = _module(
     "tint", SCOPE="volume", DEFINE="USE_TEST_TINT", MODES=("DVR",), HOOKS={"shade": "tint_shade"},
     PUSH=[("VEC4", "u_tint")],
     GLSL="vec3 tint_shade(vec3 col, FabSample s, FabRay ray)\n{\n  return col * u_tint.rgb + u_tint.w * s.v;\n}\n",
-    defines=lambda plain: {"USE_TEST_TINT": "1"}, bind=_tint_bind, reference_shade=_tint_ref)
+    defines=lambda plain, settings=None: {"USE_TEST_TINT": "1"}, bind=_tint_bind, reference_shade=_tint_ref)
 
 
 # ------------------------------------------------------------------ CUTTER and SLAB: the per-ray hook chain
@@ -63,7 +61,7 @@ def _ray_chain_effect(name, define, half_space, hole, glsl, **refs):
     src = _interval_glsl(name, "xyz"[axis], uniform + ".x", keep_below) + _visible_glsl(name, hole) + glsl
     return _module(name, SCOPE="volume", DEFINE=define, MODES=MODES_ALL,
                    HOOKS={h: f"{name}_{h}" for h in RAY_HOOKS}, PUSH=[("VEC4", uniform), ("VEC4", hole)], GLSL=src,
-                   defines=lambda plain: {define: "1"}, bind=bind, reference_interval=interval,
+                   defines=lambda plain, settings=None: {define: "1"}, bind=bind, reference_interval=interval,
                    reference_visible=_outside_hole, **refs)
 
 
@@ -247,6 +245,18 @@ def _gain_ref(frame, plain):
     frame.color = C
 
 
-GAIN = _module("gain", SCOPE="scene", post_gpu=_gain_gpu, post_reference=_gain_ref)
+GAIN = _module("gain", SCOPE="scene", POST=True, post_gpu=_gain_gpu, post_reference=_gain_ref)
 
 ALL = (TINT, CUTTER, SLAB, PAPER, GAIN)
+
+
+def build(fab):
+    """Make the test effects instances of the installed package's Effect (once per package); returns ALL."""
+    global FAB, TINT, CUTTER, SLAB, PAPER, GAIN, ALL
+    if FAB is not fab or not isinstance(TINT, fab.addon.render.effect.Effect):
+        FAB = fab
+        make = fab.addon.render.effect.make
+        made = [s if isinstance(s, fab.addon.render.effect.Effect) else make(s.name, **s.attrs) for s in ALL]
+        TINT, CUTTER, SLAB, PAPER, GAIN = made
+        ALL = tuple(made)
+    return ALL

@@ -20,7 +20,7 @@ CT_WINDOW = (-1000.0, 1500.0)
 @pytest.fixture
 def dummies(fab):
     """The test effects registered after the real ones (chain order: the real ones, then tint, cutter, slab, paper, gain)."""
-    DE.FAB = fab
+    DE.build(fab)
     for m in DE.ALL:
         fab.addon.effects.register(m)
     yield DE

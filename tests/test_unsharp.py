@@ -377,7 +377,7 @@ def test_off_builds_and_compiles_nothing(fab, tmp_out):
     _set(obj, lighten=True, darken=True, lighten_level=2, darken_level=2)
     desc = render_desc(fab)
     d = R.gpu_raycast.variant_defines(desc.volumes[0], desc.settings)
-    assert "UNSHARP_TWO_LEVELS" not in d and R.gpu_raycast.effect_resources(U, "SAMPLERS", d) == [
+    assert "UNSHARP_TWO_LEVELS" not in d and R.gpu_raycast.effect_resources(U.EFFECT, "SAMPLERS", d) == [
         ("FLOAT_3D", "u_unsharp_lv0")]
     render()
     assert R.derived.stats["level"] == 1
@@ -395,7 +395,7 @@ def test_with_dsat_and_vom(fab, tmp_out):
     """Unsharp masking, DSAT and VOM together (unsharp first in the shade chain: DSAT subtracts its occlusion from
     the enhanced Phong colour): GPU = reference; the chain order is unsharp, dsat."""
     E = fab.addon.effects
-    assert E.ALL.index(E.unsharp) < E.ALL.index(E.dsat)
+    assert E.ALL.index(E.unsharp.EFFECT) < E.ALL.index(E.dsat.EFFECT)
     torso_scene(fab, tmp_out, w=56, h=56, spv=1.3)
     desc = with_unsharp(fab, desc_from_scene(fab))
     vom = dict(E.vom.DEFAULTS, halo_external=True)

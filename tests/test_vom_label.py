@@ -203,4 +203,4 @@ def test_label_depth_ignores_structures_in_front(fab, tmp_out):
     assert "USE_VOM_LABEL" not in d and "USE_LABELS" not in d
     assert [o[1] for o in R.gpu_raycast.outputs(d)] == ["out_vom"]
     vom = fab.addon.effects.vom
-    assert R.gpu_raycast.effect_resources(vom, "PUSH", d) == vom.PUSH
+    assert R.gpu_raycast.effect_resources(vom.EFFECT, "PUSH", d) == vom.PUSH

@@ -43,6 +43,7 @@ GPU: gpu_shaders/effects/clip.glsl (hooks interval, visible, classify). Referenc
 not the index-space coefficients the GPU gets).
 """
 
+from ..render.effect import Effect
 import numpy as np
 
 from ..errors import FabricaError
@@ -615,3 +616,38 @@ def reference_classify(item, plain, rays, ii, p, t, label, c):
         c[sel, :3] = c[sel, :3] * (1 - plain["ghost_pale"]) + plain["ghost_pale"]
         c[sel, 3] *= plain["ghost_opacity"]
     return c
+
+
+# ----------------------------------------------------------------------------------------- the effect
+class _Clip(Effect):
+    """Clipping planes, drag-extrusion and grown structures (thesis ch. 7; docs/xsection.md)."""
+    NAME = NAME
+    SCOPE = SCOPE
+    DEFINE = DEFINE
+    MODES = MODES
+    HOOKS = HOOKS
+    LABEL_ROWS = LABEL_ROWS
+    DEFAULTS = DEFAULTS
+    Settings = globals().get("Settings")  # None outside Blender
+    CLASSES = tuple(globals().get("CLASSES", ()))
+    enabled = staticmethod(enabled)
+    plain = staticmethod(plain)
+    draw = staticmethod(draw)
+    needs = staticmethod(needs)
+    hooks = staticmethod(hooks)
+    label_row = staticmethod(label_row)
+    refine_occupancy = staticmethod(refine_occupancy)
+    bind = staticmethod(bind)
+    adjust_item = staticmethod(adjust_item)
+    reference_interval = staticmethod(reference_interval)
+    reference_visible = staticmethod(reference_visible)
+    reference_classify = staticmethod(reference_classify)
+
+    def defines(self, plain, settings=None):
+        return defines(plain)
+
+    def resources(self, kind, defines):
+        return list(variant_resources(kind, defines))
+
+
+EFFECT = _Clip()

@@ -4,11 +4,8 @@
 needs neither, only its settings and its panel section do (an effect declares its Settings under
 ``if bpy is not None:``).
 
-The building blocks of an effect's panel section ``draw(layout, settings)`` (render/ui.py calls it):
-the decorator ``section`` (the box headed by the effect's on/off toggle) and ``toggled`` (a toggle over the
-properties it switches, greyed while it is off). tests/test_ui.py reads the property names passed to them.
+The panel helpers ``section`` / ``toggled`` / ``TOGGLE`` are the core's (render/panel.py), re-exported here.
 """
-import functools
 
 try:
     import bpy
@@ -19,29 +16,4 @@ except ImportError:  # pragma: no cover
     BoolProperty = CollectionProperty = EnumProperty = FloatProperty = FloatVectorProperty = None
     IntProperty = IntVectorProperty = PointerProperty = StringProperty = None
 
-TOGGLE = "enabled"  # every effect's on/off property (effects.<name>.enabled(settings) reads it too)
-
-
-def section(draw):
-    """Decorator of an effect's ``draw(layout, settings)``: the section is a box headed by the effect's on/off
-    property ``enabled``; while it is on, the decorated ``draw(box, settings)`` draws the rest into the box."""
-    @functools.wraps(draw)
-    def draw_section(layout, settings):
-        box = layout.box()
-        box.prop(settings, TOGGLE)
-        if getattr(settings, TOGGLE):
-            draw(box, settings)
-    draw_section.toggle = TOGGLE  # read by tests/test_ui.py (the properties a panel shows exist)
-    return draw_section
-
-
-def toggled(layout, owner, flag, *names):
-    """An aligned column: the boolean ``owner.flag`` over the properties ``names`` it switches on, which are greyed
-    while it is off. Returns the column of those properties (for rows the caller adds)."""
-    col = layout.column(align=True)
-    col.prop(owner, flag)
-    sub = col.column(align=True)
-    sub.active = getattr(owner, flag)
-    for name in names:
-        sub.prop(owner, name)
-    return sub
+from ..render.panel import TOGGLE, section, toggled  # noqa: E402,F401

@@ -43,6 +43,7 @@ per shaded sample instead of 64 (the earlier octants overlapped at the centre vo
 axis), and the split sits within half a voxel of the sample in every direction.
 """
 from __future__ import annotations
+from ..render.effect import Effect
 
 import numpy as np
 
@@ -633,3 +634,34 @@ def bind(shader, item, plain, view):
     gpu_util.set_uniform(shader, "u_dsat_half", int(half_size(plain["size"])))
     gpu_util.set_uniform(shader, "u_dsat_inv_levels", 1.0 / float((1 << bits) - 1))
     shader.uniform_sampler("u_dsat", tex)
+
+
+# ----------------------------------------------------------------------------------------- the effect
+class _Dsat(Effect):
+    """Directional occlusion from summed-area tables (thesis ch. 5; docs/dsat.md)."""
+    NAME = NAME
+    SCOPE = SCOPE
+    DEFINE = DEFINE
+    MODES = MODES
+    HOOKS = HOOKS
+    SAMPLERS = SAMPLERS
+    PUSH = PUSH
+    DEFAULTS = DEFAULTS
+    Settings = globals().get("Settings")  # None outside Blender
+    enabled = staticmethod(enabled)
+    plain = staticmethod(plain)
+    draw = staticmethod(draw)
+    item_defines = staticmethod(item_defines)
+    reference_shade = staticmethod(reference_shade)
+    gradient_w = staticmethod(gradient_w)
+    prepare = staticmethod(prepare)
+    bind = staticmethod(bind)
+
+    def defines(self, plain, settings=None):
+        return defines(plain)
+
+    def resources(self, kind, defines):
+        return list(variant_resources(kind, defines))
+
+
+EFFECT = _Dsat()

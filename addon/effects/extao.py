@@ -50,6 +50,7 @@ walk; the grid points' values rounded to float16 as stored, interpolated triline
 shadow on a plane against the cone model's analytic penumbra (box / cube overlap volumes).
 """
 from __future__ import annotations
+from ..render.effect import Effect
 
 import math
 
@@ -682,3 +683,34 @@ def reference_shade(item, plain, col, s):
         # the sun's diffuse term instead of the head light's (s.light[0] = ka + kd |n.V|); the highlight stays
         col = col + s.tf[:, :3] * (ka + kd * ndl - s.light[0])[:, None]
     return col * F
+
+
+# ----------------------------------------------------------------------------------------- the effect
+class _ExtAO(Effect):
+    """Extinction-SAT ambient occlusion and soft shadows (docs/extao.md)."""
+    NAME = NAME
+    SCOPE = SCOPE
+    DEFINE = DEFINE
+    MODES = MODES
+    HOOKS = HOOKS
+    SAMPLERS = SAMPLERS
+    PUSH = PUSH
+    DEFAULTS = DEFAULTS
+    Settings = globals().get("Settings")  # None outside Blender
+    enabled = staticmethod(enabled)
+    plain = staticmethod(plain)
+    draw = staticmethod(draw)
+    adjust_item = staticmethod(adjust_item)
+    gradient_w = staticmethod(gradient_w)
+    prepare = staticmethod(prepare)
+    bind = staticmethod(bind)
+    reference_shade = staticmethod(reference_shade)
+
+    def defines(self, plain, settings=None):
+        return defines(plain)
+
+    def resources(self, kind, defines):
+        return list(variant_resources(kind, defines))
+
+
+EFFECT = _ExtAO()

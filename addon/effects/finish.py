@@ -49,6 +49,7 @@ addon/colour.py, its own bilinear taps). Both paths read the same sphere stack (
 texture array holds it) and the same canvas image array.
 """
 from __future__ import annotations
+from ..render.effect import Effect
 
 import os
 import zlib
@@ -1170,3 +1171,49 @@ def post_gpu(frame, plain):
     out = gpu_util.new_target(W, H, "RGBA32F")
     gpu_util.draw_pass(sh, (out,), samplers=bound, uniforms=uniforms)
     frame.color = out
+
+
+def draw_label(layout, context, lab):
+    """The Structures panel's row for the selected structure: add (or select) its lit sphere."""
+    fin = context.scene.fabrica.finish
+    has = any(s.label_id == lab.label_id for s in fin.spheres)
+    op = layout.operator("fabrica.finish_sphere_add", icon="SHADING_RENDERED",
+                         text=f"{'Select' if has else 'Add'} Lit Sphere for {lab.name or lab.label_id}")
+    op.label_id = lab.label_id
+
+
+# ----------------------------------------------------------------------------------------- the effect
+class _Finish(Effect):
+    """Lit spheres, contours and the canvas (thesis ch. 7.1; docs/finish.md)."""
+    NAME = NAME
+    SCOPE = SCOPE
+    MODES = MODES
+    HOOKS = HOOKS
+    BACKGROUND_GLSL = BACKGROUND_GLSL
+    BACKGROUND_SAMPLERS = BACKGROUND_SAMPLERS
+    BACKGROUND_PUSH = BACKGROUND_PUSH
+    DEFAULTS = DEFAULTS
+    Settings = globals().get("Settings")  # None outside Blender
+    CLASSES = tuple(globals().get("CLASSES", ()))
+    UI_CLASSES = tuple(globals().get("UI_CLASSES", ()))
+    POST = True
+    enabled = staticmethod(enabled)
+    plain = staticmethod(plain)
+    draw = staticmethod(draw)
+    needs = staticmethod(needs)
+    bind = staticmethod(bind)
+    uses_background = staticmethod(uses_background)
+    wants_front = staticmethod(wants_front)
+    background_defines = staticmethod(background_defines)
+    prepare_background = staticmethod(prepare_background)
+    bind_background = staticmethod(bind_background)
+    reference_background = staticmethod(reference_background)
+    post_reference = staticmethod(post_reference)
+    post_gpu = staticmethod(post_gpu)
+    draw_label = staticmethod(draw_label)
+
+    def defines(self, plain, settings=None):
+        return defines(plain)
+
+
+EFFECT = _Finish()

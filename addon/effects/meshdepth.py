@@ -7,6 +7,7 @@ interval hook: t1 = min(t1, mesh camera depth * dlen) (t / dlen is the camera de
 mesh is the depth is BACKGROUND_DEPTH and nothing changes.
 """
 from __future__ import annotations
+from ..render.effect import Effect
 
 import numpy as np
 
@@ -34,3 +35,23 @@ def bind(shader, item, plain, view):
 
 def reference_interval(item, plain, rays, t0, t1):
     return t0, np.minimum(t1, np.asarray(plain["depth"], np.float64) * rays.dlen)
+
+
+# ----------------------------------------------------------------------------------------- the effect
+class _MeshDepth(Effect):
+    """Internal: rays end at the opaque meshes' depth (render/meshes.py)."""
+    NAME = NAME
+    INTERNAL = INTERNAL
+    DEFINE = DEFINE
+    MODES = MODES
+    HOOKS = HOOKS
+    SAMPLERS = SAMPLERS
+    GLSL = GLSL
+    bind = staticmethod(bind)
+    reference_interval = staticmethod(reference_interval)
+
+    def defines(self, plain, settings=None):
+        return defines(plain)
+
+
+EFFECT = _MeshDepth()

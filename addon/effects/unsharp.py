@@ -32,6 +32,7 @@ read with ``hierarchy.level_trilinear`` (exact weights), the LUT through ``sampl
 ``colour`` in float64, the sample's lighting from the core (RefSample.light).
 """
 from __future__ import annotations
+from ..render.effect import Effect
 
 import numpy as np
 
@@ -331,3 +332,30 @@ def reference_shade(item, plain, col, s):
         out = d
     col[idx] = out
     return col
+
+
+# ----------------------------------------------------------------------------------------- the effect
+class _Unsharp(Effect):
+    """Unsharp masking of the shaded colour (thesis ch. 4; docs/unsharp.md)."""
+    NAME = NAME
+    SCOPE = SCOPE
+    DEFINE = DEFINE
+    MODES = MODES
+    HOOKS = HOOKS
+    PUSH = PUSH
+    DEFAULTS = DEFAULTS
+    Settings = globals().get("Settings")  # None outside Blender
+    enabled = staticmethod(enabled)
+    plain = staticmethod(plain)
+    draw = staticmethod(draw)
+    bind = staticmethod(bind)
+    reference_shade = staticmethod(reference_shade)
+
+    def defines(self, plain, settings=None):
+        return defines(plain, settings)
+
+    def resources(self, kind, defines):
+        return list(variant_resources(kind, defines))
+
+
+EFFECT = _Unsharp()

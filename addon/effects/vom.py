@@ -43,6 +43,7 @@ float32 and the reference's float64, so a depth on a rounding boundary may quant
 Up to MAX_VOLUMES volumes with VOM per frame.
 """
 from __future__ import annotations
+from ..render.effect import Effect
 
 import time
 
@@ -566,3 +567,37 @@ def post_gpu(frame, plain):
 def read_vom_texture_gpu(tex, H, W, layers=3):
     """Read the VOM texture back (layers, H+1, W+1) uint32 (tests)."""
     return sat.read_uint32_texture_gpu(tex, (layers, H + 1, W + 1))
+
+
+# ----------------------------------------------------------------------------------------- the effect
+class _Vom(Effect):
+    """Volumetric obscurance maps: AO and halos (thesis ch. 6; docs/vom.md)."""
+    NAME = NAME
+    SCOPE = SCOPE
+    DEFINE = DEFINE
+    MODES = MODES
+    HOOKS = HOOKS
+    PUSH = PUSH
+    OUTPUTS = OUTPUTS
+    DEFAULTS = DEFAULTS
+    Settings = globals().get("Settings")  # None outside Blender
+    POST = True
+    enabled = staticmethod(enabled)
+    plain = staticmethod(plain)
+    draw = staticmethod(draw)
+    needs = staticmethod(needs)
+    bind = staticmethod(bind)
+    reference_begin = staticmethod(reference_begin)
+    reference_composited = staticmethod(reference_composited)
+    reference_end = staticmethod(reference_end)
+    post_reference = staticmethod(post_reference)
+    post_gpu = staticmethod(post_gpu)
+
+    def defines(self, plain, settings=None):
+        return defines(plain)
+
+    def resources(self, kind, defines):
+        return list(variant_resources(kind, defines))
+
+
+EFFECT = _Vom()

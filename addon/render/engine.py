@@ -134,7 +134,7 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
     def _report_warnings(self, desc):
         """Report the effects' warnings (e.g. a lit-sphere file that could not be read: the render fell back)
         through Blender's report system, each message once per change."""
-        from .. import effects
+        from . import effect as effects
         msgs = effects.warnings(desc)
         if msgs and msgs != getattr(self, "_reported_warnings", None):
             for m in msgs:

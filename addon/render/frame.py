@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import gpu_raycast, gpu_util, hooks, maps, modes, shaders
-from .. import effects
+from . import effect as effects
 
 MAX_LAYERS_PER_PASS = 6
 
@@ -88,8 +88,7 @@ def _composite_shader(n, background, bg_parts, front=False):
         for i in range(n)), 1)
     if background:
         seen = set()
-        inc = "\n".join(effects.glsl_source(e, seen) if not hasattr(e, "BACKGROUND_GLSL")
-                        else shaders.resolve_includes(e.BACKGROUND_GLSL, seen) for e in fx)
+        inc = "\n".join(e.background_glsl(seen) for e in fx)
         chain = hooks.chain_source(hooks.HOOKS["background"], hooks.implementors(fx, "background", {}))
         src = src.replace("//@FAB_BACKGROUND", inc + "\n" + chain, 1)
     samplers = [("FLOAT_2D", f"u_c{i}") for i in range(n)] + [("FLOAT_2D", f"u_d{i}") for i in range(n)]
@@ -98,10 +97,9 @@ def _composite_shader(n, background, bg_parts, front=False):
     if background:
         defines["USE_BACKGROUND"] = "1"
         for e, st in bg_parts:
-            samplers += list(getattr(e, "BACKGROUND_SAMPLERS", ()))
-            push += list(getattr(e, "BACKGROUND_PUSH", ()))
-            if hasattr(e, "background_defines"):
-                defines.update(e.background_defines(st))
+            samplers += list(e.BACKGROUND_SAMPLERS)
+            push += list(e.BACKGROUND_PUSH)
+            defines.update(e.background_defines(st))
     outs = [("VEC4", "out_color"), ("FLOAT", "out_depth")]
     if front:  # the finish's lit spheres need the volumes without the background (issue 11)
         defines["USE_FRONT"] = "1"
@@ -123,8 +121,7 @@ def composite(desc, view, layers, order, under=(), extra=None):
         extra["front"] = todo[0][0]
         want_front = False
     for e, st in bg_parts:  # GPU work a background needs, outside any draw (the finish bakes its paper)
-        if hasattr(e, "prepare_background"):
-            e.prepare_background(st, view)
+        e.prepare_background(st, view)
     while True:
         n = min(len(todo), MAX_LAYERS_PER_PASS)
         last = len(todo) <= MAX_LAYERS_PER_PASS
@@ -143,8 +140,7 @@ def composite(desc, view, layers, order, under=(), extra=None):
         def bind(shader, last=last):
             if last:
                 for e, st in bg_parts:
-                    if hasattr(e, "bind_background"):
-                        e.bind_background(shader, st, view)
+                    e.bind_background(shader, st, view)
         gpu_util.draw_pass(sh, targets, samplers=samplers, uniforms=uniforms, bind=bind)
         if last:
             if front:

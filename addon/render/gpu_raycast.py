@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import derived, gpu_util, hooks, labels, maps, modes, progress, shaders
-from .. import effects
+from . import effect as effects
 from .desc import (BACKGROUND_DEPTH, index_to_mm, opacity_reference_mm, rays_for, tf_mapping, unorm16_scale,
                    use_gradient_texture)
 
@@ -125,8 +125,7 @@ def occupancy_texture(item):
     # effects may clear bricks where they draw nothing (conservatively: the picture must not change), e.g. the
     # cross-sections' cut-away side outside every extrusion (effects/clip.py)
     for eff, st in parts(item):
-        if hasattr(eff, "refine_occupancy"):
-            occ = eff.refine_occupancy(item, st, occ, ESS_BRICK)
+        occ = eff.refine_occupancy(item, st, occ, ESS_BRICK)
     return gpu_util.texture(("occ", item.key, hash(occ.tobytes())), lambda: gpu_util.texture_3d(occ, "R8"),
                             depth=occ.shape[0], replaces=lambda k: k[:2] == ("occ", item.key))
 
@@ -151,7 +150,7 @@ def needs_lazy_labels(item):
     fab_label / fab_label_row without fetching every sample's label (USE_LABELS_LAZY, FabSample.label 0)."""
     if item.labels is None:
         return False
-    return any("label_table" in (e.needs(st) if hasattr(e, "needs") else ()) for e, st in parts(item))
+    return any("label_table" in e.needs(st) for e, st in parts(item))
 
 
 def label_rows(item):
@@ -173,9 +172,8 @@ def variant_defines(item, settings):
     if item.mode != "DVR":
         d.update(modes.defines(item, settings))
     for eff, st in parts(item):
-        d.update(effects.defines_for(eff, st, settings))  # (settings: effects whose GLSL follows a render setting)
-        if hasattr(eff, "item_defines"):  # defines that depend on the volume as well (e.g. its size)
-            d.update(eff.item_defines(item, st))
+        d.update(eff.defines(st, settings))  # (settings: effects whose GLSL follows a render setting)
+        d.update(eff.item_defines(item, st))  # defines that depend on the volume as well (e.g. its size)
     lazy = not needs_labels(item, settings) and needs_lazy_labels(item)
     if lazy:  # the label volume and table for effects that fetch labels themselves (needs_lazy_labels)
         d["USE_LABELS_LAZY"] = "1"
@@ -205,10 +203,8 @@ SELECTION_OUTPUTS = [("VEC4", "out_sel_pos", "RGBA32F"), ("FLOAT", "out_sel_labe
 
 
 def effect_resources(eff, attr, defines):
-    """An effect's SAMPLERS / PUSH / OUTPUTS for one variant: ``eff.variant_resources(attr, defines)`` when the
-    effect has it (resources that only some of its variants use), else the constant."""
-    f = getattr(eff, "variant_resources", None)
-    return list(f(attr, defines)) if f is not None else list(getattr(eff, attr, ()))
+    """An effect's SAMPLERS / PUSH / OUTPUTS for one variant (``Effect.resources``: some variants use fewer)."""
+    return eff.resources(attr, defines)
 
 
 def outputs(defines):
@@ -291,7 +287,7 @@ def fragment_source(defines: dict) -> str:
     generated hook chains at its //@FAB_* lines."""
     seen = {"common.glsl"}
     fx = effects.in_defines(defines)
-    inc = "\n".join(effects.glsl_source(e, seen) for e in fx)
+    inc = "\n".join(e.glsl_source(seen) for e in fx)
     protos, chains = hooks.ray_hook_sources(fx, defines)
     src = shaders.load_source("raycast.frag.glsl")
     return (src.replace("//@FAB_PROTOTYPES", protos, 1).replace("//@FAB_EFFECTS", inc, 1)
@@ -373,12 +369,11 @@ def march(item, view, settings, spv=None):
         samplers["u_label_table"] = tex
         table_info = (rows, mx)
     if "USE_GRADIENT_TEX" in defines:
-        w_src = next((w for w in (e.gradient_w(item, st) for e, st in parts(item) if hasattr(e, "gradient_w"))
+        w_src = next((w for w in (e.gradient_w(item, st) for e, st in parts(item))
                       if w is not None), None)
         samplers["u_gradient"] = gradient_texture(item, w_src)
     for eff, st in parts(item):  # GPU work of the effects (uploads, compute passes) before the draw binds
-        if hasattr(eff, "prepare"):  # its shader: a compute pass in between would rebind texture units
-            eff.prepare(item, st, view, defines)
+        eff.prepare(item, st, view, defines)  # (not after its shader's bind: a compute pass would rebind units)
     vals = core_uniforms(item, view, settings, spv, rays, occ_dims, table_info)
     ubo = gpu_util.keep(gpu.types.GPUUniformBuf(gpu.types.Buffer("FLOAT", len(vals), vals)))
 

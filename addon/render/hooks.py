@@ -1,9 +1,10 @@
 """The hook table of the ray-march core: where effects, modes and finishes plug in.
 
-A hook is a **chain**: every enabled implementor is called, in registry order (``effects.ALL``), with explicit
-arguments only. An implementor declares ``HOOKS = {hook name: GLSL function name}`` (or ``hooks(defines)`` for
-hooks that only some of its variants implement) and, for the numpy reference, a function
-``reference_<hook>`` with the signature in the table below. ``chain_source(hook, functions)`` writes the GLSL
+A hook is a **chain**: every enabled implementor is called, in registry order (``render.effect.ALL``), with
+explicit arguments only. An implementor (an ``render.effect.Effect``) declares ``HOOKS = {hook name: GLSL function
+name}`` (or overrides ``hooks(defines)`` for hooks that only some of its variants implement) and, for the numpy
+reference, overrides ``reference_<hook>`` with the signature in the table below (the interface's default is the
+identity). ``chain_source(hook, functions)`` writes the GLSL
 function the template calls (``fab_hook_<name>``); with no implementor it is the identity, which the compiler
 removes, so a scene without effects runs the same code as a template without hooks.
 
@@ -96,7 +97,7 @@ def implementors(parts, hook_name, defines):
     in their order."""
     out = []
     for part in parts:
-        hk = part.hooks(defines) if hasattr(part, "hooks") else getattr(part, "HOOKS", {})
+        hk = part.hooks(defines)
         if hook_name in hk:
             out.append(hk[hook_name])
     return out

@@ -123,7 +123,7 @@ def table_rows(item, parts):
     """Row names of the item's label table: the core's, then each part's LABEL_ROWS (in registry order)."""
     rows = list(CORE_ROWS)
     for part, _plain in parts:
-        rows += [r.upper() for r in getattr(part, "LABEL_ROWS", ())]
+        rows += [r.upper() for r in part.LABEL_ROWS]
     return rows
 
 
@@ -143,7 +143,7 @@ def table(item, parts):
             T[ROW_VISIBLE, i, 0] = 0.0
     r = len(CORE_ROWS)
     for part, plain in parts:
-        for name in getattr(part, "LABEL_ROWS", ()):
+        for name in part.LABEL_ROWS:
             T[r] = np.asarray(part.label_row(item, plain, name, n), np.float32).reshape(n, 4)
             r += 1
     return T

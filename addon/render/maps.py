@@ -59,11 +59,10 @@ MAX_LAYERS_PER_PASS = 6  # 2 samplers per layer + the running result: 14 sampler
 def core_needs(item, settings) -> set:
     """The core features the item's variant compiles: the union of the active effects' ``needs(plain)`` and the
     render settings' ``selection`` / ``normals``."""
-    from .. import effects
+    from . import effect as effects
     s = set()
     for eff, st in effects.active(item):
-        if hasattr(eff, "needs"):
-            s |= set(eff.needs(st))
+        s |= set(eff.needs(st))
     if getattr(settings, "selection", False):
         s.add("selection")
     if getattr(settings, "normals", False):

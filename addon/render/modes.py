@@ -210,7 +210,7 @@ def bind(shader, item, view, settings):
 def reference_item(item, view, settings, spv=None, extras=None):
     """Numpy float64 reference for item.mode; returns (premultiplied RGBA (H, W, 4), depth (H, W)). The
     interval and visibility chains and the label visibility apply like in DVR (reference.make_rays/visible)."""
-    from .. import effects
+    from . import effect as effects
     from .reference_core import make_rays, sample_labels, visible
     from .sampling import lut_lookup, opacity_correct, ray_steps, trilinear
     mode = item.mode
@@ -229,7 +229,7 @@ def reference_item(item, view, settings, spv=None, extras=None):
     nsteps = ray_steps(t0, t1, step)
     table = rays.table
     parts = effects.active(item)
-    trackers = [(e, e.reference_begin(item, st, settings, rays)) for e, st in parts if hasattr(e, "reference_begin")]
+    trackers = [(e, e.reference_begin(item, st, settings, rays)) for e, st in parts]
     def classify(v):
         c = lut_lookup(lut, v * tfs + tfo)
         c[..., 3] = np.clip(c[..., 3] * item.opacity_scale, 0.0, 1.0)

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .. import effects
+from . import effect as effects
 from . import labels as labels_mod
 from . import maps, modes
 from .desc import BACKGROUND_DEPTH, quantize_unorm16, tf_mapping, use_gradient_texture
@@ -63,11 +63,10 @@ def render_item(item, view, settings, spv=None, extras=None):
     active = nsteps > 0
     ka, kd, ks, sh = settings.ambient, settings.diffuse, settings.specular, settings.shininess
     parts = effects.active(item)
-    shade_hooks = [(e, st) for e, st in parts if hasattr(e, "reference_shade")]
-    classify_hooks = [(e, st) for e, st in parts if hasattr(e, "reference_classify")]
+    shade_hooks = classify_hooks = parts  # (an effect without a hook keeps the interface's identity)
     table = rays.table
     colors = labels_mod.uses_color(item)
-    trackers = [(e, e.reference_begin(item, st, settings, rays)) for e, st in parts if hasattr(e, "reference_begin")]
+    trackers = [(e, e.reference_begin(item, st, settings, rays)) for e, st in parts]
     k = 0
     while active.any():
         ii = np.nonzero(active)

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .. import effects
+from . import effect as effects
 from . import labels as labels_mod
 from . import normals
 from .desc import index_to_mm, opacity_reference_mm, pixel_ndc, rays_for
@@ -77,8 +77,7 @@ def make_rays(item, view, step):
     r = RefRays(o, dirn, dlen, t0, t1, oc, step, vw, view, item,
                 label_table(item) if item.labels is not None else None)
     for eff, st in effects.active(item):
-        if hasattr(eff, "reference_interval"):
-            r.t0, r.t1 = eff.reference_interval(item, st, r, r.t0, r.t1)
+        r.t0, r.t1 = eff.reference_interval(item, st, r, r.t0, r.t1)
     return r
 
 
@@ -96,7 +95,7 @@ def visible(item, rays, ii, p, t, label, table=None):
     if labels_mod.uses_hide(item):
         ok &= labels_mod.reference_table_lookup(table, label, labels_mod.ROW_VISIBLE)[:, 0] >= 0.5
     for eff, st in effects.active(item):
-        if hasattr(eff, "reference_visible") and ok.any():
+        if ok.any():
             ok &= np.asarray(eff.reference_visible(item, st, rays, ii, p, t, label), bool)
     return ok
 

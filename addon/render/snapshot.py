@@ -6,7 +6,7 @@ import numpy as np
 from .. import readback, tf
 from ..errors import FabricaError
 from .desc import RenderSettings, SceneDesc, View, VolumeItem
-from .. import effects
+from . import effect as effects
 
 
 def render_settings(scene, viewport=False) -> RenderSettings:
@@ -29,7 +29,7 @@ def working_space() -> str:
 def _effect_settings(owner, scope="volume"):
     out = {}
     for eff in effects.ALL:
-        if getattr(eff, "SCOPE", "volume") != scope:
+        if eff.INTERNAL or eff.SCOPE != scope:
             continue
         st = getattr(owner, eff.NAME, None)
         if st is not None and eff.enabled(st):
@@ -101,8 +101,7 @@ def volume_items(depsgraph, problems=None):
                                 opacity_reference=float(fs.opacity_reference),
                                 label_style=label_style(fs) if va.labels is not None else {}))
         for eff in effects.ALL:  # effects that refine the item from the object (clip: the edited label volume)
-            if hasattr(eff, "adjust_item"):
-                eff.adjust_item(items[-1], obj, va)
+            eff.adjust_item(items[-1], obj, va)
         if va.labels is not None:  # overlapping structures: the list's order and visibility (docs/segmentations.md)
             from . import labels as _labels
             _labels.resolve_overlaps(items[-1], fs, va.key[0])

@@ -1,14 +1,14 @@
 """Properties-editor panels: render settings (Render tab) and volume data (Volume data tab)."""
 import bpy
 
-from .. import effects
-from ..effects.common import toggled
+from . import effect as effects
+from .panel import toggled
 
 
 def draw_effects(layout, owner, scope):
     """Each registered effect of this scope draws its own section (effect.draw(layout, settings))."""
-    for eff in effects.ALL:
-        if getattr(eff, "SCOPE", "volume") == scope and hasattr(eff, "draw"):
+    for eff in effects.user_effects():
+        if eff.SCOPE == scope:
             eff.draw(layout, getattr(owner, eff.NAME))
 
 
@@ -190,12 +190,8 @@ class FABRICA_PT_volume_labels(_VolumePanel, bpy.types.Panel):
                 col.prop(lab, "priority")
             if lab.voxels:
                 col.label(text=f"{lab.voxels} voxels")
-            fin = getattr(context.scene.fabrica, "finish", None)
-            if fin is not None and hasattr(bpy.types, "FABRICA_OT_finish_sphere_add"):
-                has = any(s.label_id == lab.label_id for s in fin.spheres)
-                op = col.operator("fabrica.finish_sphere_add", icon="SHADING_RENDERED",
-                                  text=f"{'Select' if has else 'Add'} Lit Sphere for {lab.name or lab.label_id}")
-                op.label_id = lab.label_id
+            for eff in effects.user_effects():  # effects' rows for the selected structure (the finish: its sphere)
+                eff.draw_label(col, context, lab)
 
 
 class FABRICA_PT_volume_info(_VolumePanel, bpy.types.Panel):
@@ -219,7 +215,7 @@ _classes = (FABRICA_PT_render, FABRICA_PT_volume, FABRICA_UL_labels, FABRICA_PT_
 
 
 def _effect_ui_classes():
-    return [c for eff in effects.ALL for c in getattr(eff, "UI_CLASSES", ())]  # e.g. the finish's sphere list
+    return [c for eff in effects.ALL for c in eff.UI_CLASSES]  # e.g. the finish's sphere list
 
 
 def register():
