@@ -109,3 +109,36 @@ def test_an_effect_of_defaults_changes_nothing(fab, tmp_out):
     assert gpu0[..., 3].max() > 0.5  # the torso is in the picture
     assert np.array_equal(gpu0, gpu1) and np.array_equal(dep0, dep1)
     assert np.array_equal(ref0, ref1)
+
+
+def test_params_derive_the_property_group_plain_and_defaults(fab):
+    """One declaration gives the PropertyGroup, plain() and DEFAULTS: untouched settings' plain values equal the
+    defaults (to float32, Blender's storage), renamed/converted and left-out entries behave as declared."""
+    import bpy
+    import importlib
+    P = importlib.import_module(fab.addon.render.__name__ + ".params")
+    par = P.Params(enabled=P.Bool("On", False), size=P.Int("Vicinity", 16, min=2, max=200),
+                   boxes=P.Enum("Boxes", "OCTANTS", items=[("OCTANTS", "8", ""), ("BOX", "1", "")],
+                                plain=("octants", lambda v: v == "OCTANTS")),
+                   color=P.Color("Color", (0.6, 0.6, 0.6)), note=P.Str("Note", "x", plain=None),
+                   gain=P.Float("Gain", 0.1))
+    cls = par.property_group("FabricaTestParamsSettings", __name__)
+    bpy.utils.register_class(cls)
+    bpy.types.Scene.fabrica_test_params = bpy.props.PointerProperty(type=cls)
+    try:
+        s = bpy.context.scene.fabrica_test_params
+        d = par.defaults()
+        assert set(d) == {"size", "octants", "color", "gain"}
+        got = par.plain(s)
+        assert got.keys() == d.keys() and got["size"] == 16 and got["octants"] is True
+        assert np.allclose(got["color"], d["color"], rtol=0, atol=1e-7) and abs(got["gain"] - 0.1) < 1e-8
+        s.boxes, s.size, s.color = "BOX", 7, (2.0, 0.0, 1.0)
+        got = par.plain(s, extra=3)
+        assert got["octants"] is False and got["size"] == 7 and got["color"] == (2.0, 0.0, 1.0) and got["extra"] == 3
+        s.size = 1000  # the declared max clamps
+        assert par.plain(s)["size"] == 200
+    finally:
+        del bpy.types.Scene.fabrica_test_params
+        bpy.utils.unregister_class(cls)
+    with pytest.raises(TypeError):
+        P.Params(size=16)
