@@ -87,10 +87,14 @@ class Effect:
         return list({"SAMPLERS": self.SAMPLERS, "PUSH": self.PUSH, "OUTPUTS": self.OUTPUTS}[kind])
 
     def glsl_source(self, seen=None) -> str:
-        """The GLSL of its ray-march part (GLSL, or gpu_shaders/effects/<NAME>.glsl), includes resolved."""
+        """The GLSL of its ray-march part, includes resolved: GLSL, or the room's file
+        gpu_shaders/effects/<NAME>/<NAME>.glsl (or gpu_shaders/effects/<NAME>.glsl)."""
         from . import shaders
         if self.GLSL is not None:
             return shaders.resolve_includes(self.GLSL, seen)
+        room = os.path.join("effects", self.NAME, f"{self.NAME}.glsl")
+        if os.path.exists(os.path.join(shaders.SHADER_DIR, room)):
+            return shaders.load_source(room, seen)
         return shaders.load_source(os.path.join("effects", f"{self.NAME}.glsl"), seen)
 
     def needs(self, plain) -> set:
