@@ -79,7 +79,9 @@ def pytest_sessionfinish(session, exitstatus):
 @pytest.hookimpl(trylast=True)
 def pytest_unconfigure(config):
     if "status" in _EXIT and os.environ.get("FABRICA_TEST_NO_HARD_EXIT") != "1":
+        import shutil
         import sys
         sys.stdout.flush()
         sys.stderr.flush()
+        shutil.rmtree(_user, ignore_errors=True)  # os._exit skips atexit: the scratch user folder (~50 MB) goes here
         os._exit(_EXIT["status"])
