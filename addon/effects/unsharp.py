@@ -248,17 +248,9 @@ def reference_box_mean(item, k, p):
 
 def _classify(item, v, labels):
     """TF RGBA of normalised densities v as the ray caster classifies them (+ the label colour mix)."""
-    from ..render import labels as labels_mod
-    from ..render.desc import tf_mapping
-    from ..render.sampling import lut_lookup
-    vmin, vmax = float(item.array.min()), float(item.array.max())
-    tfs, tfo = tf_mapping(vmin, vmax, item.window)
-    c = lut_lookup(np.asarray(item.lut, np.float64), v * tfs + tfo)
-    c[:, 3] = np.clip(c[:, 3] * item.opacity_scale, 0.0, 1.0)
-    if labels_mod.uses_color(item):  # the core rows of the label table are enough for the colour row
-        lc = labels_mod.reference_table_lookup(labels_mod.table(item, []), labels, labels_mod.ROW_COLOR)
-        c[:, :3] = c[:, :3] * (1.0 - lc[:, 3:4]) + lc[:, :3] * lc[:, 3:4]
-    return c, tfs
+    from ..render.reference_core import classify, tf_of
+    tf = tf_of(item)
+    return classify(item, v, tf, labels), tf[0]
 
 
 def to_rgb(lab, space):

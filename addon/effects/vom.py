@@ -410,11 +410,11 @@ def _label_after_termination(state, rays):
     from ..render import sampling as R
     from ..render.desc import quantize_unorm16, tf_mapping
     from ..render.labels import nearest_label
+    from ..render.reference_core import classify
     item = state["item"]
     vmin, vmax = float(item.array.min()), float(item.array.max())
     vol = quantize_unorm16(item.array, vmin, vmax).astype(np.float64) / 65535.0
     tfs, tfo = tf_mapping(vmin, vmax, item.window)
-    lut = np.asarray(item.lut, np.float64)
     zl = state["zl"]
     active = (zl == BACKGROUND_DEPTH) & (state["k"] >= 0) & (state["A"] > state["ert"])
     k = state["k"] + 1
@@ -427,7 +427,7 @@ def _label_after_termination(state, rays):
         lab = nearest_label(item.labels, p)
         hit = (lab == state["label"]) & rays.visible(ii, p, t, lab)
         if hit.any():
-            ca = np.clip(R.lut_lookup(lut, R.trilinear(vol, p[hit]) * tfs + tfo)[:, 3] * item.opacity_scale, 0, 1)
+            ca = classify(item, R.trilinear(vol, p[hit]), (tfs, tfo))[:, 3]
             hit[hit] = ca > 0
             ca = ca[ca > 0]
         if hit.any():

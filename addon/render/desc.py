@@ -9,6 +9,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+# the helpers both paths share live in shared.py (with analytic tests); their old names stay importable here
+from .shared import (Rays, index_to_mm, opacity_reference_mm, quantize_unorm16, rays_for,  # noqa: F401
+                     spacing_mm, tf_mapping, unorm16_scale)
+
 BACKGROUND_DEPTH = 1.0e10  # what Blender's Depth pass holds where nothing was hit
 
 
@@ -77,28 +81,6 @@ class VolumeItem:
         return float(self.array.min()), float(self.array.max())
 
 
-def index_to_mm(item) -> np.ndarray:
-    """3x3 voxel index -> scan millimetres (the physical lengths opacity is defined in). Items built without it
-    (tests) take their index -> world matrix."""
-    m = item.index_to_mm if item.index_to_mm is not None else item.index_to_world
-    return np.asarray(m, dtype=np.float64)[:3, :3]
-
-
-def spacing_mm(item) -> np.ndarray:
-    """Voxel spacing (x, y, z) in mm: the lengths of the index axes."""
-    return np.linalg.norm(index_to_mm(item), axis=0)
-
-
-def opacity_reference_mm(item) -> float:
-    """The physical length the TF opacity is defined for: the item's setting, or its smallest spacing."""
-    ref = float(item.opacity_reference or 0.0)
-    if ref > 0 and np.isfinite(ref):
-        return ref
-    sp = spacing_mm(item)
-    sp = sp[np.isfinite(sp) & (sp > 0)]
-    return float(sp.min()) if sp.size else 1.0
-
-
 @dataclass
 class SceneDesc:
     views: list
@@ -151,96 +133,8 @@ def look_at(eye, target, up=(0, 0, 1)):
     return m
 
 
-@dataclass
-class Rays:
-    """Rays of one view through one volume, in that volume's voxel index space.
-
-    For the pixel with NDC (x, y): origin o = O0 + x*Ox + y*Oy, direction d = D0 + x*Dx + y*Dy, scaled so that
-    the parameter s along o + s*d is the camera-space depth (-z): clip s in [near, far]. Linear in NDC for both
-    perspective and orthographic projections.
-    """
-    O0: np.ndarray
-    Ox: np.ndarray
-    Oy: np.ndarray
-    D0: np.ndarray
-    Dx: np.ndarray
-    Dy: np.ndarray
-    near: float
-    far: float
-    ortho: bool
-
-
-def rays_for(view: View, index_to_world: np.ndarray) -> Rays:
-    P = np.asarray(view.proj_matrix, dtype=np.float64)
-    Pinv = np.linalg.inv(P)
-
-    def unproj(x, y, z):
-        h = Pinv @ np.array([x, y, z, 1.0])
-        return h[:3] / h[3]
-
-    ortho = abs(P[3, 3] - 1.0) < 1e-9 and abs(P[3, 2]) < 1e-12
-    near = -unproj(0, 0, -1)[2]
-    far = -unproj(0, 0, 1)[2]
-
-    def od(x, y):
-        q = unproj(x, y, -1)
-        if ortho:
-            return np.array([q[0], q[1], 0.0]), np.array([0.0, 0.0, -1.0])
-        return np.zeros(3), q / -q[2]
-
-    (o0, d0), (o1, d1), (o2, d2) = od(0, 0), od(1, 0), od(0, 1)
-    M = np.linalg.inv(np.asarray(index_to_world, dtype=np.float64)) @ np.linalg.inv(view.view_matrix)
-    pt = lambda v: M[:3, :3] @ v + M[:3, 3]  # noqa: E731
-    dr = lambda v: M[:3, :3] @ v  # noqa: E731
-    return Rays(pt(o0), dr(o1 - o0), dr(o2 - o0), dr(d0), dr(d1 - d0), dr(d2 - d0), float(near), float(far), ortho)
-
-
 def pixel_ndc(width, height):
     """NDC of pixel centres, arrays of shape (H, W), row 0 = bottom (Blender's result order)."""
     x = (np.arange(width) + 0.5) / width * 2 - 1
     y = (np.arange(height) + 0.5) / height * 2 - 1
     return np.meshgrid(x, y)
-
-
-# ------------------------------------------------------------------------------------------- data mapping
-def unorm16_scale(vmin, vmax):
-    """(vmin, k) as float32: the density texture holds q = rint((x - vmin) * k) clipped to 0..65535, every
-    operation in float32 (the GPU's quantisation pass computes exactly the same IEEE float32 values)."""
-    span = float(vmax) - float(vmin)
-    if not np.isfinite(span) or span <= 0:
-        return np.float32(vmin if np.isfinite(vmin) else 0.0), np.float32(0.0)
-    return np.float32(vmin), np.float32(65535.0 / span)
-
-
-def quantize_unorm16(array, vmin, vmax):
-    """The density texture: values normalised over [vmin, vmax] and quantised to 16 bits in float32 arithmetic
-    (``unorm16_scale``; exact for integer data spanning 65535 steps; a step of the quantisation otherwise). A
-    constant volume maps to 0. Returns uint16. Works in slabs, so no float64 or float32 copy of the volume."""
-    a = np.asarray(array)
-    v0, k = unorm16_scale(vmin, vmax)
-    if k == 0:
-        return np.zeros(a.shape, np.uint16)
-    out = np.empty(a.shape, np.uint16)
-    flat_in = a.reshape(a.shape[0], -1) if a.ndim > 1 else a.reshape(1, -1)
-    flat_out = out.reshape(flat_in.shape)
-    step = max(1, (1 << 18) // max(1, flat_in.shape[1]))  # ~256 K values (1 MB, cache-sized) at a time
-    buf = np.empty((min(step, flat_in.shape[0]), flat_in.shape[1]), np.float32)
-    for s in range(0, flat_in.shape[0], step):
-        x = flat_in[s:s + step]
-        t = buf[: len(x)]
-        np.subtract(x, v0, out=t, dtype=np.float32)
-        np.multiply(t, k, out=t)
-        np.rint(t, out=t)
-        np.clip(t, 0, 65535, out=flat_out[s:s + step], casting="unsafe")  # integers in range: the cast is exact
-    return out
-
-
-def tf_mapping(vmin, vmax, window):
-    """(scale, offset) with lut_pos = normalised_density * scale + offset, lut_pos 0..1 across the window."""
-    lo, hi = float(window[0]), float(window[1])
-    w = hi - lo
-    if not np.isfinite(w) or abs(w) < 1e-12:
-        w = 1e-12
-    span = vmax - vmin if vmax > vmin else 0.0
-    lim = 1e30  # stays finite in the float32 uniform buffer (0 * inf would be NaN on the GPU)
-    return float(np.clip(span / w, -lim, lim)), float(np.clip((vmin - lo) / w, -lim, lim))

@@ -44,7 +44,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .desc import BACKGROUND_DEPTH, quantize_unorm16, rays_for, tf_mapping
+from . import shared
+from .desc import BACKGROUND_DEPTH
+from .shared import quantize_unorm16, tf_mapping
 
 MODES = ("MIP", "MINIP", "LMIP", "MIDA", "DEMIP", "DEMIP_SPHERE")
 
@@ -112,49 +114,19 @@ def defines(item, settings) -> dict:
 
 
 # ------------------------------------------------------------------------------------- shared geometry
+# (render/shared.py: the GPU's uniforms and the reference both use these; analytic tests in tests/test_shared.py)
 def _box_center(item):
-    nz, ny, nx = item.array.shape
-    return np.array([(nx - 1) / 2.0, (ny - 1) / 2.0, (nz - 1) / 2.0])
+    return shared.box_center(item.array.shape)
 
 
 def depth_range(item, view):
     """(near, far) world distances of the volume's bounding sphere from the eye (see module doc)."""
-    nz, ny, nx = item.array.shape
-    M = np.asarray(item.index_to_world, dtype=np.float64)
-    c = _box_center(item)
-    corners = np.array([[x, y, z] for x in (-0.5, nx - 0.5) for y in (-0.5, ny - 0.5) for z in (-0.5, nz - 0.5)])
-    R = float(np.max(np.linalg.norm((corners - c) @ M[:3, :3].T, axis=1)))
-    cw = M[:3, :3] @ c + M[:3, 3]
-    cam = np.linalg.inv(np.asarray(view.view_matrix, dtype=np.float64))
-    eye = cam[:3, 3]
-    if rays_for(view, item.index_to_world).ortho:
-        back = cam[:3, 2] / np.linalg.norm(cam[:3, 2])
-        dc = float(np.dot(eye - cw, back))
-        return dc - R, dc + R
-    dc = float(np.linalg.norm(cw - eye))
-    return max(dc - R, 0.0), dc + R
-
-
-def _camera_rotation(view):
-    """Camera -> world rotation (columns = the camera's axes in world, scale dropped)."""
-    C = np.linalg.inv(np.asarray(view.view_matrix, dtype=np.float64))[:3, :3]
-    return C / np.linalg.norm(C, axis=0, keepdims=True)
-
-
-def sphere_rotation(item, view):
-    """R: the colour sphere's local frame -> world (columns = local axes in world; default the camera's)."""
-    p = params(item)
-    if p.get("sphere_rotation") is not None:
-        Rm = np.asarray(p["sphere_rotation"], dtype=np.float64).reshape(3, 3)
-    else:
-        Rm = np.linalg.inv(np.asarray(view.view_matrix, dtype=np.float64))[:3, :3]
-    return Rm / np.linalg.norm(Rm, axis=0, keepdims=True)  # drop scale; columns = local axes in world
+    return shared.depth_range(item.array.shape, item.index_to_world, view)
 
 
 def sphere_matrix(item, view):
     """R^T G: index-space offsets -> the colour sphere's local frame (local +z = front)."""
-    G = np.asarray(item.index_to_world, dtype=np.float64)[:3, :3]
-    return sphere_rotation(item, view).T @ G
+    return shared.sphere_matrix(item.index_to_world, params(item).get("sphere_rotation"), view)
 
 
 def _tf(item):
@@ -211,6 +183,7 @@ def reference_item(item, view, settings, spv=None, extras=None):
     """Numpy float64 reference for item.mode; returns (premultiplied RGBA (H, W, 4), depth (H, W)). The
     interval and visibility chains and the label visibility apply like in DVR (reference.make_rays/visible)."""
     from .. import effects
+    from .reference_core import classify as ref_classify
     from .reference_core import make_rays, sample_labels, visible
     from .sampling import lut_lookup, opacity_correct, ray_steps, trilinear
     mode = item.mode
@@ -231,9 +204,7 @@ def reference_item(item, view, settings, spv=None, extras=None):
     parts = effects.active(item)
     trackers = [(e, e.reference_begin(item, st, settings, rays)) for e, st in parts if hasattr(e, "reference_begin")]
     def classify(v):
-        c = lut_lookup(lut, v * tfs + tfo)
-        c[..., 3] = np.clip(c[..., 3] * item.opacity_scale, 0.0, 1.0)
-        return c
+        return ref_classify(item, v, (tfs, tfo))
 
     gamma = float(p["mida_gamma"])
     T = lmip_raw_threshold(item)
@@ -392,18 +363,12 @@ def post_passes(item):
 def legend_geometry(item, width, height):
     """(cx, cy, r) of the legend disc in pixels (row 0 = bottom, centre on a pixel centre)."""
     p = params(item)
-    s = float(min(width, height))
-    r = max(0.5 * float(p.get("legend_size", 0.2)) * s, 1.0)
-    m = max(2.0, 0.03 * s)
-    corner = str(p.get("legend_corner", "BOTTOM_RIGHT"))
-    cx = width - m - r if corner.endswith("RIGHT") else m + r
-    cy = height - m - r if corner.startswith("TOP") else m + r
-    return float(np.floor(cx) + 0.5), float(np.floor(cy) + 0.5), float(r)
+    return shared.legend_geometry(width, height, p.get("legend_size", 0.2), p.get("legend_corner", "BOTTOM_RIGHT"))
 
 
 def legend_matrix(item, view):
     """R^T C: view-space normals of the legend disc -> the colour sphere's local frame."""
-    return sphere_rotation(item, view).T @ _camera_rotation(view)
+    return shared.legend_matrix(params(item).get("sphere_rotation"), view)
 
 
 def legend_reference(frame, item):

@@ -19,11 +19,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .. import effects
-from . import labels as labels_mod
 from . import maps, modes
-from .desc import BACKGROUND_DEPTH, quantize_unorm16, tf_mapping, use_gradient_texture
-from .reference_core import (RefRays, RefSample, label_table, make_rays, normal_at, ray_geometry,  # noqa: F401
-                             sample_labels, visible)
+from .desc import BACKGROUND_DEPTH, use_gradient_texture
+from .reference_core import (RefRays, RefSample, classify, label_table, make_rays, normal_at,  # noqa: F401
+                             ray_geometry, sample_labels, tf_of, visible)
+from .shared import quantize_unorm16, tf_mapping
 from .sampling import (box_intersect, gradient_volume, lut_lookup, opacity_correct, ray_steps,  # noqa: F401
                        segment_fraction, trilinear)
 
@@ -42,8 +42,7 @@ def render_item(item, view, settings, spv=None, extras=None):
     step = 1.0 / spv
     vmin, vmax = float(item.array.min()), float(item.array.max())
     vol = quantize_unorm16(item.array, vmin, vmax).astype(np.float64) / 65535.0
-    tfs, tfo = tf_mapping(vmin, vmax, item.window)
-    lut = np.asarray(item.lut, dtype=np.float64)
+    tf = tf_mapping(vmin, vmax, item.window)
     gvol = None
     if item.shading and use_gradient_texture(item, settings):
         gvol = [gradient_volume(vol, c).astype(np.float16).astype(np.float64) for c in range(3)]
@@ -66,7 +65,6 @@ def render_item(item, view, settings, spv=None, extras=None):
     shade_hooks = [(e, st) for e, st in parts if hasattr(e, "reference_shade")]
     classify_hooks = [(e, st) for e, st in parts if hasattr(e, "reference_classify")]
     table = rays.table
-    colors = labels_mod.uses_color(item)
     trackers = [(e, e.reference_begin(item, st, settings, rays)) for e, st in parts if hasattr(e, "reference_begin")]
     k = 0
     while active.any():
@@ -76,11 +74,7 @@ def render_item(item, view, settings, spv=None, extras=None):
         lab = sample_labels(item, p)
         vis = visible(item, rays, ii, p, t, lab, table)
         v = trilinear(vol, p)
-        c = lut_lookup(lut, v * tfs + tfo)
-        c[:, 3] = np.clip(c[:, 3] * item.opacity_scale, 0.0, 1.0)
-        if colors:
-            lc = labels_mod.reference_table_lookup(table, lab, labels_mod.ROW_COLOR)
-            c[:, :3] = c[:, :3] * (1.0 - lc[:, 3:4]) + lc[:, :3] * lc[:, 3:4]
+        c = classify(item, v, tf, lab, table)
         for eff, st in classify_hooks:  # the classify chain (effects restyle a sample's TF colour / opacity)
             c = eff.reference_classify(item, st, rays, ii, p, t, lab, c)
         hit = vis & (c[:, 3] > 0)

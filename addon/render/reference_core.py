@@ -11,8 +11,9 @@ import numpy as np
 from .. import effects
 from . import labels as labels_mod
 from . import normals
-from .desc import index_to_mm, opacity_reference_mm, pixel_ndc, rays_for
-from .sampling import box_intersect, trilinear
+from .desc import pixel_ndc
+from .sampling import box_intersect, lut_lookup, trilinear
+from .shared import index_to_mm, opacity_reference_mm, tf_mapping
 
 
 @dataclass
@@ -52,17 +53,31 @@ class RefSample:
 
 
 def ray_geometry(item, view):
-    """(o, dirn, dlen, t0, t1) of the box and the camera clip range, before the interval hooks."""
-    rays = rays_for(view, item.index_to_world)
+    """(o, dirn, dlen, t0, t1) of the box and the camera clip range, before the interval hooks.
+
+    The reference's own ray set-up, apart from the GPU's (shared.rays_for: linear functions of NDC): each pixel
+    centre is unprojected onto the near and the far clip plane through the inverse of P V G (G = index -> world),
+    the camera depth of a point is -(V G p)_z, and the origin is the ray's point at camera depth 0 (the eye of a
+    perspective camera, the camera plane of an orthographic one), so t / dlen is the camera depth."""
+    VG = np.asarray(view.view_matrix, np.float64) @ np.asarray(item.index_to_world, np.float64)
+    Minv = np.linalg.inv(np.asarray(view.proj_matrix, np.float64) @ VG)
     X, Y = pixel_ndc(view.width, view.height)
-    o = rays.O0 + X[..., None] * rays.Ox + Y[..., None] * rays.Oy
-    d = rays.D0 + X[..., None] * rays.Dx + Y[..., None] * rays.Dy
-    dlen = np.linalg.norm(d, axis=-1)
-    dirn = d / dlen[..., None]
+
+    def unproject(z):
+        h = np.stack([X, Y, np.full_like(X, z), np.ones_like(X)], axis=-1) @ Minv.T
+        return h[..., :3] / h[..., 3:4]
+
+    a, b = unproject(-1.0), unproject(1.0)
+    near, far = -(a @ VG[2, :3] + VG[2, 3]), -(b @ VG[2, :3] + VG[2, 3])
+    seg = b - a
+    length = np.linalg.norm(seg, axis=-1)
+    dirn = seg / length[..., None]
+    dlen = length / (far - near)  # index-space length per unit of camera depth
+    o = a - (near * dlen)[..., None] * dirn
     nz, ny, nx = item.array.shape
     t0, t1 = box_intersect(o, dirn, np.full(3, -0.5), np.array([nx, ny, nz], float) - 0.5)
-    t0 = np.maximum(t0, rays.near * dlen)
-    t1 = np.minimum(t1, rays.far * dlen)
+    t0 = np.maximum(t0, near * dlen)
+    t1 = np.minimum(t1, far * dlen)
     return o, dirn, dlen, t0, t1
 
 
@@ -80,6 +95,26 @@ def make_rays(item, view, step):
         if hasattr(eff, "reference_interval"):
             r.t0, r.t1 = eff.reference_interval(item, st, r, r.t0, r.t1)
     return r
+
+
+def tf_of(item):
+    """(tf_scale, tf_offset): LUT position = normalised density * scale + offset (shared.tf_mapping of the item's
+    window over its value range)."""
+    return tf_mapping(float(item.array.min()), float(item.array.max()), item.window)
+
+
+def classify(item, v, tf, labels=None, table=None):
+    """The TF at normalised densities v (any shape): the LUT's RGBA (linear between entries) at v * tf[0] + tf[1],
+    opacity x the item's opacity scale clamped to [0, 1]; given the samples' labels (DVR), the label colours are
+    mixed in, rgb = mix(tf, colour, weight), from ``table`` (the item's label table; None: its core rows). The
+    one classification of the reference: DVR, the modes and the effects' numpy hooks call it."""
+    c = lut_lookup(np.asarray(item.lut, np.float64), np.asarray(v, np.float64) * tf[0] + tf[1])
+    c[..., 3] = np.clip(c[..., 3] * item.opacity_scale, 0.0, 1.0)
+    if labels is not None and labels_mod.uses_color(item):
+        T = table if table is not None else labels_mod.table(item, [])
+        lc = labels_mod.reference_table_lookup(T, labels, labels_mod.ROW_COLOR)
+        c[..., :3] = c[..., :3] * (1.0 - lc[..., 3:4]) + lc[..., :3] * lc[..., 3:4]
+    return c
 
 
 def sample_labels(item, p):
