@@ -30,7 +30,7 @@ __all__ = ["FabricaError", "INDEX_ORDER", "import_volume", "last_warnings", "vol
            "set_transfer_function", "set_mode", "set_effect", "effect_settings", "add_clipping_plane",
            "clear_clipping_planes", "extrude",
            "grow", "check_index", "pick", "camera_view", "cut_regions", "CutRegions", "keyframe", "orbit_camera",
-           "render"]
+           "render", "last_render"]
 
 INDEX_ORDER = "xyz"  # (i, j, k); arrays are [z, y, x]
 last_warnings: list = []  # the warnings of the last import_volume (also reported to the console)
@@ -537,3 +537,15 @@ def render(filepath, *, animation=False, frame=None, scene=None):
         raise FabricaError(f"the render of '{scene.name}' did not finish ({', '.join(sorted(r))}): see the "
                            "messages above")
     return out
+
+
+def last_render():
+    """The last final render of this session (F12, ``render``, a batch ``-f``) as numpy arrays, bottom row first:
+    ``{"Combined": (H, W, 4) float32 linear premultiplied, "Depth": (H, W) or None (the view layer's Z pass off),
+    "Normal": (H, W, 3) and "Structure": (H, W) with the view layer's Normal pass, "structure_names": {object
+    name: {id: name}} beside it, "view": the last view's name, "views": {view name: {"Combined", "Depth"}} (each
+    multiview eye; "" without multiview), "seconds": the engine's time, "width", "height"}``; {} before the
+    first. For scripts: in background mode the Render Result image holds no pixels, and Blender 5.0's multilayer
+    EXR leaves a render engine's Depth pass out."""
+    from .render import engine
+    return engine.last_render()

@@ -26,7 +26,6 @@ from . import caches, colour, readback, readers, tf, vdb_io
 from .errors import FabricaError
 
 DEFAULT_SCALE = 0.01  # Blender units per millimetre: a 200 mm head is 2 units, like the default cube
-timings = {}
 
 
 def _package():
@@ -433,8 +432,8 @@ def create(context, prep: Prepared, *, scale=DEFAULT_SCALE, preset="AUTO", colle
     caches.pending.discard(vdb_file)
     readback.own(vdb_file, vd)
     sec = dict(prep.seconds, create_object=t3 - t2)
-    timings.clear()
-    timings.update(sec, total=sum(sec.values()))
+    # the phases' seconds on the datablock (Custom Properties; scripts and the bench read them)
+    obj.data["fabrica_import_seconds"] = dict({k: float(v) for k, v in sec.items()}, total=float(sum(sec.values())))
     return obj, list(prep.warnings)
 
 

@@ -30,6 +30,12 @@ _user = tempfile.mkdtemp(prefix="fabrica-user-")
 os.environ["BLENDER_USER_RESOURCES"] = _user
 
 import bpy  # noqa: E402  (after BLENDER_USER_RESOURCES)
+import sys  # noqa: E402
+
+# samples/ (the users' phantom generator, `python -m samples.generate`) is importable as ``samples``; appended, so
+# nothing of the source tree shadows a module of tests/ (tests import the installed extension, never ``addon``).
+if str(ROOT) not in sys.path:
+    sys.path.append(str(ROOT))
 
 bpy.utils.expose_bundled_modules()
 

@@ -133,16 +133,17 @@ def render(path_png=None):
     rgba = np.stack([ch("Combined.R"), ch("Combined.G"), ch("Combined.B"), ch("Combined.A")], axis=-1)
     # Blender 5.0's multilayer EXR writer drops custom engines' Depth pass; take the arrays the engine
     # handed to the render result instead (the same buffers Blender shows and the compositor reads).
-    last = fab_engine().last_result
+    last = installed().api.last_render()
     depth = last["Depth"] if last.get("Depth") is not None else None
     if path_png:
         save_png(rgba, path_png)
     return rgba, depth
 
 
-def fab_engine():
+def installed():
+    """The installed extension's package (what the ``fab`` fixture is), for helpers that take no fixture."""
     import importlib
-    return importlib.import_module("bl_ext.user_default.fabrica.addon.render.engine")
+    return importlib.import_module("bl_ext.user_default.fabrica")
 
 
 def srgb(x):

@@ -2,8 +2,6 @@
 the numpy reference on the covered pixels (anisotropic CT torso, a 0.7 x 0.7 x 3 mm grid, the MNI T1 brain),
 analytic cuts, Prop. 3 against a brute-force flood fill, only what a scene needs compiled, extreme cases."""
 import collections
-import sys
-from pathlib import Path
 
 import bpy
 import numpy as np
@@ -13,7 +11,6 @@ from helpers import (add_camera, add_volume, compare_covered, desc_from_scene, g
                      save_png, set_ramp, setup_render)
 from xs_helpers import add_plane, centre_world, cut, extrude, torso
 
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def _clip(fab):
@@ -427,9 +424,8 @@ def test_zero_scale_plane_is_refused_with_a_message(fab, tmp_out):
 
 # ------------------------------------------------------------------------------------------ real MRI
 def test_mni_brain_white_matter_pulled_out(fab, tmp_out):
-    """The MNI ICBM152 T1 with its grey / white matter labels (tools/mni.py), cut through the middle, the white
+    """The MNI ICBM152 T1 with its grey / white matter labels (tests/mni.py), cut through the middle, the white
     matter (2) pulled 15 mm out of the section: GPU = reference."""
-    sys.path.insert(0, str(ROOT / "tools"))
     import mni
     import nibabel as nib
     lab, aff = mni.mni_labels()

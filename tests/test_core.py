@@ -181,9 +181,9 @@ def test_no_effect_compiles_the_bare_template(fab, tmp_out):
     assert R.gpu_raycast.outputs(d) == []
 
 
-def test_import_graph_has_no_cycles(fab):
-    """Walk every module of the installed package (module-level and function-level relative imports): the graph
-    of Fabrica's own modules is acyclic."""
+def _import_graph(fab):
+    """{module: set of modules} of the installed package's own modules (module-level and function-level relative
+    imports), and {module: its file}."""
     root = os.path.dirname(fab.__file__)
     mods = {}
     for dp, dn, fn in os.walk(root):
@@ -208,22 +208,76 @@ def test_import_graph_has_no_cycles(fab):
                     elif target in mods:
                         edges[m].add(target)
     assert sum(len(e) for e in edges.values()) > 50  # the walk sees the imports
+    return edges, mods
+
+
+def _cycles(edges):
     state, cycles = {}, []
 
     def visit(u, stack):
         state[u] = 1
         stack.append(u)
-        for v in sorted(edges[u]):
+        for v in sorted(edges.get(u, ())):
             if state.get(v) == 1:
                 cycles.append(stack[stack.index(v):] + [v])
             elif v not in state:
                 visit(v, stack)
         stack.pop()
         state[u] = 2
-    for m in sorted(mods):
+    for m in sorted(edges):
         if m not in state:
             visit(m, [])
+    return cycles
+
+
+def _package_graph(fab):
+    """The import graph with every module of a subpackage (addon/render, addon/effects, addon/readers, ...)
+    merged into that package; the add-on's top-level modules (addon/caches.py, ...) stay nodes of their own."""
+    edges, mods = _import_graph(fab)
+
+    def group(m):
+        parts = m.split(".")
+        if len(parts) >= 3 or (len(parts) == 2 and mods[m].endswith("__init__.py")):
+            return ".".join(parts[:2])
+        return m
+    pe = {}
+    for m, es in edges.items():
+        for e in es:
+            a, b = group(m), group(e)
+            if a != b:
+                pe.setdefault(a, set()).add(b)
+                pe.setdefault(b, set())
+    return pe
+
+
+def test_import_graph_has_no_cycles(fab):
+    """Walk every module of the installed package: the graph of Fabrica's own modules is acyclic."""
+    cycles = _cycles(_import_graph(fab)[0])
     assert not cycles, "import cycles: " + "; ".join(" -> ".join(c) for c in cycles)
+
+
+def test_package_graph_finds_a_planted_cycle():
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c", "a"]]
+    assert _cycles({"a": {"b"}, "b": set(), "c": {"a", "b"}}) == []
+
+
+def test_readers_are_a_leaf_package(fab):
+    """The readers (pure Python + numpy, no bpy) import nothing of the add-on but the error class and the volume
+    / VDB plain data: never the renderer, the effects, the importer or the settings."""
+    pe = _package_graph(fab)
+    assert pe["addon.readers"] <= {"addon.errors", "addon.volume", "addon.vdb_io"}, pe["addon.readers"]
+    assert "addon.render" not in pe["addon.vdb_io"] | pe["addon.volume"]
+
+
+@pytest.mark.xfail(strict=True, reason="issue 20: render/ imports effects/ (and caches / hierarchy / label_edits "
+                   "close loops through them) until the effect interface lands; strict: remove this marker then")
+def test_package_graph_has_no_cycles(fab):
+    """Subpackages merged (render, effects, readers, operators): no cycle among them and the add-on's top-level
+    modules -- in particular render/ does not import effects/ (effects register themselves)."""
+    pe = _package_graph(fab)
+    cycles = _cycles(pe)
+    assert "addon.effects" not in pe["addon.render"], "render/ imports effects/"
+    assert not cycles, "package import cycles: " + "; ".join(" -> ".join(c) for c in cycles)
 
 
 # ------------------------------------------------------------------------------------------ opacity per mm

@@ -1,8 +1,6 @@
 """Illustrative finish (thesis 7.2.4, eq. 7.1; issue 11): the normal / structure maps of the core, contours on
 CIELab L, lit spheres per structure, the canvas. GPU (real shaders in a real render) against the numpy reference,
 analytic cases, extreme cases, bad files, render passes, viewport and batch."""
-import os
-import sys
 
 import bpy
 import numpy as np
@@ -223,7 +221,6 @@ def test_normal_and_structure_passes_reach_the_compositor(fab, tmp_out):
     them (Render Layers -> output -> EXR): the unit world normals and the structure ids of the reference's merged
     map. Toggle off: no such pass; the toggle alone turns both on without the finish."""
     R = fab.addon.render
-    eng = R.engine
     f = torso_with_spheres(fab, tmp_out)
     sc = bpy.context.scene
     sc.view_layers[0].use_pass_normal = True  # the toggle the finish's panel shows
@@ -241,7 +238,7 @@ def test_normal_and_structure_passes_reach_the_compositor(fab, tmp_out):
     cos = np.sum(got[has] * want["Normal"][has], -1)
     assert np.percentile(cos, 1) > 0.999, np.percentile(cos, 1)
     assert np.abs(got[~has]).max() == 0.0
-    assert np.array_equal(eng.last_result["Normal"], got.astype(np.float32))
+    assert np.array_equal(fab.api.last_render()["Normal"], got.astype(np.float32))
     rl.id_data.links.new(rl.outputs["Structure"], out.inputs[0])
     sc.render.filepath = str(tmp_out / "structure.exr")
     assert bpy.ops.render.render(write_still=True) == {"FINISHED"}
@@ -251,13 +248,13 @@ def test_normal_and_structure_passes_reach_the_compositor(fab, tmp_out):
     sc.view_layers[0].use_pass_normal = False
     bpy.context.view_layer.update()
     render()
-    assert "Normal" not in eng.last_result
+    assert "Normal" not in fab.api.last_render()
     f.enabled = False
     sc.view_layers[0].use_pass_normal = True
     bpy.context.view_layer.update()
     render()
-    assert eng.last_result["Normal"].shape == (48, 48, 3) and (eng.last_result["Structure"] >= 0).mean() > 0.25
-    cos = np.sum(eng.last_result["Normal"][has] * want["Normal"][has], -1)
+    assert fab.api.last_render()["Normal"].shape == (48, 48, 3) and (fab.api.last_render()["Structure"] >= 0).mean() > 0.25
+    cos = np.sum(fab.api.last_render()["Normal"][has] * want["Normal"][has], -1)
     assert np.percentile(cos, 1) > 0.999
 
 
@@ -927,11 +924,10 @@ MNI_RAMP = [(0.00, (0.0, 0.0, 0.0, 0.0)), (0.45, (0.80, 0.55, 0.50, 0.0)), (0.55
 
 
 def test_finish_on_the_mni_brain_with_grey_and_white_matter(fab, tmp_out):
-    """The MNI ICBM152 T1 with its grey / white matter labels (tools/mni.py), grey matter a translucent shell over
+    """The MNI ICBM152 T1 with its grey / white matter labels (tests/mni.py), grey matter a translucent shell over
     opaque white matter, each with its own sphere: GPU = reference; both structures own pixels of the map (the
     largest-weight sample's label), and each gets its own sphere."""
     import nibabel as nib
-    sys.path.insert(0, str(os.path.join(os.path.dirname(__file__), "..", "tools")))
     import mni
     paths = mni.mni_paths()
     lab, laff = mni.mni_labels()

@@ -170,8 +170,6 @@ def test_foreign_vdb_in_ijk_order(fab, tmp_path):
 
 def test_first_time_user_import_then_f12(fab, tmp_path, tmp_out):
     """Import a CT scan into an empty scene with the operator's defaults, press F12: a picture of the scan."""
-    import sys
-    sys.path.insert(0, str(__import__("pathlib").Path(__file__).parents[1]))
     from samples import phantoms
     from helpers import render
     a, aff_lps, meta = phantoms.shepp_logan_3d(48, antialias=True)

@@ -1,17 +1,12 @@
-"""Real MRI data (tools/mni.py): the MNI ICBM152 2009a T1 template and its GM/WM maps read with the bundled
+"""Real MRI data (tests/mni.py): the MNI ICBM152 2009a T1 template and its GM/WM maps read with the bundled
 NIfTI reader, the GM/WM label volume, and the T1 (with the labels) imported like a user would."""
-import sys
 from pathlib import Path
 
 import bpy
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT / "tools") not in sys.path:
-    sys.path.insert(0, str(ROOT / "tools"))
-
-import mni  # noqa: E402
+import mni
 
 DIMS = [197, 233, 189]  # x, y, z
 # NIfTI RAS (index + (-98, -134, -72), 1 mm) as LPS: x and y negated.

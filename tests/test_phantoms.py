@@ -1,16 +1,10 @@
 """samples/phantoms.py: shapes, determinism, value ranges, label anatomy, documented markers, NIfTI output."""
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
-
-from samples import generate, phantoms  # noqa: E402
+from samples import generate, phantoms
 
 
 @pytest.fixture(scope="module")

@@ -1,9 +1,8 @@
 """docs/scripting.md's examples run as written: every ```python block after a `<!-- run -->` line, in order, in
-one session (a fresh file), with MNI_T1 (tools/mni.py) and OUT given. Then what they claim is checked: a
+one session (a fresh file), with MNI_T1 (tests/mni.py) and OUT given. Then what they claim is checked: a
 four-frame turntable of the MNI brain with a cut and the finish, frames that differ; the pick's voxel and the
 cut's classes in their stated orders; the keyframed in-between frame = the numpy reference of that frame."""
 import re
-import sys
 from pathlib import Path
 
 import bpy
@@ -12,8 +11,7 @@ import numpy as np
 from helpers import desc_from_scene, srgb
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tools"))
-import mni  # noqa: E402
+import mni
 
 DOC = ROOT / "docs" / "scripting.md"
 

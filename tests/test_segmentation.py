@@ -326,10 +326,10 @@ def test_overlaps_in_every_label_reader_gpu(fab, files, tmp_out):
         compare_covered(fab, rgba, desc, min_cover=0.1, mean=4e-3, mx=0.08, label=order)
         fr = R.reference.render_frame(desc)
         want = R.maps.passes_from_map(fr.extra["normal"])["Structure"]
-        got = R.engine.last_result["Structure"]
+        got = fab.api.last_render()["Structure"]
         assert np.mean(got != want) < 0.02, order
         pics.append((rgba, got))
-        names = R.engine.last_result["structure_names"][obj.name]
+        names = fab.api.last_render()["structure_names"][obj.name]
         assert names[g] == "Grey matter" and names[w] == "White matter"
     # the skull overlaps grey's rim: skull (the smaller) on top at import, grey once moved on top
     sk = labs["Skull base"].label_id

@@ -218,16 +218,16 @@ def test_reference_classify_exact(fab):
     """LUT (0,0,0,0) -> (1,0,0,0.5) -> (1,1,1,1), mapping 2 v - 0.5, opacity x 1.5: v = 0.5 is the middle entry
     (alpha 0.75), v = 0.625 a quarter past it (alpha 1.125 -> 1), v = 0 clamps to the first; the label colour
     (0, 0, 1) with weight 0.5 on label 1 mixes half of it in."""
-    rc = fab.addon.render.reference_core
+    sp = fab.addon.render.sampling
     lut = np.array([[0.0, 0, 0, 0], [1, 0, 0, 0.5], [1, 1, 1, 1]])
     it = _item(fab, (1, 1, 2), lut=lut, opacity_scale=1.5, labels=np.array([[[0, 1]]], np.uint16),
                label_style={"color": {1: (0.0, 0.0, 1.0, 0.5)}})
     v = np.array([0.0, 0.5, 0.625, 0.5])
-    c = rc.classify(it, v, (2.0, -0.5))
+    c = sp.classify(it, v, (2.0, -0.5))
     _close(c, [[0, 0, 0, 0], [1, 0, 0, 0.75], [1, 0.5, 0.5, 1], [1, 0, 0, 0.75]])
-    c = rc.classify(it, v, (2.0, -0.5), labels=np.array([0, 0, 1, 1]))
+    c = sp.classify(it, v, (2.0, -0.5), labels=np.array([0, 0, 1, 1]))
     _close(c, [[0, 0, 0, 0], [1, 0, 0, 0.75], [0.5, 0.25, 0.75, 1], [0.5, 0, 0.5, 0.75]])
-    assert rc.tf_of(_item(fab, array=np.array([[[0.0, 100.0]]], np.float32), window=(20.0, 70.0))) == \
+    assert sp.tf_of(_item(fab, array=np.array([[[0.0, 100.0]]], np.float32), window=(20.0, 70.0))) == \
         pytest.approx((2.0, -0.4))
 
 

@@ -5,7 +5,7 @@ import math
 import bpy
 import numpy as np
 
-from helpers import add_camera, add_volume, fab_engine, set_ramp, setup_render
+from helpers import add_camera, add_volume, installed, set_ramp, setup_render
 
 
 def _stereo(cam, iod=0.3, conv=6.0):
@@ -19,11 +19,9 @@ def _stereo(cam, iod=0.3, conv=6.0):
 
 
 def _render_eyes():
-    eng = fab_engine()
-    eng.last_views.clear()
     r = bpy.ops.render.render()
     assert r == {"FINISHED"}
-    return eng.last_views
+    return {k: v["Combined"] for k, v in installed().api.last_render()["views"].items()}
 
 
 def _centroid(a):
@@ -74,13 +72,14 @@ def test_demip_depth_order_same_in_both_eyes(fab, tmp_out):
     setup_render(64, 64)
     views = _render_eyes()
     for eye, img in views.items():
-        d = fab_engine().last_views_depth[eye]
+        d = installed().api.last_render()["views"][eye]["Depth"]
         hit = d < 1e9
         assert hit.any()
         # the front bar (higher k, nearer the camera) shows a smaller depth than the back bar in both eyes
         dv = np.unique(np.round(d[hit], 3))
         assert len(dv) >= 2, eye
-    dl, dr = fab_engine().last_views_depth["left"], fab_engine().last_views_depth["right"]
+    views = installed().api.last_render()["views"]
+    dl, dr = views["left"]["Depth"], views["right"]["Depth"]
     near_l, near_r = np.min(dl[dl < 1e9]), np.min(dr[dr < 1e9])
     far_l, far_r = np.max(dl[dl < 1e9]), np.max(dr[dr < 1e9])
     assert abs(near_l - near_r) < 0.05 and abs(far_l - far_r) < 0.05 and near_l < far_l

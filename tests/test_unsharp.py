@@ -434,9 +434,6 @@ def test_working_colour_space(fab, tmp_out, space):
 def test_mni_t1(fab, tmp_out, tmp_path):
     """The real MRI: the MNI ICBM152 T1 template (197 x 233 x 189, 1 mm) imported like a user would, the MRI T1
     preset over its 0..255 range, lightening 3 + darkening 2: GPU = reference, and the sulci get darker."""
-    import sys
-    from pathlib import Path
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
     import mni
     obj, _ = fab.addon.importer.import_volume(bpy.context, mni.mni_paths()["t1"], modality="MR",
                                               preset="MRI_T1_HEAD", name="mni", directory=str(tmp_path))

@@ -85,7 +85,7 @@ def strip(paths, out, height=256):
 
 def main():
     fab = install()
-    import mni  # tools/mni.py: fetches the template into out/data/mni/ on a fresh machine
+    import mni  # tests/mni.py: fetches the template into out/data/mni/ on a fresh machine
     from samples import generate
     sample_dir = os.path.join(OUT, "samples")
     t0 = time.perf_counter()
@@ -122,7 +122,7 @@ def main():
             print("warning:", w)
         obj.location.x = i * 4.0
         objs[name] = obj
-        print(f"imported {name}: {tuple(obj.data['fabrica_dims'])}, timings {imp.timings}")
+        print(f"imported {name}: {tuple(obj.data['fabrica_dims'])}, seconds {obj.data['fabrica_import_seconds'].to_dict()}")
     os.makedirs(GALLERY, exist_ok=True)
     times = {}
 

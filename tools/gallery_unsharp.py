@@ -1,5 +1,5 @@
 """Gallery strips for volumetric unsharp masking (thesis ch. 4): Phong | lightening | darkening | both | harmonized,
-on the MNI ICBM152 2009a T1 template (tools/mni.py; the MRI_T1_HEAD preset's stops over the template's 0-255 range,
+on the MNI ICBM152 2009a T1 template (tests/mni.py; the MRI_T1_HEAD preset's stops over the template's 0-255 range,
 colours at 70 %: the cortex and its gyri in mid-tones) and on the CT torso phantom (samples/phantoms.torso).
 
     FABRICA_ZIP=dist/fabrica-0.1.0-linux_x64.zip .venv/bin/python tools/gallery_unsharp.py [--res 512] [--torso 256]
@@ -86,13 +86,6 @@ def shoot(obj, name, res):
     return paths
 
 
-def fresh():
-    """An empty file and no cached derived data (harness.fresh calls a gpu_raycast.clear that does not exist)."""
-    import bpy
-    bpy.ops.wm.read_homefile(use_empty=True)
-    FAB.addon.render.derived.clear()
-
-
 def scene_settings(res):
     import bpy
     H.setup_render(res, res, spv=2.0, jitter=True, world=(0.02, 0.022, 0.028))
@@ -113,7 +106,7 @@ def main():
     if "mni" in only:
         import bpy
         import mni
-        fresh()
+        H.fresh()
         t1 = mni.mni_paths()["t1"]
         obj, _w = FAB.addon.importer.import_volume(bpy.context, t1, modality="MR", preset="MRI_T1_HEAD",
                                                    name="MNI T1", directory=str(work))
@@ -128,7 +121,7 @@ def main():
     if "torso" in only:
         import bpy
         from samples import phantoms
-        fresh()
+        H.fresh()
         hu, _lab, aff, _ = phantoms.torso(a.torso)
         obj = H.add_volume(hu, aff, work, name="torso", preset="CT_BONE", scale=0.01, modality="CT")
         H.helpers.set_ramp(obj, TORSO_RAMP, TORSO_WINDOW)

@@ -5,7 +5,7 @@
 1. The CT torso phantom cut by an oblique plane; the ribs, the aorta and the heart pulled out of the section;
    then the same with the cut-away part drawn pale; and a wedge of two planes with the ribs pulled out of both,
    the overlap of the two extrusions in green (Fig. 7.5 c).
-2. The MNI ICBM152 2009a T1 brain (tools/mni.py) cut through the middle, with its white matter (label 2 of
+2. The MNI ICBM152 2009a T1 brain (tests/mni.py) cut through the middle, with its white matter (label 2 of
    mni_labels()) pulled 14 mm out of the section.
 3. The raw torso (no labels at all): the aorta grown on demand from a voxel picked on the cut (region growing
    within the density range the transfer function gives that voxel), shown in its own colour, pulled out.
@@ -59,13 +59,6 @@ def strip(name, images):
     print("wrote", GALLERY / f"{name}.png", flush=True)
 
 
-def fresh():
-    import bpy
-    bpy.ops.wm.read_homefile(use_empty=True)
-    FAB.addon.render.derived.clear()
-    FAB.addon.label_edits.clear()
-
-
 def torso(n, size, d, labels=True):
     obj, c, hu, lab, _aff = H.torso_scene(n, d, CT_RAMP, CT_WINDOW, (0.45, -1.0, 0.35), 1.9, 0.3, size, 2.0,
                                           labels=labels)
@@ -75,7 +68,7 @@ def torso(n, size, d, labels=True):
 def ct_torso(n, size, d):
     import bpy
     api = FAB.api
-    fresh()
+    H.fresh()
     obj, c, hu, lab = torso(n, size, d)
     full = shot("xsection_torso_full")
     plane(obj, "Coronal Cut", tuple(c), (-0.35, -1.0, 0.1))
@@ -105,7 +98,7 @@ def mni_brain(size, d):
     import nibabel as nib
     import mni
     api = FAB.api
-    fresh()
+    H.fresh()
     lab, aff = mni.mni_labels()
     lp = Path(d) / "mni_labels.nii.gz"
     nib.save(nib.Nifti1Image(lab, aff), str(lp))
@@ -130,7 +123,7 @@ def mni_brain(size, d):
 def raw_growth(n, size, d):
     import bpy
     api, X = FAB.api, FAB.addon.xsection
-    fresh()
+    H.fresh()
     obj, c, hu, truth = torso(n, size, d, labels=False)
     plane(obj, "Coronal Cut", tuple(c), (-0.35, -1.0, 0.1))
     cut = shot("xsection_raw_cut")

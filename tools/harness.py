@@ -129,9 +129,12 @@ def repeat(fn, reps=5, warmup=1):
 
 # ------------------------------------------------------------------------------------------- scenes
 def fresh():
+    """The one fresh start of tools/ (the tests' autouse fixture does the same per test): an empty file, no cached
+    textures, derived data or label edits left from the last scene."""
     bpy.ops.wm.read_homefile(use_empty=True)
     FAB.addon.render.gpu_util.clear()
     FAB.addon.render.derived.clear()
+    FAB.addon.label_edits.clear()
 
 
 def add_volume(array, affine, directory, name="vol", preset="CT_SKIN_BONE", scale=0.01, labels=None,
@@ -187,14 +190,13 @@ def frame_camera(obj, shape, direction=(0.45, -1.0, 0.35), fill=0.95, lens=50.0)
 def render():
     """F12 through the real engine (no file written). Returns (seconds of bpy.ops.render.render(), engine's own
     seconds, rgba (H, W, 4) linear premultiplied, bottom row first)."""
-    eng = FAB.addon.render.engine
-    eng.last_result.clear()
     t0 = time.perf_counter()
     r = bpy.ops.render.render()
     t = time.perf_counter() - t0
-    if r != {"FINISHED"} or eng.last_result.get("Combined") is None:
+    last = FAB.api.last_render()
+    if r != {"FINISHED"} or last.get("Combined") is None:
         raise RuntimeError(f"render failed: {r} (see the console for the engine's report)")
-    return t, float(eng.last_stats.get("seconds", float("nan"))), np.array(eng.last_result["Combined"])
+    return t, float(last.get("seconds", float("nan"))), np.array(last["Combined"])
 
 
 def render_times(reps=5, warmup=1):

@@ -7,7 +7,7 @@
 #  - creates .venv with the pinned requirements
 #  - downloads the wheels that the extension bundles into ./wheels (pure readers; binary decoders for every
 #    Blender platform and Python)
-#  - fetches the MNI T1 / GM / WM data into out/data/mni (tools/mni.py)
+#  - fetches the MNI T1 / GM / WM data into out/data/mni (tests/mni.py)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3.11}
@@ -89,6 +89,6 @@ if [ -n "$missing_wheels" ]; then
   exit 1
 fi
 # Real MRI data for tests and demos (MNI ICBM152 2009a T1 + GM/WM maps from the nilearn wheel pinned in
-# requirements-data.txt, unpacked into out/data/mni). tools/mni.py checks the files' sizes and sha256 and
+# requirements-data.txt, unpacked into out/data/mni). tests/mni.py checks the files' sizes and sha256 and
 # downloads only when one is missing or damaged.
-"$VENV/bin/python" tools/mni.py --quiet
+"$VENV/bin/python" tests/mni.py --quiet

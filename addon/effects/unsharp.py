@@ -248,7 +248,7 @@ def reference_box_mean(item, k, p):
 
 def _classify(item, v, labels):
     """TF RGBA of normalised densities v as the ray caster classifies them (+ the label colour mix)."""
-    from ..render.reference_core import classify, tf_of
+    from ..render.sampling import classify, tf_of
     tf = tf_of(item)
     return classify(item, v, tf, labels), tf[0]
 

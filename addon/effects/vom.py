@@ -410,7 +410,7 @@ def _label_after_termination(state, rays):
     from ..render import sampling as R
     from ..render.desc import quantize_unorm16, tf_mapping
     from ..render.labels import nearest_label
-    from ..render.reference_core import classify
+    from ..render.sampling import classify
     item = state["item"]
     vmin, vmax = float(item.array.min()), float(item.array.max())
     vol = quantize_unorm16(item.array, vmin, vmax).astype(np.float64) / 65535.0

@@ -12,7 +12,8 @@ from ..errors import FabricaError
 from . import derived, frame, maps, snapshot
 from .desc import View
 
-last_stats = {}
+#: The last final render (api.last_render() hands out a copy): its passes as arrays, per view, and its time.
+_last = {}
 viewport_stats = {"updates": 0, "ignored_updates": 0, "frames": 0, "reports": 0}  # tests and the bench read it
 
 
@@ -44,9 +45,14 @@ def viewport_change_matters(updates) -> bool:
         elif id_type in ("Volume", "Material", "World") or id_type.endswith("NodeTree"):
             return True
     return False
-last_result = {}  # the arrays of the last final render's passes (bottom row first), for scripts and tests
-last_views = {}   # view name -> Combined of the last render, per multiview eye
-last_views_depth = {}
+
+
+def last_render() -> dict:
+    """The last F12 / batch render (docs/scripting.md, ``api.last_render``), a new dict: {} before the first."""
+    out = dict(_last)
+    if "views" in out:
+        out["views"] = {k: dict(v) for k, v in out["views"].items()}
+    return out
 
 
 class FabricaRenderEngine(bpy.types.RenderEngine):
@@ -93,6 +99,8 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
         if multiview and scene.render.views_format == "STEREO_3D":
             names = [n for n in ("left", "right") if n in names] or names
         desc = None
+        _last.clear()
+        _last["views"] = {}
         for name in names:
             if name:
                 self.active_view_set(name)
@@ -117,19 +125,18 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
                 if pname in layer.passes:
                     layer.passes[pname].rect.foreach_set(np.ascontiguousarray(arr, dtype=np.float32).ravel())
             for pname, _c, _i, _k in maps.PASSES:
-                last_result.pop(pname, None)
-            last_result.pop("structure_names", None)
-            last_result.update({"Combined": rgba, "Depth": depth if "Depth" in layer.passes else None,
-                                "view": name, **(passes or {})})
-            last_views[name] = rgba
-            last_views_depth[name] = depth
+                _last.pop(pname, None)
+            _last.pop("structure_names", None)
+            _last.update({"Combined": rgba, "Depth": depth if "Depth" in layer.passes else None,
+                          "view": name, **(passes or {})})
+            _last["views"][name] = {"Combined": rgba, "Depth": depth}
             self.end_result(result)
             if passes is not None:  # the structures' names beside the Structure pass (file metadata: the EXR header)
-                last_result["structure_names"] = maps.stamp_structures(self.get_result(), depsgraph)
+                _last["structure_names"] = maps.stamp_structures(self.get_result(), depsgraph)
         if derived.stats_total() != builds_before:  # something was built: hand its temporaries' pages back
             from .. import memory
             memory.trim()
-        last_stats.update(seconds=time.perf_counter() - t0, width=W, height=H, views=len(names))
+        _last.update(seconds=time.perf_counter() - t0, width=W, height=H)
 
     def _report_warnings(self, desc):
         """Report the effects' warnings (e.g. a lit-sphere file that could not be read: the render fell back)

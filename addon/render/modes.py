@@ -183,8 +183,8 @@ def reference_item(item, view, settings, spv=None, extras=None):
     """Numpy float64 reference for item.mode; returns (premultiplied RGBA (H, W, 4), depth (H, W)). The
     interval and visibility chains and the label visibility apply like in DVR (reference.make_rays/visible)."""
     from .. import effects
-    from .reference_core import classify as ref_classify
     from .reference_core import make_rays, sample_labels, visible
+    from .sampling import classify as ref_classify
     from .sampling import lut_lookup, opacity_correct, ray_steps, trilinear
     mode = item.mode
     if mode not in MODES:

@@ -21,11 +21,11 @@ import numpy as np
 from .. import effects
 from . import maps, modes
 from .desc import BACKGROUND_DEPTH, use_gradient_texture
-from .reference_core import (RefRays, RefSample, classify, label_table, make_rays, normal_at,  # noqa: F401
-                             ray_geometry, sample_labels, tf_of, visible)
+from .reference_core import (RefRays, RefSample, label_table, make_rays, normal_at, ray_geometry,  # noqa: F401
+                             sample_labels, visible)
 from .shared import quantize_unorm16, tf_mapping
-from .sampling import (box_intersect, gradient_volume, lut_lookup, opacity_correct, ray_steps,  # noqa: F401
-                       segment_fraction, trilinear)
+from .sampling import (box_intersect, classify, gradient_volume, lut_lookup, opacity_correct, ray_steps,  # noqa: F401
+                       segment_fraction, tf_of, trilinear)
 
 
 def _selection_init(shape):

@@ -12,8 +12,8 @@ from .. import effects
 from . import labels as labels_mod
 from . import normals
 from .desc import pixel_ndc
-from .sampling import box_intersect, lut_lookup, trilinear
-from .shared import index_to_mm, opacity_reference_mm, tf_mapping
+from .sampling import box_intersect, trilinear
+from .shared import index_to_mm, opacity_reference_mm
 
 
 @dataclass
@@ -95,26 +95,6 @@ def make_rays(item, view, step):
         if hasattr(eff, "reference_interval"):
             r.t0, r.t1 = eff.reference_interval(item, st, r, r.t0, r.t1)
     return r
-
-
-def tf_of(item):
-    """(tf_scale, tf_offset): LUT position = normalised density * scale + offset (shared.tf_mapping of the item's
-    window over its value range)."""
-    return tf_mapping(float(item.array.min()), float(item.array.max()), item.window)
-
-
-def classify(item, v, tf, labels=None, table=None):
-    """The TF at normalised densities v (any shape): the LUT's RGBA (linear between entries) at v * tf[0] + tf[1],
-    opacity x the item's opacity scale clamped to [0, 1]; given the samples' labels (DVR), the label colours are
-    mixed in, rgb = mix(tf, colour, weight), from ``table`` (the item's label table; None: its core rows). The
-    one classification of the reference: DVR, the modes and the effects' numpy hooks call it."""
-    c = lut_lookup(np.asarray(item.lut, np.float64), np.asarray(v, np.float64) * tf[0] + tf[1])
-    c[..., 3] = np.clip(c[..., 3] * item.opacity_scale, 0.0, 1.0)
-    if labels is not None and labels_mod.uses_color(item):
-        T = table if table is not None else labels_mod.table(item, [])
-        lc = labels_mod.reference_table_lookup(T, labels, labels_mod.ROW_COLOR)
-        c[..., :3] = c[..., :3] * (1.0 - lc[..., 3:4]) + lc[..., :3] * lc[..., 3:4]
-    return c
 
 
 def sample_labels(item, p):

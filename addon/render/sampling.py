@@ -1,6 +1,8 @@
 """The numpy reference's sampling primitives (float64): trilinear interpolation with clamp-to-edge, central
-differences, LUT lookup, opacity correction, the ray/box slab test and the per-ray sample count. Pure numpy, no
-other Fabrica module: the reference and the effects' numpy hooks build on it.
+differences, LUT lookup, the classification (``classify``: the one TF of the reference), opacity correction, the
+ray/box slab test and the per-ray sample count. Pure numpy; ``classify`` reads the label table (render/labels.py)
+and the TF mapping (render/shared.py), neither of which imports the effects: the reference and the effects' numpy
+hooks build on it.
 """
 from __future__ import annotations
 
@@ -45,6 +47,28 @@ def lut_lookup(lut, x):
     u = np.clip(x, 0.0, 1.0) * (n - 1)
     grid = np.arange(n, dtype=np.float64)
     return np.stack([np.interp(u, grid, lut[:, c]) for c in range(4)], axis=-1)
+
+
+def tf_of(item):
+    """(tf_scale, tf_offset): LUT position = normalised density * scale + offset (shared.tf_mapping of the item's
+    window over its value range)."""
+    from .shared import tf_mapping
+    return tf_mapping(float(item.array.min()), float(item.array.max()), item.window)
+
+
+def classify(item, v, tf, labels=None, table=None):
+    """The TF at normalised densities v (any shape): the LUT's RGBA (linear between entries) at v * tf[0] + tf[1],
+    opacity x the item's opacity scale clamped to [0, 1]; given the samples' labels (DVR), the label colours are
+    mixed in, rgb = mix(tf, colour, weight), from ``table`` (the item's label table; None: its core rows). The
+    one classification of the reference: DVR, the modes and the effects' numpy hooks call it."""
+    from . import labels as L
+    c = lut_lookup(np.asarray(item.lut, np.float64), np.asarray(v, np.float64) * tf[0] + tf[1])
+    c[..., 3] = np.clip(c[..., 3] * item.opacity_scale, 0.0, 1.0)
+    if labels is not None and L.uses_color(item):
+        T = table if table is not None else L.table(item, [])
+        lc = L.reference_table_lookup(T, labels, L.ROW_COLOR)
+        c[..., :3] = c[..., :3] * (1.0 - lc[..., 3:4]) + lc[..., :3] * lc[..., 3:4]
+    return c
 
 
 def opacity_correct(a, e):

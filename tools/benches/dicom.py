@@ -57,7 +57,7 @@ def run(res, meta, quick):
             obj, _ = FAB.addon.importer.import_volume(bpy.context, str(folders[label]), fmt="dicom",
                                                       directory=str(work), name=f"bench_{label}")
             dt = time.perf_counter() - t0
-            reads.setdefault(label, []).append(dict(FAB.addon.importer.timings))
+            reads.setdefault(label, []).append(obj.data["fabrica_import_seconds"].to_dict())
             return dt
         return fn
 

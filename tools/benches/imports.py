@@ -79,7 +79,7 @@ def import_once(path, directory):
     import bpy
     obj, _ = FAB.addon.importer.import_volume(bpy.context, str(path), fmt="nifti", directory=str(directory),
                                               name="bench")
-    t = dict(FAB.addon.importer.timings)
+    t = obj.data["fabrica_import_seconds"].to_dict()
     vdb = FAB.addon.readback.vdb_path(obj.data)
     size = os.path.getsize(vdb) / 2 ** 20
     H.fresh()

@@ -98,7 +98,7 @@ def child(kind, path, reps):
         out["import_plus_first_s"] = t_imp + first
         out["peak_rss_mib"] = H.peak_rss_mib()
         out["warm_f12_s"] = [H.render()[0] for _ in range(reps)]
-        out["import_timings"] = dict(FAB.addon.importer.timings)
+        out["import_timings"] = obj.data["fabrica_import_seconds"].to_dict()
         del t1
     elif kind == "tf":
         obj, _ = FAB.addon.importer.import_volume(bpy.context, path, fmt="nifti", directory=work, name="ct",

@@ -138,15 +138,13 @@ def tex_kinds():
 
 
 def render_ok():
-    eng = FAB.addon.render.engine
-    eng.last_result.clear()
     t0 = time.perf_counter()
     try:
         r = bpy.ops.render.render()
     except RuntimeError as e:
         log("F12 failed:", e)
         return False, time.perf_counter() - t0
-    c = eng.last_result.get("Combined")
+    c = FAB.api.last_render().get("Combined")
     return (r == {"FINISHED"} and c is not None and np.isfinite(c).all()), time.perf_counter() - t0
 
 

@@ -49,13 +49,6 @@ def log(*a):
     print("[bench unsharp]", *a, flush=True)
 
 
-def fresh():
-    """An empty file and no cached derived data."""
-    import bpy
-    bpy.ops.wm.read_homefile(use_empty=True)
-    FAB.addon.render.derived.clear()
-
-
 def apply(obj, cfg):
     import bpy
     u = obj.data.fabrica.unsharp
@@ -83,7 +76,7 @@ def bench_overhead(res, meta, quick):
     rounds = 3 if quick else 9
     hu, _lab, aff, _ = phantoms.torso(n)
     work = Path(tempfile.mkdtemp(prefix="fabrica-bench-unsharp-"))
-    fresh()
+    H.fresh()
     obj = H.add_volume(hu, aff, work, name="torso", preset="CT_SKIN_BONE", scale=0.01, modality="CT")
     H.frame_camera(obj, hu.shape, fill=1.25)
     H.setup_render(size, size, spv=2.0, jitter=False)
@@ -131,7 +124,7 @@ def bench_overhead(res, meta, quick):
         f"; 1 level {res['unsharp_1level_overhead']:+.3f}, 2 levels {res['unsharp_2level_overhead']:+.3f} "
         f"(noise {noise:.3f}); core {res['unsharp_1level_overhead_core']:+.3f} / "
         f"{res['unsharp_2level_overhead_core']:+.3f} (noise {res['unsharp_1level_overhead_core_noise']:.3f})")
-    fresh()
+    H.fresh()
     shutil.rmtree(work, ignore_errors=True)
 
 
@@ -172,7 +165,7 @@ def bench_build(res, meta, quick):
     imports, builds, per_level = [], [], {}
     ks = U.levels_used(U.DEFAULTS)
     for r in range(reps):
-        fresh()
+        H.fresh()
         t0 = time.perf_counter()
         obj, _ = FAB.addon.importer.import_volume(bpy.context, str(path), fmt="nifti", directory=str(work),
                                                   name="ct", modality="CT")
@@ -203,12 +196,12 @@ def bench_build(res, meta, quick):
     meta["hierarchy_build"] = {"volume": f"{n}^3 int16 CT (Shepp-Logan 256^3 upsampled + 8 HU noise), NIfTI",
                                "levels": ks, "reps": reps, "import_s": imports, "build_s": builds,
                                "per_level_s": {str(k): v for k, v in per_level.items()},
-                               "import_timings_last": dict(FAB.addon.importer.timings),
+                               "import_timings_last": obj.data["fabrica_import_seconds"].to_dict(),
                                "levels_23_bytes": lv_bytes, "volume_int16_bytes": vol_bytes}
     log(f"{n}^3: import {med(imports):.2f} s, levels {ks} {med(builds):.3f} s "
         f"({', '.join(f'{k}: {med(v):.3f}' for k, v in per_level.items())}), ratio {med(builds) / med(imports):.3f}; "
         f"levels 2+3 {sum(lv_bytes.values()) / 2 ** 20:.1f} MiB = {res['hierarchy_23_memory_fraction']:.4f} of int16")
-    fresh()
+    H.fresh()
     shutil.rmtree(work, ignore_errors=True)
 
 

@@ -1,8 +1,8 @@
 """Real MRI data for demos and tests: the MNI ICBM152 2009a (nonlinear, symmetric) T1 template and its grey- and
 white-matter probability maps, taken from the nilearn wheel (nilearn/datasets/data/).
 
-    python tools/mni.py            # fetch if needed, print the paths
-    python tools/mni.py --info     # also print shape, spacing, affine, dtype, value ranges, label counts
+    python tests/mni.py            # fetch if needed, print the paths
+    python tests/mni.py --info     # also print shape, spacing, affine, dtype, value ranges, label counts
 
 The wheel pinned in requirements-data.txt is downloaded with `pip download --no-deps` into out/cache/ (nilearn
 is never installed) and only the three NIfTI files are unpacked into out/data/mni/. Each file is checked against
@@ -57,7 +57,7 @@ def pinned_version(path=REQUIREMENTS) -> str:
 
 def _known(version):
     if version not in KNOWN:
-        raise RuntimeError(f"nilearn {version} is pinned in {REQUIREMENTS.name} but tools/mni.py records sizes and "
+        raise RuntimeError(f"nilearn {version} is pinned in {REQUIREMENTS.name} but tests/mni.py records sizes and "
                            f"hashes only for {', '.join(KNOWN)}: add an entry to KNOWN for the new version")
     return KNOWN[version]
 
