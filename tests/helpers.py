@@ -299,11 +299,11 @@ def two_blobs(n=32):
     return arr.astype(np.float32)
 
 
-def batch_render(blend, out, commands, script):
+def batch_render(blend, out, commands, script, args=()):
     """Render the saved file ``blend`` in a separate headless Blender process (the `blender -b file.blend` path):
     the script ``script`` (a path, written here) enables the installed extension, opens the file, sets the
-    render output path to ``out`` and runs ``commands`` (Python source, ``scene`` bound). Returns the finished
-    process (its output captured as text)."""
+    render output path to ``out`` and runs ``commands`` (Python source, ``scene`` bound; ``args`` follow as
+    sys.argv[3:]). Returns the finished process (its output captured as text)."""
     import subprocess
     import sys
     import textwrap
@@ -315,8 +315,8 @@ def batch_render(blend, out, commands, script):
         scene.render.filepath = sys.argv[2]
     """)
     script.write_text(head + textwrap.dedent(commands))
-    return subprocess.run([sys.executable, str(script), str(blend), str(out)], env=dict(os.environ),
-                          capture_output=True, text=True, timeout=300)
+    return subprocess.run([sys.executable, str(script), str(blend), str(out), *map(str, args)],
+                          env=dict(os.environ), capture_output=True, text=True, timeout=300)
 
 
 GEN_PYTHON = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), ".venv-gen", "bin", "python")

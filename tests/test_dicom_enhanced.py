@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from helpers import bad_input, run_gen
+from test_readers import Err, R  # noqa: F401  (fixtures: the readers, their error class)
 
 GEN = os.path.join(os.path.dirname(os.path.abspath(__file__)), "gen", "dicom_enhanced.py")
 _CORPUS = {}
@@ -31,16 +32,6 @@ def corpus(tmp_path_factory):
 @pytest.fixture(scope="session")
 def C(tmp_path_factory):
     return corpus(tmp_path_factory)
-
-
-@pytest.fixture
-def R(fab):
-    return fab.addon.readers
-
-
-@pytest.fixture
-def Err(fab):
-    return fab.addon.errors.FabricaError
 
 
 def on_grid(arr, aff, ref_aff, ref_shape):

@@ -11,22 +11,7 @@ import numpy as np
 import pytest
 
 from helpers import bad_input
-from test_dicom_enhanced import corpus, same_volume
-
-
-@pytest.fixture(scope="session")
-def C(tmp_path_factory):
-    return corpus(tmp_path_factory)
-
-
-@pytest.fixture
-def R(fab):
-    return fab.addon.readers
-
-
-@pytest.fixture
-def Err(fab):
-    return fab.addon.errors.FabricaError
+from test_dicom_enhanced import C, Err, R, same_volume  # noqa: F401  (C, Err, R: fixtures)
 
 
 def _check_disc_imports(R, disc, C):

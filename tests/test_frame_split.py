@@ -40,16 +40,7 @@ def _read(path):
 
 def _worker(blend, out, first, last, script):
     """One farm worker: batch_render with the frame range as extra arguments."""
-    head = textwrap.dedent("""
-        import sys, bpy
-        bpy.ops.preferences.addon_enable(module="bl_ext.user_default.fabrica")
-        bpy.ops.wm.open_mainfile(filepath=sys.argv[1])
-        scene = bpy.context.scene
-        scene.render.filepath = sys.argv[2]
-    """)
-    script.write_text(head + textwrap.dedent(WORKER))
-    return subprocess.run([sys.executable, str(script), str(blend), str(out), str(first), str(last)],
-                          env=dict(os.environ), capture_output=True, text=True, timeout=300)
+    return batch_render(blend, out, WORKER, script, args=(first, last))
 
 
 def test_three_workers_give_the_frames_of_one(fab, tmp_out):

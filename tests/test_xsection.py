@@ -412,17 +412,23 @@ def test_growth_stops_at_the_distance(fab, tmp_out):
     assert g[12:18, 6:10, 14:19].all() and g[17, 6:10, 9:14].all() and g[11:19, 6:10, 5:9].all()
 
 
+def _refused(fab, obj, match, distance, seed):
+    """A new structure grown by ``distance`` from ``seed`` on plane 1 is refused (the message matches): nothing
+    changed, no edit file beside the .vdb."""
+    fab.addon.label_edits.clear()
+    before = X(fab).snapshot_state(obj)
+    with pytest.raises(fab.addon.errors.FabricaError, match=match):
+        X(fab).extrude(obj, 0, 1, distance, seed=seed)
+    _unchanged(fab, obj, before)
+    assert _edit_files(fab, obj) == []
+
+
 def test_zero_growth_writes_nothing(fab, tmp_out):
     """Issue 20: growing a new structure by 0 mm is refused with a message saying so (it wrote 152 voxels and a
     structure that draws nothing), nothing changed and no file beside the .vdb; a grown structure dragged back to
     0 mm keeps its voxels and writes no new step."""
     obj = _bridged_lump(fab, tmp_out)
-    fab.addon.label_edits.clear()
-    before = X(fab).snapshot_state(obj)
-    with pytest.raises(fab.addon.errors.FabricaError, match="0 mm"):
-        X(fab).extrude(obj, 0, 1, 0.0, seed=(6.0, 7.0, 12.0))
-    _unchanged(fab, obj, before)
-    assert _edit_files(fab, obj) == []
+    _refused(fab, obj, "0 mm", 0.0, (6.0, 7.0, 12.0))
     it, _ = X(fab).item_and_plain(obj)
     assert it.labels is None or not it.labels.any()
     sid = X(fab).extrude(obj, 0, 1, 3.0, seed=(6.0, 7.0, 12.0))
@@ -452,12 +458,7 @@ def test_refused_growth_leaves_no_file(fab, tmp_out):
     add_camera(tuple(c + np.array([0.4, -2.5, 0.9])), tuple(c))
     setup_render(16, 16)
     cut(obj, c, normal=(0, 0, 1.0))
-    fab.addon.label_edits.clear()
-    before = X(fab).snapshot_state(obj)
-    with pytest.raises(fab.addon.errors.FabricaError, match="cut-away side"):
-        X(fab).extrude(obj, 0, 1, 5.0, seed=(7.0, 7.0, 7.0))
-    _unchanged(fab, obj, before)
-    assert _edit_files(fab, obj) == []
+    _refused(fab, obj, "cut-away side", 5.0, (7.0, 7.0, 7.0))
 
 
 # ------------------------------------------------------------------------------------------ bad cases

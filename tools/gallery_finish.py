@@ -91,24 +91,11 @@ def swatches(table, size):
 
 
 def strip(paths, out, table, height=384):
-    import OpenImageIO as oiio
-    tiles = []
-    for i, p in enumerate(paths):
-        buf = oiio.ImageBuf(str(p))
-        spec = buf.spec()
-        w = int(round(spec.width * height / spec.height))
-        small = np.asarray(oiio.ImageBufAlgo.resize(buf, roi=oiio.ROI(0, w, 0, height, 0, 1, 0, 3))
-                           .get_pixels(oiio.FLOAT))[..., :3].copy()
+    def inset(i, rgb):
         if i == 1:  # panel b: the spheres used, inset at the bottom (thesis Fig. 7.6b)
             sw, _ = swatches(table, height // 8)
-            small[-sw.shape[0] - 6:-6, 6:6 + sw.shape[1]] = sw
-        tiles.append(small)
-        tiles.append(np.ones((height, 4, 3)))
-    img = np.concatenate(tiles[:-1], axis=1).astype(np.float32)
-    o = oiio.ImageOutput.create(str(out))
-    o.open(str(out), oiio.ImageSpec(img.shape[1], img.shape[0], 3, "uint8"))
-    o.write_image(np.ascontiguousarray(img))
-    o.close()
+            rgb[-sw.shape[0] - 6:-6, 6:6 + sw.shape[1]] = sw
+    H.strip(paths, out, height=height, gap=4, decorate=inset)
     log(f"wrote {out}")
 
 

@@ -128,26 +128,9 @@ def main(argv=None):
         paths.append(p)
         log(f"{panel}: {t:.2f} s")
     strip_out = GALLERY / "strip_segmentation_mni.png"
-    _strip(paths, strip_out)
+    H.strip(paths, strip_out, height=384, gap=4)
+    log(f"wrote {strip_out}")
     log(f"done in {time.perf_counter() - t0:.0f} s")
-
-
-def _strip(paths, out, height=384):
-    import OpenImageIO as oiio
-    tiles = []
-    for p in paths:
-        buf = oiio.ImageBuf(str(p))
-        spec = buf.spec()
-        w = int(round(spec.width * height / spec.height))
-        tiles.append(np.asarray(oiio.ImageBufAlgo.resize(buf, roi=oiio.ROI(0, w, 0, height, 0, 1, 0, 3))
-                                .get_pixels(oiio.FLOAT))[..., :3].copy())
-        tiles.append(np.ones((height, 4, 3)))
-    img = np.concatenate(tiles[:-1], axis=1).astype(np.float32)
-    o = oiio.ImageOutput.create(str(out))
-    o.open(str(out), oiio.ImageSpec(img.shape[1], img.shape[0], 3, "uint8"))
-    o.write_image(np.ascontiguousarray(img))
-    o.close()
-    log(f"wrote {out}")
 
 
 if __name__ == "__main__":

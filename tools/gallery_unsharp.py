@@ -19,7 +19,6 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import harness as H  # noqa: E402  (installs the extension, imports bpy)
-import numpy as np  # noqa: E402
 
 FAB = H.FAB
 GALLERY = H.ROOT / "docs" / "gallery"
@@ -55,24 +54,6 @@ def apply(obj, cfg):
     bpy.context.view_layer.update()
 
 
-def strip(paths, out, height=256):
-    """The frames side by side (downscaled to ``height``) in one PNG."""
-    import OpenImageIO as oiio
-    tiles = []
-    for p in paths:
-        buf = oiio.ImageBuf(str(p))
-        spec = buf.spec()
-        w = int(round(spec.width * height / spec.height))
-        small = oiio.ImageBufAlgo.resize(buf, roi=oiio.ROI(0, w, 0, height, 0, 1, 0, 3))
-        tiles.append(np.asarray(small.get_pixels(oiio.FLOAT))[..., :3])
-        tiles.append(np.full((height, 2, 3), 1.0, np.float32))  # a thin white gap
-    img = np.concatenate(tiles[:-1], axis=1).astype(np.float32)
-    o = oiio.ImageOutput.create(str(out))
-    o.open(str(out), oiio.ImageSpec(img.shape[1], img.shape[0], 3, "uint8"))
-    o.write_image(np.ascontiguousarray(img))
-    o.close()
-
-
 def shoot(obj, name, res):
     paths = []
     for c, cfg in CONFIGS.items():
@@ -82,7 +63,7 @@ def shoot(obj, name, res):
         H.save_png(rgba, p)
         paths.append(p)
         print(f"[gallery] {name} {c}: {t:.2f} s", flush=True)
-    strip(paths, GALLERY / f"strip_unsharp_{name}.png")
+    H.strip(paths, GALLERY / f"strip_unsharp_{name}.png")
     return paths
 
 

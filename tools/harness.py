@@ -137,6 +137,27 @@ def fresh():
     FAB.addon.label_edits.clear()
 
 
+def strip(paths, out, height=256, gap=2, decorate=None):
+    """The galleries' strips: the images at ``paths`` side by side, each scaled to ``height`` rows, ``gap`` white
+    columns between them, as an 8-bit PNG at ``out``. ``decorate(i, rgb)`` may draw into panel i (an inset)."""
+    import OpenImageIO as oiio
+    tiles = []
+    for i, p in enumerate(paths):
+        buf = oiio.ImageBuf(str(p))
+        spec = buf.spec()
+        w = int(round(spec.width * height / spec.height))
+        small = oiio.ImageBufAlgo.resize(buf, roi=oiio.ROI(0, w, 0, height, 0, 1, 0, 3))
+        rgb = np.asarray(small.get_pixels(oiio.FLOAT))[..., :3].copy()
+        if decorate is not None:
+            decorate(i, rgb)
+        tiles += [rgb, np.ones((height, gap, 3), np.float32)]
+    img = np.concatenate(tiles[:-1], axis=1).astype(np.float32)
+    o = oiio.ImageOutput.create(str(out))
+    o.open(str(out), oiio.ImageSpec(img.shape[1], img.shape[0], 3, "uint8"))
+    o.write_image(np.ascontiguousarray(img))
+    o.close()
+
+
 def add_volume(array, affine, directory, name="vol", preset="CT_SKIN_BONE", scale=0.01, labels=None,
                modality="CT"):
     """Write (nz, ny, nx) ``array`` with ``affine`` (index -> mm) as a VDB and import it like a user would."""

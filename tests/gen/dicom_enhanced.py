@@ -33,8 +33,10 @@ import warnings
 
 import numpy as np
 import pydicom
-from pydicom.dataset import Dataset, FileMetaDataset
-from pydicom.uid import ExplicitVRLittleEndian, generate_uid
+from pydicom.dataset import Dataset
+from pydicom.uid import generate_uid
+
+from dicom_common import new_instance
 
 warnings.filterwarnings("ignore")
 
@@ -71,14 +73,8 @@ def classic(out, modality="CT", frames=1):
     for t in range(frames):
         vol = phantom(nz, ny, nx, t)
         for kk in range(nz):
-            meta = FileMetaDataset()
-            meta.MediaStorageSOPClassUID = sop_class
-            meta.MediaStorageSOPInstanceUID = generate_uid()
-            meta.TransferSyntaxUID = ExplicitVRLittleEndian
-            ds = Dataset()
-            ds.file_meta = meta
+            ds = new_instance(sop_class)
             base(ds, study, modality)
-            ds.SOPClassUID, ds.SOPInstanceUID = sop_class, meta.MediaStorageSOPInstanceUID
             ds.SeriesInstanceUID, ds.SeriesNumber, ds.SeriesDescription = series, 3, f"classic {modality}"
             ds.FrameOfReferenceUID, ds.PositionReferenceIndicator = frame_uid, ""
             ds.InstanceNumber = t * nz + kk + 1
@@ -371,12 +367,7 @@ def pydicom_disc(out, oracle_dir):
 def _nonimage(kind, study):
     """A minimal Grayscale Softcopy Presentation State or Key Object Selection Document."""
     sop = {"PR": "1.2.840.10008.5.1.4.1.1.11.1", "KO": "1.2.840.10008.5.1.4.1.1.88.59"}[kind]
-    meta = FileMetaDataset()
-    meta.MediaStorageSOPClassUID, meta.MediaStorageSOPInstanceUID = sop, generate_uid()
-    meta.TransferSyntaxUID = ExplicitVRLittleEndian
-    ds = Dataset()
-    ds.file_meta = meta
-    ds.SOPClassUID, ds.SOPInstanceUID = sop, meta.MediaStorageSOPInstanceUID
+    ds = new_instance(sop)
     for k in ("PatientID", "PatientName", "StudyInstanceUID", "StudyDate", "StudyTime", "StudyID"):
         setattr(ds, k, getattr(study, k))
     ds.Modality, ds.SeriesInstanceUID, ds.SeriesNumber, ds.InstanceNumber = kind, generate_uid(), 950, 1

@@ -15,12 +15,13 @@ import json
 import sys
 from pathlib import Path
 
-from pydicom.dataset import Dataset, FileMetaDataset
+from pydicom.dataset import Dataset
 from pydicom.sequence import Sequence
-from pydicom.uid import ExplicitVRLittleEndian, generate_uid
+from pydicom.uid import generate_uid
 from pydicom.valuerep import format_number_as_ds
 
 sys.path.insert(0, str(Path(__file__).parent))
+from dicom_common import new_instance  # noqa: E402
 from dicom_seg import write_ct  # noqa: E402
 
 RTSTRUCT = "1.2.840.10008.5.1.4.1.1.481.3"
@@ -45,13 +46,7 @@ def main(folder):
         series = generate_uid()
         sops = [generate_uid() for _ in cts]
 
-    meta = FileMetaDataset()
-    meta.MediaStorageSOPClassUID = spec.get("sop_class", RTSTRUCT)
-    meta.MediaStorageSOPInstanceUID = generate_uid()
-    meta.TransferSyntaxUID = ExplicitVRLittleEndian
-    ds = Dataset()
-    ds.file_meta = meta
-    ds.SOPClassUID, ds.SOPInstanceUID = meta.MediaStorageSOPClassUID, meta.MediaStorageSOPInstanceUID
+    ds = new_instance(spec.get("sop_class", RTSTRUCT))
     ds.PatientName, ds.PatientID = ct0.PatientName, ct0.PatientID
     ds.StudyInstanceUID, ds.SeriesInstanceUID = study, generate_uid()
     ds.Modality, ds.SeriesNumber, ds.InstanceNumber = "RTSTRUCT", 200, 1

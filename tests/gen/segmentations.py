@@ -119,23 +119,20 @@ ras = np.diag([-1.0, -1.0, 1.0, 1.0]) @ AFF
 nib.save(nib.Nifti1Image(lm.transpose(2, 1, 0), ras), os.path.join(out, "lm.nii.gz"))
 TABLE = {1: ("Grey matter", (179, 140, 128)), 2: ("White matter", (242, 237, 217)), 7: ("Corner", (20, 40, 250)),
          9: ("Nothing here", (1, 2, 3))}
-with open(os.path.join(out, "lm.itksnap.txt"), "w") as f:
-    f.write("# ITK-SNAP Label Description File\n#  IDX   -R-  -G-  -B-  -A--  VIS MSH  LABEL\n")
-    f.write('    0     0    0    0        0  0  0    "Clear Label"\n')
-    for v, (n, (R, G, B)) in TABLE.items():
-        f.write(f'  {v:3d}   {R:3d}  {G:3d}  {B:3d}        1  1  1    "{n}"\n')
-with open(os.path.join(out, "lm.fs.txt"), "w") as f:
-    f.write("#No. Label Name:                R   G   B   A\n0   Unknown     0   0   0   0\n")
-    for v, (n, (R, G, B)) in TABLE.items():
-        f.write(f"{v:<4d}{n.replace(' ', '_'):<30s}{R:4d}{G:4d}{B:4d}   0\n")
-with open(os.path.join(out, "lm.ctbl"), "w") as f:
-    f.write("# Color table file lm.ctbl\n# 5 values\n0 Background 0 0 0 0\n")
-    for v, (n, (R, G, B)) in TABLE.items():
-        f.write(f"{v} {n.replace(' ', '_')} {R} {G} {B} 255\n")
-with open(os.path.join(out, "lm.csv"), "w") as f:
-    f.write("id,name,r,g,b\n")
-    for v, (n, (R, G, B)) in TABLE.items():
-        f.write(f"{v},{n},{R},{G},{B}\n")
+# the same table in each text format the readers know: (file, header, one line per label)
+TEXT_TABLES = [
+    ("lm.itksnap.txt", '# ITK-SNAP Label Description File\n#  IDX   -R-  -G-  -B-  -A--  VIS MSH  LABEL\n'
+                       '    0     0    0    0        0  0  0    "Clear Label"\n',
+     lambda v, n, R, G, B: f'  {v:3d}   {R:3d}  {G:3d}  {B:3d}        1  1  1    "{n}"\n'),
+    ("lm.fs.txt", "#No. Label Name:                R   G   B   A\n0   Unknown     0   0   0   0\n",
+     lambda v, n, R, G, B: f"{v:<4d}{n.replace(' ', '_'):<30s}{R:4d}{G:4d}{B:4d}   0\n"),
+    ("lm.ctbl", "# Color table file lm.ctbl\n# 5 values\n0 Background 0 0 0 0\n",
+     lambda v, n, R, G, B: f"{v} {n.replace(' ', '_')} {R} {G} {B} 255\n"),
+    ("lm.csv", "id,name,r,g,b\n", lambda v, n, R, G, B: f"{v},{n},{R},{G},{B}\n"),
+]
+for fname, header, line in TEXT_TABLES:
+    with open(os.path.join(out, fname), "w") as f:
+        f.write(header + "".join(line(v, n, R, G, B) for v, (n, (R, G, B)) in TABLE.items()))
 with open(os.path.join(out, "lm.json"), "w") as f:
     json.dump({str(v): {"name": n, "color": [R / 255, G / 255, B / 255]} for v, (n, (R, G, B)) in TABLE.items()}, f)
 
