@@ -319,6 +319,12 @@ def batch_render(blend, out, commands, script, args=()):
                           env=dict(os.environ), capture_output=True, text=True, timeout=300)
 
 
+# the CT ramp and window of the torso scenes (tests and tools/benches): air clear, skin faint, bone opaque
+CT_RAMP = [(0.0, (0, 0, 0, 0)), (0.44, (0.9, 0.3, 0.25, 0.0)), (0.5, (0.9, 0.35, 0.3, 0.4)),
+           (0.56, (1.0, 0.9, 0.8, 0.7)), (0.7, (1.0, 0.95, 0.85, 1.0)), (1.0, (1, 1, 1, 1.0))]
+CT_WINDOW = (-1000.0, 1500.0)
+
+
 GEN_PYTHON = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), ".venv-gen", "bin", "python")
 
 

@@ -13,10 +13,7 @@ import textwrap
 import bpy
 import numpy as np
 
-from helpers import GEN_PYTHON, add_camera, add_volume, render, save_png, set_ramp, setup_render
-
-CT_RAMP = [(0.0, (0, 0, 0, 0)), (0.44, (0.9, 0.3, 0.25, 0.0)), (0.5, (0.9, 0.35, 0.3, 0.4)),
-           (0.56, (1.0, 0.9, 0.8, 0.7)), (0.7, (1.0, 0.95, 0.85, 1.0)), (1.0, (1, 1, 1, 1.0))]
+from helpers import CT_RAMP, GEN_PYTHON, add_camera, add_volume, render, save_png, set_ramp, setup_render
 
 
 def _write(path, img, fmt):

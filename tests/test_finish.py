@@ -6,12 +6,9 @@ import bpy
 import numpy as np
 import pytest
 
-from helpers import (add_camera, add_volume, batch_render, compare_covered, desc_from_scene, gpu_frame, in_gpu_context,
-                     render, save_png, set_output, set_ramp, setup_render)
+from helpers import (CT_RAMP, CT_WINDOW, add_camera, add_volume, batch_render, compare_covered, desc_from_scene,
+                     gpu_frame, in_gpu_context, render, save_png, set_output, set_ramp, setup_render)
 
-CT_RAMP = [(0.0, (0, 0, 0, 0)), (0.44, (0.9, 0.3, 0.25, 0.0)), (0.5, (0.9, 0.35, 0.3, 0.4)),
-           (0.56, (1.0, 0.9, 0.8, 0.7)), (0.7, (1.0, 0.95, 0.85, 1.0)), (1.0, (1, 1, 1, 1.0))]
-CT_WINDOW = (-1000.0, 1500.0)
 # one sphere per structure: ribs + spine (bone), heart + aorta (vessels), kidneys; the rest the default
 SPHERES = {2: "matcap:pearl", 3: "matcap:pearl", 4: "matcap:resin", 5: "matcap:resin",
            6: "matcap:clay_brown"}
@@ -253,8 +250,9 @@ def test_normal_and_structure_passes_reach_the_compositor(fab, tmp_out):
     sc.view_layers[0].use_pass_normal = True
     bpy.context.view_layer.update()
     render()
-    assert fab.api.last_render()["Normal"].shape == (48, 48, 3) and (fab.api.last_render()["Structure"] >= 0).mean() > 0.25
-    cos = np.sum(fab.api.last_render()["Normal"][has] * want["Normal"][has], -1)
+    last = fab.api.last_render()
+    assert last["Normal"].shape == (48, 48, 3) and (last["Structure"] >= 0).mean() > 0.25
+    cos = np.sum(last["Normal"][has] * want["Normal"][has], -1)
     assert np.percentile(cos, 1) > 0.999
 
 
@@ -543,8 +541,6 @@ def test_4k_frame(fab, tmp_out):
 
 def R_has(fab, m):
     return bool(fab.addon.render.maps.has_normal(m["normal"]).all())
-
-
 
 
 # ------------------------------------------------------------------------------------------------ several volumes

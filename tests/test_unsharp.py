@@ -4,12 +4,9 @@ import numpy as np
 import pytest
 import bpy
 
-from helpers import (add_camera, add_volume, compare_covered, desc_from_scene, gpu_frame, in_gpu_context, render,
-                     save_png, set_ramp, setup_render)
+from helpers import (CT_RAMP, CT_WINDOW, add_camera, add_volume, compare_covered, desc_from_scene, gpu_frame,
+                     in_gpu_context, render, save_png, set_ramp, setup_render)
 
-CT_RAMP = [(0.0, (0, 0, 0, 0)), (0.44, (0.9, 0.3, 0.25, 0.0)), (0.5, (0.9, 0.35, 0.3, 0.4)),
-           (0.56, (1.0, 0.9, 0.8, 0.7)), (0.7, (1.0, 0.95, 0.85, 1.0)), (1.0, (1, 1, 1, 1.0))]
-CT_WINDOW = (-1000.0, 1500.0)
 MODES = {"lighten": dict(lighten=True, darken=False), "darken": dict(lighten=False, darken=True),
          "both": dict(lighten=True, darken=True), "harmonized": dict(lighten=True, darken=False, harmonize=True),
          "both_same": dict(lighten=True, darken=True, lighten_level=2, darken_level=2),

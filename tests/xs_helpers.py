@@ -3,11 +3,7 @@ import bpy
 import numpy as np
 from mathutils import Matrix, Vector
 
-from helpers import add_camera, add_volume, set_ramp, setup_render
-
-CT_RAMP = [(0.0, (0, 0, 0, 0)), (0.44, (0.9, 0.3, 0.25, 0.0)), (0.5, (0.9, 0.35, 0.3, 0.4)),
-           (0.56, (1.0, 0.9, 0.8, 0.7)), (0.7, (1.0, 0.95, 0.85, 1.0)), (1.0, (1, 1, 1, 1.0))]
-CT_WINDOW = (-1000.0, 1500.0)
+from helpers import CT_RAMP, CT_WINDOW, add_camera, add_volume, set_ramp, setup_render
 
 
 def add_plane(name, point, normal):

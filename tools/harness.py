@@ -269,6 +269,47 @@ def run_parts(meta, prefix, parts, log=print):
     meta["uptime_end"] = os.popen("uptime").read().strip()
 
 
+def torso_bench(quick, prefix, reps):
+    """The bench sections' torso scene set-up: the synthetic CT torso at 128^3 for a 256^2 image with --quick, else
+    256^3 for 512^2, in a fresh file. Returns (n, image size, rounds (3 with --quick, else ``reps``), hu, labels,
+    affine, a new work folder fabrica-bench-<prefix>-...)."""
+    from samples import phantoms
+    n = 128 if quick else 256
+    hu, labels, aff, _ = phantoms.torso(n)
+    work = Path(tempfile.mkdtemp(prefix=f"fabrica-bench-{prefix}-"))
+    fresh()
+    return n, (256 if quick else 512), (3 if quick else reps), hu, labels, aff, work
+
+
+def run_section(name, run, docs):
+    """A bench section on its own (``python tools/benches/<name>.py [--quick]``): run(res, meta, quick), the
+    results into out/bench/<name>[_quick].json, its docs lines and the results printed."""
+    import json
+    quick = "--quick" in sys.argv
+    res, meta = {}, {"machine": machine_info(), "date": time.strftime("%Y-%m-%d %H:%M")}
+    run(res, meta, quick)
+    try:
+        meta["load_avg_1min_at_end"] = os.getloadavg()[0]
+    except OSError:
+        pass
+    out = OUT / (f"{name}_quick.json" if quick else f"{name}.json")
+    out.write_text(json.dumps({"results": res, "meta": meta}, indent=1, default=str))
+    print("\n".join(docs(res, meta)))
+    print(json.dumps(res, indent=1))
+
+
+def fastest_and_load_lines(key, res, section_meta):
+    """The docs lines under a key: its value from each configuration's fastest round (``<key>_min``, with its
+    noise) and the load average at the end of the section, where measured."""
+    L = []
+    if f"{key}_min" in res:
+        L.append(f"- From each configuration's fastest round: `{key}_min` = {res[key + '_min']:.3f} "
+                 f"(`{key}_min_noise` = {res.get(key + '_min_noise', float('nan')):.3f}).")
+    if "load_avg_1min" in section_meta:
+        L.append(f"- Load average (1 min) at the end: {section_meta['load_avg_1min']:.2f} on {os.cpu_count()} cores.")
+    return L
+
+
 def target_verdict(targets, res, key):
     """'met', '**missed**' or 'not measured' for the measured ``res[key]`` against its entry (op, target, source)
     in a bench section's ``targets``."""

@@ -18,7 +18,6 @@ turntable's, ``_noise`` from the per-frame spread) are for reading, without targ
 """
 from __future__ import annotations
 
-import json
 import sys
 import time
 from pathlib import Path
@@ -35,9 +34,7 @@ TARGETS = {
     "anim_tf_builds_per_frame": ("<=", 1.0, "issue 18: a TF change rebuilds only what depends on it"),
 }
 FAB = H.FAB
-CT_RAMP = [(0.0, (0, 0, 0, 0)), (0.44, (0.9, 0.3, 0.25, 0.0)), (0.5, (0.9, 0.35, 0.3, 0.4)),
-           (0.56, (1.0, 0.9, 0.8, 0.7)), (0.7, (1.0, 0.95, 0.85, 1.0)), (1.0, (1, 1, 1, 1.0))]
-CT_WINDOW = (-1000.0, 1500.0)
+CT_RAMP, CT_WINDOW = H.helpers.CT_RAMP, H.helpers.CT_WINDOW  # the tests' torso ramp (tests/helpers.py)
 FRAMES = 8
 
 
@@ -161,10 +158,4 @@ def docs(res, meta):
 
 
 if __name__ == "__main__":
-    quick = "--quick" in sys.argv
-    res, meta = {}, {"machine": H.machine_info()}
-    run(res, meta, quick)
-    out = H.OUT / ("animation_quick.json" if quick else "animation.json")
-    out.write_text(json.dumps({"results": res, "meta": meta}, indent=1, default=str))
-    print("\n".join(docs(res, meta)))
-    print(json.dumps(res, indent=1))
+    H.run_section(NAME, run, docs)

@@ -16,16 +16,13 @@ Keys: ``finish_overhead`` = median(finish) / median(phong) - 1 (target <= 0.05),
 jobs' bursts), medians in ms, ``finish_rounds``.
 
 Standalone: ``FABRICA_ZIP=dist/fabrica-0.1.0-linux_x64.zip .venv/bin/python tools/benches/finish.py [--quick]`` prints the
-numbers and the markdown lines and writes out/bench/finish.json.
+numbers and the markdown lines and writes out/bench/finish.json (harness.run_section).
 """
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import sys
-import tempfile
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -61,13 +58,7 @@ def _apply(c):
 
 def run(res, meta, quick):
     import bpy
-    from samples import phantoms
-    n = 128 if quick else 256
-    size = 256 if quick else 512
-    reps = 3 if quick else 15
-    hu, labels, aff, _ = phantoms.torso(n)
-    work = Path(tempfile.mkdtemp(prefix="fabrica-bench-finish-"))
-    bpy.ops.wm.read_homefile(use_empty=True)
+    n, size, reps, hu, labels, aff, work = H.torso_bench(quick, "finish", 15)
     obj = H.add_volume(hu, aff, work, name="torso", labels=labels.astype(np.int32))
     H.helpers.set_ramp(obj, RAMP, (-200.0, 1200.0))
     H.frame_camera(obj, hu.shape, direction=(0.35, -1.0, 0.15), fill=1.2)
@@ -110,14 +101,6 @@ def run(res, meta, quick):
     log(f"finish_overhead {res['finish_overhead']:+.3f} (noise {noise:.3f})")
 
 
-def _verdict(key, res):
-    op, tgt, _ = TARGETS[key]
-    v = res.get(key)
-    if v is None:
-        return "not measured"
-    return "met" if (v <= tgt if op == "<=" else v >= tgt) else "MISSED"
-
-
 def docs(res, meta):
     """Markdown lines for docs/bench.md."""
     m = meta.get("finish", {})
@@ -136,30 +119,12 @@ def docs(res, meta):
     L.append("")
     L.append(f"- `finish_overhead` = {g('finish_overhead'):.3f} (`finish_overhead_noise` = "
              f"{g('finish_overhead_noise'):.3f}, the A/A ratio of two identical Phong configurations; per-round "
-             f"ratio IQR {m.get('per_round_ratio_iqr')}; target <= 0.05): **{_verdict('finish_overhead', res)}**.")
-    if "finish_overhead_min" in res:
-        L.append(f"- From each configuration's fastest round: `finish_overhead_min` = {g('finish_overhead_min'):.3f} "
-                 f"(`finish_overhead_min_noise` = {g('finish_overhead_min_noise'):.3f}).")
-    if "load_avg_1min" in m:
-        L.append(f"- Load average (1 min) at the end: {m['load_avg_1min']:.2f} on {os.cpu_count()} cores.")
+             f"ratio IQR {m.get('per_round_ratio_iqr')}; target <= 0.05): "
+             f"{H.target_verdict(TARGETS, res, 'finish_overhead')}.")
+    L += H.fastest_and_load_lines("finish_overhead", res, m)
     L.append("")
     return L
 
 
-def main(argv=None):
-    import argparse
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--quick", action="store_true")
-    a = ap.parse_args(argv)
-    res, meta = {}, {"machine": H.machine_info(), "date": time.strftime("%Y-%m-%d %H:%M")}
-    run(res, meta, a.quick)
-    try:
-        meta["load_avg_1min_at_end"] = os.getloadavg()[0]
-    except OSError:
-        pass
-    (H.OUT / "finish.json").write_text(json.dumps({"meta": meta, **res}, indent=1) + "\n")
-    print("\n".join(docs(res, meta)))
-
-
 if __name__ == "__main__":
-    main()
+    H.run_section(NAME, run, docs)

@@ -16,12 +16,9 @@ round (``labels_100_over_3_frame_min`` + ``_noise``), the medians in ms, ``label
 """
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import sys
-import tempfile
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -98,13 +95,7 @@ def _colour_list(obj):
 
 def run(res, meta, quick):
     import bpy
-    from samples import phantoms
-    n = 128 if quick else 256
-    size = 256 if quick else 512
-    reps = 3 if quick else 10
-    hu, labels, aff, _ = phantoms.torso(n)
-    work = Path(tempfile.mkdtemp(prefix="fabrica-bench-labels-"))
-    bpy.ops.wm.read_homefile(use_empty=True)
+    n, size, reps, hu, labels, aff, work = H.torso_bench(quick, "labels", 10)
     three = H.add_volume(hu, aff, work, name="three", labels=merge_labels(labels))
     (work / "h").mkdir()
     hundred = H.add_volume(hu, aff, work / "h", name="hundred", labels=split_labels(labels))
@@ -154,14 +145,6 @@ def run(res, meta, quick):
         f"(noise {res['labels_100_over_3_frame_noise']:.3f})")
 
 
-def _verdict(key, res):
-    op, tgt, _ = TARGETS[key]
-    v = res.get(key)
-    if v is None:
-        return "not measured"
-    return "met" if (v <= tgt if op == "<=" else v >= tgt) else "MISSED"
-
-
 def docs(res, meta):
     """Markdown lines for docs/bench.md."""
     m = meta.get("labels", {})
@@ -179,27 +162,11 @@ def docs(res, meta):
     L.append("")
     L.append(f"- `labels_100_over_3_frame` = {g('labels_100_over_3_frame'):.3f} (`labels_100_over_3_frame_noise` = "
              f"{g('labels_100_over_3_frame_noise'):.3f}, the A/A ratio; target <= 1.10): "
-             f"**{_verdict('labels_100_over_3_frame', res)}**.")
-    if "labels_100_over_3_frame_min" in res:
-        L.append(f"- From each configuration's fastest round: `labels_100_over_3_frame_min` = "
-                 f"{g('labels_100_over_3_frame_min'):.3f} (`labels_100_over_3_frame_min_noise` = "
-                 f"{g('labels_100_over_3_frame_min_noise'):.3f}).")
-    if "load_avg_1min" in m:
-        L.append(f"- Load average (1 min) at the end: {m['load_avg_1min']:.2f} on {os.cpu_count()} cores.")
+             f"{H.target_verdict(TARGETS, res, 'labels_100_over_3_frame')}.")
+    L += H.fastest_and_load_lines("labels_100_over_3_frame", res, m)
     L.append("")
     return L
 
 
-def main(argv=None):
-    import argparse
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--quick", action="store_true")
-    a = ap.parse_args(argv)
-    res, meta = {}, {"machine": H.machine_info(), "date": time.strftime("%Y-%m-%d %H:%M")}
-    run(res, meta, a.quick)
-    (H.OUT / "labels.json").write_text(json.dumps({"meta": meta, **res}, indent=1) + "\n")
-    print("\n".join(docs(res, meta)))
-
-
 if __name__ == "__main__":
-    main()
+    H.run_section(NAME, run, docs)

@@ -69,14 +69,7 @@ def paired(times, c, base="phong"):
 
 # ----------------------------------------------------------------------------------------------- frame cost
 def bench_overhead(res, meta, quick):
-    import bpy
-    from samples import phantoms
-    n = 128 if quick else 256
-    size = 256 if quick else 512
-    rounds = 3 if quick else 9
-    hu, _lab, aff, _ = phantoms.torso(n)
-    work = Path(tempfile.mkdtemp(prefix="fabrica-bench-unsharp-"))
-    H.fresh()
+    n, size, rounds, hu, _lab, aff, work = H.torso_bench(quick, "unsharp", 9)
     obj = H.add_volume(hu, aff, work, name="torso", preset="CT_SKIN_BONE", scale=0.01, modality="CT")
     H.frame_camera(obj, hu.shape, fill=1.25)
     H.setup_render(size, size, spv=2.0, jitter=False)
@@ -215,14 +208,6 @@ def run(res, meta, quick):
 
 
 # ----------------------------------------------------------------------------------------------- docs
-def _verdict(key, res):
-    if key not in res:
-        return "not measured"
-    op, tgt, _ = TARGETS[key]
-    ok = res[key] <= tgt if op == "<=" else res[key] >= tgt
-    return "met" if ok else "**MISSED**"
-
-
 def docs(res, meta):
     g = res.get
     ov = meta.get("unsharp_overhead", {})
@@ -233,7 +218,7 @@ def docs(res, meta):
         v = g(key)
         noise = g(key + "_noise")
         lines.append(f"| `{key}` | {v:.3f} | {'' if noise is None else f'{noise:.3f}'} | {op} {tgt:.3g} ({src}) | "
-                     f"{_verdict(key, res)} |" if v is not None else f"| `{key}` | not measured | | {op} {tgt:.3g} | |")
+                     f"{H.target_verdict(TARGETS, res, key)} |" if v is not None else f"| `{key}` | not measured | | {op} {tgt:.3g} | |")
     lines += ["", f"- Frame cost: {ov.get('volume', '?')} at {ov.get('image', '?')}, {ov.get('spv', '?')} samples per "
               f"voxel, {ov.get('preset', '?')} (semi-transparent skin: most samples are shaded), {ov.get('rounds', '?')} "
               "interleaved rounds of F12 (bpy.ops.render.render): Phong "
