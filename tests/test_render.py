@@ -410,20 +410,25 @@ def test_zero_scale_object_is_skipped(fab, tmp_out):
     assert np.allclose(rgba[..., :3], 0.0)
 
 
-def test_builds_are_reported_while_rendering(fab, tmp_out):
-    """What a first frame builds is said on Blender's render status line (RenderEngine.update_stats), step by step;
-    a second frame builds nothing and says nothing of it."""
-    P = fab.addon.render.progress
+def test_builds_are_reported_while_rendering(fab, tmp_out, capfd):
+    """What a first frame builds is said on Blender's render status line (RenderEngine.update_stats), step by step,
+    and in a background render on the console (``Fabrica: ...`` lines); a second frame builds nothing and says
+    nothing of it."""
     obj, c, ext = _scene(fab, tmp_out)
     obj.data.fabrica.dsat.enabled = True
     add_camera(tuple(c + np.array([0.3, -1.0, 0.4]) * ext * 0.8), tuple(c))
     setup_render(24, 24)
+
+    def notes():
+        return [ln[len("Fabrica: "):] for ln in capfd.readouterr().out.splitlines() if ln.startswith("Fabrica: ")]
+    notes()
     render()
-    first = list(P.notes)
+    first = notes()
     assert any("density" in n or "Uploading" in n for n in first), first
     assert any("ambient occlusion" in n for n in first) and any("gradients" in n for n in first), first
     render()
-    assert not any(n.startswith(("Building", "Uploading", "Computing")) for n in P.notes), P.notes
+    again = notes()
+    assert not any(n.startswith(("Building", "Uploading", "Computing")) for n in again), again
 
 
 @pytest.mark.parametrize("threads", [False, True])

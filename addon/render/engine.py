@@ -14,7 +14,6 @@ from .desc import View
 
 #: The last final render (api.last_render() hands out a copy): its passes as arrays, per view, and its time.
 _last = {}
-viewport_stats = {"updates": 0, "ignored_updates": 0, "frames": 0, "reports": 0}  # tests and the bench read it
 
 
 def update_summary(depsgraph):
@@ -81,13 +80,19 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
     def render(self, depsgraph):
         from . import progress
         try:
-            with progress.reporting(lambda text: self.update_stats("Fabrica", text)):
+            with progress.reporting(self._status):
                 self._render(depsgraph)
         except FabricaError as e:
             self.report({"ERROR"}, str(e))
         except Exception as e:  # never take Blender down; say what happened
             traceback.print_exc()
             self.report({"ERROR"}, f"Fabrica render failed: {e}")
+
+    def _status(self, text):
+        """A progress note on the render's status line; in the background (no status line), on the console."""
+        self.update_stats("Fabrica", text)
+        if bpy.app.background:
+            print(f"Fabrica: {text}", flush=True)
 
     def _render(self, depsgraph):
         scene = depsgraph.scene
@@ -155,9 +160,7 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
     def view_update(self, context, depsgraph):
         if getattr(self, "_data_version", None) is None or viewport_change_matters(update_summary(depsgraph)):
             self._data_version = getattr(self, "_data_version", 0) + 1  # data or settings changed: re-render
-            viewport_stats["updates"] += 1
-        else:
-            viewport_stats["ignored_updates"] += 1  # a selection change: the drawn image stays
+        # else a selection change: the drawn image stays
 
     def view_draw(self, context, depsgraph):
         from . import progress
@@ -170,7 +173,6 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
             if msg != getattr(self, "_last_error", None):  # once per distinct problem, not at every redraw
                 traceback.print_exc()
                 self.report({"ERROR"}, msg)
-                viewport_stats["reports"] += 1
             self._last_error = msg
 
     def _refine_later(self):
@@ -202,11 +204,9 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
             self._drawn = fr.color  # stays on the GPU
             self._report_warnings(fr.desc)
             self._drawn_key = key
-            viewport_stats["frames"] += 1
             for msg in last_viewport_problems:  # skipped volumes: once per distinct message
                 if msg not in getattr(self, "_reported_problems", ()):
                     self.report({"WARNING"}, f"Fabrica viewport: {msg}")
-                    viewport_stats["reports"] += 1
             self._reported_problems = set(last_viewport_problems)
         gpu.state.blend_set("ALPHA_PREMULT")
         self.bind_display_space_shader(depsgraph.scene)

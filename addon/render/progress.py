@@ -1,12 +1,13 @@
 """What the renderer is building right now, for the user: Blender's render status line (F12, batch) and the
 viewport's header text. Builders call ``note(text)``; the engine routes the notes into
-``RenderEngine.update_stats`` while it renders (``with reporting(sink): ...``). Outside a render: nothing."""
+``RenderEngine.update_stats`` while it renders (``with reporting(sink): ...``), and in a background render (a farm,
+``blender -b``, where no status line is drawn) onto the console as ``Fabrica: <text>`` lines. Outside a render:
+nothing."""
 from __future__ import annotations
 
 from contextlib import contextmanager
 
 _sink = None
-notes = []  # the notes of the current / last render (tests, the bench)
 
 LABELS = {"range": "the value range", "unorm16": "the density", "bricks": "the empty-space bricks",
           "occupancy": "the occupancy of the transfer function", "dsat": "the DSAT summed-area table",
@@ -15,8 +16,6 @@ LABELS = {"range": "the value range", "unorm16": "the density", "bricks": "the e
 
 
 def note(text):
-    notes.append(text)
-    del notes[:-64]
     if _sink is not None:
         try:
             _sink(text)
@@ -33,7 +32,6 @@ def reporting(sink):
     global _sink
     old = _sink
     _sink = sink
-    notes.clear()
     try:
         yield
     finally:
