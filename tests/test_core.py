@@ -16,7 +16,7 @@ from helpers import (CT_RAMP, CT_WINDOW, add_camera, add_volume, compare_covered
 @pytest.fixture
 def dummies(fab):
     """The test effects registered after the real ones (chain order: the real ones, then tint, cutter, slab, paper, gain)."""
-    DE.FAB = fab
+    DE.build(fab)
     for m in DE.ALL:
         fab.addon.effects.register(m)
     yield DE
@@ -265,14 +265,19 @@ def test_readers_are_a_leaf_package(fab):
     assert "addon.render" not in pe["addon.vdb_io"] | pe["addon.volume"]
 
 
-@pytest.mark.xfail(strict=True, reason="issue 20: render/ imports effects/ (and caches / hierarchy / label_edits "
-                   "close loops through them) until the effect interface lands; strict: remove this marker then")
+def test_render_does_not_import_effects(fab):
+    """The core (render/) knows effects only through its interface (render/effect.py): no module of render/ imports
+    addon/effects/ (effects register themselves)."""
+    assert "addon.effects" not in _package_graph(fab)["addon.render"]
+
+
+@pytest.mark.xfail(strict=True, reason="issue 20: render/ -> caches.py -> render/ (the engine collects the caches, "
+                   "caches.collect drops render's textures) and render/derived -> hierarchy.py -> effects/sat -> "
+                   "render/ (the rooms move hierarchy and sat); strict: remove this marker when it passes")
 def test_package_graph_has_no_cycles(fab):
     """Subpackages merged (render, effects, readers, operators): no cycle among them and the add-on's top-level
-    modules -- in particular render/ does not import effects/ (effects register themselves)."""
-    pe = _package_graph(fab)
-    cycles = _cycles(pe)
-    assert "addon.effects" not in pe["addon.render"], "render/ imports effects/"
+    modules."""
+    cycles = _cycles(_package_graph(fab))
     assert not cycles, "package import cycles: " + "; ".join(" -> ".join(c) for c in cycles)
 
 

@@ -240,17 +240,18 @@ def test_label_table_exact(fab):
                label_style={"color": {1: (0.2, 0.4, 0.6, 0.5), 3: (2.0, -1.0, 0.5, 1.5), 2: (1.0, 1.0, 1.0, 0.0)},
                             "hidden": [2, 7]})
 
-    class Part:  # a label-row provider, as an effect module is one
+    class Part(fab.addon.render.effect.Effect):  # an effect that adds a label-table row
+        NAME = "test_shared_rows"
         LABEL_ROWS = ("extra",)
 
-        @staticmethod
-        def label_row(item, plain, name, n):
+        def label_row(self, item, plain, name, n):
             assert name == "extra" and n == 4 and plain == {"k": 1}
             return np.arange(n * 4, dtype=np.float64).reshape(n, 4)
 
-    T = L.table(it, [(Part, {"k": 1})])
+    part = Part()
+    T = L.table(it, [(part, {"k": 1})])
     assert T.shape == (3, 4, 4) and T.dtype == np.float32
-    assert L.table_rows(it, [(Part, {})]) == ["COLOR", "VISIBLE", "EXTRA"]
+    assert L.table_rows(it, [(part, {})]) == ["COLOR", "VISIBLE", "EXTRA"]
     _close(T[L.ROW_COLOR], [[0, 0, 0, 0], [0.2, 0.4, 0.6, 0.5], [0, 0, 0, 0], [2.0, 0, 0.5, 1.0]], 1e-7)
     _close(T[L.ROW_VISIBLE], [[1, 0, 0, 0], [1, 0, 0, 0], [0, 0, 0, 0], [1, 0, 0, 0]])
     _close(T[2], np.arange(16).reshape(4, 4))
