@@ -132,3 +132,14 @@ def test_blenders_installer_filter_keeps_the_decoder_wheel_here(fab):
     here = sys.version_info[:2]
     for w in wheels:
         assert _fits_python(cli, w.split("/")[-1], here)
+
+
+@pytest.mark.parametrize("platform", PLATFORMS)
+def test_the_zip_carries_only_what_users_run(platform):
+    """The extension's own files and its wheels: no tests, tools, docs, samples, venvs or git files (a git
+    worktree's .git is a file, not the directory the manifest excluded)."""
+    with zipfile.ZipFile(_zip(platform)) as zf:
+        tops = {n.split("/")[0] for n in zf.namelist()}
+    assert tops <= {"__init__.py", "blender_manifest.toml", "README.md", "LICENSE", "addon", "operators",
+                    "gpu_shaders", "wheels"}, sorted(tops)
+    assert {"addon", "operators", "gpu_shaders", "wheels", "__init__.py", "blender_manifest.toml"} <= tops
