@@ -544,8 +544,9 @@ def last_render():
     ``{"Combined": (H, W, 4) float32 linear premultiplied, "Depth": (H, W) or None (the view layer's Z pass off),
     "Normal": (H, W, 3) and "Structure": (H, W) with the view layer's Normal pass, "structure_names": {object
     name: {id: name}} beside it, "view": the last view's name, "views": {view name: {"Combined", "Depth"}} (each
-    multiview eye; "" without multiview), "seconds": the engine's time, "width", "height"}``; {} before the
-    first. For scripts: in background mode the Render Result image holds no pixels, and Blender 5.0's multilayer
+    multiview eye; "" without multiview), "seconds": the engine's time, "width", "height", what the frame had to
+    make: "built" {kind of derived data: builds} (empty when everything came from the caches), "uploads"
+    (textures), "compiled" (shader variants)}``; {} before the first. For scripts: in background mode the Render Result image holds no pixels, and Blender 5.0's multilayer
     EXR leaves a render engine's Depth pass out."""
     from .render import engine
     return engine.last_render()

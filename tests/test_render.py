@@ -222,25 +222,22 @@ def test_film_transparent(fab, tmp_out):
 
 
 def test_camera_move_rebuilds_nothing(fab, tmp_out):
-    R = fab.addon.render
+    """What each F12 had to make, as the render reports it (api.last_render): the first frame builds, uploads and
+    compiles what it has not yet; after a camera move nothing; after a TF change only what depends on the TF (the occupancy bricks),
+    never the density."""
     obj, c, ext = _scene(fab, tmp_out)
     cam = add_camera(tuple(c + np.array([0, -1.0, 0]) * ext * 0.8), tuple(c))
     setup_render(32, 32)
     render()
-    builds = sum(R.derived.stats.values())
-    uploads = R.gpu_util.tex_uploads
-    compiles = R.shaders.compile_count
+    first = fab.api.last_render()
+    assert first["built"].get("range") == 1 and first["uploads"] > 0, first["built"]  # (variants: maybe cached)
     cam.location.x += ext * 0.3
     render()
-    assert sum(R.derived.stats.values()) == builds
-    assert R.gpu_util.tex_uploads == uploads
-    assert R.shaders.compile_count == compiles
-    # a TF change rebuilds only what depends on the TF (the occupancy bricks), never the density
-    dens_builds = R.derived.stats["unorm16"]
+    moved = fab.api.last_render()
+    assert (moved["built"], moved["uploads"], moved["compiled"]) == ({}, 0, 0)
     set_ramp(obj, [(0.0, (0, 0, 0, 0)), (1.0, (1, 0, 0, 0.5))], (0, 1000))
     render()
-    assert R.derived.stats["unorm16"] == dens_builds  # the density is never rebuilt for a TF change
-    assert sum(R.derived.stats.values()) == builds + 1
+    assert fab.api.last_render()["built"] == {"occupancy": 1}
 
 
 def test_precomputed_gradients_equal_on_the_fly(fab, tmp_out):

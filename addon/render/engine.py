@@ -100,6 +100,8 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
         t0 = time.perf_counter()
         multiview = scene.render.use_multiview
         builds_before = derived.stats_total()
+        from . import gpu_util, shaders
+        kinds_before, uploads_before, compiles_before = dict(derived.stats), gpu_util.tex_uploads, shaders.compile_count
         names = [v.name for v in scene.render.views if v.use] if multiview else [""]
         if multiview and scene.render.views_format == "STEREO_3D":
             names = [n for n in ("left", "right") if n in names] or names
@@ -141,7 +143,9 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
         if derived.stats_total() != builds_before:  # something was built: hand its temporaries' pages back
             from .. import memory
             memory.trim()
-        _last.update(seconds=time.perf_counter() - t0, width=W, height=H)
+        built = {k: n - kinds_before.get(k, 0) for k, n in derived.stats.items() if n != kinds_before.get(k, 0)}
+        _last.update(seconds=time.perf_counter() - t0, width=W, height=H, built=built,
+                     uploads=gpu_util.tex_uploads - uploads_before, compiled=shaders.compile_count - compiles_before)
 
     def _report_warnings(self, desc):
         """Report the effects' warnings (e.g. a lit-sphere file that could not be read: the render fell back)
