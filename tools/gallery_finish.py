@@ -100,15 +100,7 @@ def strip(paths, out, table, height=384):
 
 
 def setup(res):
-    bpy.ops.wm.read_homefile(use_empty=True)
-    H.setup_render(res, res, spv=2.0, jitter=False, world=PLAIN_BG)  # jitter noise would feed the Sobel
-    r = bpy.context.scene.render  # no stamps: the PNGs change only with their pixels
-    for attr in dir(r):
-        if attr.startswith("use_stamp"):
-            try:
-                setattr(r, attr, False)
-            except (AttributeError, TypeError):
-                pass
+    H.gallery_scene(res, PLAIN_BG)  # no jitter: its noise would feed the Sobel
 
 
 def torso(res, n, work):

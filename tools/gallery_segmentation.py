@@ -83,15 +83,7 @@ def main(argv=None):
     work = Path(tempfile.mkdtemp(prefix="fabrica-gallery-seg-"))
     t0 = time.perf_counter()
     seg = write_seg(work)
-    bpy.ops.wm.read_homefile(use_empty=True)
-    H.setup_render(a.res, a.res, spv=2.0, jitter=False, world=BG)
-    r = bpy.context.scene.render
-    for attr in dir(r):  # no stamps: the PNGs change only with their pixels
-        if attr.startswith("use_stamp"):
-            try:
-                setattr(r, attr, False)
-            except (AttributeError, TypeError):
-                pass
+    H.gallery_scene(a.res, BG)
     obj, warnings = FAB.addon.importer.import_volume(bpy.context, M.mni_paths()["t1"], labels_path=str(seg),
                                                      modality="MR", directory=str(work), name="MNI T1")
     for w in warnings:

@@ -137,6 +137,20 @@ def fresh():
     FAB.addon.label_edits.clear()
 
 
+def gallery_scene(res, world, spv=2.0):
+    """A fresh file set up for a gallery picture: res x res, ``spv`` samples per voxel, no jitter, the world colour,
+    and no render stamps (the PNGs change only with their pixels)."""
+    fresh()
+    setup_render(res, res, spv=spv, jitter=False, world=world)
+    r = bpy.context.scene.render
+    for attr in dir(r):
+        if attr.startswith("use_stamp"):
+            try:
+                setattr(r, attr, False)
+            except (AttributeError, TypeError):
+                pass
+
+
 def strip(paths, out, height=256, gap=2, decorate=None):
     """The galleries' strips: the images at ``paths`` side by side, each scaled to ``height`` rows, ``gap`` white
     columns between them, as an 8-bit PNG at ``out``. ``decorate(i, rgb)`` may draw into panel i (an inset)."""

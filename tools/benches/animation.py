@@ -45,8 +45,7 @@ def log(*a):
 def _scene(kind, directory, n, size):
     import bpy
     api = FAB.api
-    bpy.ops.wm.read_homefile(use_empty=True)
-    FAB.addon.render.derived.clear()
+    H.fresh()
     obj, c, *_ = H.torso_scene(n, directory, CT_RAMP, CT_WINDOW, (0.35, -1.0, 0.3), 2.6, 0.5, size, 1.0,
                                name=f"torso{n}")
     plane = api.add_clipping_plane(obj, normal=(-0.5, -1.0, 0.1), point=tuple(c))

@@ -78,7 +78,7 @@ def child(kind, path, reps):
     FAB = H.FAB
     out = {}
     work = tempfile.mkdtemp(prefix="fabrica-bench-int-")
-    bpy.ops.wm.read_homefile(use_empty=True)
+    H.fresh()
     if kind in ("first", "import"):
         import gc
         gc.collect()

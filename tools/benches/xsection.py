@@ -46,13 +46,6 @@ def log(*a):
     print("[bench xsection]", *a, flush=True)
 
 
-def _fresh():
-    import bpy
-    bpy.ops.wm.read_homefile(use_empty=True)
-    FAB.addon.render.derived.clear()
-    FAB.addon.label_edits.clear()
-
-
 def _plane(name, point, normal):
     import bpy
     from mathutils import Matrix, Vector
@@ -80,7 +73,7 @@ def frames(res, meta, quick, directory):
     distances (60, 45, 30 mm); the ratios use the mean over those states. The final state alone is reported too
     (``edit_final_over_clipped_phong``)."""
     import bpy
-    _fresh()
+    H.fresh()
     n, size, rounds = (96, 256, 3) if quick else (256, 512, 7)
     obj, c, hu, lab, aff = _torso(n, directory, size=size)
     st = obj.data.fabrica.clip
@@ -141,7 +134,7 @@ def frames(res, meta, quick, directory):
 def growth_256(res, meta, quick, directory):
     """Slab-by-slab growth of the aorta on the raw torso, as the tool runs it; then the label texture patch."""
     import bpy
-    _fresh()
+    H.fresh()
     n = 96 if quick else 256
     obj, c, hu, truth, aff = _torso(n, directory, labels=False, size=64)
     # an axial cut (the upper half cut away), the contrast-filled aorta picked on its section (CT ramp: opacity from
@@ -205,7 +198,7 @@ def growth_256(res, meta, quick, directory):
 def growth_1m(res, meta, quick, directory):
     """4 slices of 512^2 of one material, grown in one call from the middle of the cut (the thesis's worst case)."""
     import bpy
-    _fresh()
+    H.fresh()
     nx = 256 if quick else 512
     nz = 8
     arr = np.full((nz, nx, nx), 500.0, np.float32)
