@@ -323,6 +323,13 @@ def batch_render(blend, out, commands, script, args=()):
 CT_RAMP = [(0.0, (0, 0, 0, 0)), (0.44, (0.9, 0.3, 0.25, 0.0)), (0.5, (0.9, 0.35, 0.3, 0.4)),
            (0.56, (1.0, 0.9, 0.8, 0.7)), (0.7, (1.0, 0.95, 0.85, 1.0)), (1.0, (1, 1, 1, 1.0))]
 CT_WINDOW = (-1000.0, 1500.0)
+# the torso "plate" of the demo, the galleries and the benches (window PLATE_WINDOW): soft tissue clear, kidneys
+# pink, contrast blood red, bone ivory
+PLATE_RAMP = [
+    (0.00, (0.0, 0.0, 0.0, 0.0)), (0.20, (0.6, 0.3, 0.25, 0.0)), (0.235, (0.85, 0.45, 0.40, 0.25)),
+    (0.27, (0.85, 0.45, 0.40, 0.25)), (0.30, (0.80, 0.08, 0.06, 0.7)), (0.40, (0.85, 0.10, 0.08, 0.8)),
+    (0.45, (0.9, 0.8, 0.65, 0.0)), (0.55, (0.95, 0.90, 0.80, 0.8)), (1.00, (1.0, 1.0, 0.95, 1.0))]
+PLATE_WINDOW = (-200.0, 1200.0)
 
 
 GEN_PYTHON = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), ".venv-gen", "bin", "python")

@@ -51,10 +51,6 @@ def render_still(path):
 
 TORSO_DIR = (-0.35, 1.0, -0.15)  # from the front (patient anterior is -y in LPS), slightly from the left
 MIPW = {"window_center": 300.0, "window_width": 400.0}
-TORSO_RAMP = [  # window -200 .. 1200 HU
-    (0.00, (0.0, 0.0, 0.0, 0.0)), (0.20, (0.6, 0.3, 0.25, 0.0)), (0.235, (0.85, 0.45, 0.40, 0.25)),
-    (0.27, (0.85, 0.45, 0.40, 0.25)), (0.30, (0.80, 0.08, 0.06, 0.7)), (0.40, (0.85, 0.10, 0.08, 0.8)),
-    (0.45, (0.9, 0.8, 0.65, 0.0)), (0.55, (0.95, 0.90, 0.80, 0.8)), (1.00, (1.0, 1.0, 0.95, 1.0))]
 HEAD_RAMP = [  # window -60 .. 140 HU: ventricles (5 HU) blue, brain (35) clear, lesions (70) orange, skull faint
     (0.00, (0.0, 0.0, 0.0, 0.0)), (0.22, (0.2, 0.4, 0.9, 0.0)), (0.32, (0.25, 0.45, 1.0, 0.35)),
     (0.40, (0.3, 0.5, 1.0, 0.0)), (0.55, (0.9, 0.5, 0.1, 0.0)), (0.65, (1.0, 0.55, 0.1, 0.6)),
@@ -167,7 +163,8 @@ def main():
 
     head, torso, mri, vessels = (objs[k] for k in ("CT Head Phantom", "Torso", "MRI Head", "Vessels"))
     # The torso as an anatomy plate: contrast-filled heart and aorta red, kidneys pink, bone ivory
-    set_ramp(torso, TORSO_RAMP, (-200.0, 1200.0))
+    import helpers
+    set_ramp(torso, helpers.PLATE_RAMP, helpers.PLATE_WINDOW)  # the torso plate (tests/helpers.py)
     # The head phantom with a translucent skull: ventricles blue, lesions orange inside
     head_ramp = (head.data.materials[0], list(HEAD_RAMP), (-60.0, 140.0))
     strips = {

@@ -25,11 +25,7 @@ import numpy as np  # noqa: E402
 FAB = H.FAB
 GALLERY = H.ROOT / "docs" / "gallery"
 
-# torso window -200 .. 1200 HU (tools/demo.py's plate ramp): soft tissue clear, kidneys pink, contrast red, bone
-TORSO_RAMP = [
-    (0.00, (0.0, 0.0, 0.0, 0.0)), (0.20, (0.6, 0.3, 0.25, 0.0)), (0.235, (0.85, 0.45, 0.40, 0.25)),
-    (0.27, (0.85, 0.45, 0.40, 0.25)), (0.30, (0.80, 0.08, 0.06, 0.7)), (0.40, (0.85, 0.10, 0.08, 0.8)),
-    (0.45, (0.9, 0.8, 0.65, 0.0)), (0.55, (0.95, 0.90, 0.80, 0.8)), (1.00, (1.0, 1.0, 0.95, 1.0))]
+TORSO_RAMP = H.helpers.PLATE_RAMP  # the torso plate (tests/helpers.py), window -200 .. 1200 HU
 TORSO_SPHERES = {2: "basic_bright", 3: "basic_bright", 4: "red_wax", 5: "red_wax", 6: "clay_brown"}
 # MNI T1 (0..255; grey matter 132-192, white matter 196-230): background and CSF clear, grey matter a
 # translucent warm shell (alpha 0.15 per mm), white matter opaque ivory from ~205 (inside the white-matter label,

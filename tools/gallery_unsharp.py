@@ -28,11 +28,7 @@ OUT = H.ROOT / "out" / "gallery_unsharp"
 # colours at 70 % so that the cortex sits in the mid-tones and lightening has room below white
 MNI_WINDOW = (0.0, 255.0)
 MNI_COLOUR_SCALE = 0.7
-# the demo's torso plate: contrast blood red, kidneys pink, bone ivory (window -200 .. 1200 HU)
-TORSO_RAMP = [
-    (0.00, (0.0, 0.0, 0.0, 0.0)), (0.20, (0.6, 0.3, 0.25, 0.0)), (0.235, (0.85, 0.45, 0.40, 0.25)),
-    (0.27, (0.85, 0.45, 0.40, 0.25)), (0.30, (0.80, 0.08, 0.06, 0.7)), (0.40, (0.85, 0.10, 0.08, 0.8)),
-    (0.45, (0.9, 0.8, 0.65, 0.0)), (0.55, (0.95, 0.90, 0.80, 0.8)), (1.00, (1.0, 1.0, 0.95, 1.0))]
+TORSO_RAMP = H.helpers.PLATE_RAMP  # the torso plate (tests/helpers.py), window -200 .. 1200 HU
 TORSO_WINDOW = (-200.0, 1200.0)
 CONFIGS = {  # name -> unsharp settings (None: plain Phong)
     "phong": None,

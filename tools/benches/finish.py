@@ -34,10 +34,7 @@ NAME = "finish"
 TARGETS = {
     "finish_overhead": ("<=", 0.05, "issue 11: contours + lit spheres + canvas together, F12, interleaved"),
 }
-RAMP = [  # tools/gallery_finish.py's torso plate (window -200 .. 1200 HU)
-    (0.00, (0.0, 0.0, 0.0, 0.0)), (0.20, (0.6, 0.3, 0.25, 0.0)), (0.235, (0.85, 0.45, 0.40, 0.25)),
-    (0.27, (0.85, 0.45, 0.40, 0.25)), (0.30, (0.80, 0.08, 0.06, 0.7)), (0.40, (0.85, 0.10, 0.08, 0.8)),
-    (0.45, (0.9, 0.8, 0.65, 0.0)), (0.55, (0.95, 0.90, 0.80, 0.8)), (1.00, (1.0, 1.0, 0.95, 1.0))]
+RAMP = H.helpers.PLATE_RAMP  # the torso plate (tests/helpers.py), window -200 .. 1200 HU
 SPHERES = {2: "basic_bright", 3: "basic_bright", 4: "red_wax", 5: "red_wax", 6: "clay_brown"}
 CONFIGS = ("phong", "phong_b", "finish", "contours", "spheres", "canvas")
 
