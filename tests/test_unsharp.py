@@ -4,12 +4,9 @@ import numpy as np
 import pytest
 import bpy
 
-from helpers import (add_camera, add_volume, compare_covered, desc_from_scene, gpu_frame, in_gpu_context, render,
-                     save_png, set_ramp, setup_render)
+from helpers import (CT_RAMP, CT_WINDOW, add_camera, add_volume, compare_covered, desc_from_scene, gpu_frame,
+                     in_gpu_context, render, save_png, set_ramp, setup_render)
 
-CT_RAMP = [(0.0, (0, 0, 0, 0)), (0.44, (0.9, 0.3, 0.25, 0.0)), (0.5, (0.9, 0.35, 0.3, 0.4)),
-           (0.56, (1.0, 0.9, 0.8, 0.7)), (0.7, (1.0, 0.95, 0.85, 1.0)), (1.0, (1, 1, 1, 1.0))]
-CT_WINDOW = (-1000.0, 1500.0)
 MODES = {"lighten": dict(lighten=True, darken=False), "darken": dict(lighten=False, darken=True),
          "both": dict(lighten=True, darken=True), "harmonized": dict(lighten=True, darken=False, harmonize=True),
          "both_same": dict(lighten=True, darken=True, lighten_level=2, darken_level=2),
@@ -434,9 +431,6 @@ def test_working_colour_space(fab, tmp_out, space):
 def test_mni_t1(fab, tmp_out, tmp_path):
     """The real MRI: the MNI ICBM152 T1 template (197 x 233 x 189, 1 mm) imported like a user would, the MRI T1
     preset over its 0..255 range, lightening 3 + darkening 2: GPU = reference, and the sulci get darker."""
-    import sys
-    from pathlib import Path
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
     import mni
     obj, _ = fab.addon.importer.import_volume(bpy.context, mni.mni_paths()["t1"], modality="MR",
                                               preset="MRI_T1_HEAD", name="mni", directory=str(tmp_path))

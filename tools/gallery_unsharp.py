@@ -1,5 +1,5 @@
 """Gallery strips for volumetric unsharp masking (thesis ch. 4): Phong | lightening | darkening | both | harmonized,
-on the MNI ICBM152 2009a T1 template (tools/mni.py; the MRI_T1_HEAD preset's stops over the template's 0-255 range,
+on the MNI ICBM152 2009a T1 template (tests/mni.py; the MRI_T1_HEAD preset's stops over the template's 0-255 range,
 colours at 70 %: the cortex and its gyri in mid-tones) and on the CT torso phantom (samples/phantoms.torso).
 
     FABRICA_ZIP=dist/fabrica-0.1.0-linux_x64.zip .venv/bin/python tools/gallery_unsharp.py [--res 512] [--torso 256]
@@ -19,7 +19,6 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import harness as H  # noqa: E402  (installs the extension, imports bpy)
-import numpy as np  # noqa: E402
 
 FAB = H.FAB
 GALLERY = H.ROOT / "docs" / "gallery"
@@ -29,11 +28,7 @@ OUT = H.ROOT / "out" / "gallery_unsharp"
 # colours at 70 % so that the cortex sits in the mid-tones and lightening has room below white
 MNI_WINDOW = (0.0, 255.0)
 MNI_COLOUR_SCALE = 0.7
-# the demo's torso plate: contrast blood red, kidneys pink, bone ivory (window -200 .. 1200 HU)
-TORSO_RAMP = [
-    (0.00, (0.0, 0.0, 0.0, 0.0)), (0.20, (0.6, 0.3, 0.25, 0.0)), (0.235, (0.85, 0.45, 0.40, 0.25)),
-    (0.27, (0.85, 0.45, 0.40, 0.25)), (0.30, (0.80, 0.08, 0.06, 0.7)), (0.40, (0.85, 0.10, 0.08, 0.8)),
-    (0.45, (0.9, 0.8, 0.65, 0.0)), (0.55, (0.95, 0.90, 0.80, 0.8)), (1.00, (1.0, 1.0, 0.95, 1.0))]
+TORSO_RAMP = H.helpers.PLATE_RAMP  # the torso plate (tests/helpers.py), window -200 .. 1200 HU
 TORSO_WINDOW = (-200.0, 1200.0)
 CONFIGS = {  # name -> unsharp settings (None: plain Phong)
     "phong": None,
@@ -55,24 +50,6 @@ def apply(obj, cfg):
     bpy.context.view_layer.update()
 
 
-def strip(paths, out, height=256):
-    """The frames side by side (downscaled to ``height``) in one PNG."""
-    import OpenImageIO as oiio
-    tiles = []
-    for p in paths:
-        buf = oiio.ImageBuf(str(p))
-        spec = buf.spec()
-        w = int(round(spec.width * height / spec.height))
-        small = oiio.ImageBufAlgo.resize(buf, roi=oiio.ROI(0, w, 0, height, 0, 1, 0, 3))
-        tiles.append(np.asarray(small.get_pixels(oiio.FLOAT))[..., :3])
-        tiles.append(np.full((height, 2, 3), 1.0, np.float32))  # a thin white gap
-    img = np.concatenate(tiles[:-1], axis=1).astype(np.float32)
-    o = oiio.ImageOutput.create(str(out))
-    o.open(str(out), oiio.ImageSpec(img.shape[1], img.shape[0], 3, "uint8"))
-    o.write_image(np.ascontiguousarray(img))
-    o.close()
-
-
 def shoot(obj, name, res):
     paths = []
     for c, cfg in CONFIGS.items():
@@ -82,15 +59,8 @@ def shoot(obj, name, res):
         H.save_png(rgba, p)
         paths.append(p)
         print(f"[gallery] {name} {c}: {t:.2f} s", flush=True)
-    strip(paths, GALLERY / f"strip_unsharp_{name}.png")
+    H.strip(paths, GALLERY / f"strip_unsharp_{name}.png")
     return paths
-
-
-def fresh():
-    """An empty file and no cached derived data (harness.fresh calls a gpu_raycast.clear that does not exist)."""
-    import bpy
-    bpy.ops.wm.read_homefile(use_empty=True)
-    FAB.addon.render.derived.clear()
 
 
 def scene_settings(res):
@@ -113,7 +83,7 @@ def main():
     if "mni" in only:
         import bpy
         import mni
-        fresh()
+        H.fresh()
         t1 = mni.mni_paths()["t1"]
         obj, _w = FAB.addon.importer.import_volume(bpy.context, t1, modality="MR", preset="MRI_T1_HEAD",
                                                    name="MNI T1", directory=str(work))
@@ -128,7 +98,7 @@ def main():
     if "torso" in only:
         import bpy
         from samples import phantoms
-        fresh()
+        H.fresh()
         hu, _lab, aff, _ = phantoms.torso(a.torso)
         obj = H.add_volume(hu, aff, work, name="torso", preset="CT_BONE", scale=0.01, modality="CT")
         H.helpers.set_ramp(obj, TORSO_RAMP, TORSO_WINDOW)
