@@ -4,7 +4,7 @@ the headless tests and the gallery tools.
     from bl_ext.user_default.fabrica import api      # the installed extension (repository "user_default")
 
 Everything here wraps what the panels and operators use (``importer``, the TF material's ColorRamp, the volume's
-and the scene's settings, ``xsection``'s pick / extrude / growth, the cut's reference classification), so a script
+and the scene's settings, the cross-sections' pick / extrude / growth, the cut's reference classification), so a script
 and a click give the same scene. Failures raise ``FabricaError`` with the reason and change nothing.
 
 Index order, stated once: every index this API takes or returns (a growth seed, a picked voxel, a position in
@@ -23,7 +23,9 @@ import numpy as np
 
 from . import importer
 from . import tf as tfmod
-from . import xsection as X
+from .effects.clip import extrude as _extrude
+from .effects.clip import pick as _pick
+from .effects.clip import scene as _clip_scene
 from .errors import FabricaError
 
 __all__ = ["FabricaError", "INDEX_ORDER", "import_volume", "last_warnings", "volume", "transfer_function",
@@ -47,7 +49,7 @@ def _context(context=None):
 
 def volume(obj):
     """The Fabrica Volume object ``obj`` (an object or its name); FabricaError otherwise."""
-    return X.volume_object(obj)
+    return _clip_scene.volume_object(obj)
 
 
 # ------------------------------------------------------------------------------------------------ import
@@ -297,9 +299,9 @@ def clear_clipping_planes(obj, *, delete=True):
 def extrude(obj, structure, plane, distance, *, connected=None):
     """Pull label ``structure`` out of the cut of ``plane`` (1, 2 or the plane's Empty) by ``distance`` mm
     (perpendicular to the plane, in the scan's millimetres). ``connected``: only the part face-connected to the
-    structure's seed (Prop. 3). Returns the structure id. (``xsection.extrude``.)"""
+    structure's seed (Prop. 3). Returns the structure id. (``effects.clip.extrude.extrude``.)"""
     obj = volume(obj)
-    s = X.extrude(obj, int(structure), plane, distance, connected=connected)
+    s = _extrude.extrude(obj, int(structure), plane, distance, connected=connected)
     _bpy().context.view_layer.update()
     return s
 
@@ -342,7 +344,7 @@ def grow(obj, seed, plane, distance):
     reaches, and extrude it by that distance (the drag tool's growth on a raw scan). Returns the new id."""
     obj = volume(obj)
     p = check_index(obj, seed, "seed")
-    s = X.extrude(obj, 0, plane, distance, seed=p)
+    s = _extrude.extrude(obj, 0, plane, distance, seed=p)
     _bpy().context.view_layer.update()
     return s
 
@@ -357,10 +359,10 @@ def camera_view(scene=None, depsgraph=None):
 
 def pick(x, y, obj=None, *, use_gpu=None):
     """What the scene camera's pixel (x, y) (row 0 at the bottom, render resolution) shows of volume ``obj``
-    (default: the only / first volume with a clipping plane, else the first volume): an ``xsection.Pick`` with
+    (default: the only / first volume with a clipping plane, else the first volume): an ``effects.clip.pick.Pick`` with
     ``structure`` (label, 0: not segmented), ``voxel`` (x, y, z), ``position`` (index space x, y, z), ``depth``,
     ``planes`` and ``on_section``. FabricaError on the background. ``use_gpu`` None: the GPU unless Blender runs
-    in background mode (then the numpy reference of the same pixel: the same result)."""
+    in background mode (then the same ray walked on the host: the same sample)."""
     from .render import snapshot
     bpy = _bpy()
     ctx = bpy.context
@@ -377,7 +379,7 @@ def pick(x, y, obj=None, *, use_gpu=None):
     xi, yi = int(x), int(y)
     if (xi, yi) != (x, y):
         raise FabricaError(f"a pixel is a pair of integers (x, y), got ({x}, {y})")
-    return X.pick(obj, view, xi, yi, settings=snapshot.render_settings(ctx.scene), use_gpu=use_gpu, depsgraph=dg)
+    return _pick.pick(obj, view, xi, yi, settings=snapshot.render_settings(ctx.scene), use_gpu=use_gpu, depsgraph=dg)
 
 
 class CutRegions:
@@ -420,7 +422,7 @@ def cut_regions(obj, depsgraph=None, slab_voxels=1 << 20):
     from .effects import clip
     obj = volume(obj)
     _bpy().context.view_layer.update()
-    item, plain = X.item_and_plain(obj, depsgraph)
+    item, plain = _clip_scene.item_and_plain(obj, depsgraph)
     nz, ny, nx = item.array.shape
     labels = item.labels
     slots = [int(p["slot"]) for p in plain["planes"]]
@@ -433,7 +435,7 @@ def cut_regions(obj, depsgraph=None, slab_voxels=1 << 20):
         p = np.stack([np.broadcast_to(ii, kk.shape), np.broadcast_to(jj, kk.shape), kk], -1).reshape(-1, 3)
         lab = (labels[k0:k1].reshape(-1).astype(np.int64) if labels is not None
                else np.zeros(len(p), np.int64))
-        st = clip._region(item, plain, p.astype(np.float64), lab)
+        st = clip.region(item, plain, p.astype(np.float64), lab)
         # the reference numbers extrusions by the planes' order (bit j: the j-th plane); report slot bits
         ext = np.zeros(len(st), np.uint8)
         for j, slot in enumerate(slots):

@@ -2,7 +2,7 @@
 volume left in memory.
 
 - A cache is *used* when a Volume datablock of this file that has users (an object, a fake user) points at it;
-  label-edit sidecars (``<vdb>.edit-<token>.npy``, addon/label_edits) belong to their .vdb.
+  label-edit sidecars (``<vdb>.edit-<token>.npy``, addon/effects/clip/edits.py) belong to their .vdb.
 - ``clean(scope)`` removes unused caches. 'SESSION': the files this Blender session wrote (an import, undone or
   deleted since, leaves one; nothing another .blend could use). 'FOLDER': also every unused cache in this file's
   ``//fabrica_cache`` folder (other .blend files saved in the same folder share it: they would need a
@@ -159,9 +159,9 @@ def collect():
     gpu_util.drop(mentions)
     for k in [k for k in gpu_raycast._gradient_w if mentions(k)]:
         del gpu_raycast._gradient_w[k]
-    from . import label_edits
-    for k in [k for k in label_edits._work if mentions(k)]:
-        del label_edits._work[k]
+    from .effects.clip import edits
+    for k in [k for k in edits._work if mentions(k)]:
+        del edits._work[k]
     return len(dead)
 
 

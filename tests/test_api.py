@@ -178,7 +178,7 @@ def _find_section_pixel(fab, obj, on_section=True, label=None, voxel_ok=None, ac
     """A pixel (x, y) whose reference pick is on a section (label ``label`` if given), away from edges, and the
     reference's pick there (the selection buffer of the full camera frame). ``accept(x, y, pick)``: a last test
     that may act (the first pixel it accepts is returned)."""
-    X = fab.addon.xsection
+    X = fab.addon.effects.clip.pick
     desc = desc_from_scene(fab)
     it = [i for i in desc.volumes if i.name == obj.name][0]
     ex = {}
@@ -217,7 +217,8 @@ def test_pick_at_a_camera_pixel_and_grow_from_it(fab, tmp_out):
     def pick_and_grow(x, y, want):
         got = api.pick(x, y)
         assert got.voxel == want.voxel and got.planes == want.planes and got.on_section
-        assert np.abs(got.position - want.position).max() < 1e-9
+        # the host walk (background mode) in float64 against the reference's float32 buffer: its rounding only
+        assert np.abs(got.position - want.position).max() < 1e-5
         n = len(obj.data.fabrica.clip.edits)
         try:
             grown["sid"] = api.grow(obj, got.voxel, 1, 20.0)
@@ -233,7 +234,7 @@ def test_pick_at_a_camera_pixel_and_grow_from_it(fab, tmp_out):
     with pytest.raises(E, match="integers"):
         api.pick(1.5, 2)
     vi, sid = grown["voxel"], grown["sid"]
-    it, _plain = fab.addon.xsection.item_and_plain(obj)
+    it, _plain = fab.addon.effects.clip.scene.item_and_plain(obj)
     assert it.labels[vi[2], vi[1], vi[0]] == sid and np.count_nonzero(it.labels == sid) > 1
     # the index check on a grid whose x and z extents differ (20 x 12 x 8): (x, y, z) in range passes untouched,
     # the array order (z, y, x) of a voxel is refused with the note, malformed seeds too; nothing grew

@@ -80,7 +80,7 @@ def test_clean_removes_what_no_volume_uses(fab, tmp_path):
     a = _import(fab, _scan(tmp_path / "a.nii.gz"))
     b = _import(fab, _scan(tmp_path / "b.nii.gz", seed=3))
     fa, fb = (fab.addon.readback.vdb_path(o.data) for o in (a, b))
-    side = fab.addon.label_edits.sidecar_path(fb, "t0")
+    side = fab.addon.effects.clip.edits.sidecar_path(fb, "t0")
     np.save(side, np.arange(3))
     bpy.data.objects.remove(b)  # the volume datablock is an orphan now (0 users): gone at save
     assert {p for p, _ in C.unused()} == {os.path.realpath(fb), os.path.realpath(side)}

@@ -1,4 +1,4 @@
-"""Clipping planes and extrusion in the ray march (effects/clip.py, thesis ch. 7 Props. 1-3, Fig. 7.5): GPU against
+"""Clipping planes and extrusion in the ray march (addon/effects/clip/, thesis ch. 7 Props. 1-3, Fig. 7.5): GPU against
 the numpy reference on the covered pixels (anisotropic CT torso, a 0.7 x 0.7 x 3 mm grid, the MNI T1 brain),
 analytic cuts, Prop. 3 against a brute-force flood fill, only what a scene needs compiled, extreme cases."""
 import collections
@@ -44,7 +44,7 @@ def test_one_plane_ribs_and_aorta_match_reference(fab, tmp_out, spv):
     # empty-space skipping (with the cut-away bricks no extrusion reaches cleared) changes nothing
     R = fab.addon.render
     occ = R.derived.occupancy(desc.volumes[0], R.derived.ESS_BRICK)
-    ref_occ = _clip(fab).refine_occupancy(desc.volumes[0], desc.volumes[0].effects["clip"], occ, R.derived.ESS_BRICK)
+    ref_occ = _clip(fab).gpu.refine_occupancy(desc.volumes[0], desc.volumes[0].effects["clip"], occ, R.derived.ESS_BRICK)
     assert 0 < (occ > ref_occ).sum() and (ref_occ <= occ).all()
     bpy.context.scene.fabrica.empty_space_skipping = False
     bpy.context.view_layer.update()
@@ -207,7 +207,7 @@ def test_connected_component_equals_brute_force(fab):
         P = cand @ N + Cc
         band = cand[(P > -h) & (P <= 0)] if case % 3 == 0 else cand[(P > 0) & (P <= dist)] if case % 3 == 1 else cand
         seed = tuple(int(v) for v in band[rng.integers(0, len(band))])
-        got = C.component(lab, 1, seed, N, Cc, dist, h, A)
+        got = C.connectivity.component(lab, 1, seed, N, Cc, dist, h, A)
         want = _bfs_component(lab, 1, seed, N, Cc, dist, h)
         assert np.array_equal(got, want), (case, got.sum(), want.sum())
         nonempty += bool(want.any())
@@ -319,13 +319,13 @@ def test_moving_the_plane_keeps_the_extrusions(fab, tmp_out):
     extrude(obj, 2, 1, 30.0)
     desc = desc_from_scene(fab)
     C = _clip(fab)
-    T0 = C.label_row(desc.volumes[0], desc.volumes[0].effects["clip"], "clip", 8)
+    T0 = C.gpu.label_row(desc.volumes[0], desc.volumes[0].effects["clip"], "clip", 8)
     a, _ = gpu_frame(fab, desc)
     emp.location.y += 0.04
     emp.rotation_euler.z += 0.3
     bpy.context.view_layer.update()
     desc = desc_from_scene(fab)
-    T1 = C.label_row(desc.volumes[0], desc.volumes[0].effects["clip"], "clip", 8)
+    T1 = C.gpu.label_row(desc.volumes[0], desc.volumes[0].effects["clip"], "clip", 8)
     assert np.array_equal(T0, T1) and T0[2, 0] == 30.0
     b, _ = gpu_frame(fab, desc)
     compare_covered(fab, b, desc, min_cover=0.2, mean=1e-5, mx=3e-4, label="moved plane")

@@ -1,4 +1,4 @@
-"""On-demand region growing for adaptive cross-sections (addon/region_grow.py, thesis ch. 7.1-7.3): against a
+"""On-demand region growing for adaptive cross-sections (addon/effects/clip/grow.py, thesis ch. 7.1-7.3): against a
 pure-Python BFS, incremental slabs, labels never overwritten, the voxel budget, the TF density range."""
 import importlib
 import math
@@ -11,7 +11,7 @@ import pytest
 
 @pytest.fixture(scope="module")
 def R(fab):
-    return importlib.import_module(fab.__name__ + ".addon.region_grow")
+    return importlib.import_module(fab.__name__ + ".addon.effects.clip.grow")
 
 
 def mm_distance(M, p0, n):
@@ -77,21 +77,30 @@ def random_case(rng, oblique=True, aniso=True):
     return dens, lab, n, p0, M
 
 
+def seeded_case(R, rng, oblique, aniso):
+    """A random case with a seed voxel the growth may start from (unlabelled, density in 0..6, not deeper than
+    a voxel diagonal on the kept side): (dens, lab, lab0, n, p0, M, seed, dist), or None for a seed that is not."""
+    dens, lab, n, p0, M = random_case(rng, oblique, aniso)
+    nz, ny, nx = dens.shape
+    seed = (int(rng.integers(0, nx)), int(rng.integers(0, ny)), int(rng.integers(0, nz)))
+    if lab[seed[::-1]] or not dens[seed[::-1]] <= 6:
+        return None
+    dist = mm_distance(M, p0, n)
+    if dist(*seed) <= -R.voxel_diagonal_mm(M):
+        return None
+    return dens, lab, lab.copy(), n, p0, M, seed, dist
+
+
 # ------------------------------------------------------------------------------------------------ growth vs BFS
 @pytest.mark.parametrize("oblique,aniso", [(False, False), (True, False), (False, True), (True, True)])
 def test_growth_matches_brute_force_bfs(R, oblique, aniso):
     rng = np.random.default_rng(100 + 2 * oblique + aniso)
     done = 0
     while done < 12:
-        dens, lab, n, p0, M = random_case(rng, oblique, aniso)
-        nz, ny, nx = dens.shape
-        seed = (int(rng.integers(0, nx)), int(rng.integers(0, ny)), int(rng.integers(0, nz)))
-        lab0 = lab.copy()
-        if lab[seed[::-1]] or not dens[seed[::-1]] <= 6:
+        case = seeded_case(R, rng, oblique, aniso)
+        if case is None:
             continue
-        dist = mm_distance(M, p0, n)
-        if dist(*seed) <= -R.voxel_diagonal_mm(M):
-            continue
+        dens, lab, lab0, n, p0, M, seed, dist = case
         g = R.RegionGrower(dens, lab, seed, (0, 6), p0, n, 5, index_to_mm=M)
         assert g.plane_distance(seed) == pytest.approx(dist(*seed), abs=1e-6)
         for d in sorted(rng.uniform(0.1, 12, 4)) + [1e9]:
@@ -129,16 +138,11 @@ def test_rim_growth_matches_brute_force_and_grows_on(R, oblique, aniso):
     rng = np.random.default_rng(300 + 2 * oblique + aniso)
     done = rims = 0
     while done < 12:
-        dens, lab, n, p0, M = random_case(rng, oblique, aniso)
-        nz, ny, nx = dens.shape
-        seed = (int(rng.integers(0, nx)), int(rng.integers(0, ny)), int(rng.integers(0, nz)))
-        lab0 = lab.copy()
-        if lab[seed[::-1]] or not dens[seed[::-1]] <= 6:
+        case = seeded_case(R, rng, oblique, aniso)
+        if case is None:
             continue
-        dist = mm_distance(M, p0, n)
+        dens, lab, lab0, n, p0, M, seed, dist = case
         h = 0.5 * R.voxel_diagonal_mm(M)
-        if dist(*seed) <= -R.voxel_diagonal_mm(M):
-            continue
         g = R.RegionGrower(dens, lab, seed, (0, 6), p0, n, 5, index_to_mm=M, rim_mm=h)
         total = 0
         for d in sorted(rng.uniform(0.1, 9, 4)):

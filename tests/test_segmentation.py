@@ -253,7 +253,7 @@ def test_import_fills_structures_and_resolves_order(fab, files, tmp_path):
     assert any("more than one structure" in w for w in warnings)
     assert os.path.isfile(fab.addon.importer.segments_file(fab.addon.readback.vdb_path(obj.data)))
     g, w = got["Grey matter"].label_id, got["White matter"].label_id
-    X = importlib.import_module(fab.__name__ + ".addon.xsection")  # the cut / extrude header text's name
+    X = importlib.import_module(fab.__name__ + ".addon.effects.clip.extrude")  # the cut / extrude header text's name
     assert X.structure_name(fs, w) == "White matter"
     # a lit sphere for the structure picked in the list (the Structures panel's button)
     assert bpy.ops.fabrica.finish_sphere_add(label_id=w) == {"FINISHED"}

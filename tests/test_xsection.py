@@ -1,4 +1,4 @@
-"""Editing cross-sections (addon/xsection.py, operators/xsection.py, thesis 7.1.1-7.2.3): picking against the
+"""Editing cross-sections (addon/effects/clip/: pick, drag, extrude, edits, outlines; operators/xsection.py, thesis 7.1.1-7.2.3): picking against the
 reference's selection buffer, drag -> distance, the Extrude Structure operator driven with stand-in events (undo,
 redo, Esc, Space), growth on demand on a raw scan (labels patched on the GPU, undo, save / reload), the scripting
 API, the viewport feedback geometry, and every bad case with its message and nothing changed."""
@@ -13,7 +13,15 @@ from xs_helpers import add_plane, cut, extrude, torso
 
 
 def X(fab):
-    return fab.addon.xsection
+    return fab.addon.effects.clip.extrude
+
+
+def P(fab):
+    return fab.addon.effects.clip.pick
+
+
+def D(fab):
+    return fab.addon.effects.clip.drag
 
 
 def OPS(fab):
@@ -30,7 +38,7 @@ def ref_selection(fab, obj):
     desc = desc_from_scene(fab)
     it = [i for i in desc.volumes if i.name == obj.name][0]
     ex = {}
-    fab.addon.render.reference.render_item(X(fab).pick_item(it), desc.views[0], X(fab).pick_settings(desc.settings),
+    fab.addon.render.reference.render_item(P(fab).pick_item(it), desc.views[0], P(fab).pick_settings(desc.settings),
                                            extras=ex)
     return desc, it, ex["out_sel_pos"], ex["out_sel_label"]
 
@@ -45,7 +53,7 @@ def find_pixel(fab, obj, label, on_section=True, planes=None):
         for x in range(2, W - 2):
             if (int(lab[y, x]) != label) if label is not None else int(lab[y, x]) <= 0:
                 continue
-            pk = X(fab).pick_from_buffers(it, plain, pos, lab, x, y)
+            pk = P(fab).pick_from_buffers(it, plain, pos, lab, x, y)
             if pk.on_section == on_section and (planes is None or len(pk.planes) == planes):
                 # prefer pixels whose 4 neighbours pick the same: away from edges
                 if all(int(lab[y + dy, x + dx]) == int(lab[y, x]) for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1))):
@@ -73,11 +81,11 @@ def test_pick_matches_the_reference_selection_buffer(fab, tmp_out):
         pix = [tuple(int(v) for v in hit[i][::-1]) for i in rng.choice(len(hit), 12, replace=False)]
 
         def gpu_picks(dg):
-            return [X(fab).pick(obj, view, x, y, use_gpu=True, depsgraph=dg) for x, y in pix]
+            return [P(fab).pick(obj, view, x, y, use_gpu=True, depsgraph=dg) for x, y in pix]
         got = in_gpu_context(gpu_picks)
         n_same = 0
         for (x, y), g in zip(pix, got):
-            r = X(fab).pick_from_buffers(it, it.effects["clip"], pos, lab, x, y)
+            r = P(fab).pick_from_buffers(it, it.effects["clip"], pos, lab, x, y)
             assert np.abs(g.position - r.position).max() < 1e-3, (mode, x, y, g.position, r.position)
             assert abs(g.depth - r.depth) < 1e-4
             n_same += (g.structure, g.voxel, g.planes, g.on_section) == (r.structure, r.voxel, r.planes,
@@ -86,7 +94,63 @@ def test_pick_matches_the_reference_selection_buffer(fab, tmp_out):
         assert len({p.structure for p in got}) >= 2
     bg = tuple(int(v) for v in np.argwhere(lab < 0)[0][::-1])
     with pytest.raises(E, match="background"):
-        X(fab).pick(obj, view, bg[0], bg[1], use_gpu=False)
+        P(fab).pick(obj, view, bg[0], bg[1], use_gpu=False)
+
+
+def _walk_against_reference(fab, obj, n=12, seed=1):
+    """Picks of ``n`` covered pixels and one background pixel by the host walk (use_gpu=False) against the
+    reference's full-frame selection buffer: (pixels agreeing on everything, picks)."""
+    desc, it, pos, lab = ref_selection(fab, obj)
+    view = desc.views[0]
+    hit = np.argwhere(lab >= 0)
+    rng = np.random.default_rng(seed)
+    pix = [tuple(int(v) for v in hit[i][::-1]) for i in rng.choice(len(hit), n, replace=False)]
+    n_same, got = 0, []
+    for x, y in pix:
+        g = P(fab).pick(obj, view, x, y, use_gpu=False)
+        r = P(fab).pick_from_buffers(it, it.effects["clip"], pos, lab, x, y)
+        assert np.abs(g.position - r.position).max() < 1e-3, (it.mode, x, y, g.position, r.position)
+        assert abs(g.depth - r.depth) < 1e-4
+        n_same += (g.structure, g.voxel, g.planes, g.on_section) == (r.structure, r.voxel, r.planes, r.on_section)
+        got.append(g)
+    bg = np.argwhere(lab < 0)
+    if len(bg):
+        with pytest.raises(fab.addon.errors.FabricaError, match="background"):
+            P(fab).pick(obj, view, int(bg[0][1]), int(bg[0][0]), use_gpu=False)
+    return n_same, got
+
+
+@pytest.mark.parametrize("mode", ["DVR", "MIP", "MINIP", "LMIP", "MIDA", "DEMIP", "DEMIP_SPHERE"])
+def test_pick_without_gpu_walks_the_same_ray(fab, tmp_out, mode):
+    """Background mode (scripts, blender -b: the gpu module draws only inside a render) picks by walking the one
+    ray on the host (pick.walk, the product's code, not the reference renderer): in every mode it selects the
+    sample the reference's selection buffer holds at that pixel (position, depth, structure, planes)."""
+    obj, c, *_ = torso(fab, tmp_out)
+    cut(obj, c)
+    extrude(obj, 2, 1, 30.0)
+    obj.data.fabrica.mode = mode
+    bpy.context.view_layer.update()
+    n_same, got = _walk_against_reference(fab, obj)
+    assert n_same >= 11, (mode, n_same)  # a position within 1e-3 of a voxel boundary may round apart
+    if mode == "DVR":
+        assert len({p.structure for p in got}) >= 2
+
+
+def test_pick_without_gpu_honours_connected_extrusions_and_hidden_structures(fab, tmp_out):
+    """The walk's cut is the GPU's: a connected extrusion draws only its component (the mask), a hidden
+    structure is skipped; the picks still equal the reference's selection buffer, and no pick lands on the
+    hidden structure."""
+    obj, c, _hu, lab, _aff = torso(fab, tmp_out)
+    cut(obj, c)
+    ribs = extrude(obj, 2, 1, 40.0, connected=True)
+    ribs.seed = tuple(float(v) for v in np.argwhere(lab == 2)[len(np.argwhere(lab == 2)) // 2][::-1])
+    hide = next(lb for lb in obj.data.fabrica.labels if lb.label_id not in (0, 2))
+    hide.visible = False
+    obj.data.update_tag()
+    bpy.context.view_layer.update()
+    n_same, got = _walk_against_reference(fab, obj, n=16, seed=4)
+    assert n_same >= 15, n_same
+    assert hide.label_id not in {p.structure for p in got}
 
 
 def _ribs_out_of_two_planes(fab, tmp_out):
@@ -128,19 +192,19 @@ def test_drag_axis_follows_the_normal_on_screen(fab, tmp_out):
     vm = np.array(ctx.region_data.view_matrix)
     pm = np.array(ctx.region_data.window_matrix)
     p = np.array(it.array.shape[::-1]) / 2.0
-    u, s = X(fab).drag_axis(it, N, p, vm, pm, 40, 40)
+    u, s = D(fab).drag_axis(it, N, p, vm, pm, 40, 40)
     assert np.abs(u - (0, 1)).max() < 1e-6 and abs(s - 40 / 1.0 * 0.01) < 1e-6, (u, s)
-    assert abs(X(fab).drag_distance(5.0, (10, 10), (13, 10 + 2 * s), u, s) - 7.0) < 1e-9
-    assert X(fab).drag_distance(5.0, (10, 10), (10, 10 - 100 * s), u, s) == 0.0
+    assert abs(D(fab).drag_distance(5.0, (10, 10), (13, 10 + 2 * s), u, s) - 7.0) < 1e-9
+    assert D(fab).drag_distance(5.0, (10, 10), (10, 10 - 100 * s), u, s) == 0.0
     from helpers import add_camera as cam2
     cam2(tuple(c + np.array([1.0, -2.5, 0.8])), tuple(c))
     ctx = Ctx(40, 40)
     vm, pm = np.array(ctx.region_data.view_matrix), np.array(ctx.region_data.window_matrix)
-    u, s = X(fab).drag_axis(it, N, p, vm, pm, 40, 40)
+    u, s = D(fab).drag_axis(it, N, p, vm, pm, 40, 40)
     G = it.index_to_world
     w0 = G[:3, :3] @ p + G[:3, 3]
-    w1 = w0 + 2.0 * X(fab).normal_step_world(it, N)
-    a, b = (X(fab)._project(vm, pm, 40, 40, w) for w in (w0, w1))
+    w1 = w0 + 2.0 * D(fab).normal_step_world(it, N)
+    a, b = (D(fab)._project(vm, pm, 40, 40, w) for w in (w0, w1))
     assert np.abs((b - a) / 2.0 - u * s).max() < 0.01 * s
     emp.matrix_world = emp.matrix_world  # normal towards the camera: parallel to the view
     from mathutils import Vector
@@ -150,7 +214,7 @@ def test_drag_axis_follows_the_normal_on_screen(fab, tmp_out):
     it, plain = X(fab).item_and_plain(obj)
     _n, N, C = X(fab).plane_geometry(it, plain, 1)
     with pytest.raises(fab.addon.errors.FabricaError, match="parallel to the view"):
-        X(fab).drag_axis(it, N, p, vm, pm, 40, 40, "Plane 1")
+        D(fab).drag_axis(it, N, p, vm, pm, 40, 40, "Plane 1")
 
 
 # ------------------------------------------------------------------------------------------ operator
@@ -168,7 +232,7 @@ def test_extrude_operator_drag_undo_redo(fab, tmp_out):
     it, plain = X(fab).item_and_plain(obj)
     _n, N, C = X(fab).plane_geometry(it, plain, pk.planes[0])
     ctx0 = Ctx(40, 40)
-    u, s = X(fab).drag_axis(it, N, pk.position, np.array(ctx0.region_data.view_matrix),
+    u, s = D(fab).drag_axis(it, N, pk.position, np.array(ctx0.region_data.view_matrix),
                             np.array(ctx0.region_data.window_matrix), 40, 40)
     k = 25.0 * s  # 25 mm of mouse travel along the axis
     mx, my = x + u[0] * k, y + u[1] * k
@@ -179,7 +243,7 @@ def test_extrude_operator_drag_undo_redo(fab, tmp_out):
     assert res == {"FINISHED"}, (res, log)
     obj = bpy.data.objects["torso"]
     e = _entry(obj, 2, 1)
-    want = X(fab).drag_distance(0.0, (x, y), (round(mx), round(my)), u, s)
+    want = D(fab).drag_distance(0.0, (x, y), (round(mx), round(my)), u, s)
     assert e is not None and abs(e.distance - want) < 1e-4 and abs(want - 25.0) < 2.0 / s, (e and e.distance, want)
     assert any("mm" in h and "Extrude" in h for h in ctx.headers if h)
     assert ctx.headers[-1] is None  # the header is cleared
@@ -249,7 +313,7 @@ def test_raw_scan_grows_on_demand_with_undo_and_save_reload(fab, tmp_out):
     labels); the picture = the reference; undo removes the voxels, redo restores them; save, forget everything in
     memory, reload: the same labels from the files beside the .vdb and the same picture."""
     obj, c, hu, truth = _raw_torso(fab, tmp_out)
-    E = fab.addon.label_edits
+    E = fab.addon.effects.clip.edits
     E.clear()
     desc, it, pos, lab = ref_selection(fab, obj)
     # a pixel whose pick lands on the aorta (label 5 of the phantom's ground truth) on the cut face
@@ -259,7 +323,7 @@ def test_raw_scan_grows_on_demand_with_undo_and_save_reload(fab, tmp_out):
         for xx in range(W):
             if lab[yy, xx] < 0:
                 continue
-            pk = X(fab).pick_from_buffers(it, it.effects["clip"], pos, lab, xx, yy)
+            pk = P(fab).pick_from_buffers(it, it.effects["clip"], pos, lab, xx, yy)
             i, j, k = pk.voxel
             if pk.on_section and truth[k, j, i] == 5:
                 cand.append((xx, yy, pk))
@@ -267,7 +331,7 @@ def test_raw_scan_grows_on_demand_with_undo_and_save_reload(fab, tmp_out):
     x, y, pk = cand[len(cand) // 2]
     _n, N, C = X(fab).plane_geometry(it, it.effects["clip"], 1)
     ctx0 = Ctx(40, 40)
-    u, s = X(fab).drag_axis(it, N, pk.position, np.array(ctx0.region_data.view_matrix),
+    u, s = D(fab).drag_axis(it, N, pk.position, np.array(ctx0.region_data.view_matrix),
                             np.array(ctx0.region_data.window_matrix), 40, 40)
     steps = [ev("LEFTMOUSE", "PRESS", x, y)] + [ev("MOUSEMOVE", x=x + u[0] * s * d, y=y + u[1] * s * d)
                                                   for d in (8, 16, 30)]
@@ -400,7 +464,7 @@ def test_growth_stops_at_the_distance(fab, tmp_out):
     and is at d = 6; the rod's layers at the cut (Pi = -0.5) and beyond the end (5 < Pi <= 5 + h) are grown (the
     cells the drawn band touches), so nothing is lost at the section."""
     obj = _bridged_lump(fab, tmp_out)
-    fab.addon.label_edits.clear()
+    fab.addon.effects.clip.edits.clear()
     sid = X(fab).extrude(obj, 0, 1, 5.0, seed=(6.0, 7.0, 12.0))
     it, _ = X(fab).item_and_plain(obj)
     g = it.labels == sid
@@ -412,17 +476,22 @@ def test_growth_stops_at_the_distance(fab, tmp_out):
     assert g[12:18, 6:10, 14:19].all() and g[17, 6:10, 9:14].all() and g[11:19, 6:10, 5:9].all()
 
 
+def _refused_growth(fab, obj, match, distance, seed):
+    """A new structure grown from ``seed`` by ``distance`` mm is refused (``match``): nothing changed, no file."""
+    fab.addon.effects.clip.edits.clear()
+    before = X(fab).snapshot_state(obj)
+    with pytest.raises(fab.addon.errors.FabricaError, match=match):
+        X(fab).extrude(obj, 0, 1, distance, seed=seed)
+    _unchanged(fab, obj, before)
+    assert _edit_files(fab, obj) == []
+
+
 def test_zero_growth_writes_nothing(fab, tmp_out):
     """Issue 20: growing a new structure by 0 mm is refused with a message saying so (it wrote 152 voxels and a
     structure that draws nothing), nothing changed and no file beside the .vdb; a grown structure dragged back to
     0 mm keeps its voxels and writes no new step."""
     obj = _bridged_lump(fab, tmp_out)
-    fab.addon.label_edits.clear()
-    before = X(fab).snapshot_state(obj)
-    with pytest.raises(fab.addon.errors.FabricaError, match="0 mm"):
-        X(fab).extrude(obj, 0, 1, 0.0, seed=(6.0, 7.0, 12.0))
-    _unchanged(fab, obj, before)
-    assert _edit_files(fab, obj) == []
+    _refused_growth(fab, obj, "0 mm", 0.0, (6.0, 7.0, 12.0))
     it, _ = X(fab).item_and_plain(obj)
     assert it.labels is None or not it.labels.any()
     sid = X(fab).extrude(obj, 0, 1, 3.0, seed=(6.0, 7.0, 12.0))
@@ -452,12 +521,7 @@ def test_refused_growth_leaves_no_file(fab, tmp_out):
     add_camera(tuple(c + np.array([0.4, -2.5, 0.9])), tuple(c))
     setup_render(16, 16)
     cut(obj, c, normal=(0, 0, 1.0))
-    fab.addon.label_edits.clear()
-    before = X(fab).snapshot_state(obj)
-    with pytest.raises(fab.addon.errors.FabricaError, match="cut-away side"):
-        X(fab).extrude(obj, 0, 1, 5.0, seed=(7.0, 7.0, 7.0))
-    _unchanged(fab, obj, before)
-    assert _edit_files(fab, obj) == []
+    _refused_growth(fab, obj, "cut-away side", 5.0, (7.0, 7.0, 7.0))
 
 
 # ------------------------------------------------------------------------------------------ bad cases
@@ -538,7 +602,7 @@ def test_bad_seed_in_air(fab, tmp_out):
     with pytest.raises(fab.addon.errors.FabricaError, match="in air"):
         X(fab).extrude(obj, 0, 1, 20.0, seed=sd)
     _unchanged(fab, obj, before)
-    assert not fab.addon.label_edits._live
+    assert not fab.addon.effects.clip.edits._live
 
 
 def test_bad_growth_over_budget(fab, tmp_out):
@@ -556,7 +620,7 @@ def test_bad_growth_over_budget(fab, tmp_out):
     dd = bone[:, ::-1] @ N + C
     sd = tuple(float(v) for v in bone[np.argmin(np.abs(dd))][::-1])
     before = X(fab).snapshot_state(obj)
-    E = fab.addon.label_edits
+    E = fab.addon.effects.clip.edits
     with pytest.raises(fab.addon.errors.FabricaError, match="budget"):
         X(fab).extrude(obj, 0, 1, 250.0, seed=sd)
     _unchanged(fab, obj, before)
@@ -569,7 +633,7 @@ def test_bad_growth_over_budget(fab, tmp_out):
     it, plain = X(fab).item_and_plain(obj)
     _n, N, C = X(fab).plane_geometry(it, plain, 1)
     ctx0 = Ctx(40, 40)
-    u, s = X(fab).drag_axis(it, N, pk.position, np.array(ctx0.region_data.view_matrix),
+    u, s = D(fab).drag_axis(it, N, pk.position, np.array(ctx0.region_data.view_matrix),
                             np.array(ctx0.region_data.window_matrix), 40, 40)
     a = (x + u[0] * 1.2, y + u[1] * 1.2)
     b = (x + u[0] * 30, y + u[1] * 30)
@@ -626,7 +690,7 @@ def test_add_clipping_plane_faces_the_view(fab, tmp_out):
 def test_feedback_geometry_and_registration(fab, tmp_out):
     """The box's 12 edges, a plane's outline (on the plane, on the box surface, in order), the highlighted plane
     at double width; the draw handler is registered with the add-on."""
-    D = fab.addon.xsection_draw
+    D = fab.addon.effects.clip.outlines
     assert D.registered()
     obj, c, *_ = torso(fab, tmp_out)
     cut(obj, c, normal=(0, 0, 1.0))

@@ -63,7 +63,7 @@ def fresh():
     import bpy
     bpy.ops.wm.read_homefile(use_empty=True)
     FAB.addon.render.derived.clear()
-    FAB.addon.label_edits.clear()
+    FAB.addon.effects.clip.edits.clear()
 
 
 def torso(n, size, d, labels=True):
@@ -129,7 +129,7 @@ def mni_brain(size, d):
 
 def raw_growth(n, size, d):
     import bpy
-    api, X = FAB.api, FAB.addon.xsection
+    api, X = FAB.api, FAB.addon.effects.clip.extrude
     fresh()
     obj, c, hu, truth = torso(n, size, d, labels=False)
     plane(obj, "Coronal Cut", tuple(c), (-0.35, -1.0, 0.1))

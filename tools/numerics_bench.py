@@ -1,5 +1,5 @@
 """Timings and error/memory numbers for the pure numerics modules (docs/numerics.md): hierarchy, colour,
-region_grow. Imports the modules straight from this source tree (they are pure numpy; no Blender install needed).
+effects/clip/grow.py. Imports the modules straight from this source tree (they are pure numpy; no Blender install needed).
 
     .venv/bin/python tools/numerics_bench.py [--only hierarchy,region,colour] [--repeats 7] [--quick]
 
@@ -129,7 +129,7 @@ def bench_colour(rep, quick):
 
 # ----------------------------------------------------------------------------------------------- region growing
 def bench_region(rep, quick):
-    R = _load("region_grow")
+    R = _load("effects.clip.grow")
     res = {}
     # A: the thesis's worst case (7.3): air in "a large slab covering 4 slices of 512x512" -> 958K voxels, 0.19 s
     nxy = 256 if quick else 512

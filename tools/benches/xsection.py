@@ -53,7 +53,7 @@ def _fresh():
     import bpy
     bpy.ops.wm.read_homefile(use_empty=True)
     FAB.addon.render.derived.clear()
-    FAB.addon.label_edits.clear()
+    FAB.addon.effects.clip.edits.clear()
 
 
 def _plane(name, point, normal):
@@ -90,7 +90,7 @@ def frames(res, meta, quick, directory):
     p1 = _plane("Plane 1", tuple(c), (-0.5, -1.0, 0.1))
     p2 = _plane("Plane 2", tuple(c), (0.8, -1.0, 0.0))
     st.plane_1 = p1
-    X = FAB.addon.xsection
+    X = FAB.addon.effects.clip.extrude
     ex = {2: 60.0, 5: 45.0, 4: 30.0}  # ribs, aorta, heart (mm)
     fracs = (0.25, 0.5, 0.75, 1.0)
 
@@ -151,7 +151,7 @@ def growth_256(res, meta, quick, directory):
     # 100 HU) and grown upwards along it (the arch, the heart and the vessels it meets on the way)
     obj.data.fabrica.clip.plane_1 = _plane("Plane 1", tuple(c - np.array([0, 0, 0.4])), (0.0, 0.0, 1.0))
     bpy.context.view_layer.update()
-    X = FAB.addon.xsection
+    X = FAB.addon.effects.clip.extrude
     it, plain = X.item_and_plain(obj)
     _name, N, C = X.plane_geometry(it, plain, 1)
     a = np.argwhere((truth == 5) & (hu > 150))
@@ -193,12 +193,12 @@ def growth_256(res, meta, quick, directory):
         X.extrude(obj, g.structure, 1, d + slab, seed=tuple(g.seed))
         desc, _view = H.scene_desc()
         item = desc.volumes[0]
-        p0 = FAB.addon.label_edits.stats["patched_voxels"]
+        p0 = FAB.addon.effects.clip.edits.stats["patched_voxels"]
         t0 = time.perf_counter()
         tex = R.labels.labels_texture(item)
         R.gpu_util.read_pixel(R.gpu_util.new_target(1, 1, "R32F"), 0, 0)
         t_patch = time.perf_counter() - t0
-        return t_full, t_patch, FAB.addon.label_edits.stats["patched_voxels"] - p0
+        return t_full, t_patch, FAB.addon.effects.clip.edits.stats["patched_voxels"] - p0
     t_full, t_patch, nv = H.in_gpu_context(gpu)
     res["label_upload_ms_256"] = 1e3 * t_full
     res["label_patch_ms_256"] = 1e3 * t_patch
@@ -224,7 +224,7 @@ def growth_1m(res, meta, quick, directory):
     zw = (np.array(obj.matrix_world) @ np.array([0, 0, kz, 1.0]))[2]
     obj.data.fabrica.clip.plane_1 = _plane("Plane 1", (c[0], c[1], zw), (0, 0, 1.0))
     bpy.context.view_layer.update()
-    X = FAB.addon.xsection
+    X = FAB.addon.effects.clip.extrude
     it, plain = X.item_and_plain(obj)
     seed = (nx / 2, nx / 2, 2.0)
     reps = []

@@ -31,8 +31,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import FabricaError
-from .render import labels as labels_mod
+from ...errors import FabricaError
+from ...render import labels as labels_mod
 
 _version = itertools.count(1)  # global, so a labels_key is never reused for different contents
 LOG_LIMIT = 8_000_000          # voxels of change log kept per volume (older changes: full re-upload)
@@ -292,7 +292,7 @@ def _shader():
     if _patch_shader:
         return _patch_shader[0]
     import gpu
-    from .render import shaders
+    from ...render import shaders
     info = gpu.types.GPUShaderCreateInfo()
     info.local_group_size(64, 1, 1)
     info.define("PATCH_WIDTH", str(PATCH_WIDTH))
@@ -322,7 +322,7 @@ def gpu_patch(item, old_key, tex):
         return False
     if idx.size:
         import gpu
-        from .render import gpu_util
+        from ...render import gpu_util
         nz, ny, nx = w.labels.shape
         rows = -(-idx.size // PATCH_WIDTH)
         c = np.zeros((rows * PATCH_WIDTH, 4), np.float32)
@@ -344,7 +344,7 @@ def gpu_patch(item, old_key, tex):
 
 labels_mod.add_patcher(gpu_patch)
 try:
-    from .render import gpu_util as _gu
+    from ...render import gpu_util as _gu
     _gu.on_release(_release)
 except ImportError:  # pragma: no cover
     pass

@@ -53,7 +53,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import FabricaError
+from ...errors import FabricaError
 
 #: Default per-call voxel budget (the thesis's worst case, air in 4 slices of 512^2, is 958K voxels).
 DEFAULT_BUDGET = 4_000_000

@@ -2,7 +2,7 @@
 outline of each clipping plane inside the box, the plane of the selected extrusion drawn with double line
 width. A POST_VIEW draw handler of the 3D view (drawn over the Fabrica engine's image, with the overlays); the
 geometry is plain functions (``box_edges``, ``plane_polygon``, ``feedback_lines``) so it is tested headless.
-The pale cut-away part and the overlap colour are drawn by the ray march itself (effects/clip.py), so they
+The pale cut-away part and the overlap colour are drawn by the ray march itself (gpu.py, clip.glsl), so they
 also appear in F12 renders when switched on.
 """
 from __future__ import annotations
@@ -11,7 +11,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from .effects import clip
+from .planes import index_planes
 
 BOX_COLOR = (0.9, 0.9, 0.9, 0.6)
 PLANE_COLORS = {1: (1.0, 0.55, 0.1, 0.9), 2: (0.2, 0.6, 1.0, 0.9)}
@@ -67,7 +67,7 @@ def feedback_lines(item, plain, highlight=None):
     """[(world points as line pairs (2k, 3), colour, width)]: the box, then each plane's outline (the highlighted
     slot at double width)."""
     out = [(box_edges(item), BOX_COLOR, LINE_WIDTH)]
-    for slot, _name, N, C in clip.index_planes(item, plain):
+    for slot, _name, N, C in index_planes(item, plain):
         poly = plane_polygon(item, N, C)
         if len(poly) < 3:
             continue
@@ -78,7 +78,7 @@ def feedback_lines(item, plain, highlight=None):
 
 
 def _item_of(obj):
-    from . import readback
+    from ... import readback
     va = readback.read_cached(readback.vdb_path(obj.data))
     return SimpleNamespace(array=SimpleNamespace(shape=va.array.shape),
                            index_to_world=np.array(obj.matrix_world, np.float64) @ va.grid_affine,
@@ -95,6 +95,7 @@ def _draw():
     import bpy
     import gpu
     from gpu_extras.batch import batch_for_shader
+    from . import enabled, plain
     ctx = bpy.context
     scene = ctx.scene
     if scene is None or scene.render.engine != "FABRICA":
@@ -106,11 +107,11 @@ def _draw():
         if obj.type != "VOLUME" or getattr(obj.data, "fabrica", None) is None or not obj.visible_get():
             continue
         st = obj.data.fabrica.clip
-        if not (st.enabled and st.show_feedback and clip.enabled(st)):
+        if not (st.enabled and st.show_feedback and enabled(st)):
             continue
         try:
             item = _item_of(obj)
-            lines = feedback_lines(item, clip.plain(st), highlighted_slot(st))
+            lines = feedback_lines(item, plain(st), highlighted_slot(st))
         except Exception:  # noqa: BLE001 - feedback never breaks drawing
             continue
         for pts, col, width in lines:
