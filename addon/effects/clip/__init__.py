@@ -113,6 +113,10 @@ LABEL_EDIT = Params(
 )
 FabricaExtrusion = EXTRUSION.property_group("FabricaExtrusion", __name__)
 FabricaLabelEdit = LABEL_EDIT.property_group("FabricaLabelEdit", __name__)
+if bpy is not None:  # their RNA descriptions, as before
+    FabricaExtrusion.__doc__ = "The Extrusion Distance of one structure from one plane (thesis 7.2.1, table ED)."
+    FabricaLabelEdit.__doc__ = ("One confirmed region-growing step of the label volume (its voxels are in a file "
+                                "beside the .vdb).")
 
 PARAMS = Params(
     enabled=Bool("Cross-Sections", True,

@@ -70,7 +70,7 @@ class Work:
 _steps: dict = {}   # token -> Step
 _work: dict = {}    # data key -> Work
 _live: set = set()  # tokens of steps a drag is still growing (owned by xsection.Growth, never undone here)
-stats = {"patches": 0, "patched_voxels": 0, "full_uploads_avoided": 0, "loaded_steps": 0}
+stats = {"patches": 0, "patched_voxels": 0, "loaded_steps": 0}  # read by tests and the xsection bench
 
 
 def new_token() -> str:

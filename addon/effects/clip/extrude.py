@@ -2,14 +2,15 @@
 ray-march side is gpu.py / reference.py; picking pick.py, the drag drag.py.
 
 Growth (``Growth``): for a pick with no label (raw or partly segmented volumes) a new structure id (the smallest
-free one) grows from the picked voxel, face-connected, over voxels whose density lies in the seed material's
-range under the TF (``grow.tf_density_range`` of the LUT alpha and window at the seed's raw value),
-label 0, connected through voxel centres with 0 < Pi <= d (the kept side never connects; nor does anything past
-the drag), plus their rim: the voxels face-adjacent to that path with centres in -h < Pi <= 0 or d < Pi <= d + h
-(h = half the voxel diagonal: the cells the extruded band touches; they connect nothing), slab by slab (2 voxel diagonals) only as far as the drag reaches, keeping the active
-front; every call's new voxels go into the label volume's working copy (edits.py) and reach the GPU as a
-patch. A structure grown earlier continues from the new pick (its voxels are passable again). A drag that would
-add more than the volume's growth budget stops growing with a message (what was grown stays).
+free one) grows from the picked voxel, face-connected, over voxels whose density lies in the seed material's range
+under the TF (``grow.tf_density_range`` of the LUT alpha and window at the seed's raw value), label 0, connected
+through voxel centres with 0 < Pi <= d (the kept side never connects; nor does anything past the drag), plus their
+rim: the voxels face-adjacent to that path with centres in -h < Pi <= 0 or d < Pi <= d + h (h = half the voxel
+diagonal: the cells the extruded band touches; they connect nothing), slab by slab (2 voxel diagonals) only as far
+as the drag reaches, keeping the active front; every call's new voxels go into the label volume's working copy
+(edits.py) and reach the GPU as a patch. A structure grown earlier continues from the new pick (its voxels are
+passable again). A drag that would add more than the volume's growth budget stops growing with a message (what was
+grown stays).
 """
 from __future__ import annotations
 
