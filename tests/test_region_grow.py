@@ -1,4 +1,4 @@
-"""On-demand region growing for adaptive cross-sections (addon/region_grow.py, thesis ch. 7.1-7.3): against a
+"""On-demand region growing for adaptive cross-sections (addon/effects/clip/grow.py, thesis ch. 7.1-7.3): against a
 pure-Python BFS, incremental slabs, labels never overwritten, the voxel budget, the TF density range."""
 import importlib
 import math
@@ -11,7 +11,7 @@ import pytest
 
 @pytest.fixture(scope="module")
 def R(fab):
-    return importlib.import_module(fab.__name__ + ".addon.region_grow")
+    return importlib.import_module(fab.__name__ + ".addon.effects.clip.grow")
 
 
 def mm_distance(M, p0, n):
@@ -23,21 +23,10 @@ def mm_distance(M, p0, n):
     return lambda i, j, k: float(nm @ (M @ np.array([i, j, k], float) - x0))
 
 
-def passable_neighbours(dens, labels, ijk, lo, hi, skip):
-    """The face neighbours (a, b, c) of voxel ijk inside the volume, not in ``skip``, of label 0 and density in
-    [lo, hi]."""
-    nz, ny, nx = dens.shape
-    i, j, k = ijk
-    for di, dj, dk in ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)):
-        a, b, c = i + di, j + dj, k + dk
-        if (0 <= a < nx and 0 <= b < ny and 0 <= c < nz) and (a, b, c) not in skip and labels[c, b, a] == 0 \
-                and lo <= dens[c, b, a] <= hi:
-            yield a, b, c
-
-
 def brute_region(dens, labels, seed_ijk, lo, hi, dist, d):
     """Pure-Python deque BFS of Props. 1-3: face-connected, label 0, lo <= density <= hi, 0 < dist <= d. A seed on
     the kept side (dist <= 0) starts the search but is not part of the region; a seed beyond d gives nothing."""
+    nz, ny, nx = dens.shape
     i, j, k = seed_ijk
     sd = dist(i, j, k)
     out = set()
@@ -48,7 +37,13 @@ def brute_region(dens, labels, seed_ijk, lo, hi, dist, d):
     seen = {(i, j, k)}
     q = deque([(i, j, k)])
     while q:
-        for a, b, c in passable_neighbours(dens, labels, q.popleft(), lo, hi, seen):
+        i, j, k = q.popleft()
+        for di, dj, dk in ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)):
+            a, b, c = i + di, j + dj, k + dk
+            if not (0 <= a < nx and 0 <= b < ny and 0 <= c < nz) or (a, b, c) in seen:
+                continue
+            if labels[c, b, a] != 0 or not (lo <= dens[c, b, a] <= hi):
+                continue
             if not 0 < dist(a, b, c) <= d:
                 continue
             seen.add((a, b, c))
@@ -82,22 +77,21 @@ def random_case(rng, oblique=True, aniso=True):
     return dens, lab, n, p0, M
 
 
-# ------------------------------------------------------------------------------------------------ growth vs BFS
 def seeded_case(R, rng, oblique, aniso):
-    """A random case with a random passable seed near enough the plane to grow: (dens, lab, a copy of lab, seed,
-    n, p0, M, dist); None when the draw does not qualify (the caller draws again, the same sequence as before)."""
+    """A random case with a seed voxel the growth may start from (unlabelled, density in 0..6, not deeper than
+    a voxel diagonal on the kept side): (dens, lab, lab0, n, p0, M, seed, dist), or None for a seed that is not."""
     dens, lab, n, p0, M = random_case(rng, oblique, aniso)
     nz, ny, nx = dens.shape
     seed = (int(rng.integers(0, nx)), int(rng.integers(0, ny)), int(rng.integers(0, nz)))
-    lab0 = lab.copy()
     if lab[seed[::-1]] or not dens[seed[::-1]] <= 6:
         return None
     dist = mm_distance(M, p0, n)
     if dist(*seed) <= -R.voxel_diagonal_mm(M):
         return None
-    return dens, lab, lab0, seed, n, p0, M, dist
+    return dens, lab, lab.copy(), n, p0, M, seed, dist
 
 
+# ------------------------------------------------------------------------------------------------ growth vs BFS
 @pytest.mark.parametrize("oblique,aniso", [(False, False), (True, False), (False, True), (True, True)])
 def test_growth_matches_brute_force_bfs(R, oblique, aniso):
     rng = np.random.default_rng(100 + 2 * oblique + aniso)
@@ -106,7 +100,7 @@ def test_growth_matches_brute_force_bfs(R, oblique, aniso):
         case = seeded_case(R, rng, oblique, aniso)
         if case is None:
             continue
-        dens, lab, lab0, seed, n, p0, M, dist = case
+        dens, lab, lab0, n, p0, M, seed, dist = case
         g = R.RegionGrower(dens, lab, seed, (0, 6), p0, n, 5, index_to_mm=M)
         assert g.plane_distance(seed) == pytest.approx(dist(*seed), abs=1e-6)
         for d in sorted(rng.uniform(0.1, 12, 4)) + [1e9]:
@@ -121,9 +115,15 @@ def test_growth_matches_brute_force_bfs(R, oblique, aniso):
 def brute_rim(dens, labels, path, lo, hi, dist, d, h):
     """The rim of a brute-force path: passable voxels (label 0, density in range) face-adjacent to it with
     -h < dist <= 0 or d < dist <= d + h."""
+    nz, ny, nx = dens.shape
     out = set()
-    for ijk in path:
-        for a, b, c in passable_neighbours(dens, labels, ijk, lo, hi, path):
+    for i, j, k in path:
+        for di, dj, dk in ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)):
+            a, b, c = i + di, j + dj, k + dk
+            if not (0 <= a < nx and 0 <= b < ny and 0 <= c < nz) or (a, b, c) in path:
+                continue
+            if labels[c, b, a] != 0 or not (lo <= dens[c, b, a] <= hi):
+                continue
             x = dist(a, b, c)
             if -h < x <= 0 or d < x <= d + h:
                 out.add((a, b, c))
@@ -141,7 +141,7 @@ def test_rim_growth_matches_brute_force_and_grows_on(R, oblique, aniso):
         case = seeded_case(R, rng, oblique, aniso)
         if case is None:
             continue
-        dens, lab, lab0, seed, n, p0, M, dist = case
+        dens, lab, lab0, n, p0, M, seed, dist = case
         h = 0.5 * R.voxel_diagonal_mm(M)
         g = R.RegionGrower(dens, lab, seed, (0, 6), p0, n, 5, index_to_mm=M, rim_mm=h)
         total = 0

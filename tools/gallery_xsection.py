@@ -122,7 +122,7 @@ def mni_brain(size, d):
 
 def raw_growth(n, size, d):
     import bpy
-    api, X = FAB.api, FAB.addon.xsection
+    api, X = FAB.api, FAB.addon.effects.clip.extrude
     H.fresh()
     obj, c, hu, truth = torso(n, size, d, labels=False)
     plane(obj, "Coronal Cut", tuple(c), (-0.35, -1.0, 0.1))

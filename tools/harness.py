@@ -134,7 +134,7 @@ def fresh():
     bpy.ops.wm.read_homefile(use_empty=True)
     FAB.addon.render.gpu_util.clear()
     FAB.addon.render.derived.clear()
-    FAB.addon.label_edits.clear()
+    FAB.addon.effects.clip.edits.clear()
 
 
 def gallery_scene(res, world, spv=2.0):
