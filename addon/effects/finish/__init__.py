@@ -49,7 +49,7 @@ addon/colour.py, its own bilinear taps). Both paths read the same sphere stack (
 texture array holds it) and the same canvas image array.
 """
 from __future__ import annotations
-from ..render.effect import Effect
+from ...render.effect import Effect
 
 import os
 import zlib
@@ -57,17 +57,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..errors import FabricaError
-from .common import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, FloatVectorProperty,
+from ...errors import FabricaError
+from ..common import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, FloatVectorProperty,
                      IntProperty, PointerProperty, StringProperty, bpy, section, toggled)
-from ..render import gpu_util
+from ...render import gpu_util
 
 NAME = "finish"
 SCOPE = "scene"
 MODES = ("DVR", "MIP", "MINIP", "LMIP", "MIDA", "DEMIP", "DEMIP_SPHERE")
 # no ray-march code of its own (no DEFINE): the maps are core features (needs), the rest is frame-level
 HOOKS = {"background": "fin_canvas"}
-BACKGROUND_GLSL = '#include "effects/finish_canvas.glsl"\n'
+BACKGROUND_GLSL = '#include "effects/finish/finish_canvas.glsl"\n'
 BACKGROUND_SAMPLERS = [("FLOAT_2D", "u_fin_canvas")]
 BACKGROUND_PUSH = [("VEC4", "u_fin_paper"), ("VEC4", "u_fin_paper_col"), ("VEC4", "u_fin_canvas_fit"),
                    ("INT", "u_fin_seed")]
@@ -197,7 +197,7 @@ def resample(img, width, height):
 def space_matrix(space):
     """3x3 Rec.709 linear RGB -> the working space's linear RGB, through XYZ normalised by each space's white (so
     greys stay grey); None for Rec.709 itself. Matcaps and 8-bit images are Rec.709 / sRGB."""
-    from .. import colour
+    from ... import colour
     name = colour.resolve_space(space or colour.DEFAULT_SPACE)
     if name == colour.DEFAULT_SPACE:
         return None
@@ -701,7 +701,7 @@ def enabled(settings) -> bool:
 
 
 def plain(settings) -> dict:
-    from .. import colour
+    from ... import colour
     warnings = []
 
     def source(matcap, image, what):
@@ -842,7 +842,7 @@ _PAPER_PUSH = [("VEC4", "u_fin_paper"), ("INT", "u_fin_seed")]
 def paper_texture(plain, width, height):
     """The paper pattern n (R32F, width x height) baked on the GPU by finish_canvas.glsl's FIN_PAPER_BAKE pass,
     cached per (size, seed, scale): every later frame of that size reads one texel per pixel."""
-    from ..render import shaders
+    from ...render import shaders
     key = ("finish_paper", int(width), int(height), int(plain["paper_seed"]), float(plain["paper_scale"]))
 
     def make():
@@ -1009,7 +1009,7 @@ def lit_spheres_numpy(front, normal, view, plain, spheres, pixels=None):
     """S (H, W, 3): eq. 7.1's blend of the front colour with the structures' spheres (premultiplied); ``normal``
     is the merged map (H, W, 2) = (structure id, packed normal). With ``pixels`` = (rows, cols) the maps are
     (N, ...) arrays of those pixels of the view."""
-    from ..render import normals
+    from ...render import normals
     F = np.asarray(front, np.float64)
     S = F[..., :3].copy()
     m = np.asarray(normal, np.float64)
@@ -1036,7 +1036,7 @@ def lit_spheres_numpy(front, normal, view, plain, spheres, pixels=None):
 def contour_edges(color, depth, plain, space):
     """The contour strength (H, W) in float64: Sobel on the CIELab L of ``color`` (and ln depth with depth
     contours), taps at +-width/2 pixels reading the L (ln depth) image bilinearly with clamp to edge."""
-    from .. import colour
+    from ... import colour
     color = np.asarray(color, np.float64)
     H, W = color.shape[:2]
     s = 0.5 * float(plain["width"])
@@ -1112,7 +1112,7 @@ def _view_uniforms(frame, weight, max_id):
     """The world -> view normal matrix (rows) and the camera-space ray direction as a linear function of NDC
     (d0 + x dx + y dy; render/desc.rays_for in camera space); w and the sphere table's largest id ride in the w
     components."""
-    from ..render.desc import rays_for
+    from ...render.desc import rays_for
     V = np.asarray(frame.view.view_matrix, np.float64)
     Nm = np.linalg.inv(V[:3, :3]).T
     r = rays_for(frame.view, np.linalg.inv(V))  # index space = camera space
@@ -1123,8 +1123,8 @@ def _view_uniforms(frame, weight, max_id):
 
 
 def post_gpu(frame, plain):
-    from .. import colour
-    from ..render import shaders
+    from ... import colour
+    from ...render import shaders
     space = frame.desc.settings.working_space
     spheres = sphere_set(plain, space) if spheres_on(plain) else None
     use_s = spheres is not None and spheres.ok and "normal" in frame.extra and "front" in frame.extra
@@ -1132,7 +1132,7 @@ def post_gpu(frame, plain):
     if not (use_s or use_c):
         return
     W, H = frame.size
-    src = shaders.load_source("effects/finish.frag.glsl")
+    src = shaders.load_source("effects/finish/finish.frag.glsl")
     defs = dict(colour.glsl_defines(space))
     samplers = [("FLOAT_2D", "u_color")]
     bound = {"u_color": frame.color}
