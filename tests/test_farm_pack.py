@@ -133,7 +133,7 @@ def test_bat_pack_pack_into_blend_relative_paths_and_old_files_render_the_artist
     art = tmp_out / "artist"
     art.mkdir()
     st, paths = _scene(fab, str(art))
-    F = fab.addon.effects.finish
+    F = fab.addon.effects.finish.images  # the load / save handlers
     want, _ = render(str(tmp_out / "artist.png"))
     # the images matter: the same scene with the fall-backs (Blender's clay_studio, the paper) differs
     st.default_matcap, st.canvas_kind = "clay_studio", "PAPER"

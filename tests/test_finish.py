@@ -427,9 +427,9 @@ def test_all_background_frame_is_the_canvas(fab, tmp_out):
     assert np.array_equal(a, b)  # no contour, no lit sphere anywhere
     ref = fab.addon.render.reference.render(descs[0])[0]
     assert np.abs(a - ref).max() < 2e-5 and np.all(a[..., 3] == 1.0)
-    paper = fin(fab).canvas_paper(48, 48, plain(fab))
+    paper = fin(fab).paper.canvas_paper(48, 48, plain(fab))
     assert np.abs(a[..., :3] - paper).max() < 2e-5
-    edge = fin(fab).contour_edges(paper, np.full((48, 48), 1e10), plain(fab), "Linear Rec.709")
+    edge = fin(fab).reference.contour_edges(paper, np.full((48, 48), 1e10), plain(fab), "Linear Rec.709")
     assert edge.max() == 0.0
 
 
@@ -523,7 +523,7 @@ def test_4k_frame(fab, tmp_out):
     far[max(0, yy.min() - 8):yy.max() + 9, max(0, xx.min() - 8):xx.max() + 9] = False
     py, px = np.nonzero(far)
     k = rng.choice(len(py), 4000, replace=False)
-    paper = F.canvas_paper(3840, 2160, p, px=px[k] + 0.5, py=py[k] + 0.5)
+    paper = F.paper.canvas_paper(3840, 2160, p, px=px[k] + 0.5, py=py[k] + 0.5)
     assert np.abs(rgba[py[k], px[k], :3] - paper).max() < 3e-5
     # the lit spheres at interior pixels (no contour there) from the frame's own maps and front colour
     inner = ball.copy()
@@ -532,10 +532,10 @@ def test_4k_frame(fab, tmp_out):
     iy, ix = np.nonzero(inner)
     k = rng.choice(len(iy), 2000, replace=False)
     sl = (iy[k], ix[k])
-    sph = F.sphere_set(p, "Linear Rec.709")
-    S = F.lit_spheres_numpy(g["front"][sl], g["normal"][sl], desc.views[0], p, sph, pixels=sl)
+    sph = F.spheres.sphere_set(p, "Linear Rec.709")
+    S = F.reference.lit_spheres_numpy(g["front"][sl], g["normal"][sl], desc.views[0], p, sph, pixels=sl)
     Fr = g["front"][sl].astype(np.float64)
-    paper_here = F.canvas_paper(3840, 2160, p, px=ix[k] + 0.5, py=iy[k] + 0.5)
+    paper_here = F.paper.canvas_paper(3840, 2160, p, px=ix[k] + 0.5, py=iy[k] + 0.5)
     want = S + (1.0 - Fr[:, 3:4]) * paper_here  # eq. 7.1's blend over what the ball lets through of the canvas
     err = np.abs(rgba[sl][:, :3] - want).max()
     print(f"4K lit-sphere pixels vs numpy: max {err:.2e}")
@@ -601,9 +601,9 @@ def test_bad_sphere_and_canvas_files_report_and_fall_back(fab, tmp_out, capfd):
     for lid, matcap, path in ((6, "FILE", str(tmp_out / "missing.exr")), (4, "FILE", str(junk)),
                               (2, "pearl", "")):
         it = f.spheres.add()
-        it.label_id, it.matcap, it.image = lid, matcap, F.image_for(path)  # an Image whose file is missing / junk
-    f.default_matcap, f.default_image = "FILE", F.image_for(str(tmp_out / "no_default.exr"))
-    f.canvas_kind, f.canvas_image = "IMAGE", F.image_for(str(tmp_out / "no_canvas.png"))
+        it.label_id, it.matcap, it.image = lid, matcap, F.images.image_for(path)  # an Image whose file is missing / junk
+    f.default_matcap, f.default_image = "FILE", F.images.image_for(str(tmp_out / "no_default.exr"))
+    f.canvas_kind, f.canvas_image = "IMAGE", F.images.image_for(str(tmp_out / "no_canvas.png"))
     bpy.context.view_layer.update()
     capfd.readouterr()
     bad, _ = render(str(tmp_out / "bad_files.png"))
@@ -633,7 +633,7 @@ def test_sphere_sources_read_like_blender(fab, tmp_out):
     import OpenImageIO as oiio
     F = fin(fab)
     R = fab.addon.render
-    path = F.source_path("matcap:resin")
+    path = F.spheres.source_path("matcap:resin")
     inp = oiio.ImageInput.open(path)
     sp = inp.spec()
     px = np.asarray(inp.read_image(0, 0, 0, sp.nchannels, "float")).reshape(sp.height, sp.width, sp.nchannels)
@@ -646,10 +646,10 @@ def test_sphere_sources_read_like_blender(fab, tmp_out):
     else:  # Blender 4.5's are plain RGB(A)
         want = px[..., [names.index(c) for c in "RGB"]]
     want = want[::-1]
-    got = F.load_sphere("matcap:resin")
-    assert got.shape == (F.SPHERE_RES, F.SPHERE_RES, 3)
-    k = 512 // F.SPHERE_RES  # the resampling to SPHERE_RES is a k x k box at the new centres (bilinear there)
-    box = want.reshape(F.SPHERE_RES, k, F.SPHERE_RES, k, 3).mean(axis=(1, 3)) if k == 2 else want
+    got = F.spheres.load_sphere("matcap:resin")
+    assert got.shape == (F.spheres.SPHERE_RES, F.spheres.SPHERE_RES, 3)
+    k = 512 // F.spheres.SPHERE_RES  # the resampling to SPHERE_RES is a k x k box at the new centres (bilinear there)
+    box = want.reshape(F.spheres.SPHERE_RES, k, F.spheres.SPHERE_RES, k, 3).mean(axis=(1, 3)) if k == 2 else want
     assert np.abs(got - box).max() < 2e-3 * max(1.0, float(box.max()))
     assert np.array_equal(got, got.astype(np.float16).astype(np.float32))
     # an 8-bit non-square sRGB PNG: 30 x 20, left half black, right half mid grey (sRGB 0.5)
@@ -660,35 +660,35 @@ def test_sphere_sources_read_like_blender(fab, tmp_out):
     o.open(str(p8), oiio.ImageSpec(30, 20, 3, "uint8"))
     o.write_image(img)
     o.close()
-    s8 = F.load_sphere(str(p8))
+    s8 = F.spheres.load_sphere(str(p8))
     lin = ((128 / 255 + 0.055) / 1.055) ** 2.4  # the 8-bit 0.5 decoded from sRGB
-    assert abs(float(s8[F.SPHERE_RES // 2, -1, 0]) - lin) < 2e-3 and float(s8[F.SPHERE_RES // 2, 0, 0]) == 0.0
+    assert abs(float(s8[F.spheres.SPHERE_RES // 2, -1, 0]) - lin) < 2e-3 and float(s8[F.spheres.SPHERE_RES // 2, 0, 0]) == 0.0
     # the centred 20 x 20 square of columns 5..24: the step (column 15) sits at its middle
-    assert abs(int(np.argmax(s8[F.SPHERE_RES // 2, :, 0] > lin / 2)) - F.SPHERE_RES // 2) <= 1
+    assert abs(int(np.argmax(s8[F.spheres.SPHERE_RES // 2, :, 0] > lin / 2)) - F.spheres.SPHERE_RES // 2) <= 1
     g = np.full((8, 8, 1), 0.25, np.float32)  # (h, w, 1): Blender 4.5's OpenImageIO writes a 2D array wrongly
     p1 = tmp_out / "grey.exr"
     o = oiio.ImageOutput.create(str(p1))
     o.open(str(p1), oiio.ImageSpec(8, 8, 1, "float"))
     o.write_image(g)
     o.close()
-    assert np.allclose(F.load_sphere(str(p1)), 0.25)
-    grey2020 = F.load_sphere(str(p1), "Linear Rec.2020")
+    assert np.allclose(F.spheres.load_sphere(str(p1)), 0.25)
+    grey2020 = F.spheres.load_sphere(str(p1), "Linear Rec.2020")
     assert np.allclose(grey2020, 0.25, atol=1e-3)
-    T = F.space_matrix("Linear Rec.2020")
+    T = F.images.space_matrix("Linear Rec.2020")
     assert np.allclose(T @ np.ones(3), 1.0) and not np.allclose(T, np.eye(3), atol=1e-2)
     # the RGBA16F texture array on the GPU = the stack
-    sph = F.sphere_set(plain(fab), "Linear Rec.709")
+    sph = F.spheres.sphere_set(plain(fab), "Linear Rec.709")
     assert sph.ok and sph.stack.shape[0] == 4 and sph.layer_of == {2: 1, 3: 1, 4: 2, 5: 2, 6: 3}
 
     def run(dg):
-        arr, _tab, _mx = F._sphere_textures(sph)
+        arr, _tab, _mx = F.gpu.sphere_textures(sph)
         import gpu
         out = []
         sh = R.gpu_util.pass_shader("test_read_array", "void main(){ out_color = texelFetch(u_a, ivec3(ivec2("
                                     "gl_FragCoord.xy), u_layer), 0); }", [("FLOAT_2D_ARRAY", "u_a")],
                                     [("VEC4", "out_color")], push=[("INT", "u_layer")])
         for layer in range(sph.stack.shape[0]):
-            t = R.gpu_util.new_target(F.SPHERE_RES, F.SPHERE_RES, "RGBA32F")
+            t = R.gpu_util.new_target(F.spheres.SPHERE_RES, F.spheres.SPHERE_RES, "RGBA32F")
             R.gpu_util.draw_pass(sh, (t,), samplers={"u_a": arr}, bind=lambda s, L=layer: s.uniform_int("u_layer", L))
             out.append(R.gpu_util.read(t)[..., :3])
         return np.stack(out)
@@ -729,13 +729,13 @@ def test_paper_is_seeded_resolution_independent_and_seamless(fab, tmp_out):
     res = gpu_frames(fab, list(descs.values()))
     got = {k: r[0][..., :3] for k, r in zip(descs, res)}
     for (w, h, seed), img in got.items():
-        want = F.canvas_paper(w, h, plain(fab, paper_seed=seed))
+        want = F.paper.canvas_paper(w, h, plain(fab, paper_seed=seed))
         assert np.abs(img - want).max() < 2e-5, (w, h, seed)
         save_png(img, tmp_out / f"paper_{w}x{h}_seed{seed}.png")
     a, b = got[(300, 200, 0)], got[(300, 200, 7)]
     assert np.abs(a - b).mean() > 0.01
     big = got[(600, 400, 0)].reshape(200, 2, 300, 2, 3).mean(axis=(1, 3))
-    n_small = F.paper_value(*np.meshgrid(np.arange(300) + 0.5, np.arange(200) + 0.5), 300, 200, plain(fab))
+    n_small = F.paper.paper_value(*np.meshgrid(np.arange(300) + 0.5, np.arange(200) + 0.5), 300, 200, plain(fab))
     spread = np.std(n_small) * plain(fab)["paper_strength"] * 0.86
     diff = np.abs(big - a).mean()
     print(f"paper 600 -> 300 vs 300: mean {diff:.2e} (the sheet's spread {spread:.2e})")
@@ -764,9 +764,9 @@ def test_image_canvas_covers_the_frame(fab, tmp_out):
     for d, (rgba, _d, _m) in zip(descs, res):
         ref, e, cov = compare_covered(fab, rgba, d, min_cover=0.2, mean=3e-5, mx=5e-3, label="image canvas")
     F = fin(fab)
-    lin = F.load_canvas(str(path))
-    assert np.abs(lin - F.srgb_to_linear(np.round(img[::-1] * 255) / 255)).max() < 1e-6
-    want = F.canvas_image_numpy(lin, 40, 48)
+    lin = F.images.load_canvas(str(path))
+    assert np.abs(lin - F.images.srgb_to_linear(np.round(img[::-1] * 255) / 255)).max() < 1e-6
+    want = F.reference.canvas_image_numpy(lin, 40, 48)
     bgpx = ~cov
     assert np.abs(res[0][0][bgpx, :3] - want[bgpx]).max() < 2e-5
     world = np.array([0.55, 0.6, 0.65])
@@ -794,7 +794,7 @@ def test_finish_in_the_viewport(fab, tmp_out):
     assert "finish" in desc.effects and "finish" in desc.volumes[0].effects
     compare_covered(fab, got["full"], desc, min_cover=0.25, mean=3e-5, mx=5e-3, label="viewport finish", view=view)
     assert got["coarse"].shape == (24, 32, 4) and np.isfinite(got["coarse"]).all()
-    paper = fin(fab).canvas_paper(32, 24, desc.effects["finish"])
+    paper = fin(fab).paper.canvas_paper(32, 24, desc.effects["finish"])
     corner = got["coarse"][:3, :3, :3]  # the corner sees only the paper, at the coarse image's own size
     assert np.abs(corner - paper[:3, :3]).max() < 2e-5
 
@@ -813,7 +813,7 @@ def test_finish_in_a_batch_render(fab, tmp_out):
     render's GPU textures alive past Blender's exit: SIGSEGV) and its frame equals the reference's fall-back."""
     f = torso_with_spheres(fab, tmp_out)
     it = f.spheres.add()
-    it.label_id, it.matcap, it.image = 7, "FILE", fin(fab).image_for(str(tmp_out / "gone.exr"))
+    it.label_id, it.matcap, it.image = 7, "FILE", fin(fab).images.image_for(str(tmp_out / "gone.exr"))
     bpy.context.view_layer.update()
     blend = tmp_out / "finish.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(blend), copy=True)
@@ -835,18 +835,18 @@ def test_panel_lists_previews_and_operators(fab, tmp_out):
     the panel, drawn into a recording layout, shows only properties that exist on their owners, registered
     operators and lists, and the file fields exactly when a source is a file."""
     F = fin(fab)
-    items = F.matcap_items(None, bpy.context)
+    items = F.previews.matcap_items(None, bpy.context)
     ids = [i[0] for i in items]
     assert "clay_studio" in ids and "resin" in ids and ids[-1] == "FILE" and len(ids) >= 20
     assert all(isinstance(i[3], (int, str)) for i in items)
     st = bpy.context.scene.fabrica.finish
     assert st.default_matcap == "clay_studio"
-    assert isinstance(F.sphere_preview("matcap:resin"), int)
-    assert F.sphere_preview(str(tmp_out / "nothing.exr")) == 0  # a bad file: no icon, no error
+    assert isinstance(F.previews.sphere_preview("matcap:resin"), int)
+    assert F.previews.sphere_preview(str(tmp_out / "nothing.exr")) == 0  # a bad file: no icon, no error
     obj = torso_scene(fab, tmp_out)
     assert bpy.ops.fabrica.finish_spheres_from_labels() == {"FINISHED"}
     assert sorted(s.label_id for s in st.spheres) == [1, 2, 3, 4, 5, 6, 7]
-    assert F.structure_name(bpy.context, 4) == next(lb.name for lb in obj.data.fabrica.labels if lb.label_id == 4)
+    assert F.ui.structure_name(bpy.context, 4) == next(lb.name for lb in obj.data.fabrica.labels if lb.label_id == 4)
     assert bpy.ops.fabrica.finish_sphere_add() == {"FINISHED"} and st.spheres[-1].label_id == 8
     st.spheres_index = 0
     assert bpy.ops.fabrica.finish_sphere_remove() == {"FINISHED"} and len(st.spheres) == 7
@@ -889,7 +889,7 @@ def test_panel_lists_previews_and_operators(fab, tmp_out):
         for k, v in settings.items():
             setattr(st, k, v)
         log = []
-        F.draw(Rec(log), st)
+        F.EFFECT.draw(Rec(log), st)
         props = [(o, n) for kind, *rest in log if kind == "prop" for o, n in [rest]]
         for o, n in props:
             assert n in o.bl_rna.properties, f"the finish panel shows {type(o).__name__}.{n}, which does not exist"
@@ -916,9 +916,9 @@ def test_panel_lists_previews_and_operators(fab, tmp_out):
     names, log = drawn(enabled=False)
     assert names == {"enabled"}  # off: the section's toggle only
     row = []
-    F.FABRICA_UL_finish_spheres.draw_item(None, bpy.context, Rec(row), st, st.spheres[0], 0, st, "spheres_index", 0)
+    F.ui.FABRICA_UL_finish_spheres.draw_item(None, bpy.context, Rec(row), st, st.spheres[0], 0, st, "spheres_index", 0)
     assert ("prop", st.spheres[0], "label_id") in row and "label_id" in st.spheres[0].bl_rna.properties
-    assert ("label", F.structure_name(bpy.context, st.spheres[0].label_id)) in row
+    assert ("label", F.ui.structure_name(bpy.context, st.spheres[0].label_id)) in row
 
 
 # ------------------------------------------------------------------------------------------------ real MRI
