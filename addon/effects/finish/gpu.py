@@ -38,7 +38,7 @@ def paper_texture(plain, width, height):
     key = ("finish_paper", int(width), int(height), int(plain["paper_seed"]), float(plain["paper_scale"]))
 
     def make():
-        sh = gpu_util.pass_shader("finish_paper", shaders.resolve_includes(BACKGROUND_GLSL), [],
+        sh = gpu_util.pass_shader("finish_paper", shaders.resolve_includes(CANVAS_GLSL), [],
                                   [("FLOAT", "out_n")], push=_PAPER_PUSH, defines={"FIN_PAPER_BAKE": "1"})
         tex = gpu_util.new_target(width, height, "R32F")
         gpu_util.draw_pass(sh, (tex,), bind=lambda s: (
