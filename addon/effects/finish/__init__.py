@@ -1,9 +1,9 @@
 """Illustrative finish (thesis 7.2.4, eq. 7.1): contours on CIELab L, lit spheres per structure, a canvas.
 
 Three finishes, each compiled and run only when it is on (docs/finish.md has the whole model and the numbers).
-The post pass (``gpu_shaders/effects/finish/finish.frag.glsl``: with contours a pass for L, then one full-screen pass for
-spheres and contours) computes
-eq. 7.1, ``Color = (w Phong + (1 - w) LS(Normal)) * int_contour``, on the frame the earlier passes left:
+The post pass (``gpu_shaders/effects/finish/finish.frag.glsl``: with contours a pass for L, then one full-screen pass
+for spheres and contours) computes eq. 7.1, ``Color = (w Phong + (1 - w) LS(Normal)) * int_contour``, on the frame
+the earlier passes left:
 
 - **Lit spheres**: ``S = w F.rgb + (1 - w) F.a LS(N)`` (premultiplied) with F the volumes' composite before the
   background (``frame.extra["front"]``: the layer itself for one volume), w = ``weight`` (0.5: the thesis's equal
@@ -151,7 +151,8 @@ if Settings is not None:  # the load / save handlers live as long as the setting
     Settings.register = classmethod(lambda cls: images.register_handlers())
     Settings.unregister = classmethod(lambda cls: images.unregister_handlers())
 DEFAULTS = PARAMS.defaults(default_sphere=MATCAP_PREFIX + DEFAULT_MATCAP, label_spheres={}, canvas_path="")
-_FALLBACK = {"Lit sphere": "it uses the default sphere", "Canvas image": "the canvas falls back to the procedural paper"}
+_FALLBACK = {"Lit sphere": "it uses the default sphere",  # what a source that cannot be used falls back to
+             "Canvas image": "the canvas falls back to the procedural paper"}
 
 
 class Finish(Effect):

@@ -1,5 +1,5 @@
-"""The finish on the GPU: the post pass (``post_gpu``: gpu_shaders/effects/finish/finish.frag.glsl -- with contours a pass
-for L, then one full-screen pass for spheres and contours) and the canvas in the composite pass's background chain
+"""The finish on the GPU: the post pass (``post_gpu``: gpu_shaders/effects/finish/finish.frag.glsl -- with contours a
+pass for L, then one full-screen pass for spheres and contours) and the canvas in the composite pass's background chain
 (``background_defines`` / ``prepare_background``: the paper baked once per frame size by finish_canvas.glsl's
 FIN_PAPER_BAKE pass / ``bind_background``).
 """

@@ -1,4 +1,4 @@
-/* Illustrative finish, the post pass (thesis 7.2.4, eq. 7.1; numpy reference: addon/effects/finish/
+/* Illustrative finish, the post pass (thesis 7.2.4, eq. 7.1; numpy reference: addon/effects/finish/reference.py
  * post_reference). One fragment per pixel, one pass for both finishes.
  * C = u_color: the frame so far (the ray-cast colour map composited over the background, after earlier post
  * passes) -- eq. 7.1's "Phong".

@@ -1,5 +1,6 @@
 /* Illustrative finish, canvas (thesis 7.2.4): the background hook of the composite pass (numpy reference and the
- * model: addon/effects/finish/, canvas_paper / canvas_image_numpy). Under the picture, premultiplied:
+ * model: addon/effects/finish/paper.py canvas_paper, reference.py canvas_image_numpy). Under the picture,
+ * premultiplied:
  *   bg' = opacity * (canvas, 1) + (1 - opacity) * bg.
  * FIN_CANVAS_PAPER: procedural paper, defined in image-height units u = (px - size / 2) / size.y, so every
  *   resolution shows the same sheet. paper = colour * (1 + strength * n(u)), n = sum_k w_k band_k (2 v_k - 1)
