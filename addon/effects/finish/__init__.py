@@ -148,8 +148,8 @@ PARAMS = Params(
 )
 Settings = PARAMS.property_group("Settings", __name__)  # None outside Blender
 if Settings is not None:  # the load / save handlers live as long as the settings are registered
-    Settings.register = classmethod(lambda cls: images.register_handlers())
-    Settings.unregister = classmethod(lambda cls: images.unregister_handlers())
+    Settings.register = classmethod(lambda cls: images.set_handlers(True))
+    Settings.unregister = classmethod(lambda cls: images.set_handlers(False))
 DEFAULTS = PARAMS.defaults(default_sphere=MATCAP_PREFIX + DEFAULT_MATCAP, label_spheres={}, canvas_path="")
 _FALLBACK = {"Lit sphere": "it uses the default sphere",  # what a source that cannot be used falls back to
              "Canvas image": "the canvas falls back to the procedural paper"}

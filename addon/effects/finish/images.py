@@ -3,7 +3,7 @@ decoded, NaN refused), resampling, the Rec.709 -> working space matrix, the per-
 (``cached_image``: a bad file fails again with the same message until it changes), the canvas image and its
 fall-back to the paper (``load_canvas`` / ``canvas_source``), and the Image datablocks the settings point at
 (``image_path`` / ``image_for``) with the conversion of files saved before they were datablocks (``upgrade``, run by
-the load_post handler ``register_handlers`` installs).
+the load_post handler ``set_handlers`` installs).
 
 The images the finish reads are Image datablocks: Blender then tracks them like any texture -- File > External Data
 (pack, make paths relative, report missing files), relocating, linking, and Blender Asset Tracer (`bat pack`,
@@ -296,16 +296,11 @@ if bpy is not None:
     _HANDLERS = (("load_post", _on_load_post), ("save_pre", _on_save_pre))
 
 
-def register_handlers():
-    """Install the load / save handlers (the finish's Settings call this when Blender registers them)."""
+def set_handlers(on):
+    """Install (on) or remove the load / save handlers: the finish's Settings do when Blender (un)registers them."""
     for name, fn in _HANDLERS:
         lst = getattr(bpy.app.handlers, name)
-        if fn not in lst:
+        if on and fn not in lst:
             lst.append(fn)
-
-
-def unregister_handlers():
-    for name, fn in _HANDLERS:
-        lst = getattr(bpy.app.handlers, name)
-        if fn in lst:
+        elif not on and fn in lst:
             lst.remove(fn)
