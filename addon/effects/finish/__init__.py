@@ -124,7 +124,7 @@ PARAMS = Params(
                      update=images.legacy_path("default_path", "default_image"),
                      description="Deprecated: a path set here becomes the Image 'default_image'"),
     spheres=Collection(FinishSphere, description="Lit spheres per structure (label id)"),
-    spheres_index=Int("", 0, plain=None),
+    spheres_index=Int("spheres_index", 0, plain=None),  # (the name Blender gives a property without one)
     canvas=Bool("Canvas", False, description="Paper or an image under the picture, instead of the world colour "
                                              "(beyond the thesis: off until asked for)"),
     canvas_kind=Enum("Canvas", "PAPER", items=[
@@ -143,7 +143,7 @@ PARAMS = Params(
                          description="Relative brightness variation of the paper"),
     canvas_opacity=Float("Canvas Opacity", 1.0, min=0.0, max=1.0, subtype="FACTOR",
                          description="How much of the background the canvas covers"),
-    version=Int("", 0, plain=None, options={"HIDDEN"},
+    version=Int("version", 0, plain=None, options={"HIDDEN"},
                 description="FILE_VERSION of the file these settings were saved in (0: older)"),
 )
 Settings = PARAMS.property_group("Settings", __name__)  # None outside Blender
