@@ -68,7 +68,7 @@ def read_image(path, what):
     return a, names, is_float
 
 
-def rgb_of(a, names, is_float, what, path):
+def rgb_of(a, names, is_float):
     """Linear RGB (H, W, 3) of an image: a multilayer matcap's diffuse + specular layers, else R, G, B (or the
     first three channels, or grey)."""
     lower = [n.lower() for n in names]
@@ -154,7 +154,7 @@ def load_canvas(path, space=None):
     """A canvas image as linear RGB float32 (H, W, 3), rows bottom first, at most CANVAS_MAX on its long side."""
     def load():
         a, names, is_float = read_image(path, "Canvas image")
-        rgb = rgb_of(a, names, is_float, "Canvas image", path)
+        rgb = rgb_of(a, names, is_float)
         h, w = rgb.shape[:2]
         if max(h, w) > CANVAS_MAX:
             f = CANVAS_MAX / max(h, w)

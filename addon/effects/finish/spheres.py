@@ -44,12 +44,14 @@ def source_path(source):
 
 
 def source_of(matcap, image, what="Lit sphere"):
+    """The source of a sphere setting (a matcap enum value + its Image): "matcap:<name>" or the image's file."""
     if matcap == "FILE":
         return image_path(image, what)
     return MATCAP_PREFIX + matcap
 
 
 def spheres_on(plain):
+    """Whether these plain settings draw lit spheres."""
     return bool(plain.get("lit_spheres"))
 
 
@@ -64,7 +66,7 @@ def load_sphere(source, space=None):
 
     def load():
         a, names, is_float = read_image(path, "Lit sphere")
-        rgb = rgb_of(a, names, is_float, "Lit sphere", path)
+        rgb = rgb_of(a, names, is_float)
         h, w = rgb.shape[:2]
         m = min(h, w)
         rgb = rgb[(h - m) // 2:(h - m) // 2 + m, (w - m) // 2:(w - m) // 2 + m]
