@@ -134,7 +134,8 @@ def post_gpu(frame, plain):
             [("FLOAT_2D", "u_depth")] if depth else []), [("VEC2" if depth else "FLOAT", "out_lz")], defines=ldefs)
         lz = gpu_util.new_target(W, H, "RG32F" if depth else "R32F")
         # bind only declared samplers: binding a name the shader lacks corrupted Blender's memory (a crash later)
-        gpu_util.draw_pass(lsh, (lz,), samplers=dict(u_color=frame.color, **({"u_depth": frame.depth} if depth else {})))
+        gpu_util.draw_pass(lsh, (lz,), samplers=dict(u_color=frame.color,
+                                                     **({"u_depth": frame.depth} if depth else {})))
         defs["FIN_CONTOURS"] = "1"
         if depth:
             defs["FIN_DEPTH"] = "1"

@@ -64,7 +64,8 @@ def view_vectors(view, pixels=None):
     if pixels is None:
         X, Y = np.meshgrid((np.arange(W) + 0.5) / W * 2 - 1, (np.arange(H) + 0.5) / H * 2 - 1)
     else:
-        Y, X = ((np.asarray(pixels[0], np.float64) + 0.5) / H * 2 - 1, (np.asarray(pixels[1], np.float64) + 0.5) / W * 2 - 1)
+        Y = (np.asarray(pixels[0], np.float64) + 0.5) / H * 2 - 1
+        X = (np.asarray(pixels[1], np.float64) + 0.5) / W * 2 - 1
     Pi = np.linalg.inv(np.asarray(view.proj_matrix, np.float64))
 
     def unproject(z):

@@ -14,8 +14,9 @@ import numpy as np
 from ...errors import FabricaError
 from .images import bpy, cached_image, file_key, image_path, read_image, resample, rgb_of, space_matrix
 
-SPHERE_RES = 256            # every sphere is resampled to this (Blender's matcaps are 512 x 512: bound per draw, half the
-                            # size costs llvmpipe a quarter of the time; 256 px is finer than a lit structure needs)
+SPHERE_RES = 256            # every sphere is resampled to this (Blender's matcaps are 512 x 512: bound per draw,
+                            # half the size costs llvmpipe a quarter of the time; 256 px is finer than a lit
+                            # structure needs)
 DEFAULT_MATCAP = "clay_studio"
 MATCAP_PREFIX = "matcap:"   # a source "matcap:<name>" is Blender's bundled studiolights/matcap/<name>.exr
 
