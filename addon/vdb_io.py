@@ -5,7 +5,11 @@ Grid conventions: Fabrica writes the grid in the array's own memory order, so no
 way (it was the largest cost of an import): the VDB index (a, b, c) is the voxel (k, j, i) of VolumeData, and the
 grid transform is the VolumeData affine times the axis permutation P (i <-> k), so every voxel still lands at its
 true position in millimetres (LPS) for any VDB reader (Blender, Cycles, Houdini). The ``fabrica_axes`` metadata
-("kji") marks this; VDBs without it are read in the usual (i, j, k) order. The background value is the volume's minimum, so air and padding are
+("kji") marks this; VDBs without it are read in the usual (i, j, k) order. The swap i <-> k is a reflection: with
+the (usual) right-handed scan affine the grid transform would have a negative determinant, and Cycles renders such
+a grid as nothing (measured, bpy 5.0.1: any mirrored transform, Fabrica's or not). So when det(affine P) < 0 the
+slowest index axis is stored negated, a = -k (``PERM_FLIP``, det +1; ``fabrica_flip`` = 1 in the metadata): the
+slabs are written one by one at a = -k, no copy of the volume. Reading undoes both; what is read is unchanged. The background value is the volume's minimum, so air and padding are
 inactive tiles (sparse, smaller files); the full dimensions are kept in the ``fabrica_dims`` metadata so that
 reading back restores the whole box exactly. Foreign VDB files (no Fabrica metadata) are read over their active
 bounding box.
@@ -24,6 +28,8 @@ from .volume import VolumeData, finalize
 DENSITY = "density"
 AXES_KJI = "kji"
 PERM = np.array([[0, 0, 1, 0], [0, 1, 0, 0], [1, 0, 0, 0], [0, 0, 0, 1]], dtype=np.float64)  # (a,b,c) <-> (i,j,k)
+# (a, b, c) = (-k, j, i): the same swap with the slowest axis negated, a proper rotation (det +1; Cycles)
+PERM_FLIP = np.array([[0, 0, 1, 0], [0, 1, 0, 0], [-1, 0, 0, 0], [0, 0, 0, 1]], dtype=np.float64)
 LABELS = "labels"
 FORMAT_VERSION = 1
 
@@ -55,12 +61,26 @@ def _affine_of(grid, offset=(0, 0, 0)):
     return a
 
 
+def flips(affine) -> bool:
+    """Whether the grid stores the slowest axis negated (PERM_FLIP): when the plain swap's transform would be a
+    reflection (Cycles renders a grid with a negative-determinant transform empty)."""
+    return bool(np.linalg.det(np.asarray(affine, dtype=np.float64)[:3, :3] @ PERM[:3, :3]) < 0)
+
+
 def _grid_from(vdb, cls, arr_zyx, background, affine, name):
     g = cls(background=background)
     # copyFromArray needs a C-contiguous array (a transposed *view* is read wrongly): give it the array as it is
-    # in memory, index (a, b, c) = (k, j, i), and fold the axis swap into the transform.
-    g.copyFromArray(np.ascontiguousarray(arr_zyx))
-    g.transform = _transform(vdb, np.asarray(affine, dtype=np.float64) @ PERM)
+    # in memory, index (a, b, c) = (k, j, i), and fold the axis swap into the transform. Flipped: each slab k
+    # (contiguous) at a = -k.
+    arr = np.ascontiguousarray(arr_zyx)
+    flip = flips(affine)
+    if flip:
+        for k in range(arr.shape[0]):
+            g.copyFromArray(arr[k:k + 1], ijk=(-k, 0, 0))
+        g["fabrica_flip"] = 1
+    else:
+        g.copyFromArray(arr)
+    g.transform = _transform(vdb, np.asarray(affine, dtype=np.float64) @ (PERM_FLIP if flip else PERM))
     g["fabrica_axes"] = AXES_KJI
     g.name = name
     return g
@@ -118,6 +138,10 @@ def _read_grid(vdb, grid, dtype):
     if meta.get("fabrica_axes") == AXES_KJI and "fabrica_dims" in meta:
         nx, ny, nz = json.loads(meta["fabrica_dims"])
         buf = np.full((nz, ny, nx), grid.background, dtype=dtype)
+        if meta.get("fabrica_flip"):
+            for k in range(nz):
+                grid.copyToArray(buf[k:k + 1], ijk=(-k, 0, 0))
+            return buf, _affine_of(grid) @ PERM_FLIP.T  # PERM_FLIP^-1
         grid.copyToArray(buf)
         return buf, _affine_of(grid) @ PERM
     if "fabrica_dims" in meta:

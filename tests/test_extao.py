@@ -257,3 +257,89 @@ def test_tf_edit_rebuilds_table_and_pass_once(fab, tmp_out):
     compare_covered(fab, b, min_cover=0.2, mean=2e-5, mx=1e-3, label="after the TF edit")
     keys = [k for k in R.gpu_util.cached_keys() if k[0] == "extao_sat"]
     assert len(keys) == 1  # the old table was replaced, not kept
+
+
+@pytest.mark.parametrize("handed", ["right", "left"])
+def test_cycles_renders_fabricas_vdb_in_place(fab, tmp_out, handed):
+    """Cycles renders a grid with a mirrored (negative-determinant) transform as nothing; Fabrica's axis swap
+    (vdb_io.PERM) is a mirror, so a right-handed scan's .vdb rendered empty in Cycles (the gallery's 4th panel).
+    The writer now stores the slowest axis negated when needed (det +1). A ball of 6 mm on an anisotropic grid
+    (0.8 x 0.7 x 2 mm; left-handed: x negated), imported like a user's: the .vdb reads back exactly, its transform
+    is a proper rotation, and Cycles (CPU, an absorbing Principled Volume on a white world, orthographic from +Z)
+    draws the ball where it is: the dark pixels are the projected disc (IoU, centroid)."""
+    V = fab.addon.vdb_io
+    n = (14, 40, 36)  # nz, ny, nx
+    sp = np.array([0.8, 0.7, 2.0])
+    aff = np.diag([*sp, 1.0])
+    aff[:3, 3] = (5.0, -3.0, 1.0)
+    if handed == "left":
+        aff[0] *= -1.0
+    c_idx = np.array([20.0, 17.0, 6.5])  # x, y, z: off-centre
+    k, j, i = np.mgrid[:n[0], :n[1], :n[2]]
+    c_mm = aff[:3, :3] @ c_idx + aff[:3, 3]
+    pos = np.stack([i, j, k], -1) @ aff[:3, :3].T + aff[:3, 3]
+    arr = (np.linalg.norm(pos - c_mm, axis=-1) < 6.0).astype(np.float32)
+    obj = add_volume(fab, arr, aff, tmp_out, name=f"ball_{handed}", scale=0.01)
+    path = bpy.path.abspath(obj.data.filepath)
+    vol, _ = V.read_vdb(path)
+    assert np.array_equal(vol.array, arr) and np.allclose(vol.affine, aff, atol=1e-12)
+    vdb = V.openvdb()
+    grid = vdb.readAll(path)[0][0]
+    G = V._affine_of(grid)
+    assert np.linalg.det(G[:3, :3]) > 0
+    assert bool(grid.metadata.get("fabrica_flip", 0)) == (handed == "right")
+    # Cycles: absorption only, white world, orthographic from +Z
+    mat = bpy.data.materials.new("absorb")
+    mat.use_nodes = True
+    nt = mat.node_tree
+    for nd in list(nt.nodes):
+        nt.nodes.remove(nd)
+    out = nt.nodes.new("ShaderNodeOutputMaterial")
+    at = nt.nodes.new("ShaderNodeAttribute")
+    at.attribute_name = "density"
+    mul = nt.nodes.new("ShaderNodeMath")
+    mul.operation = "MULTIPLY"
+    mul.inputs[1].default_value = 400.0  # per Blender unit: optical depth ~48 through the ball's centre
+    pv = nt.nodes.new("ShaderNodeVolumePrincipled")
+    pv.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
+    nt.links.new(at.outputs["Fac"], mul.inputs[0])
+    nt.links.new(mul.outputs[0], pv.inputs["Density"])
+    nt.links.new(pv.outputs["Volume"], out.inputs["Volume"])
+    obj.data.materials.clear()
+    obj.data.materials.append(mat)
+    M = np.array(obj.matrix_world)
+    s = np.cbrt(abs(np.linalg.det(M[:3, :3])))
+    assert np.allclose(M[:3, :3] @ M[:3, :3].T, s * s * np.eye(3), atol=1e-9)  # a similarity
+    cw = (M @ np.array([*c_mm, 1.0]))[:3]
+    W, scale = 48, 0.3
+    add_camera(tuple(cw + np.array([0, 0, 1.0])), tuple(cw), ortho_scale=scale)
+    sc = bpy.context.scene
+    world = bpy.data.worlds.new("white")
+    world.use_nodes = True
+    world.node_tree.nodes["Background"].inputs["Color"].default_value = (1, 1, 1, 1)
+    sc.world = world
+    sc.render.engine = "CYCLES"
+    sc.cycles.device = "CPU"
+    sc.cycles.samples = 16
+    sc.cycles.use_denoising = False
+    sc.render.resolution_x = sc.render.resolution_y = W
+    sc.render.resolution_percentage = 100
+    sc.render.film_transparent = False
+    sc.view_settings.view_transform = "Standard"
+    p = str(tmp_out / f"cycles_{handed}.png")
+    sc.render.filepath = p
+    sc.render.image_settings.file_format = "PNG"
+    bpy.context.view_layer.update()
+    bpy.ops.render.render(write_still=True)
+    img = bpy.data.images.load(p)
+    px = np.array(img.pixels[:], np.float32).reshape(W, W, 4)[..., 0]  # row 0 = bottom
+    dark = px < 0.5
+    # the projected disc: pixel centres in world x, y (camera right = +x, up = +y), radius 6 mm x s
+    u = (np.arange(W) + 0.5 - W / 2) / W * scale
+    X, Y = np.meshgrid(u, u)  # Y rows from the bottom
+    disc = X ** 2 + Y ** 2 < (6.0 * s) ** 2
+    assert disc.sum() > 100
+    iou = (dark & disc).sum() / (dark | disc).sum()
+    assert iou > 0.85, f"Cycles drew {dark.sum()} dark pixels, the disc has {disc.sum()}: IoU {iou:.2f}"
+    cy, cx = np.argwhere(dark).mean(0)
+    assert abs(cx - (W / 2 - 0.5)) < 1.0 and abs(cy - (W / 2 - 0.5)) < 1.0
