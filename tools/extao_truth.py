@@ -6,8 +6,16 @@ tools/report.py's "extao" section, tools/benches/extao.py). Not part of the exte
   rows), beside DSAT's 8 octants at the same points.
 - Shadows: ``extao.reference_transmittance`` (the cone of boxes) against ``cone_transmittance_truth``:
   Monte-Carlo transmittance of rays uniformly distributed in the cone's solid angle around the light direction,
-  marched from the same start (half a voxel out) to the same length through the trilinear density with the ray
-  caster's TF and physical opacity correction (step length in mm over the opacity reference length).
+  marched from the same start (half a voxel out) to the same length (step 0.5 voxel, midpoints), with the
+  physical opacity correction (step length in mm over the opacity reference length), through one of two
+  extinction fields:
+  ``voxel`` -- the field the table sums: each voxel's classified optical depth tau_v = min(-ln(1 - alpha_TF(v)),
+  ln 1e4) (the voxel's own density through the TF), reconstructed trilinearly between voxel centres: the same
+  optical model as the boxes, so the difference is the cone-of-boxes approximation (box shapes, Jensen's
+  exp(-mean) vs mean(exp), the start) -- ``ext_shadow_mae_vs_mc``;
+  ``post`` -- the ray caster's post-classified field: tau(alpha_TF(trilinear density)), capped the same way. Its
+  difference from ``voxel`` is pre- vs post-classification, which any per-voxel table carries
+  (``ext_shadow_mae_vs_mc_post``).
 
 ``bind(fab)`` first (it binds ao_truth too).
 """
@@ -81,24 +89,30 @@ def cone_dirs(l, half_angle_deg, n, rng):
     return cos[:, None] * l + (sin * np.cos(phi))[:, None] * e1 + (sin * np.sin(phi))[:, None] * e2
 
 
-def cone_transmittance_truth(item, p_xyz, l_idx, plain, rays=48, step=0.5, seed=0):
+def cone_transmittance_truth(item, p_xyz, l_idx, plain, rays=48, step=0.5, seed=0, fields=("voxel", "post")):
     """Monte-Carlo transmittance from points p (N, 3; x, y, z) over ``rays`` directions in the cone of
-    plain["softness"] around l, from 0.5 voxel out to plain["length"] voxels (index units along each ray)."""
+    plain["softness"] around l, from 0.5 voxel out to plain["length"] voxels (index units along each ray), through
+    each of ``fields`` (module docstring). Returns {field: T (N,)}."""
     R = _fab.addon.render
     desc = R.desc
     rng = np.random.default_rng(seed)
     vol = R.derived.density_unorm16(item).astype(np.float64) / 65535.0
+    tau_v = E.reference_tau(item)  # per voxel, capped at TAU_MAX
     dirs = cone_dirs(l_idx, float(plain["softness"]), rays, rng)  # (rays, 3) index space, unit
     A = desc.index_to_mm(item)
     mm_per = np.linalg.norm(dirs @ A.T, axis=-1) / desc.opacity_reference_mm(item)  # ref lengths per index unit
     P = np.asarray(p_xyz, float)
-    T = np.ones((len(P), rays))
+    tau = {f: np.zeros((len(P), rays)) for f in fields}
     length = float(plain["length"])
     for t in np.arange(0.5 + 0.5 * step, length, step):
-        x = P[:, None, :] + t * dirs[None]
-        a = ao_truth.D.opacity_of(item, R.reference.trilinear(vol, x.reshape(-1, 3)).reshape(x.shape[:2]))
-        T *= 1.0 - R.reference.opacity_correct(a, step * mm_per[None, :])
-    return T.mean(-1)
+        x = (P[:, None, :] + t * dirs[None]).reshape(-1, 3)
+        if "post" in fields:
+            a = ao_truth.D.opacity_of(item, R.reference.trilinear(vol, x)).reshape(len(P), rays)
+            with np.errstate(divide="ignore"):
+                tau["post"] += np.minimum(-np.log1p(-a), E.TAU_MAX) * (step * mm_per[None, :])
+        if "voxel" in fields:
+            tau["voxel"] += R.reference.trilinear(tau_v, x).reshape(len(P), rays) * (step * mm_per[None, :])
+    return {f: np.exp(-tau[f]).mean(-1) for f in fields}
 
 
 def shadow_rows(item, sizes=(5, 10, 20, 40), points=800, rays=48, seed=0, light=(0.45, -0.55, 0.7),
@@ -115,7 +129,8 @@ def shadow_rows(item, sizes=(5, 10, 20, 40), points=800, rays=48, seed=0, light=
         l, m = E.light_index(item, plain)
         if truth is None:
             t = time.perf_counter()
-            truth = cone_transmittance_truth(item, p, l, plain, rays=rays, seed=seed)
+            truths = cone_transmittance_truth(item, p, l, plain, rays=rays, seed=seed)
+            truth, post = truths["voxel"], truths["post"]
             t_mc = time.perf_counter() - t
         t = time.perf_counter()
         T = E.reference_transmittance(item, plain, p, l, m)
@@ -123,6 +138,9 @@ def shadow_rows(item, sizes=(5, 10, 20, 40), points=800, rays=48, seed=0, light=
         rows.append({"size": size, "points": len(p), "bits": E.bits_for(plain), "boxes": len(E.shadow_boxes(plain)),
                      "mae": float(np.abs(T - truth).mean()), "max": float(np.abs(T - truth).max()),
                      "r": _pearson(T, truth), "mean_T": float(T.mean()), "mean_truth": float(truth.mean()),
+                     "mae_post": float(np.abs(T - post).mean()), "r_post": _pearson(T, post),
+                     "mean_truth_post": float(post.mean()),
+                     "mae_truths": float(np.abs(truth - post).mean()),
                      "numpy_ms_per_1k": t_np * 1e6 / len(p), "mc_ms_per_1k": t_mc * 1e6 / len(p),
                      "softness": softness, "length": length, "rays": rays})
     return rows
