@@ -232,37 +232,11 @@ def test_cube_shadow_on_plane_matches_analytic_penumbra(fab, tmp_out):
         assert want.min() < 0.2 and want.max() > 0.999  # umbra and full light along the line
         out = np.maximum(env.min(0) - T_gpu, T_gpu - env.max(0))
         print(f"  outside the half-voxel envelope: max {out.max():.3f}")
-        # measured 0.008 / 0.027 (softness 3 / 12) beyond it: the boxes with h >= H_CONT are rounded (0.031 / ...
-        # when every box was)
-        assert out.max() < 0.035 and err.mean() < 0.03
+        # measured 0.031 (softness 3) beyond it: the z faces are rounded too (each box's voxel count along the ray)
+        assert out.max() < 0.045 and err.mean() < 0.03
         widths[soft] = int(((want > 0.05 + want.min()) & (want < 0.95)).sum())
         assert abs(int(((T_gpu > 0.05 + want.min()) & (T_gpu < 0.95)).sum()) - widths[soft]) <= 2
     assert widths[12.0] > widths[3.0] + 2, widths  # softer: a wider penumbra
-
-
-def test_continuous_box_integral_is_exact(fab):
-    """The shadow's small boxes: RefTable.box_integral (the SAT interpolated at continuous corners, the formula the
-    GPU's ext_box_cont evaluates with 27 integer box sums) against the brute-force sum of every voxel's level
-    times its overlap volume with the box, for random boxes on a random anisotropic-shaped level field, partly
-    outside the volume (outside is empty), thinner than a voxel, and degenerate (zero width)."""
-    E = fab.addon.effects.extao
-    rng = np.random.default_rng(3)
-    q = rng.integers(0, 65536, size=(5, 7, 9)).astype(np.float64)  # z, y, x
-    T = E.RefTable(q, 1.0)
-    lo = rng.uniform(-2.0, 10.0, size=(300, 3))
-    hi = lo + rng.uniform(0.0, 4.0, size=(300, 3)) * (rng.random((300, 1)) > 0.05)
-    hi[:20] = lo[:20] + rng.uniform(0.0, 0.3, size=(20, 3))  # thinner than a voxel
-    got = T.box_integral(lo, hi)
-    n_xyz = np.array(q.shape[::-1])
-    want = np.zeros(len(lo))
-    for k, (a, b) in enumerate(zip(lo, hi)):
-        ov = []
-        for ax in range(3):
-            c = np.arange(n_xyz[ax])
-            ov.append(np.clip(np.minimum(b[ax], c + 0.5) - np.maximum(a[ax], c - 0.5), 0.0, None))
-        want[k] = np.einsum("z,y,x,zyx->", ov[2], ov[1], ov[0], q)
-    assert np.abs(got - want).max() <= 1e-9 * max(1.0, np.abs(want).max())
-    assert np.all(got[(hi - lo).min(1) == 0] == 0)
 
 
 def test_tf_edit_rebuilds_table_and_pass_once(fab, tmp_out):

@@ -29,10 +29,7 @@ e_0 = 0.5 (the voxel's own half-width), h_k = max(1, e_k tan(theta) / (1 - tan(t
 half-width is tan(theta) times its centre distance: a cone of half-angle theta), capped at H_MAX, until e reaches
 the shadow length:
 
-    T = exp(-sum_k mean_tau_k * 2 h_k * m / ref_mm),  c = p + (e + h) l
-    box k, h < H_CONT: the continuous box [c - h, c + h] (the exact integral of the voxels' extinction over it:
-           the SAT interpolated linearly between its texels, 27 integer box sums; outside the volume is empty)
-    box k, h >= H_CONT: per axis [round(c - h), round(c + h)) (its mean extinction)
+    T = exp(-sum_k mean_tau_k * 2 h_k * m / ref_mm),  box k = per axis [round(c - h), round(c + h)), c = p + (e + h) l
 
 Both go into one shading factor F = (1 - k occ) (1 - ks (1 - T)) (k = strength, ks = shadow strength), computed
 on the GPU by a compute pass (extao_occ.comp.glsl) at the points of a grid of step r (voxel centres; the needed
@@ -74,7 +71,6 @@ ALPHA_MAX = 1.0 - 1e-4          # opacity cap per reference length: the extincti
 TAU_MAX = -math.log1p(-ALPHA_MAX)  # = ln(1e4) = 9.2103 optical depth per reference length (the cap is on tau)
 H_MAX = 16                      # largest shadow box half-width (voxels): boxes up to 33^3
 H_MIN = 1.0                     # smallest: 2 x 2 x 2 voxels
-H_CONT = 1.5                    # shadow boxes with h < H_CONT have exact continuous faces (ext_box_cont: 64 fetches)
 MAX_BOXES = 32                  # shadow boxes per point at most (the loop bound of the pass)
 GRID_BUDGET = 45_000_000        # table fetches a TF edit may spend in the occlusion pass (Auto grid)
 
@@ -281,11 +277,6 @@ def shadow_boxes(plain):
     return out
 
 
-def shadow_fetches(plain) -> int:
-    """Table fetches of one point's shadow cone: 64 per continuous box (h < H_CONT), 8 per rounded one."""
-    return sum(64 if h < H_CONT else 8 for _e, h in shadow_boxes(plain))
-
-
 def ao_radii(plain):
     """The octants' nested radii (voxels): s/4, s/2, s rounded half up, at least 1, distinct. Each shell between
     two radii adds its own mean extinction times its depth along the rays: the rays' 1/r^2 weighting of near
@@ -309,7 +300,7 @@ def grid_step(item, plain) -> int:
     from ..render import derived
     need = derived.cached(("extao_need_count", item.key, _tf_key(item)), lambda: int(dsat.needed_bricks(item).sum()))
     voxels = need * derived.ESS_BRICK ** 3
-    fetches = 64 * len(ao_radii(plain)) + (shadow_fetches(plain) if plain.get("shadows") else 0)
+    fetches = 64 * len(ao_radii(plain)) + (8 * len(shadow_boxes(plain)) if plain.get("shadows") else 0)
     r_max = max(1, half_size(plain["size"]) // 2)
     for r in range(1, 5):
         if voxels / r ** 3 * fetches <= GRID_BUDGET or r >= r_max:
@@ -444,7 +435,6 @@ def fill_factor(item, plain, target, r):
     defs = {"GRADIENT_W" if fmt == "RGBA16F" else "OWN_VOLUME": "1"}
     if shadows:
         defs["EXTAO_SHADOWS"] = "1"
-        defs["H_CONT"] = repr(float(H_CONT))
     sh = _shader("occ", declare, "effects/extao_occ.comp.glsl", defs)
     mx, my, mz = dsat.grid_dims(item, r)
     progress.note(f"Computing the extinction occlusion ({mx * my * mz / 1e6:.1f} M points)")
@@ -594,29 +584,6 @@ class RefTable:
         tot, cnt = self.box_sum(lo, hi)
         return np.where(cnt > 0, tot / np.maximum(cnt, 1), 0.0) * self.unit
 
-    def box_integral(self, lo_xyz, hi_xyz):
-        """Integral of the levels (voxel v constant over [v - 0.5, v + 0.5)^3, nothing outside the volume) over the
-        continuous boxes [lo, hi] (N, 3; x, y, z voxel coordinates), in levels x voxel volumes: the SAT
-        interpolated multilinearly at the 8 corners (exact for the piecewise-constant field)."""
-        n = self.shape[::-1].astype(np.float64)  # x, y, z
-        u0 = np.clip(np.asarray(lo_xyz, np.float64) + 0.5, 0.0, n)
-        u1 = np.clip(np.asarray(hi_xyz, np.float64) + 0.5, u0, n)
-        tot = np.zeros(len(u0))
-        for corner in range(8):
-            b = np.array([corner & 1, (corner >> 1) & 1, (corner >> 2) & 1], bool)
-            u = np.where(b, u1, u0)
-            sign = -1.0 if (3 - int(b.sum())) % 2 else 1.0  # + at (hi, hi, hi), - at one lo, ...
-            i0 = np.minimum(np.floor(u).astype(np.int64), self.shape[::-1] - 1)
-            f = u - i0
-            val = np.zeros(len(u))
-            for c2 in range(8):
-                d = np.array([c2 & 1, (c2 >> 1) & 1, (c2 >> 2) & 1])
-                w = np.prod(np.where(d, f, 1.0 - f), axis=1)
-                ii = i0 + d
-                val += w * self.S[ii[:, 2], ii[:, 1], ii[:, 0]]
-            tot += sign * val
-        return tot
-
 
 def reference_table(item, plain):
     from ..render import derived
@@ -656,9 +623,6 @@ def reference_transmittance(item, plain, p_xyz, l_idx, m_ref, table=None):
     tau = np.zeros(len(p))
     for e, h in shadow_boxes(plain):
         c = p + (e + h) * l
-        if h < H_CONT:  # continuous faces: the box's exact share of each voxel
-            tau += T.box_integral(c - h, c + h) * T.unit / (4.0 * h * h) * m_ref
-            continue
         lo = np.floor(c - h + 0.5).astype(np.int64)[:, ::-1]
         hi = np.floor(c + h + 0.5).astype(np.int64)[:, ::-1]
         tau += T.mean_tau(lo, hi) * (2.0 * h * m_ref)
