@@ -9,13 +9,12 @@ tools/report.py's "extao" section, tools/benches/extao.py). Not part of the exte
   marched from the same start (half a voxel out) to the same length (step 0.5 voxel, midpoints), with the
   physical opacity correction (step length in mm over the opacity reference length), through one of two
   extinction fields:
+  ``post`` -- the ray caster's post-classified field, tau(alpha_TF(trilinear density)) capped at ln 1e4: what the
+  picture shows, and what the shadow's near part samples -- ``ext_shadow_mae_vs_mc``;
   ``voxel`` -- the field the table sums: each voxel's classified optical depth tau_v = min(-ln(1 - alpha_TF(v)),
-  ln 1e4) (the voxel's own density through the TF), reconstructed trilinearly between voxel centres: the same
-  optical model as the boxes, so the difference is the cone-of-boxes approximation (box shapes, Jensen's
-  exp(-mean) vs mean(exp), the start) -- ``ext_shadow_mae_vs_mc``;
-  ``post`` -- the ray caster's post-classified field: tau(alpha_TF(trilinear density)), capped the same way. Its
-  difference from ``voxel`` is pre- vs post-classification, which any per-voxel table carries
-  (``ext_shadow_mae_vs_mc_post``).
+  ln 1e4) (the voxel's own density through the TF), reconstructed trilinearly between voxel centres
+  (``ext_shadow_mae_vs_mc_voxel``). The two truths differ by pre- vs post-classification, which any per-voxel
+  table carries in its boxes.
 
 ``bind(fab)`` first (it binds ao_truth too).
 """
@@ -130,7 +129,7 @@ def shadow_rows(item, sizes=(5, 10, 20, 40), points=800, rays=48, seed=0, light=
         if truth is None:
             t = time.perf_counter()
             truths = cone_transmittance_truth(item, p, l, plain, rays=rays, seed=seed)
-            truth, post = truths["voxel"], truths["post"]
+            truth, voxel = truths["post"], truths["voxel"]
             t_mc = time.perf_counter() - t
         t = time.perf_counter()
         T = E.reference_transmittance(item, plain, p, l, m)
@@ -138,9 +137,9 @@ def shadow_rows(item, sizes=(5, 10, 20, 40), points=800, rays=48, seed=0, light=
         rows.append({"size": size, "points": len(p), "bits": E.bits_for(plain), "boxes": len(E.shadow_boxes(plain)),
                      "mae": float(np.abs(T - truth).mean()), "max": float(np.abs(T - truth).max()),
                      "r": _pearson(T, truth), "mean_T": float(T.mean()), "mean_truth": float(truth.mean()),
-                     "mae_post": float(np.abs(T - post).mean()), "r_post": _pearson(T, post),
-                     "mean_truth_post": float(post.mean()),
-                     "mae_truths": float(np.abs(truth - post).mean()),
+                     "mae_voxel": float(np.abs(T - voxel).mean()), "r_voxel": _pearson(T, voxel),
+                     "mean_truth_voxel": float(voxel.mean()),
+                     "mae_truths": float(np.abs(truth - voxel).mean()),
                      "numpy_ms_per_1k": t_np * 1e6 / len(p), "mc_ms_per_1k": t_mc * 1e6 / len(p),
                      "softness": softness, "length": length, "rays": rays})
     return rows

@@ -25,11 +25,14 @@ with the nested radii r_k = s/4, s/2, s (``ao_radii``; g: geometric mean voxel s
 cross the shells in turn, each through its mean extinction (exact for a uniform box; the shells restore the rays'
 weighting of near material that one box's volume mean misses). Directional soft shadow toward a light (unit index-space direction l,
 ``m`` = mm per index unit along l): a cone of boxes along the ray p + t l, box k covering [e_k, e_k + 2 h_k] with
-e_0 = 0.5 (the voxel's own half-width), h_k = max(1, e_k tan(theta) / (1 - tan(theta))) (so the box's
-half-width is tan(theta) times its centre distance: a cone of half-angle theta), capped at H_MAX, until e reaches
-the shadow length:
+e_0 = e_near, h_k = max(1, e_k tan(theta) / (1 - tan(theta))) (so the box's half-width is tan(theta) times its
+centre distance: a cone of half-angle theta), capped at H_MAX, until e reaches the shadow length. Before e_near the
+cone is narrower than a voxel: there the central ray samples the density texture like the ray caster does
+(trilinear density, then the TF: post-classified), every NEAR_STEP from 0.5 voxel out (midpoints), e_near =
+0.5 + NEAR_STEP x n_near, n_near = floor((min(1 / tan(theta), NEAR_MAX) - 0.5) / NEAR_STEP):
 
-    T = exp(-sum_k mean_tau_k * 2 h_k * m / ref_mm),  box k = per axis [round(c - h), round(c + h)), c = p + (e + h) l
+    T = exp(-(sum_s tau(TF(density(p + t_s l))) NEAR_STEP + sum_k mean_tau_k 2 h_k) * m / ref_mm)
+    box k = per axis [round(c - h), round(c + h)), c = p + (e + h) l
 
 Both go into one shading factor F = (1 - k occ) (1 - ks (1 - T)) (k = strength, ks = shadow strength), computed
 on the GPU by a compute pass (extao_occ.comp.glsl) at the points of a grid of step r (voxel centres; the needed
@@ -71,6 +74,8 @@ ALPHA_MAX = 1.0 - 1e-4          # opacity cap per reference length: the extincti
 TAU_MAX = -math.log1p(-ALPHA_MAX)  # = ln(1e4) = 9.2103 optical depth per reference length (the cap is on tau)
 H_MAX = 16                      # largest shadow box half-width (voxels): boxes up to 33^3
 H_MIN = 1.0                     # smallest: 2 x 2 x 2 voxels
+NEAR_STEP = 0.5                 # the near part of the shadow ray: samples every half voxel ...
+NEAR_MAX = 4.5                  # ... up to 4.5 voxels out (or where the cone is 1 voxel wide, if nearer)
 MAX_BOXES = 32                  # shadow boxes per point at most (the loop bound of the pass)
 GRID_BUDGET = 45_000_000        # table fetches a TF edit may spend in the occlusion pass (Auto grid)
 
@@ -262,13 +267,25 @@ def light_world(item, l_idx):
     return v / np.linalg.norm(v)
 
 
+def near_samples(plain) -> int:
+    """Samples of the shadow ray's near part (post-classified density, NEAR_STEP apart from 0.5 voxel out): while
+    the cone is narrower than a voxel (e tan(theta) < 1), at most up to NEAR_MAX. The boxes start after them."""
+    t = math.tan(math.radians(float(plain["softness"])))
+    e = min(1.0 / t, NEAR_MAX, float(plain["length"]))
+    return max(0, int(math.floor((e - 0.5) / NEAR_STEP + 1e-9)))
+
+
+def near_end(plain) -> float:
+    return 0.5 + NEAR_STEP * near_samples(plain)
+
+
 def shadow_boxes(plain):
     """The cone's boxes along the ray: (e_k start, h_k half-width) in index units, float64 (the GPU loop runs the
     same recurrence in float32). h >= H_MIN = 1: the first boxes are the 2 x 2 x 2 voxels a trilinear fetch at the
     box centre reads (a 1-voxel box is a nearest-voxel sample: twice the error against Monte-Carlo, docs/extao.md)."""
     t = math.tan(math.radians(float(plain["softness"])))
     g = t / (1.0 - t)
-    e, out = 0.5, []
+    e, out = near_end(plain), []
     length = float(plain["length"])
     while e < length and len(out) < MAX_BOXES:
         h = min(float(H_MAX), max(H_MIN, e * g))
@@ -300,7 +317,8 @@ def grid_step(item, plain) -> int:
     from ..render import derived
     need = derived.cached(("extao_need_count", item.key, _tf_key(item)), lambda: int(dsat.needed_bricks(item).sum()))
     voxels = need * derived.ESS_BRICK ** 3
-    fetches = 64 * len(ao_radii(plain)) + (8 * len(shadow_boxes(plain)) if plain.get("shadows") else 0)
+    fetches = 64 * len(ao_radii(plain)) + (8 * len(shadow_boxes(plain)) + 2 * near_samples(plain)
+                                           if plain.get("shadows") else 0)
     r_max = max(1, half_size(plain["size"]) // 2)
     for r in range(1, 5):
         if voxels / r ** 3 * fetches <= GRID_BUDGET or r >= r_max:
@@ -422,6 +440,10 @@ def fill_factor(item, plain, target, r):
     def declare(info):
         info.sampler(0, "UINT_3D", "u_ext")
         info.sampler(1, "FLOAT_3D", "u_needed")
+        if shadows:
+            info.sampler(2, "FLOAT_3D", "u_density")
+            info.sampler(3, "FLOAT_2D", "u_lut")
+            info.push_constant("VEC4", "u_tf")  # scale, offset, opacity scale, LUT size
         info.image(0, fmt, "FLOAT_3D", "occ_img", qualifiers={"READ", "WRITE"})
         info.push_constant("IVEC3", "u_dims")
         info.push_constant("IVEC3", "u_grid")
@@ -431,10 +453,11 @@ def fill_factor(item, plain, target, r):
         info.push_constant("IVEC4", "u_radii")       # the shells' radii, count
         info.push_constant("VEC2", "u_strength")     # k, ks
         info.push_constant("VEC4", "u_light_idx")    # xyz unit index direction, w reference lengths per unit
-        info.push_constant("VEC4", "u_cone")         # tan / (1 - tan), length, H_MAX, MAX_BOXES
+        info.push_constant("VEC4", "u_cone")         # tan / (1 - tan), length, near samples, near end
     defs = {"GRADIENT_W" if fmt == "RGBA16F" else "OWN_VOLUME": "1"}
     if shadows:
-        defs["EXTAO_SHADOWS"] = "1"
+        defs.update(EXTAO_SHADOWS="1", H_MAX=repr(float(H_MAX)), MAX_BOXES=str(MAX_BOXES),
+                    NEAR_STEP=repr(float(NEAR_STEP)), TAU_MAX=repr(float(TAU_MAX)))
     sh = _shader("occ", declare, "effects/extao_occ.comp.glsl", defs)
     mx, my, mz = dsat.grid_dims(item, r)
     progress.note(f"Computing the extinction occlusion ({mx * my * mz / 1e6:.1f} M points)")
@@ -456,7 +479,18 @@ def fill_factor(item, plain, target, r):
     if shadows:
         l, m = light_index(item, plain)
         sh.uniform_float("u_light_idx", (*map(float, l), float(m)))
-        sh.uniform_float("u_cone", (t / (1.0 - t), float(plain["length"]), float(H_MAX), float(MAX_BOXES)))
+        sh.uniform_float("u_cone", (t / (1.0 - t), float(plain["length"]), float(near_samples(plain)),
+                                    near_end(plain)))
+        dens = gpu_util.peek(("density", item.key))
+        if dens is None:
+            raise RuntimeError("extao: the volume's density texture is not built yet (gpu_raycast.density_texture)")
+        from ..render import derived
+        from ..render.desc import tf_mapping
+        vmin, vmax = derived.value_range(item)
+        tfs, tfo = tf_mapping(vmin, vmax, item.window)
+        sh.uniform_sampler("u_density", dens)
+        sh.uniform_sampler("u_lut", gpu_util.lut_texture(item.lut))
+        sh.uniform_float("u_tf", (tfs, tfo, float(item.opacity_scale), float(item.lut.shape[0])))
     gpu.compute.dispatch(sh, -(-mx // 8), -(-my // 8), -(-mz // 8))
     stats["occ_passes"] += 1
     stats["occ_points"] += mx * my * mz
@@ -617,10 +651,19 @@ def reference_occ(item, plain, v_zyx, table=None):
 def reference_transmittance(item, plain, p_xyz, l_idx, m_ref, table=None):
     """Transmittance of the shadow cone from points p (N, 3; x, y, z index space, float) toward l (unit index
     direction); m_ref: reference lengths per index unit along l."""
+    from ..render import derived
+    from ..render.sampling import trilinear
     T = reference_table(item, plain) if table is None else table
     p = np.asarray(p_xyz, np.float64)
     l = np.asarray(l_idx, np.float64)
     tau = np.zeros(len(p))
+    n_near = near_samples(plain)
+    if n_near:  # the near part: the central ray through the post-classified density (the ray caster's field)
+        vn = derived.density_unorm16(item).astype(np.float64) / 65535.0
+        for s in range(n_near):
+            a = dsat.opacity_of(item, trilinear(vn, p + (0.5 + (s + 0.5) * NEAR_STEP) * l))
+            with np.errstate(divide="ignore"):
+                tau += np.minimum(-np.log1p(-a), TAU_MAX) * (NEAR_STEP * m_ref)
     for e, h in shadow_boxes(plain):
         c = p + (e + h) * l
         lo = np.floor(c - h + 0.5).astype(np.int64)[:, ::-1]

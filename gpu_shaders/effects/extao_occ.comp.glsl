@@ -73,16 +73,29 @@ void main()
   occ *= 0.125;
   float T = 1.0;
 #ifdef EXTAO_SHADOWS
-  /* the cone of boxes toward the light: box k covers [e, e + 2h] along the ray, h = max(1, e tan/(1 - tan)) */
+  /* the near part (the cone narrower than a voxel): the central ray through the post-classified density, as the
+   * ray caster classifies it, u_cone.z samples NEAR_STEP apart from 0.5 voxel out (midpoints) */
   vec3 p = vec3(v);
   vec3 l = u_light_idx.xyz;
-  float e = 0.5;
   float tau = 0.0;
-  for (int k = 0; k < int(u_cone.w); k++) {
+  vec3 inv_dims = 1.0 / vec3(u_dims);
+  for (int s = 0; s < int(u_cone.z); s++) {
+    vec3 x = p + (0.5 + (float(s) + 0.5) * NEAR_STEP) * l;
+    float d = texture(u_density, (x + 0.5) * inv_dims).r;
+    float xn = clamp(d * u_tf.x + u_tf.y, 0.0, 1.0);
+    float a = texture(u_lut, vec2((xn * (u_tf.w - 1.0) + 0.5) / u_tf.w, 0.5)).a;
+    a = clamp(a * u_tf.z, 0.0, 1.0);
+    float ts = a < 1e-4 ? a * (1.0 + a * (0.5 + a / 3.0)) : -log(max(1.0 - a, 1e-30));
+    tau += min(ts, TAU_MAX) * (NEAR_STEP * u_light_idx.w);
+  }
+  /* then the cone of boxes toward the light: box k covers [e, e + 2h] along the ray, h = max(1, e tan/(1 - tan)),
+   * from the near part's end u_cone.w */
+  float e = u_cone.w;
+  for (int k = 0; k < MAX_BOXES; k++) {
     if (!(e < u_cone.y)) {
       break;
     }
-    float h = min(u_cone.z, max(1.0, e * u_cone.x));
+    float h = min(H_MAX, max(1.0, e * u_cone.x));
     vec3 c = p + (e + h) * l;
     ivec3 lo = ivec3(floor(c - h + 0.5));
     ivec3 hi = ivec3(floor(c + h + 0.5));

@@ -4,11 +4,11 @@ over Phong, and the F12 after a TF edit over an unchanged F12.
 - ``ext_ao_r_vs_mc_{5,10,20,40}``: Pearson r of the extinction AO (the numpy reference = what the GPU pass
   computes, tests/test_extao.py) against Monte-Carlo sphere AO (tools/ao_truth.py) at random surface voxels of the
   torso phantom (128) with the DSAT report ramp; ``dsat_r_vs_mc_*`` beside it (DSAT's 8 octants, same points).
-- ``ext_shadow_mae_vs_mc``: mean |T - T_MC| of the cone-of-boxes transmittance toward a sun against Monte-Carlo
-  transmittance of rays uniformly in the same cone through the same extinction field (each voxel's classified
-  optical depth, trilinear; tools/extao_truth.py), same points; ``ext_shadow_mae_vs_mc_post`` against the
-  post-classified field (the ray caster's: TF of the trilinear density), ``ext_shadow_mc_voxel_vs_post`` the two
-  truths' own difference.
+- ``ext_shadow_mae_vs_mc``: mean |T - T_MC| of the shadow transmittance toward a sun (near ray + cone of boxes)
+  against Monte-Carlo transmittance of rays uniformly in the same cone, same start and length, through the ray
+  caster's post-classified extinction (tools/extao_truth.py), same points; ``ext_shadow_mae_vs_mc_voxel`` against
+  the table's own field (each voxel's classified optical depth, trilinear), ``ext_shadow_mc_post_vs_voxel`` the
+  two truths' own difference.
 - ``ext_overhead_f12`` (AO + shadows, a sun) and ``ext_ao_overhead_f12`` (AO only) over Phong, interleaved F12,
   torso(256) 512^2, with noise floors.
 - ``tf_edit_over_frame_ext_{256,512}``: F12 right after a TF edit (window / ramp / opacity in turn) with AO +
@@ -57,12 +57,12 @@ def _truth(res, meta, quick):
     srows = X.shadow_rows(item, sizes=(16,), points=min(points, 600), rays=2 * rays)
     res["ext_shadow_mae_vs_mc"] = srows[0]["mae"]
     res["ext_shadow_r_vs_mc"] = srows[0]["r"]
-    res["ext_shadow_mae_vs_mc_post"] = srows[0]["mae_post"]  # against the post-classified field (no target)
-    res["ext_shadow_mc_voxel_vs_post"] = srows[0]["mae_truths"]  # the two truths' own difference
+    res["ext_shadow_mae_vs_mc_voxel"] = srows[0]["mae_voxel"]  # against the table's voxel field (no target)
+    res["ext_shadow_mc_post_vs_voxel"] = srows[0]["mae_truths"]  # the two truths' own difference
     meta["extao_truth"] = {"torso": n, "points": points, "rays": rays, "ao": rows, "shadow": srows,
                            "seconds": time.perf_counter() - t}
     C.log(f"extao truth: r {[round(r['r'], 3) for r in rows]} (DSAT {[round(r['r_dsat'], 3) for r in rows]}), "
-          f"shadow MAE {srows[0]['mae']:.3f} (against the post-classified field {srows[0]['mae_post']:.3f}; "
+          f"shadow MAE {srows[0]['mae']:.3f} (against the table's voxel field {srows[0]['mae_voxel']:.3f}; "
           f"the two truths differ by {srows[0]['mae_truths']:.3f})")
 
 
