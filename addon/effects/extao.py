@@ -344,7 +344,7 @@ def volume_key(item, plain):
 
 
 # ----------------------------------------------------------------------------------------------- GPU
-stats = {"sat_builds": 0, "occ_passes": 0, "occ_points": 0, "upsamples": 0}
+stats = {"sat_builds": 0, "occ_passes": 0, "occ_points": 0, "upsamples": 0, "sigma_bricks": 0}
 _shaders = {}
 
 
@@ -387,13 +387,21 @@ def extinction_table(item, plain):
         def declare(info):
             info.sampler(0, "FLOAT_3D", "u_density")
             info.sampler(1, "FLOAT_2D", "u_lut")
+            info.sampler(2, "FLOAT_2D", "u_bricks")
             info.image(0, "R32UI", "UINT_3D", "sat_img", qualifiers={"WRITE"})
             info.push_constant("IVEC3", "u_size")
+            info.push_constant("IVEC2", "u_list")  # bricks listed, work groups per row of the dispatch
             info.push_constant("VEC4", "u_tf")  # scale, offset, opacity scale, LUT size
             info.push_constant("VEC2", "u_q")   # the optical depth cap, levels per unit optical depth
-        sh = _shader("sigma", declare, "effects/extao_sigma.comp.glsl")
+        sh = _shader("sigma", declare, "effects/extao_sigma.comp.glsl", {"BRICK": str(derived.ESS_BRICK)})
         gpu_util.check_texture_size((nz + 1, ny + 1, nx + 1), "the extinction table")
         tex = gpu.types.GPUTexture((nx + 1, ny + 1, nz + 1), format="R32UI")
+        # only the bricks where the TF may see anything are classified (derived.occupancy, conservative: a voxel
+        # with alpha > 0 lies in an occupied brick); the rest of the table is cleared to 0
+        tex.clear(format="UINT", value=(0,))
+        bricks = np.argwhere(derived.occupancy(item, derived.ESS_BRICK) > 0)[:, ::-1].astype(np.float32)  # x, y, z
+        n_b = len(bricks)
+        stats["sigma_bricks"] = n_b
         vmin, vmax = derived.value_range(item)
         tfs, tfo = tf_mapping(vmin, vmax, item.window)
         sh.bind()
@@ -408,7 +416,15 @@ def extinction_table(item, plain):
         sh.uniform_int("u_size", (nx + 1, ny + 1, nz + 1))
         sh.uniform_float("u_tf", (tfs, tfo, float(item.opacity_scale), float(item.lut.shape[0])))
         sh.uniform_float("u_q", (TAU_MAX, float((1 << bits) - 1) / TAU_MAX))
-        gpu.compute.dispatch(sh, -(-(nx + 1) // 8), -(-(ny + 1) // 8), -(-(nz + 1) // 8))
+        if n_b:
+            row = min(n_b, 1024)
+            rows = -(-n_b // row)
+            lst = np.zeros((rows * row, 4), np.float32)
+            lst[:n_b, :3] = bricks
+            # kept alive past the dispatch (it may run after Python dropped the texture)
+            sh.uniform_sampler("u_bricks", gpu_util.keep(gpu_util.texture_2d(lst.reshape(rows, row, 4), "RGBA32F")))
+            sh.uniform_int("u_list", (n_b, row))
+            gpu.compute.dispatch(sh, row, rows, 1)
         sat.scan_sat3d_gpu(tex, (nz + 1, ny + 1, nx + 1))
         stats["sat_builds"] += 1
         return tex
