@@ -241,7 +241,7 @@ def test_cube_shadow_on_plane_matches_analytic_penumbra(fab, tmp_out):
 
 def test_tf_edit_rebuilds_table_and_pass_once(fab, tmp_out):
     """An unchanged frame rebuilds nothing; a TF edit rebuilds the extinction table (on the GPU, from the density
-    texture: nothing uploaded but the LUT and brick masks) and re-runs the pass once; the picture follows."""
+    texture, the occupied bricks only: nothing uploaded but the LUT, brick masks and the brick list) and re-runs the pass once; the picture follows."""
     E = fab.addon.effects.extao
     R = fab.addon.render
     obj = torso_scene(fab, tmp_out, n=32, shadows=True, sun=(0.6, 0.1, 0.8))

@@ -135,6 +135,7 @@ def shadow_rows(item, sizes=(5, 10, 20, 40), points=800, rays=48, seed=0, light=
         T = E.reference_transmittance(item, plain, p, l, m)
         t_np = time.perf_counter() - t
         rows.append({"size": size, "points": len(p), "bits": E.bits_for(plain), "boxes": len(E.shadow_boxes(plain)),
+                     "near": E.near_samples(plain),
                      "mae": float(np.abs(T - truth).mean()), "max": float(np.abs(T - truth).max()),
                      "r": _pearson(T, truth), "mean_T": float(T.mean()), "mean_truth": float(truth.mean()),
                      "mae_voxel": float(np.abs(T - voxel).mean()), "r_voxel": _pearson(T, voxel),

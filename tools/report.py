@@ -729,11 +729,13 @@ def extao_section(ctx):
          f"of radius s, {rays} rays, as the DSAT rows above) at the same voxels; DSAT's 8 octants beside it. "
          "**frame** = `frame.render_view` with AO / AO + soft shadows (a sun), median of "
          f"{ctx.reps}, {img}^2, against Phong (not interleaved: noisy; the interleaved F12 overhead is "
-         "`ext_overhead_f12` in docs/bench.md). Shadows: the cone of boxes toward the sun against "
-         "`extao_truth.cone_transmittance_truth` (Monte-Carlo transmittance of "
-         f"{2 * rays} rays uniform in the same cone, the trilinear density, physical opacity correction), the same "
-         "start (half a voxel out) and length (64 voxels); the shadow does not depend on the AO vicinity, its rows "
-         "are per cone softness.", ""]
+         "`ext_overhead_f12` in docs/bench.md). Shadows: the near ray (post-classified density, up to 4.5 voxels "
+         "out) + the cone of boxes toward the sun against `extao_truth.cone_transmittance_truth` (Monte-Carlo "
+         f"transmittance of {2 * rays} rays uniform in the same cone, physical opacity correction, the same start "
+         "(half a voxel out) and length (64 voxels)) through the ray caster's post-classified field (TF of the "
+         "trilinear density: **MAE**) and through the table's own field (each voxel's classified extinction, "
+         "trilinear: **MAE voxel field**); the shadow does not depend on the AO vicinity, its rows are per cone "
+         "softness.", ""]
     for name, res in results.items():
         a_rows, s_rows = res["ao"], res["shadow"]
         L += [f"### {name} {tuple(res['shape'])}, {a_rows[0]['points']} surface voxels", "",
@@ -744,18 +746,18 @@ def extao_section(ctx):
             L.append(f"| {r['size']}^3 | {r['bits']} | {r['r']:.3f} | {r['mae']:.3f} | {r['max']:.3f} | "
                      f"{r['r_dsat']:.3f} | {r['mean_occ']:.3f} / {r['mean_truth']:.3f} | {r['numpy_ms_per_1k']:.1f} | "
                      f"{r['mc_ms_per_1k']:.0f} | {r['gpu_ms']:.0f} | {r['gpu_ms_shadows']:.0f} | {r['base_ms']:.0f} |")
-        L += ["", "| shadow softness | boxes | MAE vs MC cone transmittance | max | r | mean T / MC | numpy ms / 1k pts "
-              "| MC ms / 1k pts |", "|---|---|---|---|---|---|---|---|"]
+        L += ["", "| shadow softness | near samples + boxes | MAE vs MC cone transmittance | max | r | mean T / MC "
+              "| MAE voxel field | numpy ms / 1k pts | MC ms / 1k pts |", "|---|---|---|---|---|---|---|---|---|"]
         for r in s_rows:
-            L.append(f"| {r['softness']:g} deg | {r['boxes']} | {r['mae']:.3f} | {r['max']:.3f} | {r['r']:.3f} | "
-                     f"{r['mean_T']:.3f} / {r['mean_truth']:.3f} | {r['numpy_ms_per_1k']:.1f} | "
-                     f"{r['mc_ms_per_1k']:.0f} |")
+            L.append(f"| {r['softness']:g} deg | {r['near']} + {r['boxes']} | {r['mae']:.3f} | {r['max']:.3f} | "
+                     f"{r['r']:.3f} | {r['mean_T']:.3f} / {r['mean_truth']:.3f} | {r['mae_voxel']:.3f} | "
+                     f"{r['numpy_ms_per_1k']:.1f} | {r['mc_ms_per_1k']:.0f} |")
         L.append("")
     L += ["Reading: summing extinction keeps the correlation with the Monte-Carlo AO where DSAT's opacity of the "
-          "mean density loses it (a large box's mean density is transparent tissue). The shadow's error comes from "
-          "surface points: averaging extinction over a box the cone only partly crosses an opaque structure with is "
-          "exp(-mean) where the truth is mean(exp) (Jensen), and the voxel boxes (the first ones 2 x 2 x 2) stand for rays that "
-          "sample a trilinear field (docs/extao.md)."]
+          "mean density loses it (a large box's mean density is transparent tissue). The shadow's remaining error "
+          "is the boxes' pre-classified field (each voxel's own extinction) against the picture's post-classified "
+          "one; Jensen's exp(-mean) vs mean(exp) is small (0.017 on the torso); the near part, where the cone is "
+          "narrower than a voxel, samples the post-classified density itself (docs/extao.md)."]
     return Section(text="\n".join(L), data=results)
 
 

@@ -40,8 +40,9 @@ bricks only, as DSAT's occlusion volume), rebuilt with the table when the TF cha
 F rides in the gradient texture's w (r = 1: written in place; r > 1: an R16F grid upsampled into w by DSAT's
 upsampling shader), so a shaded sample fetches nothing extra; without them (or when DSAT's occlusion volume holds
 w) its own R16F grid is read trilinearly. The table is built on the GPU from the density texture
-(extao_sigma.comp.glsl: classification + quantisation into the zero-padded R32UI image, then
-sat.scan_sat3d_gpu's three scans): nothing is uploaded on a TF edit but the LUT.
+(extao_sigma.comp.glsl: classification + quantisation of the occupied bricks only into the cleared, zero-padded
+R32UI image, then sat.scan_sat3d_gpu's three scans): nothing is uploaded on a TF edit but the LUT and the brick
+list.
 
 Shading (shade hook ``extao_shade``): ``col * F``; with a sun (not the head light) the head light's diffuse term is
 first replaced by the sun's, ``col + tf.rgb (ka + kd |n.L| - A)`` (A = the core's ambient + diffuse; the
