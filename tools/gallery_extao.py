@@ -5,11 +5,11 @@
     FABRICA_ZIP=dist/fabrica-0.1.0.zip .venv/bin/python tools/gallery_extao.py [--res 384] [--torso 128]
         [--cycles-samples 32]
 
-Writes docs/gallery/strip_extao_torso.png (every frame, full size, in out/gallery_extao/). Known gap: with the bpy
-5.0.1 wheel here Cycles renders the imported .vdb as nothing (the world only), with this material and with the
-importer's own Principled Volume alike (not investigated further: whether the grid's axis-swapping transform or
-the attribute lookup is the cause). The Cycles panel is then left out (a warning says so). Fabrica frames: F12 at 2
-samples per voxel. The Cycles frame renders the same Volume object (the same .vdb) with a Principled Volume whose
+Writes docs/gallery/strip_extao_torso.png (every frame, full size, in out/gallery_extao/). Cycles renders a grid
+whose transform is a mirror (negative determinant) as nothing; Fabrica's .vdb used to be one for every right-handed
+scan (the k <-> i axis swap), which is why this panel was missing: vdb_io now stores such grids with the slowest
+axis negated (a proper rotation; tests/test_extao.py renders a ball through Cycles). Should Cycles still draw a
+uniform image, the panel is left out with a warning. Fabrica frames: F12 at 2 samples per voxel. The Cycles frame renders the same Volume object (the same .vdb) with a Principled Volume whose
 density is the TF's extinction coefficient, in Blender units: sigma = min(-ln(1 - alpha_TF(HU)), ln 1e4) / ref_mm x
 (mm per Blender unit), colour = the TF colour as albedo, lit by the same sun (CPU, few samples, small image).
 """
@@ -176,7 +176,7 @@ def main():
     px = np.array(img.pixels[:], np.float32).reshape(-1, 4)[:, :3]
     if float(np.mean(np.abs(px - np.median(px, axis=0)).max(-1) > 0.03)) > 0.01:  # more than sampling noise
         paths.append(p)
-    else:  # measured with bpy 5.0.1 (2026-12-18): only the world shows, for our material and the importer's alike
+    else:  # before vdb_io's PERM_FLIP (a mirrored grid transform) Cycles showed only the world here
         print("[gallery] WARNING: Cycles rendered no volume (a uniform image): its panel is left out of the strip",
               flush=True)
     obj.data.materials.clear()
