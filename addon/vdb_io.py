@@ -9,7 +9,8 @@ true position in millimetres (LPS) for any VDB reader (Blender, Cycles, Houdini)
 the (usual) right-handed scan affine the grid transform would have a negative determinant, and Cycles renders such
 a grid as nothing (measured, bpy 5.0.1: any mirrored transform, Fabrica's or not). So when det(affine P) < 0 the
 slowest index axis is stored negated, a = -k (``PERM_FLIP``, det +1; ``fabrica_flip`` = 1 in the metadata): the
-slabs are written one by one at a = -k, no copy of the volume. Reading undoes both; what is read is unchanged. The background value is the volume's minimum, so air and padding are
+slabs go in blocks of 8 aligned to the grid's leaf nodes, each block reversed (a copy of 8 slabs, not of the
+volume; one slab per call was 4x slower). Reading undoes both; what is read is unchanged. The background value is the volume's minimum, so air and padding are
 inactive tiles (sparse, smaller files); the full dimensions are kept in the ``fabrica_dims`` metadata so that
 reading back restores the whole box exactly. Foreign VDB files (no Fabrica metadata) are read over their active
 bounding box.
@@ -67,6 +68,15 @@ def flips(affine) -> bool:
     return bool(np.linalg.det(np.asarray(affine, dtype=np.float64)[:3, :3] @ PERM[:3, :3]) < 0)
 
 
+def _flip_blocks(nz, block=8):
+    """Slab ranges [k0, k1) whose a = -k ranges [1 - k1, -k0] align with the 8^3 leaf nodes: slab 0 alone (a = 0),
+    then 8 at a time (a = -8 .. -1, -16 .. -9, ...)."""
+    out = [(0, min(1, nz))] if nz else []
+    for k0 in range(1, nz, block):
+        out.append((k0, min(nz, k0 + block)))
+    return out
+
+
 def _grid_from(vdb, cls, arr_zyx, background, affine, name):
     g = cls(background=background)
     # copyFromArray needs a C-contiguous array (a transposed *view* is read wrongly): give it the array as it is
@@ -75,8 +85,8 @@ def _grid_from(vdb, cls, arr_zyx, background, affine, name):
     arr = np.ascontiguousarray(arr_zyx)
     flip = flips(affine)
     if flip:
-        for k in range(arr.shape[0]):
-            g.copyFromArray(arr[k:k + 1], ijk=(-k, 0, 0))
+        for k0, k1 in _flip_blocks(arr.shape[0]):
+            g.copyFromArray(np.ascontiguousarray(arr[k0:k1][::-1]), ijk=(1 - k1, 0, 0))
         g["fabrica_flip"] = 1
     else:
         g.copyFromArray(arr)
@@ -139,8 +149,10 @@ def _read_grid(vdb, grid, dtype):
         nx, ny, nz = json.loads(meta["fabrica_dims"])
         buf = np.full((nz, ny, nx), grid.background, dtype=dtype)
         if meta.get("fabrica_flip"):
-            for k in range(nz):
-                grid.copyToArray(buf[k:k + 1], ijk=(-k, 0, 0))
+            for k0, k1 in _flip_blocks(nz):
+                blk = np.full((k1 - k0, ny, nx), grid.background, dtype=dtype)
+                grid.copyToArray(blk, ijk=(1 - k1, 0, 0))
+                buf[k0:k1] = blk[::-1]
             return buf, _affine_of(grid) @ PERM_FLIP.T  # PERM_FLIP^-1
         grid.copyToArray(buf)
         return buf, _affine_of(grid) @ PERM
