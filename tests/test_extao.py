@@ -239,6 +239,43 @@ def test_cube_shadow_on_plane_matches_analytic_penumbra(fab, tmp_out):
     assert widths[12.0] > widths[3.0] + 2, widths  # softer: a wider penumbra
 
 
+def test_uniform_medium_shadow_is_exact(fab, tmp_out):
+    """In a uniform medium both parts of the shadow are exact: the near ray's post-classified samples and every
+    box's mean are the medium's own extinction, so T = exp(-tau x (path length in voxels) x m) with the path from
+    0.5 voxel out to the last box's end (near samples x 0.5 + sum of 2 h). A 0.8 x 0.8 x 2 mm grid, the light along
+    +z (m = 2 / 0.8 reference lengths per voxel: the opacity reference is the smallest spacing), alpha 0.02 per
+    reference length; the GPU's T at points of the middle column against that."""
+    E = fab.addon.effects.extao
+    R = fab.addon.render
+    arr = np.full((40, 12, 12), 60.0, np.float32)
+    ramp = [(0.0, (1, 1, 1, 0.02)), (1.0, (1, 1, 1, 0.02))]
+    item, plain = block_scene(fab, tmp_out, arr, spacing=(0.8, 0.8, 2.0), ramp=ramp, shadows=True,
+                              light_dir=(0.0, 0.0, 1.0))
+    pl = dict(plain, softness=8.0, length=12, grid="1", size=4, strength=0.0, shadow_strength=1.0)  # F = T
+    l, m = E.light_index(item, pl)
+    assert np.allclose(l, (0, 0, 1)) and m == pytest.approx(2.0 / 0.8)
+    n_near = E.near_samples(pl)
+    boxes = E.shadow_boxes(pl)
+    assert n_near == 8 and boxes[0][0] == pytest.approx(4.5)
+    path = n_near * E.NEAR_STEP + sum(2 * h for _e, h in boxes)
+    assert boxes[-1][0] + 2 * boxes[-1][1] == pytest.approx(0.5 + path)
+    a = fab.addon.effects.dsat.opacity_of(item, np.array([0.6]))[0]
+    assert a == pytest.approx(0.02, abs=1e-6)
+    want = math.exp(-(-math.log1p(-a)) * path * m)
+    assert 0.3 < want < 0.7
+
+    def run(dg):
+        R.gpu_raycast.density_texture(item)
+        return R.gpu_util.read_3d(E.occlusion_texture(item, pl), item.array.shape)
+    grid = in_gpu_context(run)
+    T_gpu = grid[2:20, 6, 6]  # z = 2 .. 19: the whole path inside the volume (the last box ends below z = 36)
+    T_ref = E.reference_transmittance(item, pl, np.array([[6.0, 6.0, z] for z in range(2, 20)]), l, m)
+    print(f"uniform medium: T want {want:.5f}, GPU {T_gpu.min():.5f} .. {T_gpu.max():.5f}, reference "
+          f"{T_ref.min():.5f} .. {T_ref.max():.5f}")
+    # float16 storage (5e-4 relative) and the 16-bit levels of the boxes (half a level: 0.35 % of tau)
+    assert np.abs(T_ref - want).max() < 2e-3 and np.abs(T_gpu - want).max() < 2.5e-3
+
+
 def test_tf_edit_rebuilds_table_and_pass_once(fab, tmp_out):
     """An unchanged frame rebuilds nothing; a TF edit rebuilds the extinction table (on the GPU, from the density
     texture, the occupied bricks only: nothing uploaded but the LUT, brick masks and the brick list) and re-runs the pass once; the picture follows."""

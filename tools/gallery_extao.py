@@ -3,7 +3,7 @@
     thesis DSAT | extinction AO | extinction AO + soft shadows (a sun) | Cycles, the same .vdb, a matching volume
 
     FABRICA_ZIP=dist/fabrica-0.1.0.zip .venv/bin/python tools/gallery_extao.py [--res 384] [--torso 128]
-        [--cycles-samples 32]
+        [--cycles-samples 16] [--cycles-res 160]
 
 Writes docs/gallery/strip_extao_torso.png (every frame, full size, in out/gallery_extao/). Cycles renders a grid
 whose transform is a mirror (negative determinant) as nothing; Fabrica's .vdb used to be one for every right-handed
@@ -124,7 +124,9 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--res", type=int, default=384)
     ap.add_argument("--torso", type=int, default=128)
-    ap.add_argument("--cycles-samples", type=int, default=32)
+    ap.add_argument("--cycles-samples", type=int, default=16)
+    ap.add_argument("--cycles-res", type=int, default=160, help="Cycles image size (CPU path tracing of a dense "
+                    "volume: ~10 min at 320^2 x 24 samples on this machine)")
     a = ap.parse_args()
     OUT.mkdir(parents=True, exist_ok=True)
     GALLERY.mkdir(parents=True, exist_ok=True)
@@ -163,6 +165,7 @@ def main():
     sc.render.engine = "CYCLES"
     sc.cycles.device = "CPU"
     sc.cycles.samples = a.cycles_samples
+    sc.render.resolution_x = sc.render.resolution_y = a.cycles_res
     sc.cycles.use_denoising = False
     sc.cycles.volume_bounces = 0
     sc.cycles.max_bounces = 2
