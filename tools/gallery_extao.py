@@ -166,8 +166,13 @@ def main():
     sc.cycles.device = "CPU"
     sc.cycles.samples = a.cycles_samples
     sc.render.resolution_x = sc.render.resolution_y = a.cycles_res
-    sc.cycles.use_denoising = False
-    sc.cycles.volume_bounces = 0
+    # a scattering volume reflects ~albedo / (4 pi) of a sun where Phong's diffuse surface gives albedo / pi: the sun
+    # 4x brighter for Cycles (the Fabrica frames' ambient has no counterpart here); one volume bounce; denoised
+    # (OpenImageDenoise: 16 samples of a dense volume are speckle otherwise)
+    sun = bpy.data.objects["sun"]
+    sun.data.energy *= 4.0
+    sc.cycles.use_denoising = True
+    sc.cycles.volume_bounces = 1
     sc.cycles.max_bounces = 2
     sc.render.image_settings.file_format = "PNG"
     p = OUT / "torso_cycles.png"
@@ -185,6 +190,7 @@ def main():
     obj.data.materials.clear()
     for m in old:
         obj.data.materials.append(m)
+    sun.data.energy /= 4.0
     sc.render.engine = "FABRICA"
     strip(paths, GALLERY / "strip_extao_torso.png")
     print(f"[gallery] strip in {GALLERY / 'strip_extao_torso.png'}")
