@@ -338,6 +338,7 @@ def test_cycles_renders_fabricas_vdb_in_place(fab, tmp_out, handed):
     mul.operation = "MULTIPLY"
     mul.inputs[1].default_value = 400.0  # per Blender unit: optical depth ~48 through the ball's centre
     pv = nt.nodes.new("ShaderNodeVolumePrincipled")
+    pv.inputs["Density Attribute"].default_value = ""  # it would multiply Density by the attribute once more
     pv.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
     nt.links.new(at.outputs["Fac"], mul.inputs[0])
     nt.links.new(mul.outputs[0], pv.inputs["Density"])

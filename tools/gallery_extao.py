@@ -105,6 +105,9 @@ def cycles_material(obj, ref_mm, mm_per_bu):
     scale.operation = "MULTIPLY"
     scale.inputs[1].default_value = -mm_per_bu / ref_mm
     vol = nt.nodes.new("ShaderNodeVolumePrincipled")
+    # the node multiplies Density by its Density Attribute, "density" by default: our HU values (x 1200 in bone,
+    # negative in soft tissue) -- the density is computed above, so no attribute here
+    vol.inputs["Density Attribute"].default_value = ""
     L = nt.links
     L.new(attr.outputs["Fac"], rng.inputs["Value"])
     L.new(rng.outputs["Result"], ramp.inputs["Fac"])
