@@ -8,9 +8,10 @@ true position in millimetres (LPS) for any VDB reader (Blender, Cycles, Houdini)
 ("kji") marks this; VDBs without it are read in the usual (i, j, k) order. The swap i <-> k is a reflection: with
 the (usual) right-handed scan affine the grid transform would have a negative determinant, and Cycles renders such
 a grid as nothing (measured, bpy 5.0.1: any mirrored transform, Fabrica's or not). So when det(affine P) < 0 the
-slowest index axis is stored negated, a = -k (``PERM_FLIP``, det +1; ``fabrica_flip`` = 1 in the metadata): the
-slabs go in blocks of 8 aligned to the grid's leaf nodes, each block reversed (a copy of 8 slabs, not of the
-volume; one slab per call was 4x slower). Reading undoes both; what is read is unchanged. The background value is the volume's minimum, so air and padding are
+slowest index axis is stored negated, a = 7 - k (``PERM_FLIP``, det +1; ``fabrica_flip`` = 1 in the metadata;
+the 7 keeps the 8^3 leaf nodes on the same voxels as without the flip, so Blender's leaf-aligned bounds stay the
+same): the slabs go in blocks of 8 (one leaf layer), each block reversed (a copy of 8 slabs, not of the volume; one
+slab per call was 4x slower). Reading undoes both; what is read is unchanged. The background value is the volume's minimum, so air and padding are
 inactive tiles (sparse, smaller files); the full dimensions are kept in the ``fabrica_dims`` metadata so that
 reading back restores the whole box exactly. Foreign VDB files (no Fabrica metadata) are read over their active
 bounding box.
@@ -29,8 +30,11 @@ from .volume import VolumeData, finalize
 DENSITY = "density"
 AXES_KJI = "kji"
 PERM = np.array([[0, 0, 1, 0], [0, 1, 0, 0], [1, 0, 0, 0], [0, 0, 0, 1]], dtype=np.float64)  # (a,b,c) <-> (i,j,k)
-# (a, b, c) = (-k, j, i): the same swap with the slowest axis negated, a proper rotation (det +1; Cycles)
-PERM_FLIP = np.array([[0, 0, 1, 0], [0, 1, 0, 0], [-1, 0, 0, 0], [0, 0, 0, 1]], dtype=np.float64)
+# (a, b, c) = (7 - k, j, i): the same swap with the slowest axis negated, a proper rotation (det +1; Cycles); the 7
+# keeps the leaf nodes (a in [8m, 8m + 8)) on the voxels k in [-8m, -8m + 8), as without the flip
+FLIP_OFFSET = 7
+PERM_FLIP = np.array([[0, 0, 1, 0], [0, 1, 0, 0], [-1, 0, 0, FLIP_OFFSET], [0, 0, 0, 1]], dtype=np.float64)
+PERM_FLIP_INV = np.linalg.inv(PERM_FLIP)  # exact: a signed permutation and an integer shift
 LABELS = "labels"
 FORMAT_VERSION = 1
 
@@ -69,12 +73,8 @@ def flips(affine) -> bool:
 
 
 def _flip_blocks(nz, block=8):
-    """Slab ranges [k0, k1) whose a = -k ranges [1 - k1, -k0] align with the 8^3 leaf nodes: slab 0 alone (a = 0),
-    then 8 at a time (a = -8 .. -1, -16 .. -9, ...)."""
-    out = [(0, min(1, nz))] if nz else []
-    for k0 in range(1, nz, block):
-        out.append((k0, min(nz, k0 + block)))
-    return out
+    """Slab ranges [k0, k1) = one leaf layer each (a = 7 - k in [8 - k1, 7 - k0])."""
+    return [(k0, min(nz, k0 + block)) for k0 in range(0, nz, block)]
 
 
 def _grid_from(vdb, cls, arr_zyx, background, affine, name):
@@ -86,7 +86,7 @@ def _grid_from(vdb, cls, arr_zyx, background, affine, name):
     flip = flips(affine)
     if flip:
         for k0, k1 in _flip_blocks(arr.shape[0]):
-            g.copyFromArray(np.ascontiguousarray(arr[k0:k1][::-1]), ijk=(1 - k1, 0, 0))
+            g.copyFromArray(np.ascontiguousarray(arr[k0:k1][::-1]), ijk=(FLIP_OFFSET + 1 - k1, 0, 0))
         g["fabrica_flip"] = 1
     else:
         g.copyFromArray(arr)
@@ -151,9 +151,9 @@ def _read_grid(vdb, grid, dtype):
         if meta.get("fabrica_flip"):
             for k0, k1 in _flip_blocks(nz):
                 blk = np.full((k1 - k0, ny, nx), grid.background, dtype=dtype)
-                grid.copyToArray(blk, ijk=(1 - k1, 0, 0))
+                grid.copyToArray(blk, ijk=(FLIP_OFFSET + 1 - k1, 0, 0))
                 buf[k0:k1] = blk[::-1]
-            return buf, _affine_of(grid) @ PERM_FLIP.T  # PERM_FLIP^-1
+            return buf, _affine_of(grid) @ PERM_FLIP_INV
         grid.copyToArray(buf)
         return buf, _affine_of(grid) @ PERM
     if "fabrica_dims" in meta:
