@@ -212,6 +212,10 @@ def docs(res, meta):
                       ("tf_edit_over_frame_ext_512", "TF-edit F12 / unchanged F12, 512^3")):
         if key in res:
             L.append(C.verdict_line(key, res, TARGETS, what))
+    if "ext_shadow_mae_vs_mc_voxel" in res:
+        L.append(f"- `ext_shadow_mae_vs_mc_voxel` (MC through the table's own voxel field) = "
+                 f"{C.fmt(g('ext_shadow_mae_vs_mc_voxel'), 3)}; the two truths differ by "
+                 f"{C.fmt(g('ext_shadow_mc_post_vs_voxel'), 3)} (pre- vs post-classification).")
     if "ext_ao_overhead_f12" in res:
         L.append(f"- `ext_ao_overhead_f12` (AO only) = {C.fmt(g('ext_ao_overhead_f12'), 3)} (noise "
                  f"{C.fmt(g('ext_ao_overhead_f12_noise'), 3)}); images `out/bench/extao_overhead_*.png`.")
