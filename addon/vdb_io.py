@@ -80,8 +80,8 @@ def _flip_blocks(nz, block=8):
 def _grid_from(vdb, cls, arr_zyx, background, affine, name):
     g = cls(background=background)
     # copyFromArray needs a C-contiguous array (a transposed *view* is read wrongly): give it the array as it is
-    # in memory, index (a, b, c) = (k, j, i), and fold the axis swap into the transform. Flipped: each slab k
-    # (contiguous) at a = -k.
+    # in memory, index (a, b, c) = (k, j, i), and fold the axis swap into the transform. Flipped: a = 7 - k, one
+    # leaf layer of slabs at a time, reversed.
     arr = np.ascontiguousarray(arr_zyx)
     flip = flips(affine)
     if flip:
