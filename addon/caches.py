@@ -1,5 +1,5 @@
-"""The .vdb caches the importer writes: which are in use, cleaning the unused ones, and forgetting what a deleted
-volume left in memory.
+"""The .vdb caches the importer writes: which are in use and cleaning the unused ones (what a deleted volume left
+in memory is dropped by render/lifetime.collect).
 
 - A cache is *used* when a Volume datablock of this file that has users (an object, a fake user) points at it;
   label-edit sidecars (``<vdb>.edit-<token>.npy``, addon/effects/clip/edits.py) belong to their .vdb.
@@ -10,8 +10,6 @@ volume left in memory.
   there.
 - On save (``Preferences > Add-ons > Fabrica > Clean Caches on Save``): the session's unused files are removed
   after the file was written.
-- ``collect()`` (called by the engine inside its GPU context): the read-back arrays, derived arrays and textures
-  of files no live datablock reads any more are dropped (readback.prune).
 """
 from __future__ import annotations
 
@@ -138,31 +136,6 @@ def clean(scope="SESSION"):
         freed += size
     written.difference_update({w for w in written if not os.path.exists(w)})
     return removed, freed, errors
-
-
-def collect():
-    """Drop what Fabrica holds in memory for files no live datablock reads any more: read-back arrays, derived
-    arrays, label working copies, GPU textures. Call inside the GPU context (textures are freed here)."""
-    dead = readback.prune()
-    if not dead:
-        return 0
-    dead = set(dead)
-
-    def mentions(k):
-        if isinstance(k, str):
-            return k in dead
-        if isinstance(k, tuple):
-            return any(mentions(x) for x in k)
-        return False
-    from .render import derived, gpu_raycast, gpu_util
-    derived.drop(mentions)
-    gpu_util.drop(mentions)
-    for k in [k for k in gpu_raycast._gradient_w if mentions(k)]:
-        del gpu_raycast._gradient_w[k]
-    from .effects.clip import edits
-    for k in [k for k in edits._work if mentions(k)]:
-        del edits._work[k]
-    return len(dead)
 
 
 # ------------------------------------------------------------------------------------------ preferences, save

@@ -184,7 +184,7 @@ def own(path, vol_data):
 
 def prune():
     """Forget the arrays of files that no live (used) Volume datablock reads any more: a deleted volume, an
-    undone import. Returns the forgotten paths (their derived data can go too: addon/caches.collect)."""
+    undone import. Returns the forgotten paths (their derived data can go too: render/lifetime.collect)."""
     import bpy
     if not _OWNERS:
         return []

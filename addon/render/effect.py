@@ -59,6 +59,10 @@ class Effect:
     def draw(self, layout, settings):
         """Its panel section."""
 
+    def forget(self, mentions):
+        """Drop what it holds in memory for data no live datablock reads any more: ``mentions(key)`` is true for
+        a key naming such data (render/lifetime.py calls it inside the GPU context)."""
+
     def draw_label(self, layout, context, label):
         """Its rows in the Structures panel for the selected structure ``label`` (a volume's label item)."""
 

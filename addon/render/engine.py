@@ -7,9 +7,8 @@ import traceback
 import bpy
 import numpy as np
 
-from .. import caches
 from ..errors import FabricaError
-from . import derived, frame, maps, snapshot
+from . import derived, frame, lifetime, maps, snapshot
 from .desc import View
 
 #: The last final render (api.last_render() hands out a copy): its passes as arrays, per view, and its time.
@@ -113,7 +112,7 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
                 self.active_view_set(name)
             view = snapshot.camera_view(self, depsgraph, name=name, width=W, height=H)
             if desc is None:
-                caches.collect()  # forget deleted volumes' arrays and textures (inside the GPU context)
+                lifetime.collect()  # forget deleted volumes' arrays and textures (inside the GPU context)
                 desc = snapshot.snapshot(self, depsgraph, views=[view])
                 for msg in getattr(desc, "problems", ()):  # unreadable volumes were skipped: say which and why
                     self.report({"WARNING"}, f"Fabrica: {msg}")
@@ -203,7 +202,7 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
         coarse = not getattr(self, "_settled", False)
         key = (view_key, coarse)
         if key != getattr(self, "_drawn_key", None):
-            caches.collect()
+            lifetime.collect()
             fr = viewport_frame(depsgraph, vm, pm, W, H, coarse=coarse)
             self._drawn = fr.color  # stays on the GPU
             self._report_warnings(fr.desc)

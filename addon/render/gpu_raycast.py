@@ -63,6 +63,12 @@ def density_texture(item):
 _gradient_w = {}  # volume key -> (gradient texture, key of the scalar its w holds)
 
 
+def forget(mentions):
+    """Forget the gradient-w bookkeeping of dead data (render/lifetime.py)."""
+    for k in [k for k in _gradient_w if mentions(k)]:
+        del _gradient_w[k]
+
+
 def gradient_texture(item, w_source=None):
     """RGBA16F central differences (w = 0 when uploaded). ``w_source = (key, fill)``: an effect's voxel-centred
     scalar (DSAT's occlusion) that ``fill(texture)`` writes into w on the GPU, in place, whenever ``key``

@@ -253,6 +253,9 @@ class Clip(Effect):
     def bind(self, shader, item, plain, view):
         gpu.bind(shader, item, plain, view)
 
+    def forget(self, mentions):
+        edits.forget(mentions)
+
     def adjust_item(self, item, obj, va):
         """The edited label volume (structures grown on demand, edits.py) replaces the file's labels when the
         volume has confirmed or live growth steps; planes are checked (identical planes are refused)."""

@@ -81,6 +81,12 @@ def sidecar_path(vdb_path, token) -> str:
     return f"{vdb_path}.edit-{token}.npy"
 
 
+def forget(mentions):
+    """Drop the working copies of dead data (Effect.forget)."""
+    for k in [k for k in _work if mentions(k)]:
+        del _work[k]
+
+
 def clear():
     """Forget every working copy and every step held in memory (they are reloaded from the sidecars)."""
     _steps.clear()
