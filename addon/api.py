@@ -61,7 +61,12 @@ def import_volume(path, *, labels=None, labels_table=None, modality=None, preset
     label map's class table (a file, or "totalsegmentator"; docs/segmentations.md).
     ``modality`` None: the file's, and for a NIfTI / NRRD that names none a guess from the value range (a
     Hounsfield range: CT, else MR; ``importer.guess_modality``); ``preset`` "AUTO" follows the modality.
-    ``reader_options``: fmt, series_uid, frame, raw, spacing (importer.import_volume). Returns the object; the
+    ``reader_options``: fmt, series_uid, frame, raw, spacing (importer.import_volume). Large scans
+    (docs/large-scans.md): ``crop`` (voxel box ((i0, i1), (j0, j1), (k0, k1)), half-open), ``crop_mm`` (a box in
+    LPS mm), ``downsample`` (an integer factor, (fx, fy, fz), or "auto": the smallest that fits when the scan does
+    not) are applied while reading; an import whose estimated memory exceeds the available RAM (or
+    FABRICA_MEMORY_LIMIT_MB) is refused with the numbers and a suggested factor (``importer.TooLarge``) unless
+    ``check_memory=False``; ``max_texture``: the GPU's 3D texture size limit (default 2048). Returns the object; the
     reader's warnings are in ``api.last_warnings``."""
     ctx = _context(context)
     obj, warnings = importer.import_volume(ctx, str(path), labels_path=str(labels) if labels else None,

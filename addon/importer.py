@@ -63,13 +63,34 @@ def _cache_name(path, name, opts):
     return f"{safe}-{h}.vdb"
 
 
-def _options(path, fmt, series_uid, frame, raw, spacing, labels_path, name, modality, labels_table=None):
+def _options(path, fmt, series_uid, frame, raw, spacing, labels_path, name, modality, labels_table=None,
+             reduce=None):
     """The import's options as plain JSON-able values (stored on the datablock for a re-import)."""
-    return {"path": os.path.abspath(path), "fmt": fmt, "series_uid": series_uid, "frame": frame,
-            "raw": dataclasses.asdict(raw) if raw is not None else None,
-            "spacing": list(spacing) if spacing is not None else None,
-            "labels_path": os.path.abspath(labels_path) if labels_path else None, "name": name,
-            "modality": modality, "labels_table": _table_ref(labels_table)}
+    out = {"path": os.path.abspath(path), "fmt": fmt, "series_uid": series_uid, "frame": frame,
+           "raw": dataclasses.asdict(raw) if raw is not None else None,
+           "spacing": list(spacing) if spacing is not None else None,
+           "labels_path": os.path.abspath(labels_path) if labels_path else None, "name": name,
+           "modality": modality, "labels_table": _table_ref(labels_table)}
+    out.update(_reduce_json(reduce))
+    return out
+
+
+def _reduce_json(reduce):
+    """The crop / downsampling options as JSON-able values (only those given: older caches keep their names)."""
+    out = {}
+    for k in REDUCE_OPTIONS:
+        v = (reduce or {}).get(k)
+        if v is not None:
+            out[k] = _jsonable(v)
+    return out
+
+
+def _jsonable(v):
+    if isinstance(v, (str, bool, type(None))):
+        return v
+    if isinstance(v, (int, float, np.integer, np.floating)):
+        return v.item() if hasattr(v, "item") else v
+    return [_jsonable(x) for x in v]
 
 
 def _table_ref(table):
@@ -272,19 +293,115 @@ def _check(cancelled, vdb_file=None):
         raise ImportCancelled("import cancelled: nothing was created")
 
 
+DEFAULT_MAX_TEXTURE = 2048  # GL_MAX_3D_TEXTURE_SIZE of current GPUs when the caller does not say
+REDUCE_OPTIONS = ("crop", "crop_mm", "downsample")
+
+
+class TooLarge(FabricaError):
+    """An import refused before reading: the estimate (``estimate``, memory.Estimate) exceeds the RAM or GPU
+    limit; ``suggested``: the smallest downsampling factor that fits (None if none does)."""
+
+    def __init__(self, text, estimate=None, suggested=None):
+        super().__init__(text)
+        self.estimate, self.suggested = estimate, suggested
+
+
+def plan(path, *, fmt=None, series_uid=None, frame=None, raw=None, spacing=None, labels=False, crop=None,
+         crop_mm=None, downsample=None, check_memory=True, max_texture=DEFAULT_MAX_TEXTURE):
+    """Before reading: the header (readers.slabs.header), the reduction asked for (crop / downsample; "auto":
+    the suggested factor when the scan does not fit, else none) and the estimate (memory.estimate). Raises
+    TooLarge with the numbers (needed vs available, GB) and a suggested factor when ``check_memory`` and the
+    import does not fit. Returns (header, Reduction or None, Estimate); (None, None, None) when the header cannot
+    be read without the pixel data and nothing was asked (the reader then reads as always)."""
+    from . import memory
+    from .readers import slabs
+    auto = isinstance(downsample, str)
+    if auto and downsample.strip().lower() != "auto":
+        raise FabricaError(f"downsample must be an integer factor, three (fx, fy, fz) or 'auto', got {downsample!r}")
+    asked = crop is not None or crop_mm is not None or (downsample not in (None, 1, (1, 1, 1)) and not auto)
+    try:
+        head = slabs.header(path, fmt=fmt, series_uid=series_uid, frame=frame, raw=raw, spacing=spacing)
+    except FabricaError:
+        if asked or auto:
+            raise
+        return None, None, None  # the reader says what is wrong (or reads what the header read could not)
+    where = f"'{head.path}'"
+    red = slabs.reduction(head.shape, crop, crop_mm, None if auto else downsample, head.affine, where)
+    box_shape = slabs.Reduction(red.box).out_shape() if red is not None else head.shape
+    kw = dict(slabs=head.slabs, labels=labels, max_texture=max_texture)
+    slab = memory.slab_size(head.shape, head.dtype, box_shape, red.factor[2] if red else 1, slabs.SLAB_BYTES)
+    est = memory.estimate(head.shape, head.dtype, red.out_shape() if red else None, reduced=red is not None,
+                          downsampled=red is not None and tuple(red.factor) != (1, 1, 1), slab_bytes=slab, **kw)
+    if est.fits or not check_memory and not auto:
+        return head, red, est
+    f, fit = memory.suggest_factor(head.shape, head.dtype, box_shape, slab_bytes=slabs.SLAB_BYTES, **kw)
+    if auto and f is not None:
+        box = red.box if red is not None else slabs.Reduction(((0, head.shape[2]), (0, head.shape[1]),
+                                                              (0, head.shape[0]))).box
+        red = slabs.Reduction(box, (f, f, f))
+        red = None if red.is_identity(head.shape) else red
+        return head, red, fit
+    if not check_memory:
+        return head, red, est
+    nz, ny, nx = head.shape
+    what = "RAM" if not est.fits_ram else "GPU memory"
+    if est.fits_ram and max(est.shape) > max_texture:
+        what = f"the GPU's 3D texture limit ({max_texture} voxels per axis)"
+    need = (f"needs about {memory.gb(est.ram)} of RAM, but {memory.gb(est.ram_limit)} are available "
+            f"({est.ram_source})"
+            if not est.fits_ram else f"needs {memory.gb(est.gpu)} of GPU memory ({memory.gb(est.gpu_limit)}, "
+                                     f"{est.gpu_source}), at most {max_texture} voxels per axis")
+    if f is not None:
+        fz, fy, fx = fit.shape
+        hint = (f"; downsample by {f} ({fx} x {fy} x {fz} voxels, about {memory.gb(fit.ram)}) or crop to a box "
+                "(the import's Downsample / Crop options; scripts: downsample=, crop=, crop_mm=)")
+    else:
+        hint = "; even downsampled by 64 it does not fit: crop to a smaller box"
+    raise TooLarge(f"{where}: {nx} x {ny} x {nz} {np.dtype(head.dtype)} voxels do not fit {what}: the import "
+                   f"{need}{hint}", est, f)
+
+
+def estimate_text(path, **kw):
+    """One line for the import dialog: the estimate (or why it cannot be made), what fits."""
+    try:
+        head, red, est = plan(path, check_memory=False, **kw)
+    except FabricaError as e:
+        return str(e), None, None
+    if head is None:
+        return "", None, None
+    from . import memory
+    if est.fits:
+        return f"Fits: {est.summary()}", est, None
+    from .readers import slabs
+    f, _fit = memory.suggest_factor(head.shape, head.dtype, slabs.Reduction(red.box).out_shape() if red else None,
+                                    slabs=head.slabs, labels=kw.get("labels", False),
+                                    max_texture=kw.get("max_texture", DEFAULT_MAX_TEXTURE),
+                                    slab_bytes=slabs.SLAB_BYTES)
+    return f"Does not fit: {est.summary()}", est, f
+
+
 def prepare(path, *, directory, fmt=None, series_uid=None, frame=None, raw=None, spacing=None, labels_path=None,
-            name=None, modality=None, progress=None, cancelled=None, labels_table=None) -> Prepared:
+            name=None, modality=None, progress=None, cancelled=None, labels_table=None, crop=None, crop_mm=None,
+            downsample=None, check_memory=True, max_texture=None) -> Prepared:
     """Read the scan (and labels), write its .vdb into ``directory`` and seed the read-back cache. No bpy: it may
     run in a worker thread. ``progress(fraction, text)`` is told of each step; ``cancelled()`` is polled between
     steps (a cancel after the write removes the file). Raises FabricaError / ImportCancelled, leaving no file.
-    The same source with the same options reuses its existing .vdb (``Prepared.reused``)."""
+    The same source with the same options reuses its existing .vdb (``Prepared.reused``).
+    Large scans (docs/large-scans.md): ``crop`` (voxel index box ((i0, i1), (j0, j1), (k0, k1))), ``crop_mm``
+    (a box in LPS mm), ``downsample`` (an integer factor, (fx, fy, fz), or "auto": the smallest factor that fits
+    when the scan does not) are applied while reading; before reading, the memory the import needs is estimated
+    from the header and, with ``check_memory``, an import that does not fit is refused (``TooLarge``, with the
+    numbers and a suggested factor). ``max_texture``: the GPU's 3D texture size limit (default 2048)."""
     t0 = time.perf_counter()
     name = name or default_name(path)
-    opts = _options(path, fmt, series_uid, frame, raw, spacing, labels_path, name, modality, labels_table)
+    reduce = {"crop": crop, "crop_mm": crop_mm, "downsample": downsample}
+    opts = _options(path, fmt, series_uid, frame, raw, spacing, labels_path, name, modality, labels_table, reduce)
     cache_opts = {"fmt": fmt, "series": series_uid, "frame": frame, "labels": labels_path, "raw": opts["raw"],
                   "spacing": opts["spacing"], "modality": modality}
     if labels_table:
         cache_opts["labels_table"] = opts["labels_table"]
+    cache_opts.update(_reduce_json(reduce))  # (none given: the same names as before)
+    reduce.update(check_memory=bool(check_memory), max_texture=int(max_texture or DEFAULT_MAX_TEXTURE))
     vdb_file = os.path.join(directory, _cache_name(path, name, cache_opts))
     caches.pending.add(vdb_file)  # an import owns it until create attaches it: never cleaned meanwhile
     try:
@@ -296,26 +413,44 @@ def prepare(path, *, directory, fmt=None, series_uid=None, frame=None, raw=None,
             return prep
         return _prepare(path, vdb_file, opts, t0, fmt=fmt, series_uid=series_uid, frame=frame, raw=raw,
                         spacing=spacing, labels_path=labels_path, name=name, modality=modality,
-                        progress=progress, cancelled=cancelled, labels_table=labels_table)
+                        progress=progress, cancelled=cancelled, labels_table=labels_table, reduce=reduce)
     except BaseException:
         caches.pending.discard(vdb_file)
         raise
 
 
 def _prepare(path, vdb_file, opts, t0, *, fmt, series_uid, frame, raw, spacing, labels_path, name, modality,
-             progress, cancelled, labels_table=None):
+             progress, cancelled, labels_table=None, reduce=None):
     kw = {}
     if spacing is not None:
         kw["spacing"] = spacing
     labels = None
     _note(progress, 0.0, f"Reading {os.path.basename(os.path.normpath(path))}")
-    if labels_path is None and (fmt or readers.detect_format(path)) == "vdb":
+    reduce = reduce or {}
+    try:
+        head, red, _est = plan(path, fmt=fmt, series_uid=series_uid, frame=frame, raw=raw, spacing=spacing,
+                               labels=labels_path is not None, **reduce)
+    except FabricaError:
+        _check(cancelled)
+        raise
+    whole_vdb = labels_path is None and (fmt or readers.detect_format(path)) == "vdb"
+    if whole_vdb and red is None:
         vol, labels = readers.read_vdb_with_labels(path)  # a Fabrica VDB carries its label grid along
     else:
         try:
-            vol = readers.read_volume(path, fmt=fmt, series_uid=series_uid, frame=frame, raw=raw,
-                                      progress=lambda f, t: _note(progress, 0.35 * f, t), cancelled=cancelled,
-                                      **kw)
+            def read_whole():
+                return readers.read_volume(path, fmt=fmt, series_uid=series_uid, frame=frame, raw=raw,
+                                           progress=lambda f, t: _note(progress, 0.35 * f, t), cancelled=cancelled,
+                                           **kw)
+            if red is None:
+                vol = read_whole()
+            else:
+                if whole_vdb and readers.read_vdb_with_labels(path)[1] is not None:
+                    raise FabricaError(f"'{path}' carries a label grid, which cannot be cropped or downsampled "
+                                       "with it; import it whole, or its source scan with the crop / downsampling")
+                from .readers import slabs
+                vol = slabs.read_reduced(head, red, progress=lambda f, t: _note(progress, 0.35 * f, t),
+                                         cancelled=cancelled, read_whole=read_whole)
         except FabricaError:
             _check(cancelled)  # a reader stopped by Esc: a cancel, not an error
             raise
@@ -447,7 +582,8 @@ def check_options(scale, preset):
 
 def import_volume(context, path, *, fmt=None, series_uid=None, frame=None, raw=None, spacing=None,
                   scale=DEFAULT_SCALE, labels_path=None, name=None, preset="AUTO", modality=None,
-                  directory=None, collection=None, progress=None, labels_table=None, setup_scene=False):
+                  directory=None, collection=None, progress=None, labels_table=None, setup_scene=False,
+                  crop=None, crop_mm=None, downsample=None, check_memory=True, max_texture=None):
     """Import a scan (synchronously: scripts, batch, the operator without a window). Returns (object, warnings).
     Raises FabricaError (and leaves nothing behind) on failure. ``progress(fraction, text)``: optional; the
     window manager's progress bar is used when there is a window. ``setup_scene``: also what the operator does
@@ -466,7 +602,8 @@ def import_volume(context, path, *, fmt=None, series_uid=None, frame=None, raw=N
     try:
         prep = prepare(path, directory=directory or cache_dir(), fmt=fmt, series_uid=series_uid, frame=frame,
                        raw=raw, spacing=spacing, labels_path=labels_path, name=name, modality=modality,
-                       labels_table=labels_table,
+                       labels_table=labels_table, crop=crop, crop_mm=crop_mm, downsample=downsample,
+                       check_memory=check_memory, max_texture=max_texture,
                        progress=note)
         obj, warnings = create(context, prep, scale=scale, preset=preset, collection=collection)
         if setup_scene:
@@ -552,7 +689,8 @@ def reimport(context, vol_data, directory=None, progress=None):
                    spacing=tuple(opts["spacing"]) if opts.get("spacing") else None,
                    labels_path=opts.get("labels_path"), name=opts.get("name") or vol_data.name,
                    labels_table=opts.get("labels_table"),
-                   modality=opts.get("modality"), progress=progress)
+                   modality=opts.get("modality"), progress=progress,
+                   **{k: opts[k] for k in REDUCE_OPTIONS if opts.get(k) is not None})
     old = vol_data.filepath
     try:
         vol_data.filepath = bpy.path.relpath(prep.vdb_file) if bpy.data.filepath else prep.vdb_file

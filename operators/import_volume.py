@@ -10,6 +10,16 @@ from ..addon import importer, readers, tf
 from ..addon.errors import FabricaError
 
 _series_cache = {}
+_estimate_cache = {}
+
+
+def _max_texture():
+    """GL_MAX_3D_TEXTURE_SIZE of this GPU (the main thread knows it; None: the import's default)."""
+    try:
+        import gpu
+        return int(gpu.capabilities.max_texture_size_3d_get())
+    except Exception:  # noqa: BLE001 - no GPU context here (background mode): the default
+        return None
 
 
 def _series_label(s):
@@ -73,6 +83,21 @@ class FABRICA_OT_import_volume(bpy.types.Operator, ImportHelper):
         (t, t, "") for t in ("uint8", "int8", "uint16", "int16", "uint32", "int32", "float32", "float64")])
     raw_big_endian: BoolProperty(name="Big Endian", default=False)
     raw_header: IntProperty(name="Header Bytes", default=0, min=0)
+    downsample: IntVectorProperty(name="Downsample", default=(1, 1, 1), size=3, min=1, max=64,
+                                  description="Integer factor per axis (x, y, z): each voxel is the mean of a block "
+                                              "of source voxels (box filter), read slab by slab; for scans larger "
+                                              "than the memory")
+    use_crop: BoolProperty(name="Crop", default=False,
+                           description="Import only a box of the scan (voxel indices), read slab by slab")
+    crop_min: IntVectorProperty(name="Crop From", default=(0, 0, 0), size=3, min=0,
+                                description="First voxel (x, y, z) of the box")
+    crop_max: IntVectorProperty(name="Crop To", default=(0, 0, 0), size=3, min=0,
+                                description="End of the box (x, y, z), exclusive; 0: the scan's end on that axis")
+    if_too_large: EnumProperty(name="If Too Large", default="REFUSE", items=[
+        ("REFUSE", "Refuse", "Do not import a scan whose estimate exceeds the available memory: the message gives "
+                             "the numbers and a downsampling factor that fits"),
+        ("DOWNSAMPLE", "Downsample", "Downsample by the smallest factor that fits the available memory")],
+        description="What an import does when the scan does not fit (the estimate is shown below)")
     setup_scene: BoolProperty(name="Set Up Scene", default=True,
                               description="Use the Fabrica render engine and aim the camera at the scan "
                                           "(a camera is added when the scene has none), so F12 shows it")
@@ -94,10 +119,62 @@ class FABRICA_OT_import_volume(bpy.types.Operator, ImportHelper):
         kw = {}
         if fmt in ("tiff", "npy") or path.lower().endswith((".tif", ".tiff", ".npy")):
             kw["spacing"] = tuple(self.spacing)
+        kw.update(self._reduce())
         return path, dict(fmt=fmt, series_uid=None if self.series in ("AUTO", "") else self.series,
                           frame=None if self.frame < 0 else self.frame, raw=raw,
                           labels_path=bpy.path.abspath(self.labels_path) or None,
                           labels_table=self._table(), **kw)
+
+    def _reduce(self):
+        """The crop / downsampling options (only those set) and the GPU's 3D texture limit."""
+        kw = {"max_texture": _max_texture()}
+        f = tuple(int(v) for v in self.downsample)
+        if f != (1, 1, 1):
+            kw["downsample"] = f
+        elif self.if_too_large == "DOWNSAMPLE":
+            kw["downsample"] = "auto"
+        if self.use_crop:
+            kw["crop"] = tuple((int(a), int(b) if b > 0 else None) for a, b in zip(self.crop_min, self.crop_max))
+        return kw
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        for name in ("format", "series", "frame", "scale", "preset", "labels_path", "labels_table", "spacing",
+                     "raw_dims", "raw_dtype", "raw_big_endian", "raw_header", "setup_scene"):
+            layout.prop(self, name)
+        box = layout.box()
+        box.label(text="Large Scans")
+        box.prop(self, "downsample")
+        box.prop(self, "use_crop")
+        if self.use_crop:
+            box.prop(self, "crop_min")
+            box.prop(self, "crop_max")
+        box.prop(self, "if_too_large")
+        for line in self._estimate_lines():
+            box.label(text=line)
+
+    def _estimate_lines(self):
+        """The estimate of the chosen file with these options (cached: the header is read once per choice)."""
+        try:
+            path, kw = self._args()
+        except (FabricaError, OSError):
+            return []
+        if not path or not os.path.exists(path):
+            return []
+        key = (path, repr(sorted(kw.items())), os.environ.get("FABRICA_MEMORY_LIMIT_MB"))
+        if _estimate_cache.get("key") != key:
+            opts = {k: v for k, v in kw.items() if k not in ("labels_table",)}
+            opts["labels"] = bool(opts.pop("labels_path", None))
+            try:
+                text, _est, f = importer.estimate_text(path, **opts)
+            except Exception as e:  # noqa: BLE001 - the dialog must draw whatever the file is
+                text, f = f"No estimate: {e}", None
+            lines = [text[i:i + 70] for i in range(0, len(text), 70)] if text else []
+            if f is not None and f > 1:
+                lines.append(f"Suggested: Downsample {f} x {f} x {f} (or crop)")
+            _estimate_cache.update(key=key, lines=lines)
+        return _estimate_cache["lines"]
 
     def _table(self):
         t = self.labels_table.strip()

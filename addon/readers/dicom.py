@@ -324,11 +324,11 @@ def decode_series(files, *, progress=None, cancelled=None, workers=None):
     return [o[:3] for o in out]
 
 
-def load(path, series_uid=None, frame=None, *, progress=None, cancelled=None):
-    """Return (array (nz, ny, nx), affine LPS mm, meta) for one series of a folder (or of a file's folder; a
-    multi-frame file: that file; a DICOMDIR: the folder it indexes). ``frame``: the time point of a multi-frame
-    stack that has several. meta['notes']: what was ignored on the way (non-image objects, missing files). ``progress`` /
-    ``cancelled``: the import's progress bar and Esc, for the decoding (decode_series)."""
+def classic_geometry(path, series_uid=None, frame=None):
+    """Everything ``load`` knows before the pixel data: the series chosen, its slices in order and the stack's
+    affine (classic single-frame series: {kind: 'classic', items, rows, cols, affine, folder, uid, notes}), or
+    for an enhanced stack {kind: 'multiframe', items, key, series_uid, notes, dataset} (its geometry is read with
+    its frames). The same checks and messages as ``load``."""
     pydicom = lib("pydicom")
     p = check_path(path, "any")
     notes = []
@@ -356,8 +356,8 @@ def load(path, series_uid=None, frame=None, *, progress=None, cancelled=None):
                                    + "; ".join(_label(e) for e in entries.values()))
                 err.series = list(entries.values())
                 raise err
-            arr, aff, meta = dicom_multiframe.load(items, key, uid, frame, pixels=decode)
-            return arr, aff, meta
+            return {"kind": "multiframe", "items": items, "key": key, "series_uid": uid, "notes": None,
+                    "dataset": ds0}
         else:
             series_uid = series_uid or str(ds0.get("SeriesInstanceUID", "") or "")
     else:
@@ -385,9 +385,9 @@ def load(path, series_uid=None, frame=None, *, progress=None, cancelled=None):
     if entry["kind"] == "error":
         raise FabricaError(entry["error"])
     if entry["kind"] == "multiframe":
-        arr, aff, meta = dicom_multiframe.load(entry["items"], uid, entry["series_uid"], frame, pixels=decode)
-        meta["notes"] = notes + meta.get("notes", [])
-        return arr, aff, meta
+        return {"kind": "multiframe", "items": entry["items"], "key": uid, "series_uid": entry["series_uid"],
+                "notes": notes, "dataset": entry["items"][0][1],
+                "n_slices": entry["listing"].get("n_slices")}
     if frame not in (None, 0):
         raise FabricaError(f"DICOM series {uid} in '{folder}' is a series of single-frame files: it has no frames; "
                            f"frame={frame} cannot be used")
@@ -458,9 +458,31 @@ def load(path, series_uid=None, frame=None, *, progress=None, cancelled=None):
             t = 1.0
         single = normal * (t if t > 0 else 1.0)
     aff = _stack_affine(d, ipps, row_cos, col_cos, ps, single, what, "slice")
+    return {"kind": "classic", "items": items, "rows": rows, "cols": cols, "affine": aff, "folder": folder,
+            "uid": uid, "notes": notes}
 
-    # pixel data and rescale: decoded on worker threads
-    decoded = decode_series([f for f, _ in items], progress=progress, cancelled=cancelled)
+
+def load(path, series_uid=None, frame=None, *, progress=None, cancelled=None):
+    """Return (array (nz, ny, nx), affine LPS mm, meta) for one series of a folder (or of a file's folder; a
+    multi-frame file: that file; a DICOMDIR: the folder it indexes). ``frame``: the time point of a multi-frame
+    stack that has several. meta['notes']: what was ignored on the way (non-image objects, missing files). ``progress`` /
+    ``cancelled``: the import's progress bar and Esc, for the decoding (decode_series)."""
+    g = classic_geometry(path, series_uid, frame)
+    if g["kind"] == "multiframe":
+        arr, aff, meta = dicom_multiframe.load(g["items"], g["key"], g["series_uid"], frame, pixels=decode)
+        if g["notes"] is not None:
+            meta["notes"] = g["notes"] + meta.get("notes", [])
+        return arr, aff, meta
+    items, rows, cols, aff = g["items"], g["rows"], g["cols"], g["affine"]
+    planes = _planes(g, items, decode_series([f for f, _ in items], progress=progress, cancelled=cancelled))
+    arr = _rescaled(planes)
+    meta = _series_meta(g, items, planes)
+    return arr, aff, meta
+
+
+def _planes(g, items, decoded):
+    """(planes, slopes, intercepts) of decoded slices, each checked against Rows x Columns."""
+    rows, cols = g["rows"], g["cols"]
     slopes, inters, planes = [], [], []
     for (f, _), (a, slope, inter) in zip(items, decoded):
         if a.shape != (rows, cols):
@@ -469,16 +491,27 @@ def load(path, series_uid=None, frame=None, *, progress=None, cancelled=None):
         planes.append(a)
         slopes.append(slope)
         inters.append(inter)
-    del decoded
+    return planes, np.array(slopes), np.array(inters)
+
+
+def _rescaled(planes_slopes_inters, same_as=None):
+    """The stacked planes with the rescale applied (integers stay integers when every slice has the same
+    integer slope / intercept, else float32). ``same_as``: the whole series' (slopes, intercepts), so a slab of
+    it rescales like the whole series."""
+    planes, slopes, inters = planes_slopes_inters
     raw = np.stack(planes)
-    slopes, inters = np.array(slopes), np.array(inters)
+    a_s, a_i = same_as if same_as is not None else (slopes, inters)
+    same = np.all(a_s == a_s[0]) and np.all(a_i == a_i[0])
+    if same:
+        return apply_scaling(raw, float(slopes[0]), float(inters[0]))
+    return (raw.astype(np.float64) * slopes[:, None, None] + inters[:, None, None]).astype(np.float32)
+
+
+def _series_meta(g, items, planes_slopes_inters):
+    _p, slopes, inters = planes_slopes_inters
+    uid, folder, notes, n = g["uid"], g["folder"], g["notes"], len(items)
     same = np.all(slopes == slopes[0]) and np.all(inters == inters[0])
     s0, i0 = float(slopes[0]), float(inters[0])
-    if same:
-        arr = apply_scaling(raw, s0, i0)
-    else:
-        arr = (raw.astype(np.float64) * slopes[:, None, None] + inters[:, None, None]).astype(np.float32)
-
     ds = items[0][1]
     modality = str(ds.get("Modality", "") or "OT").upper()
     units = "HU" if modality == "CT" else (str(ds.get("Units", "") or "") if modality == "PT" else "")
@@ -490,7 +523,34 @@ def load(path, series_uid=None, frame=None, *, progress=None, cancelled=None):
             "study_uid": str(ds.get("StudyInstanceUID", "") or ""),
             "frame_of_reference_uid": str(ds.get("FrameOfReferenceUID", "") or ""),
             "sop_instance_uids": [str(d.get("SOPInstanceUID", "") or "") for _, d in items]}
-    return arr, aff, meta
+    return meta
+
+
+def _header_rescale(items):
+    """Every slice's (slope, intercept) from its header (as ``_read_plane`` reads them with the pixels)."""
+    try:
+        return (np.array([_num(ds, "RescaleSlope", 1.0) for _, ds in items]),
+                np.array([_num(ds, "RescaleIntercept", 0.0) for _, ds in items]))
+    except (TypeError, ValueError):
+        raise FabricaError(f"DICOM series in '{items[0][0]}': unreadable RescaleSlope / RescaleIntercept") from None
+
+
+def slab_source(g, box):
+    """For ``slabs.read_reduced``: (z0, z1) -> (slices z0..z1 decoded, rescaled like the whole series and cropped
+    to the box's rows / columns, the series' meta, the stack's affine, the notes). Only those slices' pixel data
+    is read."""
+    (i0, i1), (j0, j1), (k0, k1) = box
+    items = g["items"]
+    whole = _header_rescale(items)
+
+    def get(z0, z1):
+        part = items[z0:z1]
+        pl = _planes(g, part, decode_series([f for f, _ in part]))
+        arr = _rescaled(pl, same_as=whole)[:, j0:j1, i0:i1]
+        meta = _series_meta(g, items[k0:k1], (None,) + whole)
+        meta.pop("notes", None)
+        return np.ascontiguousarray(arr), meta, g["affine"], list(g["notes"] or [])
+    return get
 
 
 def read(path, series_uid=None, frame=None, *, progress=None, cancelled=None):
