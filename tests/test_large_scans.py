@@ -391,3 +391,35 @@ def test_downsampled_import_never_holds_the_full_array(fab, gen_dir, tmp_path):
           f"{est_small.import_peak / 2**20:.1f}; with the first render {small['peak_render'] / 2**20:.1f}, estimate "
           f"{est_small.ram / 2**20:.1f}), whole {whole['peak'] / 2**20:.1f} MiB (estimate "
           f"{est_whole.import_peak / 2**20:.1f})")
+
+
+def test_formats_without_a_slab_path_are_read_whole_then_reduced(fab, gen_dir, tmp_path):
+    """A Fortran-ordered .npy and a .vdb have no slab path (Header.slabs False: the estimate counts the whole
+    read); their crop / downsampling is the same block mean of the whole read."""
+    slabs, memory, importer, readers = mods(fab)
+    a = np.load(scan(gen_dir, "npy"))
+    f = tmp_path / "fortran.npy"
+    np.save(f, np.asfortranarray(a))
+    h = slabs.header(str(f), spacing=(0.7, 0.9, 2.5))
+    assert not h.slabs and h.shape == a.shape
+    red = slabs.reduction(h.shape, crop=((1, 12), (0, 10), (2, 9)), downsample=(3, 2, 2))
+    vol = slabs.read_reduced(h, red, read_whole=lambda: readers.read_volume(str(f), spacing=(0.7, 0.9, 2.5)))
+    assert np.max(np.abs(vol.array - brute_mean(a, red.box, red.factor))) <= 1e-3
+    e = memory.estimate(h.shape, h.dtype, red.out_shape(), slabs=False, reduced=True, downsampled=True)
+    assert e.parts["read"] >= memory.READ_COPIES * a.nbytes
+    # a .vdb written by an import, imported again downsampled (its header: the fabrica_dims metadata)
+    obj = fab.api.import_volume(scan(gen_dir, "nii"), directory=str(tmp_path), setup_scene=False)
+    vdb = bpy.path.abspath(obj.data.filepath)
+    hv = slabs.header(vdb)
+    assert hv.shape == (9, 11, 13) and not hv.slabs
+    o2 = fab.api.import_volume(vdb, directory=str(tmp_path), downsample=(2, 2, 3), setup_scene=False, name="v2")
+    assert list(o2.data["fabrica_dims"]) == [7, 6, 3]
+
+
+def test_segmentation_follows_the_downsampled_grid(fab, gen_dir, tmp_path):
+    """A label map on the source grid goes onto the reduced grid (the segmentation's resampling onto the scan)."""
+    scan_path = scan(gen_dir, "nii", (96, 80, 40))
+    lab = scan(gen_dir, "nii", (96, 80, 40), "uint8")
+    obj = fab.api.import_volume(scan_path, labels=lab, directory=str(tmp_path), downsample=2, setup_scene=False)
+    assert list(obj.data["fabrica_dims"]) == [48, 40, 20]
+    assert obj.data["fabrica_has_labels"] and len(obj.data.fabrica.labels) > 100
