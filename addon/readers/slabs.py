@@ -657,7 +657,8 @@ def read_reduced(h: Header, red: Reduction, *, progress=None, cancelled=None, re
             if arr is None:
                 arr = np.empty(out_shape, part.dtype if not reduce else np.float32)
             elif not reduce and not np.can_cast(part.dtype, arr.dtype, "safe"):
-                arr = arr.astype(np.result_type(arr.dtype, part.dtype, np.float32))
+                # a later slab needs a wider type (integer rescaling picks the smallest type per slab)
+                arr = arr.astype(np.promote_types(arr.dtype, part.dtype))
             arr[b0:b1] = part
             del slab, part
             if progress is not None:
