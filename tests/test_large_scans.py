@@ -330,9 +330,11 @@ PEAK_SCRIPT = textwrap.dedent("""
     with open("/proc/self/clear_refs", "w") as f:
         f.write("5")  # reset VmHWM to the current RSS
     render = kw.pop("render", False)
+    import time
+    t0 = time.perf_counter()
     try:
         obj = api.import_volume(path, directory=out, setup_scene=render, **kw)
-        res = {"dims": list(obj.data["fabrica_dims"])}
+        res = {"dims": list(obj.data["fabrica_dims"]), "seconds": time.perf_counter() - t0}
     except Exception as e:
         res = {"error": str(e), "type": type(e).__name__}
     res["peak"] = status("VmHWM:") - base
@@ -423,3 +425,18 @@ def test_segmentation_follows_the_downsampled_grid(fab, gen_dir, tmp_path):
     obj = fab.api.import_volume(scan_path, labels=lab, directory=str(tmp_path), downsample=2, setup_scene=False)
     assert list(obj.data["fabrica_dims"]) == [48, 40, 20]
     assert obj.data["fabrica_has_labels"] and len(obj.data.fabrica.labels) > 100
+
+
+def test_crop_in_millimetres_through_the_api(fab, gen_dir, tmp_path):
+    """crop_mm= on the scripting import: the box of voxel centres inside, the origin moved to the first kept voxel."""
+    slabs, memory, importer, readers = mods(fab)
+    path = scan(gen_dir, "nrrd-raw")
+    whole = readers.read_volume(path)
+    box_mm = ((-38.0, -33.2), (31.5, 36.0), (14.5, 30.0))
+    obj = fab.api.import_volume(path, directory=str(tmp_path), crop_mm=box_mm, setup_scene=False)
+    red = slabs.reduction(whole.array.shape, crop_mm=box_mm, affine=whole.affine)
+    (i0, i1), (j0, j1), (k0, k1) = red.box
+    assert list(obj.data["fabrica_dims"]) == [i1 - i0, j1 - j0, k1 - k0] != [13, 11, 9]
+    va = importlib.import_module(f"{fab.__name__}.addon.readback").read_volume(obj.data)
+    assert np.array_equal(va.array, whole.array[k0:k1, j0:j1, i0:i1].astype(np.float32))
+    assert np.allclose(va.grid_affine[:3, 3], (whole.affine @ [i0, j0, k0, 1])[:3])
