@@ -328,7 +328,7 @@ def plan(path, *, fmt=None, series_uid=None, frame=None, raw=None, spacing=None,
     where = f"'{head.path}'"
     red = slabs.reduction(head.shape, crop, crop_mm, None if auto else downsample, head.affine, where)
     box_shape = slabs.Reduction(red.box).out_shape() if red is not None else head.shape
-    kw = dict(slabs=head.slabs, labels=labels, max_texture=max_texture)
+    kw = dict(slabs=head.slabs, labels=labels, max_texture=max_texture, rescaled=bool(head.extra.get("rescaled")))
     slab = memory.slab_size(head.shape, head.dtype, box_shape, red.factor[2] if red else 1, slabs.SLAB_BYTES)
     est = memory.estimate(head.shape, head.dtype, red.out_shape() if red else None, reduced=red is not None,
                           downsampled=red is not None and tuple(red.factor) != (1, 1, 1), slab_bytes=slab, **kw)
@@ -375,6 +375,7 @@ def estimate_text(path, **kw):
     from .readers import slabs
     f, _fit = memory.suggest_factor(head.shape, head.dtype, slabs.Reduction(red.box).out_shape() if red else None,
                                     slabs=head.slabs, labels=kw.get("labels", False),
+                                    rescaled=bool(head.extra.get("rescaled")),
                                     max_texture=kw.get("max_texture", DEFAULT_MAX_TEXTURE),
                                     slab_bytes=slabs.SLAB_BYTES)
     return f"Does not fit: {est.summary()}", est, f

@@ -143,6 +143,8 @@ READ_COPIES = 2       # a whole-file read holds the source twice at its peak (th
                       # axis order, and the contiguous (z, y, x) array made of them)
 SLAB_WORK = 3         # a slab read's working set in slabs: the raw slab, the cropped contiguous (z, y, x) slab and
                       # the block sums (measured 2.4 - 2.7 on a 384 x 384 x 192 NIfTI, docs/large-scans.md)
+RESCALE_WORK = 8      # bytes a voxel an integer rescale holds beside the raw planes (readers._common.apply_scaling:
+                      # the int32 temporary + the int16 result + the reader's copies; measured 6 - 12)
 RENDER_BASE = 150 << 20  # the first F12 of a process: the GL driver (llvmpipe here), shaders, frame buffers
                          # (measured 140 MB with a 48 x 48 x 24 volume, docs/large-scans.md)
 RENDER_BUILD = 6      # bytes a voxel the first render's builds hold beside the textures (value range, upload
@@ -203,7 +205,7 @@ def slab_size(source_shape, source_dtype, box_shape=None, factor_z=1, slab_bytes
 
 
 def estimate(source_shape, source_dtype, out_shape=None, *, slabs=True, reduced=False, downsampled=False,
-             labels=False, max_texture=2048, slab_bytes=8 << 20) -> Estimate:
+             labels=False, max_texture=2048, slab_bytes=8 << 20, rescaled=False) -> Estimate:
     """The memory an import of a (nz, ny, nx) ``source_shape`` scan of ``source_dtype`` voxels needs, read into
     ``out_shape`` (after a crop / downsampling: ``reduced``; ``downsampled``: by a factor > 1 on some axis; None:
     the whole scan). The formula (its measured error in docs/large-scans.md), N = output voxels, Ns = source
@@ -211,6 +213,8 @@ def estimate(source_shape, source_dtype, out_shape=None, *, slabs=True, reduced=
 
         read   = READ_COPIES * Ns * b                   (whole read, or a format without a slab path)
                = o N + SLAB_WORK * slab_bytes            (slab read: the result + one slab's working set)
+                 + RESCALE_WORK per voxel read at once when the header asks for an integer rescale (the
+                 int32 temporary and the result: a CT's RescaleIntercept, NIfTI's scl_slope / scl_inter)
         write  = held + float32 + vdb + labels: held = the read's array while its float32 copy exists (o N;
                  0 when it is float32 itself), float32 = 4 N, vdb = 4 N (OpenVDB's dense FloatGrid copy),
                  labels = 8 N (int32 + Int32Grid)
@@ -227,9 +231,11 @@ def estimate(source_shape, source_dtype, out_shape=None, *, slabs=True, reduced=
     float_out = dt == np.float32 or (downsampled and reduced)
     if reduced and slabs:
         read = (4 if float_out else b) * n + SLAB_WORK * int(slab_bytes)
+        read += RESCALE_WORK * int(slab_bytes) // b if rescaled else 0
         held = 0 if float_out else b * n
     else:
         read = READ_COPIES * ns * b + (4 * n if reduced else 0)  # (+ the reduced copy made of it)
+        read += RESCALE_WORK * ns if rescaled else 0
         held = 0 if float_out else b * n
     parts = {"read": read, "held": held, "float32": 4 * n, "vdb": 4 * n, "labels": 8 * n if labels else 0}
     gpu = 2 * n + (8 * n if n <= GRADIENT_TEX_MAX_VOXELS else 0) + (2 * n if labels else 0)
@@ -242,7 +248,7 @@ def estimate(source_shape, source_dtype, out_shape=None, *, slabs=True, reduced=
 
 
 def suggest_factor(source_shape, source_dtype, box_shape=None, *, slabs=True, labels=False, max_texture=2048,
-                   slab_bytes=8 << 20, largest=64):
+                   slab_bytes=8 << 20, largest=64, rescaled=False):
     """The smallest integer factor f (the same on every axis) whose downsampled import fits (None if none up to
     ``largest`` does). ``box_shape``: the crop's (nz, ny, nx) when there is one; ``slab_bytes``: the slab read's
     SLAB_BYTES."""
@@ -250,7 +256,7 @@ def suggest_factor(source_shape, source_dtype, box_shape=None, *, slabs=True, la
     for f in range(1, largest + 1):
         out = tuple(-(-n // f) for n in box)
         e = estimate(source_shape, source_dtype, out, slabs=slabs, reduced=f > 1 or box != tuple(source_shape),
-                     downsampled=f > 1, labels=labels, max_texture=max_texture,
+                     downsampled=f > 1, labels=labels, max_texture=max_texture, rescaled=rescaled,
                      slab_bytes=slab_size(source_shape, source_dtype, box, f, slab_bytes))
         if e.fits:
             return f, e

@@ -222,6 +222,11 @@ def test_estimate_formula(fab):
     f = memory.estimate((10, 10, 10), "float32", labels=True)
     assert f.parts["held"] == 0 and f.parts["labels"] == 8000
     assert f.parts["render"] == base + 4000 + 2000 + 8000 + 2000 + 6000  # gradients and labels on the GPU
+    rs = memory.estimate((100, 200, 300), "int16", rescaled=True)
+    assert rs.parts["read"] == 4 * n + memory.RESCALE_WORK * n  # a CT's intercept: the rescale's temporaries
+    rr = memory.estimate((100, 200, 300), "int16", (50, 100, 150), reduced=True, downsampled=True,
+                         slab_bytes=1 << 20, rescaled=True)
+    assert rr.parts["read"] == 4 * m + (3 << 20) + memory.RESCALE_WORK * (1 << 19)
     assert memory.slab_size((100, 200, 300), "int16", None, 1, 1 << 20) == 8 * 120000  # whole planes
     assert memory.slab_size((100, 200, 300), "int16", None, 3, 1 << 20) == 6 * 120000  # whole output planes
     assert memory.slab_size((100, 200, 300), "int16", None, 9, 1 << 20) == 9 * 120000  # at least one
@@ -440,3 +445,22 @@ def test_crop_in_millimetres_through_the_api(fab, gen_dir, tmp_path):
     va = importlib.import_module(f"{fab.__name__}.addon.readback").read_volume(obj.data)
     assert np.array_equal(va.array, whole.array[k0:k1, j0:j1, i0:i1].astype(np.float32))
     assert np.allclose(va.grid_affine[:3, 3], (whole.affine @ [i0, j0, k0, 1])[:3])
+
+
+def test_integer_rescale_is_exact_in_its_narrow_type(fab):
+    """readers._common.apply_scaling computes an integer rescale in int32 when raw * slope fits (a CT's uint16 +
+    intercept -1024: 4 bytes a voxel of temporary instead of int64's 16) and in int64 beyond: both equal the
+    int64 formula, at the ends of the ranges too."""
+    common = importlib.import_module(f"{fab.__name__}.addon.readers._common")
+    raw = np.array([0, 1, 2, 65535, 40000], np.uint16)
+    got = common.apply_scaling(raw, 1.0, -1024.0)
+    assert got.dtype == np.int32 and np.array_equal(got, raw.astype(np.int64) - 1024)
+    small = np.array([0, 1, 3071 + 1024], np.uint16)
+    got = common.apply_scaling(small, 1.0, -1024.0)
+    assert got.dtype == np.int16 and np.array_equal(got, small.astype(np.int64) - 1024)
+    big = np.array([-2 ** 31, 2 ** 31 - 1, 0], np.int32)  # raw * 2 leaves int32: the int64 path, result too wide
+    got = common.apply_scaling(big, 2.0, 5.0)
+    assert got.dtype == np.float32
+    edge = np.array([-(2 ** 30), 2 ** 30 - 1], np.int32)  # raw * 2 is just inside int32
+    got = common.apply_scaling(edge, 2.0, 0.0)
+    assert got.dtype == np.int32 and np.array_equal(got, edge.astype(np.int64) * 2)

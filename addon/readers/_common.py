@@ -160,9 +160,19 @@ def apply_scaling(raw, slope, inter):
         raise FabricaError(f"the rescale slope / intercept ({slope}, {inter}) are not finite numbers")
     if raw.dtype.kind in "iu" and float(slope).is_integer() and float(inter).is_integer() and raw.size:
         s, i = int(slope), int(inter)
-        lo, hi = sorted((int(raw.min()) * s + i, int(raw.max()) * s + i))
+        rmin, rmax = int(raw.min()), int(raw.max())
+        lo, hi = sorted((rmin * s + i, rmax * s + i))
         t = int_type(lo, hi)
         if t is not None:
-            return (raw.astype(np.int64) * s + i).astype(t)
+            # the product and the sum in the narrowest exact type (int32 when raw * slope fits it: a CT's
+            # uint16 + intercept -1024 needs 4 bytes a voxel of temporary, not 16), in place
+            m = max(abs(rmin * s), abs(rmax * s), abs(lo), abs(hi))
+            w = np.int32 if m < 2 ** 31 else np.int64
+            out = raw.astype(w)
+            if s != 1:
+                out *= s
+            if i:
+                out += i
+            return out.astype(t, copy=False)
     work = np.float32 if raw.dtype.itemsize <= 2 else np.float64
     return (raw.astype(work) * work(slope) + work(inter)).astype(np.float32)

@@ -267,7 +267,7 @@ def _nifti_header(p, frame):
         dt = np.dtype(np.int32)  # integer scaling: at most int32 (apply_scaling's smallest type that holds it)
     aff = _affine(hdr, p)[0]
     return Header(p, "nifti", (shape3[2], shape3[1], shape3[0]), as_native(np.empty(0, dt)).dtype, aff, True, n,
-                  {"frame_index": idx})
+                  {"frame_index": idx, "rescaled": bool(scaled and dt.kind in "iu")})
 
 
 def _nrrd_fields(p):
@@ -398,7 +398,14 @@ def _dicom_header(p, series_uid, frame):
     if g["kind"] == "classic":
         n, rows, cols = len(g["items"]), g["rows"], g["cols"]
         dt = _dicom_dtype(g["items"])
-        return Header(p, "dicom", (n, rows, cols), dt, g["affine"], True, 1, {"geometry": g})
+        ds = g["items"][0][1]
+        try:
+            rescaled = any(float(d.get("RescaleSlope", 1) or 1) != 1.0 or float(d.get("RescaleIntercept", 0) or 0)
+                           != 0.0 for _, d in g["items"])
+        except (TypeError, ValueError):
+            rescaled = True
+        return Header(p, "dicom", (n, rows, cols), dt, g["affine"], True, 1,
+                      {"geometry": g, "rescaled": rescaled and dt.kind in "iu", "bits": int(ds.get("BitsAllocated", 16))})
     ds = g["dataset"]  # multi-frame: its frames' size from the header (read whole, then reduced)
     rows, cols = int(ds.Rows), int(ds.Columns)
     n = int(g.get("n_slices") or ds.get("NumberOfFrames", 1) or 1)
@@ -513,23 +520,27 @@ def _gzip_nrrd_source(h, box):
     offset = h.extra["offset"]
     if h.extra.get("data_file"):
         path, offset = os.path.join(os.path.dirname(h.path), str(h.extra["data_file"])), 0
-    state = {"f": None, "z": 0, "buf": bytearray(), "d": zlib.decompressobj(zlib.MAX_WBITS | 32)}
+    state = {"f": None, "z": 0, "d": zlib.decompressobj(zlib.MAX_WBITS | 32)}
 
     def read_planes(n):
+        """The next n planes' bytes: decompressed no further than needed (a well-compressed scan inflates a
+        1 MiB chunk to far more than a slab)."""
         need = n * plane
-        f = state["f"]
-        while len(state["buf"]) < need:
-            chunk = f.read(1 << 20)
+        f, d = state["f"], state["d"]
+        buf = bytearray()
+        while len(buf) < need:
+            if d.unconsumed_tail:
+                buf += d.decompress(d.unconsumed_tail, need - len(buf))
+                continue
+            chunk = f.read(1 << 16)
             if not chunk:
-                state["buf"] += state["d"].flush()
-                if len(state["buf"]) < need:
+                buf += d.flush()
+                if len(buf) < need:
                     raise FabricaError(f"'{path}' is truncated or damaged: the file ends before all voxel data was "
                                        "read")
                 break
-            state["buf"] += state["d"].decompress(chunk)
-        out = bytes(state["buf"][:need])
-        del state["buf"][:need]
-        return out
+            buf += d.decompress(chunk, need - len(buf))
+        return bytes(buf[:need])
 
     def get(z0, z1):
         if state["f"] is None:
