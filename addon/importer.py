@@ -315,6 +315,7 @@ def plan(path, *, fmt=None, series_uid=None, frame=None, raw=None, spacing=None,
     be read without the pixel data and nothing was asked (the reader then reads as always)."""
     from . import memory
     from .readers import slabs
+    max_texture = int(max_texture or DEFAULT_MAX_TEXTURE)
     auto = isinstance(downsample, str)
     if auto and downsample.strip().lower() != "auto":
         raise FabricaError(f"downsample must be an integer factor, three (fx, fy, fz) or 'auto', got {downsample!r}")

@@ -127,7 +127,8 @@ class FABRICA_OT_import_volume(bpy.types.Operator, ImportHelper):
 
     def _reduce(self):
         """The crop / downsampling options (only those set) and the GPU's 3D texture limit."""
-        kw = {"max_texture": _max_texture()}
+        tex = _max_texture()
+        kw = {"max_texture": tex} if tex else {}
         f = tuple(int(v) for v in self.downsample)
         if f != (1, 1, 1):
             kw["downsample"] = f

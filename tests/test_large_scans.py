@@ -464,3 +464,33 @@ def test_integer_rescale_is_exact_in_its_narrow_type(fab):
     edge = np.array([-(2 ** 30), 2 ** 30 - 1], np.int32)  # raw * 2 is just inside int32
     got = common.apply_scaling(edge, 2.0, 0.0)
     assert got.dtype == np.int32 and np.array_equal(got, edge.astype(np.int64) * 2)
+
+
+def test_the_dialog_shows_the_estimate_and_the_suggestion(fab, gen_dir, monkeypatch):
+    """The import dialog's Large Scans box: the lines ``_estimate_lines`` gives ``draw`` for the chosen file and
+    options (a test subclass of the shipped operator runs it from execute: ``draw`` needs a file browser's layout,
+    which the bpy module has none of)."""
+    slabs, memory, importer, readers = mods(fab)
+    op_mod = importlib.import_module(f"{fab.__name__}.operators.import_volume")
+    path = scan(gen_dir, "nii", (96, 80, 40))
+    seen = {}
+
+    class Probe(op_mod.FABRICA_OT_import_volume):
+        bl_idname = "fabrica_test.import_estimate"
+
+        def execute(self, context):
+            seen["lines"] = self._estimate_lines()
+            return {"FINISHED"}
+    bpy.utils.register_class(Probe)
+    try:
+        monkeypatch.setenv(memory.LIMIT_ENV, _limit_between(memory, slabs))
+        bpy.ops.fabrica_test.import_estimate(filepath=path)
+        text = " ".join(seen["lines"])
+        assert text.startswith("Does not fit: 96 x 80 x 40 voxels") and "Suggested: Downsample 2 x 2 x 2" in text
+        assert all(len(ln) <= 70 for ln in seen["lines"])
+        bpy.ops.fabrica_test.import_estimate(filepath=path, downsample=(2, 2, 2))
+        assert " ".join(seen["lines"]).startswith("Fits: 48 x 40 x 20 voxels")
+        bpy.ops.fabrica_test.import_estimate(filepath=path, if_too_large="DOWNSAMPLE")
+        assert " ".join(seen["lines"]).startswith("Fits: 48 x 40 x 20 voxels")
+    finally:
+        bpy.utils.unregister_class(Probe)
