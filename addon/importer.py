@@ -443,7 +443,7 @@ def _prepare(path, vdb_file, opts, t0, *, fmt, series_uid, frame, raw, spacing, 
             def read_whole():
                 return readers.read_volume(path, fmt=fmt, series_uid=series_uid, frame=frame, raw=raw,
                                            progress=lambda f, t: _note(progress, 0.35 * f, t), cancelled=cancelled,
-                                           **kw)
+                                           header=head, **kw)
             if red is None:
                 vol = read_whole()
             else:

@@ -83,17 +83,18 @@ class FABRICA_OT_import_volume(bpy.types.Operator, ImportHelper):
         (t, t, "") for t in ("uint8", "int8", "uint16", "int16", "uint32", "int32", "float32", "float64")])
     raw_big_endian: BoolProperty(name="Big Endian", default=False)
     raw_header: IntProperty(name="Header Bytes", default=0, min=0)
-    downsample: IntVectorProperty(name="Downsample", default=(1, 1, 1), size=3, min=1, max=64,
+    # the crop and downsampling belong to one scan: not remembered for the next import (SKIP_SAVE)
+    downsample: IntVectorProperty(name="Downsample", default=(1, 1, 1), size=3, min=1, max=64, options={"SKIP_SAVE"},
                                   description="Integer factor per axis (x, y, z): each voxel is the mean of a block "
                                               "of source voxels (box filter), read slab by slab; for scans larger "
                                               "than the memory")
-    use_crop: BoolProperty(name="Crop", default=False,
+    use_crop: BoolProperty(name="Crop", default=False, options={"SKIP_SAVE"},
                            description="Import only a box of the scan (voxel indices), read slab by slab")
-    crop_min: IntVectorProperty(name="Crop From", default=(0, 0, 0), size=3, min=0,
+    crop_min: IntVectorProperty(name="Crop From", default=(0, 0, 0), size=3, min=0, options={"SKIP_SAVE"},
                                 description="First voxel (x, y, z) of the box")
-    crop_max: IntVectorProperty(name="Crop To", default=(0, 0, 0), size=3, min=0,
+    crop_max: IntVectorProperty(name="Crop To", default=(0, 0, 0), size=3, min=0, options={"SKIP_SAVE"},
                                 description="End of the box (x, y, z), exclusive; 0: the scan's end on that axis")
-    if_too_large: EnumProperty(name="If Too Large", default="REFUSE", items=[
+    if_too_large: EnumProperty(name="If Too Large", default="REFUSE", options={"SKIP_SAVE"}, items=[
         ("REFUSE", "Refuse", "Do not import a scan whose estimate exceeds the available memory: the message gives "
                              "the numbers and a downsampling factor that fits"),
         ("DOWNSAMPLE", "Downsample", "Downsample by the smallest factor that fits the available memory")],

@@ -466,31 +466,38 @@ def test_integer_rescale_is_exact_in_its_narrow_type(fab):
     assert got.dtype == np.int32 and np.array_equal(got, edge.astype(np.int64) * 2)
 
 
+def _dialog_lines(fab, **props):
+    """The lines the dialog's ``draw`` shows: the shipped ``_estimate_lines`` run on a plain stand-in for the
+    operator instance holding the properties' defaults (plus ``props``) and the operator's own methods.
+    (``draw`` needs a file browser's layout, which the bpy module has none of; registering a subclass of the
+    operator to call it replaces the operator itself for later calls.)"""
+    import types
+    cls = importlib.import_module(f"{fab.__name__}.operators.import_volume").FABRICA_OT_import_volume
+    op = types.SimpleNamespace()
+    for klass in reversed(cls.__mro__):  # the declared properties' defaults (ImportHelper's filepath too)
+        for name, prop in getattr(klass, "__annotations__", {}).items():
+            kw = getattr(prop, "keywords", None)
+            if kw is not None:
+                setattr(op, name, kw.get("default", ""))
+    op.series, op.directory = "AUTO", ""
+    for k, v in props.items():
+        setattr(op, k, v)
+    for meth in ("_args", "_reduce", "_table", "_estimate_lines"):
+        setattr(op, meth, types.MethodType(getattr(cls, meth), op))
+    return op._estimate_lines()
+
+
 def test_the_dialog_shows_the_estimate_and_the_suggestion(fab, gen_dir, monkeypatch):
-    """The import dialog's Large Scans box: the lines ``_estimate_lines`` gives ``draw`` for the chosen file and
-    options (a test subclass of the shipped operator runs it from execute: ``draw`` needs a file browser's layout,
-    which the bpy module has none of)."""
+    """The import dialog's Large Scans box: the estimate of the chosen file with the chosen options, and the
+    suggested factor when it does not fit."""
     slabs, memory, importer, readers = mods(fab)
-    op_mod = importlib.import_module(f"{fab.__name__}.operators.import_volume")
     path = scan(gen_dir, "nii", (96, 80, 40))
-    seen = {}
-
-    class Probe(op_mod.FABRICA_OT_import_volume):
-        bl_idname = "fabrica_test.import_estimate"
-
-        def execute(self, context):
-            seen["lines"] = self._estimate_lines()
-            return {"FINISHED"}
-    bpy.utils.register_class(Probe)
-    try:
-        monkeypatch.setenv(memory.LIMIT_ENV, _limit_between(memory, slabs))
-        bpy.ops.fabrica_test.import_estimate(filepath=path)
-        text = " ".join(seen["lines"])
-        assert text.startswith("Does not fit: 96 x 80 x 40 voxels") and "Suggested: Downsample 2 x 2 x 2" in text
-        assert all(len(ln) <= 70 for ln in seen["lines"])
-        bpy.ops.fabrica_test.import_estimate(filepath=path, downsample=(2, 2, 2))
-        assert " ".join(seen["lines"]).startswith("Fits: 48 x 40 x 20 voxels")
-        bpy.ops.fabrica_test.import_estimate(filepath=path, if_too_large="DOWNSAMPLE")
-        assert " ".join(seen["lines"]).startswith("Fits: 48 x 40 x 20 voxels")
-    finally:
-        bpy.utils.unregister_class(Probe)
+    monkeypatch.setenv(memory.LIMIT_ENV, _limit_between(memory, slabs))
+    lines = _dialog_lines(fab, filepath=path)
+    text = " ".join(lines)
+    assert text.startswith("Does not fit: 96 x 80 x 40 voxels") and "Suggested: Downsample 2 x 2 x 2" in text
+    assert all(len(ln) <= 70 for ln in lines)
+    assert " ".join(_dialog_lines(fab, filepath=path, downsample=(2, 2, 2))).startswith("Fits: 48 x 40 x 20 voxels")
+    assert " ".join(_dialog_lines(fab, filepath=path, if_too_large="DOWNSAMPLE")).startswith(
+        "Fits: 48 x 40 x 20 voxels")
+    assert _dialog_lines(fab, filepath=path + ".missing") == []

@@ -99,14 +99,15 @@ def _load(path, fmt, series_uid=None, frame=None, raw=None, spacing=None):
 
 
 def read_volume(path, *, fmt=None, series_uid=None, frame=None, raw: RawOptions | None = None, spacing=None,
-                progress=None, cancelled=None):
+                progress=None, cancelled=None, header=None):
     """Read a scan into a VolumeData.
 
     fmt: force a format (see FORMATS); series_uid: the DICOM series to read when a folder holds several;
     frame: the frame of a 4D NIfTI / NRRD or the time point of an enhanced DICOM stack; raw: the layout of a raw
     file; spacing: (sx, sy, sz) mm for formats without geometry (TIFF, .npy; overrides RawOptions.spacing for raw).
     progress(fraction, text) / cancelled(): the import's progress and Esc, for readers with long steps of their own
-    (DICOM's decoding).
+    (DICOM's decoding). header: the import's ``slabs.header`` of the same file and options (a DICOM series'
+    headers are then not scanned again).
     """
     p = check_path(path, "any")
     fmt = detect_format(p) if fmt is None else str(fmt).lower()
@@ -123,7 +124,8 @@ def read_volume(path, *, fmt=None, series_uid=None, frame=None, raw: RawOptions 
             return nrrd.read(p, frame)
         if fmt == "dicom":
             from . import dicom
-            return dicom.read(p, series_uid, frame, progress=progress, cancelled=cancelled)
+            geo = header.extra.get("geometry") if header is not None and header.fmt == "dicom" else None
+            return dicom.read(p, series_uid, frame, progress=progress, cancelled=cancelled, geometry=geo)
         if fmt == "tiff":
             from . import tiff
             return tiff.read(p, spacing)

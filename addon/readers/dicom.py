@@ -462,12 +462,13 @@ def classic_geometry(path, series_uid=None, frame=None):
             "uid": uid, "notes": notes}
 
 
-def load(path, series_uid=None, frame=None, *, progress=None, cancelled=None):
+def load(path, series_uid=None, frame=None, *, progress=None, cancelled=None, geometry=None):
     """Return (array (nz, ny, nx), affine LPS mm, meta) for one series of a folder (or of a file's folder; a
     multi-frame file: that file; a DICOMDIR: the folder it indexes). ``frame``: the time point of a multi-frame
     stack that has several. meta['notes']: what was ignored on the way (non-image objects, missing files). ``progress`` /
-    ``cancelled``: the import's progress bar and Esc, for the decoding (decode_series)."""
-    g = classic_geometry(path, series_uid, frame)
+    ``cancelled``: the import's progress bar and Esc, for the decoding (decode_series). ``geometry``: what
+    ``classic_geometry`` already gave for the same arguments (the import's header read: not scanned twice)."""
+    g = geometry if geometry is not None else classic_geometry(path, series_uid, frame)
     if g["kind"] == "multiframe":
         arr, aff, meta = dicom_multiframe.load(g["items"], g["key"], g["series_uid"], frame, pixels=decode)
         if g["notes"] is not None:
@@ -553,8 +554,8 @@ def slab_source(g, box):
     return get
 
 
-def read(path, series_uid=None, frame=None, *, progress=None, cancelled=None):
-    arr, aff, meta = load(path, series_uid, frame, progress=progress, cancelled=cancelled)
+def read(path, series_uid=None, frame=None, *, progress=None, cancelled=None, geometry=None):
+    arr, aff, meta = load(path, series_uid, frame, progress=progress, cancelled=cancelled, geometry=geometry)
     notes = meta.pop("notes", [])
     vol = finalized((arr, aff, meta), what="DICOM series in '{source}'")
     vol.warnings.extend(notes)
