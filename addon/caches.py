@@ -12,6 +12,11 @@ volume left in memory.
   after the file was written.
 - ``collect()`` (called by the engine inside its GPU context): the read-back arrays, derived arrays and textures
   of files no live datablock reads any more are dropped (readback.prune).
+- Background writes (addon/cache_writer.py): a cache being written is in use while a datablock waits for it
+  (``fabrica_cache_pending``); clean cancels the writes no live datablock waits for. Saving waits for the
+  running writes (``save_pre``, with progress) so the saved file points at complete caches; opening a file, an
+  undo or redo attach caches that completed meanwhile. Temporary files of writers that died (a crash, a kill)
+  are removed at the next start, when a file is opened, and by clean.
 """
 from __future__ import annotations
 
@@ -20,7 +25,7 @@ import time
 
 from bpy.app.handlers import persistent
 
-from . import readback
+from . import cache_writer, readback
 
 written: "set[str]" = set()   # caches this session's imports wrote (absolute paths)
 pending: "set[str]" = set()   # caches an import is writing or has written but not yet attached (never cleaned)
@@ -59,7 +64,7 @@ def used_files():
     import bpy
     out = set()
     for v in bpy.data.volumes:
-        if v.users > 0 and v.library is None and v.filepath:
+        if v.users > 0 and v.library is None and (v.filepath or readback.pending_path(v)):
             out.add(_norm(readback.vdb_path(v)))
     return out
 
@@ -91,7 +96,7 @@ def _owner_vdb(name):
 def unused(scope="SESSION"):
     """[(path, bytes)] of the cache files ``clean(scope)`` would remove."""
     used = used_files()
-    keep = {_norm(p) for p in pending}
+    keep = {_norm(p) for p in pending} | {_norm(j.path) for j in cache_writer.writing()}
     out = []
     seen = set()
     for d, shared in folders():
@@ -104,7 +109,12 @@ def unused(scope="SESSION"):
             seen.add(p)
             vdb = _owner_vdb(name)
             if vdb is None:
-                if name.endswith(".vdb.tmp") and scope == "FOLDER" and not shared:
+                if name.endswith(".tmp") and cache_writer.stale_temp(p):  # a dead writer's (any folder)
+                    try:
+                        out.append((p, os.path.getsize(p)))
+                    except OSError:
+                        pass
+                elif name.endswith(".vdb.tmp") and scope == "FOLDER" and not shared:
                     try:
                         if time.time() - os.path.getmtime(p) > TMP_GRACE:  # a crashed write's leftover
                             out.append((p, os.path.getsize(p)))
@@ -126,6 +136,11 @@ def unused(scope="SESSION"):
 def clean(scope="SESSION"):
     """Remove the unused cache files (see ``unused``). Returns (files removed, bytes freed, errors)."""
     removed, freed, errors = 0, 0, []
+    used = used_files()
+    for j in cache_writer.writing():  # a write no datablock waits for any more (an undone import): stop it
+        if _norm(j.path) not in used and j.path not in pending:
+            cache_writer.cancel(j.path)
+    cache_writer.land()
     for p, size in unused(scope):
         try:
             os.unlink(p)
@@ -182,6 +197,48 @@ def _on_save(*_args):
 
 
 @persistent
+def _on_save_pre(*_args):
+    """The saved file must point at complete caches: wait for the running writes (progress in the UI, a line
+    per cache in the console / -b), then attach them."""
+    import bpy
+    jobs = cache_writer.writing()
+    if not jobs:
+        cache_writer.land()
+        return
+    wm = bpy.context.window_manager
+    bar = wm is not None and not bpy.app.background
+    if bar:
+        wm.progress_begin(0, 100)
+
+    def progress(f, text):
+        print(f"Fabrica: saving: {text}")
+        if bar:
+            wm.progress_update(int(100 * f))
+    try:
+        cache_writer.wait(progress=progress)
+    finally:
+        if bar:
+            wm.progress_end()
+    for j in jobs:
+        if j.state != "done":
+            print(f"Fabrica: saving without the cache of '{j.name}' ({j.state}: {j.error or 'no file'}): "
+                  "after reopening, Re-import from Source writes it")
+
+
+@persistent
+def _on_load_post(*_args):
+    """A file was opened: caches completed since it was saved are attached; dead writers' leftovers go."""
+    cache_writer.land()
+    for d, _shared in folders():
+        cache_writer.remove_stale_temps(d)
+
+
+@persistent
+def _on_undo_redo(*_args):
+    cache_writer.land()
+
+
+@persistent
 def _on_load_pre(*_args):
     """Another file is opened: the caches the closing *saved* file uses stay its own (never this session's to
     clean from the next file); an unsaved file's caches are garbage once it is closed and stay cleanable."""
@@ -191,7 +248,8 @@ def _on_load_pre(*_args):
         written.difference_update({w for w in written if _norm(w) in used})
 
 
-_HANDLERS = (("save_post", _on_save), ("load_pre", _on_load_pre))
+_HANDLERS = (("save_pre", _on_save_pre), ("save_post", _on_save), ("load_pre", _on_load_pre),
+             ("load_post", _on_load_post), ("undo_post", _on_undo_redo), ("redo_post", _on_undo_redo))
 
 
 def register():
@@ -200,10 +258,15 @@ def register():
         lst = getattr(bpy.app.handlers, name)
         if fn not in lst:
             lst.append(fn)
+    try:  # the next start: what writers that died (a crash, a kill) left in the shared user folder
+        cache_writer.remove_stale_temps(user_cache_dir())
+    except (OSError, ValueError, TypeError, RuntimeError):
+        pass
 
 
 def unregister():
     import bpy
+    cache_writer.stop_timer()
     for name, fn in _HANDLERS:
         lst = getattr(bpy.app.handlers, name)
         if fn in lst:

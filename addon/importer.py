@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import caches, colour, readback, readers, tf, vdb_io
+from . import cache_writer, caches, colour, readback, readers, tf, vdb_io
 from .errors import FabricaError
 
 DEFAULT_SCALE = 0.01  # Blender units per millimetre: a 200 mm head is 2 units, like the default cube
@@ -84,7 +84,7 @@ def frame_camera(context, obj, direction=(0.3, 1.0, -0.2), distance=2.6):
     import bpy
     from mathutils import Vector
     context.view_layer.update()
-    corners = [obj.matrix_world @ Vector(c) for c in obj.bound_box]
+    corners = [obj.matrix_world @ Vector(c) for c in _local_box(obj)]
     centre = sum(corners, Vector()) / 8
     radius = max((c - centre).length for c in corners) or 1.0
     scene = context.scene
@@ -99,6 +99,17 @@ def frame_camera(context, obj, direction=(0.3, 1.0, -0.2), distance=2.6):
     cam.data.clip_start = radius * 0.01
     cam.data.clip_end = radius * 50
     return cam
+
+
+def _local_box(obj):
+    """The volume's box in object space: Blender's bounds of its grids, or -- while its cache is being written
+    and Blender has no grid to bound -- the voxel box of the seeded arrays."""
+    va = readback.pending(readback.pending_path(obj.data) or "") if obj.type == "VOLUME" else None
+    if va is None:
+        return [tuple(c) for c in obj.bound_box]
+    nz, ny, nx = va.array.shape
+    idx = np.array([[i, j, k, 1.0] for i in (-0.5, nx - 0.5) for j in (-0.5, ny - 0.5) for k in (-0.5, nz - 0.5)])
+    return [tuple(c) for c in (va.grid_affine @ idx.T).T[:, :3]]
 
 
 def set_up_scene(context, obj):
@@ -187,6 +198,8 @@ class Prepared:
     warnings: list
     seconds: dict
     reused: bool = False    # the .vdb existed (same source, same options): not written, never removed on failure
+    pending: bool = False   # the .vdb is not (yet) on disk: the datablock waits for it (cache_writer)
+    write: dict = None      # what ``create`` hands to the background write (cache_writer.start), or None
     options: dict = field(default_factory=dict)  # the import's options (``fabrica_import`` on the datablock)
     structures: list = field(default_factory=list)  # the segmentation's entries (names, colours, voxels, rank)
 
@@ -209,7 +222,17 @@ def _discard(vdb_file):
 
 
 def _reuse(vdb_file, name, opts, t0):
-    """A Prepared from an existing cache of the same source and options (None if it cannot be read)."""
+    """A Prepared from an existing cache of the same source and options (None if it cannot be read), or from
+    the arrays of the same cache whose background write is running (the new datablock waits for it too)."""
+    va = readback.pending(vdb_file)
+    if va is not None and cache_writer.busy(vdb_file):
+        ids = None
+        if va.labels is not None and va.labels.size:
+            ids = np.nonzero(np.bincount(va.labels.ravel().astype(np.int64), minlength=1))[0]
+        structures = read_segments(vdb_file)[0] if opts.get("labels_path") else []
+        return Prepared(name, vdb_file, dict(va.meta), va.labels is not None, ids,
+                        list(cache_writer.job(vdb_file).warnings), {"read": 0.0, "reuse_vdb": time.perf_counter() - t0},
+                        reused=True, pending=True, options=opts, structures=structures)
     if not os.path.isfile(vdb_file):
         return None
     try:
@@ -345,14 +368,13 @@ def _prepare(path, vdb_file, opts, t0, *, fmt, series_uid, frame, raw, spacing, 
         ids = np.nonzero(np.bincount(lab.ravel().astype(np.int64), minlength=1))[0] if lab.size else None
     t1 = time.perf_counter()
     vox = int(np.prod(vol.array.shape))
-    _note(progress, 0.4, f"Writing the OpenVDB cache ({vox / 1e6:.0f} M voxels)")
+    _note(progress, 0.4, f"Converting {vox / 1e6:.0f} M voxels (the cache is written in the background)")
     try:
-        dens, labels_written = vdb_io.write_vdb(vdb_file, vol, labels)
-        if st is not None:
+        dens, labels_written = vdb_io.cache_arrays(vol, labels)
+        if st is not None:  # small (the table, the overlap voxels), and the first frame needs it
             write_segments(vdb_file, st)
-        caches.written.add(vdb_file)  # this session's file: clean may remove it once nothing uses it
-        # the first render needs no read-back: the cache holds what the file holds
-        readback.seed(vdb_file, dens, vol.affine, vol.meta, labels_written)
+        # the volume renders from these arrays while the cache is written (cache_writer), then from the cache
+        va = readback.seed_pending(vdb_file, dens, vol.affine, vol.meta, labels_written)
         del dens, labels_written
     except BaseException:
         _discard(vdb_file)
@@ -361,8 +383,10 @@ def _prepare(path, vdb_file, opts, t0, *, fmt, series_uid, frame, raw, spacing, 
     t2 = time.perf_counter()
     _note(progress, 0.95, "Creating the volume object")
     prep = Prepared(name, vdb_file, dict(vol.meta), labels is not None, ids, list(vol.warnings),
-                    {"read": t1 - t0, "write_vdb": t2 - t1}, options=opts,
-                    structures=list(st.entries) if st is not None else [])
+                    {"read": t1 - t0, "convert": t2 - t1}, options=opts,
+                    structures=list(st.entries) if st is not None else [], pending=True,
+                    write={"dens": va.array, "labels": va.labels, "affine": va.grid_affine, "meta": va.meta,
+                           "dims": vol.shape_xyz, "warnings": [str(w) for w in vol.warnings]})
     del vol, labels
     from . import memory
     memory.trim()  # the reader's array and OpenVDB's grid were freed: give their pages back
@@ -384,9 +408,12 @@ def create(context, prep: Prepared, *, scale=DEFAULT_SCALE, preset="AUTO", colle
     try:
         vd = bpy.data.volumes.new(name)
         created.append(vd)
-        vd.filepath = bpy.path.relpath(vdb_file) if bpy.data.filepath else vdb_file
-        if not vd.grids.load():
-            raise FabricaError(f"Blender could not load the written grid: {vd.grids.error_message}")
+        if prep.pending:  # no path until the cache is complete (cache_writer.land): never a half file
+            vd[readback.PENDING_PROP] = vdb_file
+        else:
+            vd.filepath = bpy.path.relpath(vdb_file) if bpy.data.filepath else vdb_file
+            if not vd.grids.load():
+                raise FabricaError(f"Blender could not load the written grid: {vd.grids.error_message}")
         for k in ("modality", "units", "format", "source", "description"):
             if k in meta:
                 vd["fabrica_" + k] = str(meta[k])
@@ -430,8 +457,12 @@ def create(context, prep: Prepared, *, scale=DEFAULT_SCALE, preset="AUTO", colle
         else:
             _discard(vdb_file)
         raise
-    caches.pending.discard(vdb_file)
     readback.own(vdb_file, vd)
+    if prep.write is not None:  # the volume is made: write its cache in the background
+        caches.written.add(vdb_file)  # this session's file: clean may remove it once nothing uses it
+        cache_writer.start(vdb_file, name=name, **prep.write)
+        prep.write = None
+    caches.pending.discard(vdb_file)  # the datablock uses it now (its path, or the cache it waits for)
     sec = dict(prep.seconds, create_object=t3 - t2)
     timings.clear()
     timings.update(sec, total=sum(sec.values()))
@@ -555,11 +586,23 @@ def reimport(context, vol_data, directory=None, progress=None):
                    modality=opts.get("modality"), progress=progress)
     old = vol_data.filepath
     try:
+        if prep.pending:  # a repair: the user waits for the cache (in the background: the UI stays responsive)
+            if prep.write is not None:
+                caches.written.add(prep.vdb_file)
+                cache_writer.start(prep.vdb_file, name=vol_data.name, **prep.write)
+                prep.write = None
+            cache_writer.wait([prep.vdb_file], progress=progress)
+            j = cache_writer.job(prep.vdb_file)
+            if j is not None and j.state != "done" and not os.path.isfile(prep.vdb_file):
+                raise FabricaError(f"cannot write the cache of '{vol_data.name}': {j.error or j.state}")
         vol_data.filepath = bpy.path.relpath(prep.vdb_file) if bpy.data.filepath else prep.vdb_file
         vol_data.grids.unload()
         if not vol_data.grids.load():
             raise FabricaError(f"Blender could not load the re-imported grid of '{vol_data.name}': "
                                f"{vol_data.grids.error_message}")
+        if readback.PENDING_PROP in vol_data:
+            del vol_data[readback.PENDING_PROP]
+        readback.landed(prep.vdb_file)
     except BaseException:
         vol_data.filepath = old
         if prep.reused:

@@ -8,6 +8,11 @@ Blender's session temp folder), the current frame's file of an image-sequence vo
 ``is_fabrica(vol)`` (the importer's ``fabrica_*`` properties) and ``renders(vol)`` -- a foreign volume (a smoke
 cache, another tool's VDB) only when the user turned it on (``use_foreign``). ``prune()`` forgets the arrays of
 files that no live datablock reads any more (a deleted volume, an undone import).
+
+A cache still being written (addon/cache_writer.py): the datablock's file path is empty and its
+``fabrica_cache_pending`` property names the cache it waits for; ``vdb_path`` / ``data_file`` give that name and
+``read_cached`` serves the arrays the import seeded (``seed_pending``) without touching the disk, so no redraw
+ever reads a half file. ``landed`` hands them to the cache under the written file's key once it is complete.
 """
 from __future__ import annotations
 
@@ -33,12 +38,29 @@ class VolumeArrays:
     labels: np.ndarray | None
 
 
+_PENDING: "dict[str, VolumeArrays]" = {}  # cache path -> what the import seeded while its write runs
+PENDING_PROP = "fabrica_cache_pending"  # on a Volume datablock: the cache it waits for (its filepath is empty)
 _OWNERS: "dict[str, set]" = {}   # file -> session ids of the volume datablocks that read it (prune)
 _PACKED: "dict[tuple, str]" = {}  # (packed file pointer, size) -> the extracted temporary file
 
 
+def pending_path(vol_data):
+    """The cache a datablock waits for (its write is running, failed or was cancelled), or None."""
+    try:
+        if vol_data.filepath:
+            return None
+        p = vol_data.get(PENDING_PROP)
+    except (AttributeError, TypeError):
+        return None
+    return os.path.abspath(str(p)) if p else None
+
+
 def vdb_path(vol_data) -> str:
+    """The datablock's file (absolute); a datablock waiting for its cache: that cache's name."""
     import bpy
+    p = pending_path(vol_data)
+    if p is not None:
+        return p
     return os.path.abspath(bpy.path.abspath(vol_data.filepath, library=vol_data.library))
 
 
@@ -72,6 +94,13 @@ def _missing(vol_data, path):
                 f"cache). Re-import it from its source{f' ({src})' if src else ''} with Volume properties > "
                 "Fabrica Volume > Re-import from Source, or put the file back")
     return f"the volume file '{path}' of '{vol_data.name}' cannot be read: it is missing"
+
+
+def _unfinished(vol_data, path):
+    src = vol_data.get("fabrica_source", "")
+    return (f"the cache '{os.path.basename(path)}' of '{vol_data.name}' was never completed (its write was "
+            "cancelled or failed, or Blender stopped while writing it). Re-import it from its source"
+            f"{f' ({src})' if src else ''} with Volume properties > Fabrica Volume > Re-import from Source")
 
 
 def _extract_packed(orig, pf):
@@ -145,6 +174,11 @@ def data_file(vol_data, scene_frame=None):
                            "unpack it (File > External Data > Unpack Resources)")
     if pf is not None:
         return _extract_packed(orig, pf)
+    pend = pending_path(vol_data)
+    if pend is not None:  # its cache is being written: the seeded arrays, or the file once it is complete
+        if pend in _PENDING or os.path.isfile(pend):
+            return pend
+        raise FabricaError(_unfinished(vol_data, pend))
     path = vdb_path(vol_data)
     if vol_data.is_sequence:
         grids = vol_data.grids
@@ -197,6 +231,10 @@ def prune():
 
 
 def read_cached(path, grid=None) -> VolumeArrays:
+    if grid is None and _PENDING:
+        hit = _PENDING.get(os.path.abspath(path))
+        if hit is not None:
+            return hit
     try:
         st = os.stat(path)
     except OSError as e:
@@ -241,6 +279,46 @@ def seed(path, array, grid_affine, meta, labels=None):
     return va
 
 
+def seed_pending(path, array, grid_affine, meta, labels=None):
+    """What an import has in memory for a cache whose write has only started: served by ``read_cached`` (and so
+    by every frame) until ``landed``. Its key is (path, 0, 0) -- no file has that time and size -- and stays
+    the entry's key after the landing, so nothing derived from it is rebuilt."""
+    import json
+    path = os.path.abspath(path)
+    arr = np.ascontiguousarray(array, dtype=np.float32)
+    arr.setflags(write=False)
+    if labels is not None:
+        labels = np.ascontiguousarray(labels, dtype=np.int32)
+        labels.setflags(write=False)
+    va = VolumeArrays((path, 0, 0), arr, np.asarray(grid_affine, np.float64),
+                      json.loads(json.dumps(dict(meta))), labels)
+    forget(path)
+    _PENDING[path] = va
+    return va
+
+
+def pending(path):
+    """The seeded arrays of a cache being written (None when there are none)."""
+    return _PENDING.get(os.path.abspath(path))
+
+
+def landed(path):
+    """The cache ``path`` is complete on disk: its seeded arrays become the cache's entry for the file (same
+    object, same key: no re-read, no rebuild of derived data)."""
+    path = os.path.abspath(path)
+    va = _PENDING.pop(path, None)
+    if va is None:
+        return None
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    _CACHE[(path, st.st_mtime_ns, st.st_size)] = va
+    while len(_CACHE) > _CACHE_MAX:
+        _CACHE.popitem(last=False)
+    return va
+
+
 def volume_arrays(obj, depsgraph=None):
     """For a Volume object: (array float32 (nz,ny,nx), voxel-to-world 4x4 in Blender units, meta, labels).
 
@@ -259,10 +337,15 @@ def volume_arrays(obj, depsgraph=None):
 def forget(path):
     """Drop the cached arrays of a file (it was removed)."""
     path = os.path.abspath(path)
+    _PENDING.pop(path, None)
     for k in [k for k in _CACHE if k[0] == path]:
         del _CACHE[k]
 
 
 def clear_cache():
+    """Forget every array read from a file (they are read again). The arrays of caches still being written stay:
+    they are the only copy until the write lands."""
     _CACHE.clear()
-    _OWNERS.clear()
+    for p in list(_OWNERS):
+        if p not in _PENDING:
+            del _OWNERS[p]

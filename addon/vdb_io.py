@@ -18,14 +18,15 @@ import tempfile
 
 import numpy as np
 
+from . import vdb_write
 from .errors import FabricaError
 from .volume import VolumeData, finalize
 
-DENSITY = "density"
-AXES_KJI = "kji"
-PERM = np.array([[0, 0, 1, 0], [0, 1, 0, 0], [1, 0, 0, 0], [0, 0, 0, 1]], dtype=np.float64)  # (a,b,c) <-> (i,j,k)
-LABELS = "labels"
-FORMAT_VERSION = 1
+DENSITY = vdb_write.DENSITY
+AXES_KJI = vdb_write.AXES_KJI
+PERM = vdb_write.PERM  # (a,b,c) <-> (i,j,k)
+LABELS = vdb_write.LABELS
+FORMAT_VERSION = vdb_write.FORMAT_VERSION
 
 
 def openvdb():
@@ -39,8 +40,7 @@ def openvdb():
 
 
 def _transform(vdb, affine):
-    # OpenVDB uses row vectors: the translation sits in the last row, i.e. the transpose of ours.
-    return vdb.createLinearTransform(np.asarray(affine, dtype=np.float64).T.tolist())
+    return vdb_write._transform(vdb, affine)
 
 
 def _affine_of(grid, offset=(0, 0, 0)):
@@ -55,45 +55,31 @@ def _affine_of(grid, offset=(0, 0, 0)):
     return a
 
 
-def _grid_from(vdb, cls, arr_zyx, background, affine, name):
-    g = cls(background=background)
-    # copyFromArray needs a C-contiguous array (a transposed *view* is read wrongly): give it the array as it is
-    # in memory, index (a, b, c) = (k, j, i), and fold the axis swap into the transform.
-    g.copyFromArray(np.ascontiguousarray(arr_zyx))
-    g.transform = _transform(vdb, np.asarray(affine, dtype=np.float64) @ PERM)
-    g["fabrica_axes"] = AXES_KJI
-    g.name = name
-    return g
-
-
-def write_vdb(path, vol: VolumeData, labels: np.ndarray | None = None):
-    """Write ``vol`` (and an optional integer label array of the same shape) to ``path`` atomically. Returns
-    (the float32 density as written, the int32 labels or None): what reading the file back gives."""
-    vdb = openvdb()
+def cache_arrays(vol: VolumeData, labels: np.ndarray | None = None):
+    """(float32 density, int32 labels or None): what a Fabrica cache of ``vol`` holds and reading it back gives.
+    Raises FabricaError for what a cache cannot hold exactly."""
     arr = vol.array
-    dens = arr.astype(np.float32, copy=False)
     if arr.dtype.kind in "iu" and arr.size and max(abs(int(arr.min())), abs(int(arr.max()))) > 2 ** 24:
         raise FabricaError("integer voxel values beyond +-2^24 cannot be stored exactly as 32-bit floats")
-    bg = float(dens.min()) if dens.size else 0.0
-    g = _grid_from(vdb, vdb.FloatGrid, dens, bg, vol.affine, DENSITY)
-    meta = dict(vol.meta)
-    g["fabrica_meta"] = json.dumps(meta)
-    g["fabrica_dims"] = json.dumps(list(vol.shape_xyz))
-    g["fabrica_format"] = FORMAT_VERSION
-    if getattr(vol, "warnings", None):  # what the reader warned of: a re-used cache says it again
-        g["fabrica_warnings"] = json.dumps([str(w) for w in vol.warnings])
-    for k in ("modality", "units", "source"):
-        if k in meta:
-            g[k] = str(meta[k])
-    grids = [g]
+    dens = arr.astype(np.float32, copy=False)
+    lab = None
     if labels is not None:
         lab = np.asarray(labels)
         if lab.shape != arr.shape:
             raise FabricaError(f"the label volume's shape {lab.shape[::-1]} differs from the density's "
                                f"{arr.shape[::-1]}")
-        lg = _grid_from(vdb, vdb.Int32Grid, lab.astype(np.int32, copy=False), 0, vol.affine, LABELS)
-        lg["fabrica_dims"] = json.dumps(list(vol.shape_xyz))
-        grids.append(lg)
+        lab = lab.astype(np.int32, copy=False)
+    return dens, lab
+
+
+def write_vdb(path, vol: VolumeData, labels: np.ndarray | None = None):
+    """Write ``vol`` (and an optional integer label array of the same shape) to ``path`` atomically, in this
+    process (the importer writes its caches in a child process: addon/cache_writer.py). Returns (the float32
+    density as written, the int32 labels or None): what reading the file back gives."""
+    vdb = openvdb()
+    dens, lab = cache_arrays(vol, labels)
+    grids = vdb_write.build_grids(vdb, dens, lab, vol.affine, dict(vol.meta), vol.shape_xyz,
+                                  getattr(vol, "warnings", None) or ())
     d = os.path.dirname(os.path.abspath(path))
     os.makedirs(d, exist_ok=True)
     fd, tmp = tempfile.mkstemp(suffix=".vdb.tmp", dir=d)
@@ -104,7 +90,7 @@ def write_vdb(path, vol: VolumeData, labels: np.ndarray | None = None):
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
-    return dens, (None if labels is None else np.asarray(labels).astype(np.int32, copy=False))
+    return dens, lab
 
 
 MAX_VOXELS = 1 << 30  # a dense float32 copy of 4 GiB: larger foreign grids get a message, not an out-of-memory

@@ -78,8 +78,8 @@ class FABRICA_OT_import_volume(bpy.types.Operator, ImportHelper):
                                           "(a camera is added when the scene has none), so F12 shows it")
 
     background: BoolProperty(name="In the Background", default=True, options={"HIDDEN", "SKIP_SAVE"},
-                             description="With a window: read and write in the background, with progress, "
-                                         "Esc to cancel")
+                             description="With a window: read in the background, with progress, Esc to "
+                                         "cancel (the cache is always written in the background)")
 
     def _args(self):
         path = self.filepath
@@ -174,7 +174,29 @@ class FABRICA_OT_import_volume(bpy.types.Operator, ImportHelper):
             o.select_set(False)
         obj.select_set(True)
         context.view_layer.objects.active = obj
-        self.report({"INFO"}, f"Imported '{obj.name}' {tuple(obj.data['fabrica_dims'])} voxels")
+        self.report({"INFO"}, f"Imported '{obj.name}' {tuple(obj.data['fabrica_dims'])} voxels"
+                              + (" (its cache is written in the background)"
+                                 if obj.data.get("fabrica_cache_pending") else ""))
+        return {"FINISHED"}
+
+
+class FABRICA_OT_cancel_cache_write(bpy.types.Operator):
+    """Stop writing this volume's cache in the background: no file is left; the volume is drawn from memory until
+    the file is closed (a saved file then needs Re-import from Source)"""
+    bl_idname = "fabrica.cancel_cache_write"
+    bl_label = "Cancel Cache Write"
+    bl_options = {"REGISTER"}
+
+    volume: StringProperty(name="Volume", default="", description="Volume datablock (empty: the active one)")
+
+    def execute(self, context):
+        from ..addon import cache_writer, readback
+        vol = bpy.data.volumes.get(self.volume) if self.volume else getattr(context, "volume", None)
+        path = readback.pending_path(vol) if vol is not None else None
+        if path is None or not cache_writer.cancel(path):
+            self.report({"WARNING"}, "Fabrica: no cache is being written for this volume")
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"Cancelled writing the cache of '{vol.name}' ({os.path.basename(path)})")
         return {"FINISHED"}
 
 
@@ -184,9 +206,11 @@ def menu_import(self, context):
 
 def register():
     bpy.utils.register_class(FABRICA_OT_import_volume)
+    bpy.utils.register_class(FABRICA_OT_cancel_cache_write)
     bpy.types.TOPBAR_MT_file_import.append(menu_import)
 
 
 def unregister():
     bpy.types.TOPBAR_MT_file_import.remove(menu_import)
+    bpy.utils.unregister_class(FABRICA_OT_cancel_cache_write)
     bpy.utils.unregister_class(FABRICA_OT_import_volume)

@@ -28,7 +28,8 @@ class _VolumePanel(_FabricaPanel):
 
 def volume_status(vol):
     """What the volume panel says about a volume: (state, lines). States: 'FOREIGN_OFF' (no Fabrica metadata, not
-    drawn), 'FOREIGN_ON', 'MISSING' (its cache file is gone: re-import), 'OK'."""
+    drawn), 'FOREIGN_ON', 'MISSING' (its cache file is gone: re-import), 'WRITING' (its cache is being written in
+    the background), 'NO_CACHE' (that write failed or was cancelled: drawn from memory, re-import), 'OK'."""
     import os
     from .. import readback
     if not readback.is_fabrica(vol):
@@ -36,6 +37,14 @@ def volume_status(vol):
             return "FOREIGN_OFF", ["Not a Fabrica scan: Fabrica does not draw it",
                                    "(no Fabrica metadata: a simulation cache or another tool's VDB)"]
         return "FOREIGN_ON", ["Foreign volume drawn by Fabrica (its own material stays for Cycles/EEVEE)"]
+    from .. import cache_writer
+    w = cache_writer.status(vol) if vol.packed_file is None else None
+    if w is not None and w[0] == "WRITING":  # the volume renders from memory meanwhile
+        return "WRITING", [f"Writing the cache in the background ({w[1]:.0f} s)",
+                           "Drawn from memory meanwhile; saving waits for it"]
+    if w is not None and readback.pending(readback.vdb_path(vol)) is not None:
+        return "NO_CACHE", [f"No cache file: its write {'failed' if w[0] == 'FAILED' else 'was cancelled'}"
+                            + (f" ({w[1]})" if w[1] else ""), "Drawn from memory until the file is closed"]
     if vol.packed_file is None and not os.path.isfile(readback.vdb_path(vol)):
         src = vol.get("fabrica_source", "")
         return "MISSING", [f"Cache file missing: {os.path.basename(readback.vdb_path(vol))}",
@@ -60,7 +69,12 @@ def draw_status(lay, vol, fs):
         box.label(text=lines[0], icon="INFO")
         return True
     lay.prop(fs, "enabled")
-    if state == "MISSING":
+    if state == "WRITING":
+        box = lay.box()
+        for i, t in enumerate(lines):
+            box.label(text=t, icon="TIME" if i == 0 else "BLANK1")
+        box.operator("fabrica.cancel_cache_write", icon="CANCEL").volume = vol.name
+    if state in ("MISSING", "NO_CACHE"):
         box = lay.box()
         box.alert = True
         for i, t in enumerate(lines):
