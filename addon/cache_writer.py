@@ -353,6 +353,17 @@ def land():
     return out
 
 
+def drop_unfinished():
+    """The file is closed: the arrays of volumes whose write failed or was cancelled (drawn from memory only)
+    go with it; a reopened saved file says their cache was never completed."""
+    for path, j in list(_JOBS.items()):
+        if j.state in ("failed", "cancelled"):
+            readback.forget(path)
+            with _LOCK:
+                if _JOBS.get(path) is j:
+                    del _JOBS[path]
+
+
 def _attach(bpy, v, path):
     v.filepath = bpy.path.relpath(path) if bpy.data.filepath else path
     ok = v.grids.load()

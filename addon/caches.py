@@ -246,6 +246,7 @@ def _on_load_pre(*_args):
     if bpy.data.filepath:
         used = used_files()
         written.difference_update({w for w in written if _norm(w) in used})
+    cache_writer.drop_unfinished()  # the closing file's volumes drawn from memory only: gone with it
 
 
 _HANDLERS = (("save_pre", _on_save_pre), ("save_post", _on_save), ("load_pre", _on_load_pre),

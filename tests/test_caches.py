@@ -42,6 +42,7 @@ def test_same_source_same_options_reuses_the_vdb(fab, tmp_path):
     I = fab.addon.importer
     p = _scan(tmp_path / "head.nii.gz")
     a, _ = I.import_volume(bpy.context, p, directory=str(tmp_path / "c"))
+    fab.addon.cache_writer.wait()  # the cache is written in the background (docs/import.md)
     f = fab.addon.readback.vdb_path(a.data)
     t = os.stat(f).st_mtime_ns
     b, _ = I.import_volume(bpy.context, p, directory=str(tmp_path / "c"))
@@ -54,6 +55,7 @@ def test_same_source_same_options_reuses_the_vdb(fab, tmp_path):
     os.utime(p, ns=(t + 10 ** 9, t + 10 ** 9))
     d, _ = I.import_volume(bpy.context, p, directory=str(tmp_path / "c"))
     assert fab.addon.readback.vdb_path(d.data) not in (f, fab.addon.readback.vdb_path(ct.data))
+    fab.addon.cache_writer.wait()  # the cache is written in the background (docs/import.md)
     assert len(_files(tmp_path / "c")) == 3
 
 
@@ -62,6 +64,7 @@ def test_failed_import_never_removes_a_reused_cache(fab, tmp_path, monkeypatch):
     I = fab.addon.importer
     p = _scan(tmp_path / "head.nii.gz")
     a, _ = I.import_volume(bpy.context, p, directory=str(tmp_path))
+    fab.addon.cache_writer.wait()  # the cache is written in the background (docs/import.md)
     f = fab.addon.readback.vdb_path(a.data)
 
     def boom(*a, **k):
@@ -79,6 +82,7 @@ def test_clean_removes_what_no_volume_uses(fab, tmp_path):
     bpy.ops.fabrica.clean_caches()  # what earlier tests of this session left
     a = _import(fab, _scan(tmp_path / "a.nii.gz"))
     b = _import(fab, _scan(tmp_path / "b.nii.gz", seed=3))
+    fab.addon.cache_writer.wait()  # the cache is written in the background (docs/import.md)
     fa, fb = (fab.addon.readback.vdb_path(o.data) for o in (a, b))
     side = fab.addon.label_edits.sidecar_path(fb, "t0")
     np.save(side, np.arange(3))
@@ -96,6 +100,7 @@ def test_import_undo_clean_leaves_no_file(fab, tmp_path):
     before = _files(d)
     bpy.ops.ed.undo_push(message="before import")
     assert bpy.ops.fabrica.import_volume("EXEC_DEFAULT", True, filepath=_scan(tmp_path / "u.nii.gz")) == {"FINISHED"}
+    fab.addon.cache_writer.wait()  # the cache is written in the background (docs/import.md)
     assert len(bpy.data.volumes) == 1 and len(_files(d)) == len(before) + 1
     bpy.ops.ed.undo()
     assert len(bpy.data.volumes) == 0
@@ -153,6 +158,7 @@ def test_save_elsewhere_and_relocate_keep_rendering(fab, tmp_path):
     a.mkdir()
     bpy.ops.wm.save_as_mainfile(filepath=str(a / "scene.blend"))
     obj = _import(fab, _scan(tmp_path / "scan.nii.gz"))
+    fab.addon.cache_writer.wait()  # the cache is written in the background (docs/import.md)
     assert obj.data.filepath.startswith("//fabrica_cache/")
     _view(obj)
     bpy.ops.wm.save_mainfile()
@@ -183,6 +189,7 @@ def test_missing_cache_is_said_and_reimported_in_one_click(fab, tmp_path, capfd)
     fs.window_center, fs.window_width, fs.opacity_scale, fs.shading = 420.0, 900.0, 1.7, False
     ref, _ = render()
     tf_before = list(fab.addon.tf.lut_from_ramp(fab.addon.tf.find_ramp(obj.data)).ravel())
+    fab.addon.cache_writer.wait()  # the cache is written in the background (docs/import.md)
     f = fab.addon.readback.vdb_path(obj.data)
     os.unlink(f)
     fab.addon.readback.clear_cache()
@@ -216,6 +223,7 @@ def test_deleted_volume_leaves_nothing_in_memory(fab, tmp_path):
     """Render a volume, delete it, render again: its read-back arrays, derived arrays and textures are gone."""
     R = fab.addon.render
     obj = _import(fab, _scan(tmp_path / "m.nii.gz"))
+    fab.addon.cache_writer.wait()  # the cache is written in the background (docs/import.md)
     _view(obj)
     render()
     path = fab.addon.readback.vdb_path(obj.data)

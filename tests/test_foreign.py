@@ -152,6 +152,7 @@ def test_one_bad_volume_is_skipped_and_the_rest_renders(fab, tmp_path, tmp_out, 
     add_camera((2.6, -7.0, 1.2), (2.6, 1.2, 1.2))
     setup_render(48, 32)
     both, _ = render()
+    fab.addon.cache_writer.wait()  # the cache is written in the background (docs/import.md)
     path = fab.addon.readback.vdb_path(bad.data)
     if damage == "missing":
         os.unlink(path)
@@ -183,6 +184,7 @@ def test_packed_volume_renders_without_its_file(fab, tmp_path):
     add_camera((1.2, -4.0, 1.4), (1.2, 1.2, 1.2))
     setup_render(32, 32)
     before, _ = render()
+    fab.addon.cache_writer.wait()  # the cache is written in the background (docs/import.md)
     assert bpy.ops.file.pack_all() == {"FINISHED"}
     assert obj.data.packed_file is not None
     os.unlink(fab.addon.readback.vdb_path(obj.data))

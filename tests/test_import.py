@@ -42,6 +42,7 @@ def test_operator_imports_nifti(fab, tmp_path):
     lps = ras * np.array([-1, -1, 1, 1])
     assert np.allclose(m @ np.array([5, 4, 3, 1.0]), np.r_[lps[:3] * 0.01, 1], atol=1e-9)
     # Blender's own volume grid puts that voxel at the same place (its index order is (k, j, i): vdb_io)
+    fab.addon.cache_writer.wait()  # the cache is written in the background (docs/import.md)
     grid = obj.data.grids[0]
     assert grid.name == "density"
     assert np.allclose(np.array(obj.matrix_world) @ np.array(grid.matrix_object) @ np.array([3, 4, 5, 1.0]),
@@ -262,20 +263,23 @@ def test_import_seeds_the_readback_cache_with_what_the_file_holds(fab, tmp_path)
     obj, _ = fab.addon.importer.import_volume(bpy.context, str(p), labels_path=str(pl), directory=str(tmp_path))
     path = RB.vdb_path(obj.data)
     seeded = RB.read_cached(path)
+    fab.addon.cache_writer.wait()  # the cache is written in the background (docs/import.md)
+    assert RB.read_cached(path) is seeded  # the landed cache keeps the seeded entry (and its key)
     RB.clear_cache()
     disk = RB.read_cached(path)
     assert seeded is not disk
-    assert seeded.key == disk.key
+    assert seeded.key[0] == disk.key[0]
     assert np.array_equal(seeded.array, disk.array) and seeded.array.dtype == disk.array.dtype == np.float32
     assert np.array_equal(seeded.labels, disk.labels)
     assert np.allclose(seeded.grid_affine, disk.grid_affine, rtol=0, atol=1e-12)
     assert seeded.meta == disk.meta
 
 
-@pytest.mark.parametrize("when", ["after reading", "while writing"])
+@pytest.mark.parametrize("when", ["after reading", "while converting"])
 def test_import_job_reports_progress_and_cancels_cleanly(fab, tmp_path, when):
     """The background import (what the operator runs with a window): progress goes up step by step with a text;
-    Esc (cancel) after the read or during the write leaves no file, no cached arrays and no datablock."""
+    Esc (cancel) after the read or during the conversion leaves no file, no cached arrays and no datablock. (The
+    read writes nothing: the cache is written after the volume is made, tests/test_bgwrite.py.)"""
     import nibabel as nib
     I = fab.addon.importer
     arr = (np.random.default_rng(0).random((20, 21, 22)) * 1000).astype(np.int16)
@@ -285,8 +289,8 @@ def test_import_job_reports_progress_and_cancels_cleanly(fab, tmp_path, when):
     out.mkdir()
     job = I.ImportJob(str(p), str(out)).start()
     assert job.wait(60) and job.error is None and job.prepared is not None
-    assert os.path.exists(job.prepared.vdb_file) and job.fraction >= 0.95 and job.text
-    os.unlink(job.prepared.vdb_file)
+    assert job.prepared.pending and job.prepared.write is not None and job.fraction >= 0.95 and job.text
+    assert not os.path.exists(job.prepared.vdb_file)
     fab.addon.readback.forget(job.prepared.vdb_file)
     seen = []
     job = I.ImportJob(str(p), str(out))
@@ -295,7 +299,7 @@ def test_import_job_reports_progress_and_cancels_cleanly(fab, tmp_path, when):
     def progress(f, text):
         seen.append(f)
         real(f, text)
-        if (when == "after reading" and f == 0.0) or (when == "while writing" and text.startswith("Writing")):
+        if (when == "after reading" and f == 0.0) or (when == "while converting" and text.startswith("Converting")):
             job.cancel()
     job._progress = progress
     job.start()

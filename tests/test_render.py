@@ -290,6 +290,7 @@ def test_missing_vdb_reports_error_and_keeps_running(fab, tmp_out, capfd):
     obj, c, ext = _scene(fab, tmp_out)
     add_camera(tuple(c + np.array([0, -1.0, 0]) * ext * 0.8), tuple(c))
     setup_render(16, 16)
+    fab.addon.cache_writer.wait()  # the cache is written in the background (docs/import.md)
     path = fab.addon.readback.vdb_path(obj.data)
     shutil.move(path, path + ".bak")
     fab.addon.readback.clear_cache()

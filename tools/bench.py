@@ -147,7 +147,7 @@ def main():
     t0 = time.time()
     meta = {"machine": C.H.machine_info(), "gpu": C.H.gpu_info(), "date": time.strftime("%Y-%m-%d %H:%M"),
             "quick": a.quick, "interleaved": True, "rounds": C.rounds(a.quick),
-            "import_over_read_512_definition": "importer total / nib.load(p, mmap=False).get_fdata(dtype=np.float32)"}
+            "import_over_read_512_definition": "import to a renderable object / nib.load(p, mmap=False).get_fdata(dtype=np.float32)"}
     res = {}
     meta["section_seconds"] = {}
     errors = {}

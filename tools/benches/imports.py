@@ -1,5 +1,9 @@
-"""Import speed and memory (issue 2): CT-like int16 NIfTI at 256^3 and 512x512x300 through
-``addon.importer.import_volume``, its steps one by one, against nibabel's own load; memory in fresh processes."""
+"""Import speed and memory (issue 2, issue 21 item 4): CT-like int16 NIfTI at 256^3 and 512x512x300 through
+``addon.importer.import_volume``, its steps one by one, against nibabel's own load; memory in fresh processes.
+
+Two times per import: to a *renderable object* (``import_volume`` returned and the volume's arrays are what F12
+reads: the import's key, ``import_over_read_512``) and *with the cache written* (the background write of the
+.vdb waited for: ``import_with_cache_over_read_512``, what the import cost before it stopped waiting)."""
 from __future__ import annotations
 
 import gc
@@ -20,7 +24,7 @@ from .common import FAB, H
 
 NAME = "import"
 TARGETS = {
-    "import_over_read_512": ("<=", 3.0, "issue 2"),
+    "import_over_read_512": ("<=", 3.0, "issue 2, issue 21 item 4: import to a renderable object"),
     "import_over_read_512_dataobj": ("<=", 3.0, "issue 2 (stricter denominator)"),
 }
 
@@ -76,11 +80,23 @@ def split_import(path, directory, memory=False):
 
 
 def import_once(path, directory):
+    """One import: seconds to a renderable object ("total": import_volume returned and the arrays F12 reads are
+    there) and with the cache written ("with_cache": the background write waited for), the importer's steps."""
     import bpy
+    t0 = time.perf_counter()
     obj, _ = FAB.addon.importer.import_volume(bpy.context, str(path), fmt="nifti", directory=str(directory),
                                               name="bench")
-    t = dict(FAB.addon.importer.timings)
+    FAB.addon.readback.volume_arrays(obj)  # what the first frame reads: served from memory
+    t1 = time.perf_counter()
+    left = FAB.addon.cache_writer.wait()
+    t2 = time.perf_counter()
     vdb = FAB.addon.readback.vdb_path(obj.data)
+    if left or obj.data.filepath == "":
+        raise RuntimeError(f"the background write of {vdb} did not land")
+    steps = dict(getattr(FAB.addon.importer, "timings", {}) or {})
+    t = {"total": t1 - t0, "with_cache": t2 - t0, "background_write": t2 - t1,
+         "read": steps.get("read", float("nan")), "convert": steps.get("convert", float("nan")),
+         "create_object": steps.get("create_object", float("nan"))}
     size = os.path.getsize(vdb) / 2 ** 20
     H.fresh()
     if os.path.exists(vdb):
@@ -180,14 +196,14 @@ def run(res, meta, quick):
         dataobj = C.med(C.pooled(times, "dataobj"))
         n_fd, n_do = C.noise(times, "import", "fdata"), C.noise(times, "import", "dataobj")
         n_rd = max(C.pair_noise(times, "dataobj"), C.ratio_se([sp["read"] for sp in splits], C.pooled(times, "dataobj")))
-        C.log(f"import {key}: total {med['total']:.2f}s (read {med['read']:.2f}, write_vdb {med['write_vdb']:.2f}, "
-              f"object {med['create_object']:.2f}); nib fdata {fdata:.2f}s (noise {n_fd:.3f}), dataobj "
-              f"{dataobj:.2f}s (noise {n_do:.3f})")
+        C.log(f"import {key}: renderable {med['total']:.2f}s (read {med['read']:.2f}, convert {med['convert']:.2f}, "
+              f"object {med['create_object']:.2f}), with the cache {med['with_cache']:.2f}s; nib fdata "
+              f"{fdata:.2f}s (noise {n_fd:.3f}), dataobj {dataobj:.2f}s (noise {n_do:.3f})")
         mem = run_child_memory(path)
         p = f"import_{key}"
         res[f"{p}_file_mib"] = os.path.getsize(path) / 2 ** 20
         res[f"{p}_voxels"] = int(np.prod(shape))
-        for k in ("total", "read", "write_vdb", "create_object"):
+        for k in ("total", "read", "convert", "create_object", "with_cache", "background_write"):
             res[f"{p}_{k}_s"] = med[k]
         res[f"{p}_vdb_mib"] = med["vdb_mib"]
         for k in ("read", "convert", "grid", "file", "total"):
@@ -198,6 +214,8 @@ def run(res, meta, quick):
         res[f"import_over_read_{key}_noise"] = n_fd
         res[f"import_over_read_{key}_dataobj"] = med["total"] / dataobj
         res[f"import_over_read_{key}_dataobj_noise"] = n_do
+        res[f"import_with_cache_over_read_{key}"] = med["with_cache"] / fdata
+        res[f"import_with_cache_over_read_{key}_noise"] = n_fd
         res[f"reader_over_nib_{key}"] = smed["read"] / dataobj
         res[f"reader_over_nib_{key}_noise"] = n_rd
         res[f"{p}_tracemalloc_peak_mib"] = mem["tracemalloc_peak_mib"]
@@ -220,15 +238,19 @@ def docs(res, meta):
     L = ["## Import (issue 2)",
          "CT-like int16 NIfTI (uncompressed `.nii`): the Shepp-Logan head resampled to the size, 8 HU noise, "
          "air -1000. Files are freshly written, so every read below comes from the page cache (warm). "
-         "`addon.importer.import_volume` = read (addon.readers: nibabel + axis reorder + checks) + write VDB "
-         "(float32 conversion, transpose, FloatGrid.copyFromArray, openvdb.write) + create the Blender "
-         "object/material and load the grid. Interleaved: after one untimed run of each, "
+         "`addon.importer.import_volume` = read (addon.readers: nibabel + axis reorder + checks) + the float32 "
+         "conversion + create the Blender object/material: the volume renders from memory; the .vdb "
+         "(FloatGrid.copyFromArray, openvdb.write) is written meanwhile by a child process at the lowest "
+         "priority (addon/cache_writer.py), which the 'with the cache written' rows wait for. Interleaved: after one untimed run of each, "
          f"{reps or '?'} rounds in which nibabel's two loads (each twice: the noise floor), the import and the "
          "split steps run once each, the order rotated per round; medians.", "",
          "| | 256^3 | 512x512x300 |", "|---|---|---|"]
-    rows = [("file size (MiB)", "import_{k}_file_mib", 1), ("import total (s)", "import_{k}_total_s", 2),
-            ("  read (s)", "import_{k}_read_s", 2), ("  write VDB (s)", "import_{k}_write_vdb_s", 2),
+    rows = [("file size (MiB)", "import_{k}_file_mib", 1),
+            ("import to a renderable object (s)", "import_{k}_total_s", 2),
+            ("  read (s)", "import_{k}_read_s", 2), ("  convert to float32 (s)", "import_{k}_convert_s", 2),
             ("  create object (s)", "import_{k}_create_object_s", 2),
+            ("import with the cache written (s)", "import_{k}_with_cache_s", 2),
+            ("  the background write after the object (s)", "import_{k}_background_write_s", 2),
             ("split: read_volume (s)", "import_{k}_split_read_s", 2),
             ("split: convert float32 + transpose (s)", "import_{k}_split_convert_s", 2),
             ("split: FloatGrid.copyFromArray (s)", "import_{k}_split_grid_s", 2),
@@ -240,6 +262,8 @@ def docs(res, meta):
             ("  noise floor", "import_over_read_{k}_noise", 3),
             ("import / asarray(dataobj)", "import_over_read_{k}_dataobj", 2),
             ("  noise floor", "import_over_read_{k}_dataobj_noise", 3),
+            ("import with the cache written / get_fdata(float32)", "import_with_cache_over_read_{k}", 2),
+            ("  noise floor", "import_with_cache_over_read_{k}_noise", 3),
             ("Fabrica reader / asarray(dataobj)", "reader_over_nib_{k}", 2),
             ("peak Python allocations, tracemalloc (MiB)", "import_{k}_tracemalloc_peak_mib", 0),
             ("RSS peak above pre-import RSS (MiB)", "import_{k}_rss_peak_delta_mib", 0),
@@ -253,11 +277,14 @@ def docs(res, meta):
     for label, pat, nd in rows:
         L.append(f"| {label} | {C.fmt(g(pat.format(k='256'), 'n/a'), nd)} | {C.fmt(g(pat.format(k='512'), 'n/a'), nd)} |")
     L.append("")
-    L.append("`import_over_read_512` uses the first definition: the whole import over nibabel's "
+    L.append("`import_over_read_512` is the import to a renderable object (`import_volume` returned, the arrays "
+             "the first frame reads are in memory; the .vdb is still being written by a child process, "
+             "docs/import.md) over nibabel's "
              "`nib.load(p, mmap=False).get_fdata(dtype=np.float32)` (the reader's own load into the float32 array "
              "the import produces). `import_over_read_512_dataobj` divides by "
              "`np.asarray(nib.load(p, mmap=False).dataobj)` instead (native int16, no conversion: the stricter "
-             "ratio). `mmap=False` in both: with nibabel's default memory map `asarray(dataobj)` returns without "
+             "ratio). `import_with_cache_over_read_512`: the same import until its background write has landed "
+             "(the old, waiting import). `mmap=False` in both: with nibabel's default memory map `asarray(dataobj)` returns without "
              "reading the voxels, and Fabrica's reader loads with `mmap=False` too. Noise floor of a ratio: the larger of "
              "|median(first load of the round) / median(second load) - 1| of the denominator and the ratio's "
              "standard error from both sides' spread (`common.noise`). Memory: tracemalloc "
