@@ -1,8 +1,9 @@
 """Import a scan as an OpenVDB-backed Blender Volume object, transactionally.
 
-``import_volume(...)`` reads the file (addon/readers), writes the .vdb cache, then creates the Volume datablock,
-object and TF material. Any failure removes everything it created (datablocks and the cache file) and raises a
-FabricaError with the reason; nothing half-made stays behind.
+``import_volume(...)`` reads the file (addon/readers), converts it to the arrays of its .vdb cache, then creates the
+Volume datablock, object and TF material, which render from those arrays at once; the .vdb is written in the
+background (addon/cache_writer.py, docs/import.md) and the datablock points at it once it is complete. Any failure
+removes everything it created and raises a FabricaError with the reason; nothing half-made stays behind.
 
 Caches: the .vdb's name is a hash of the source (absolute path, modification time, size; the label file's too)
 and of every option that changes its content, so importing the same source with the same options again reuses
@@ -297,10 +298,11 @@ def _check(cancelled, vdb_file=None):
 
 def prepare(path, *, directory, fmt=None, series_uid=None, frame=None, raw=None, spacing=None, labels_path=None,
             name=None, modality=None, progress=None, cancelled=None, labels_table=None) -> Prepared:
-    """Read the scan (and labels), write its .vdb into ``directory`` and seed the read-back cache. No bpy: it may
-    run in a worker thread. ``progress(fraction, text)`` is told of each step; ``cancelled()`` is polled between
-    steps (a cancel after the write removes the file). Raises FabricaError / ImportCancelled, leaving no file.
-    The same source with the same options reuses its existing .vdb (``Prepared.reused``)."""
+    """Read the scan (and labels), convert it to what its .vdb in ``directory`` will hold and seed the read-back
+    cache with it (``Prepared.write``: ``create`` starts the background write). No bpy: it may run in a worker
+    thread. ``progress(fraction, text)`` is told of each step; ``cancelled()`` is polled between steps. Raises
+    FabricaError / ImportCancelled, leaving no file. The same source with the same options reuses its existing
+    .vdb, or the running write of it (``Prepared.reused``)."""
     t0 = time.perf_counter()
     name = name or default_name(path)
     opts = _options(path, fmt, series_uid, frame, raw, spacing, labels_path, name, modality, labels_table)
@@ -394,8 +396,9 @@ def _prepare(path, vdb_file, opts, t0, *, fmt, series_uid, frame, raw, spacing, 
 
 
 def create(context, prep: Prepared, *, scale=DEFAULT_SCALE, preset="AUTO", collection=None):
-    """The Blender side of an import: Volume datablock, object, TF material, label list. Any failure removes what
-    it made and the .vdb. Returns (object, warnings)."""
+    """The Blender side of an import: Volume datablock, object, TF material, label list, then the background
+    write of the cache (the datablock waits for it: ``fabrica_cache_pending``). Any failure removes what it made
+    and writes nothing. Returns (object, warnings)."""
     import bpy
     t2 = time.perf_counter()
     created = []
