@@ -322,7 +322,6 @@ def land():
     file's key, and say once what failed. Also attaches a cache that is complete on disk to a datablock that
     still waits for it (after an undo, or a file saved while it was being written). Returns the paths landed."""
     import bpy
-    from . import caches
     out = []
     waiting = {}
     for v in bpy.data.volumes:
@@ -334,13 +333,11 @@ def land():
             continue
         if j.state == "done":
             readback.landed(path)
-            caches.pending.discard(path)
             with _LOCK:
                 if _JOBS.get(path) is j:
                     del _JOBS[path]
         elif not j._landed:  # failed / cancelled: said once, the volume keeps its arrays in memory
             j._landed = True
-            caches.pending.discard(path)
             if j.state == "failed":
                 print(f"Fabrica: the cache of '{j.name}' could not be written: {j.error}. It renders from memory "
                       f"until the file is closed; Re-import from Source (Volume properties) writes it again")

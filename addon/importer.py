@@ -103,9 +103,14 @@ def frame_camera(context, obj, direction=(0.3, 1.0, -0.2), distance=2.6):
 
 
 def _local_box(obj):
-    """The volume's box in object space: Blender's bounds of its grids, or -- while its cache is being written
-    and Blender has no grid to bound -- the voxel box of the seeded arrays."""
-    va = readback.pending(readback.pending_path(obj.data) or "") if obj.type == "VOLUME" else None
+    """A volume's box in object space: for Fabrica's, the voxel box of its arrays (Blender has no grid to bound
+    while the cache is being written); else Blender's bounds."""
+    va = None
+    if obj.type == "VOLUME" and readback.is_fabrica(obj.data):
+        try:
+            va = readback.read_volume(obj.data)
+        except FabricaError:
+            va = None
     if va is None:
         return [tuple(c) for c in obj.bound_box]
     nz, ny, nx = va.array.shape

@@ -61,7 +61,10 @@ def test_import_sets_up_the_scene_and_guesses_the_modality(fab, scans, tmp_out):
         assert bool(vd.get("fabrica_modality_guessed", False)) == (key != "said_mr"), key
         if modality == "CT":
             assert vd["fabrica_units"] == "HU"
-        corners = [obj.matrix_world @ Vector(c) for c in obj.bound_box]
+        arr, M, _, _ = fab.addon.readback.volume_arrays(obj)  # the voxel box (Blender has no grid yet: pending)
+        nz, ny, nx = arr.shape
+        corners = [Vector((M @ np.array([i, j, k, 1.0]))[:3]) for i in (-0.5, nx - 0.5) for j in (-0.5, ny - 0.5)
+                   for k in (-0.5, nz - 0.5)]
         centre = sum(corners, Vector()) / 8
         view = api.camera_view()
         h = view.proj_matrix @ view.view_matrix @ np.array([*centre, 1.0])

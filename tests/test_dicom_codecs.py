@@ -140,7 +140,8 @@ def test_import_reports_decoding_progress_and_esc_cancels(fab, corpus, tmp_path,
     folder = str(out / "htj2k_lossless")
     notes = []
     prep = I.prepare(folder, directory=str(tmp_path / "a"), progress=lambda f, t: notes.append((f, t)))
-    assert os.path.isfile(prep.vdb_file)
+    assert prep.write is not None and prep.write["dens"].shape == SHAPE  # the .vdb: after create (docs/import.md)
+    fab.addon.readback.forget(prep.vdb_file)
     dec = [t for _, t in notes if t.startswith("Decoded slice")]
     assert len(dec) >= 1 and dec[-1].startswith(f"Decoded slice {SHAPE[0]} of {SHAPE[0]}")
     assert "High-Throughput JPEG 2000" in dec[-1]
@@ -236,6 +237,7 @@ def test_whole_imports_write_the_same_volume_for_every_lossless_syntax(fab, corp
     def imported(folder, name):
         prep = I.prepare(str(folder), directory=str(tmp_path), name=name)
         obj, _ = I.create(bpy.context, prep)
+        fab.addon.cache_writer.wait()  # the cache is written in the background (docs/import.md)
         RB.forget(prep.vdb_file)  # read the file itself, not the array the import seeded
         return obj, RB.read_cached(prep.vdb_file)
 

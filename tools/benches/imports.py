@@ -92,7 +92,9 @@ def import_once(path, directory):
     t2 = time.perf_counter()
     vdb = FAB.addon.readback.vdb_path(obj.data)
     if left or obj.data.filepath == "":
-        raise RuntimeError(f"the background write of {vdb} did not land")
+        j = FAB.addon.cache_writer.job(vdb)
+        raise RuntimeError(f"the background write of {vdb} did not land: "
+                           f"{(j.state, j.error) if j is not None else 'no job'}")
     steps = dict(getattr(FAB.addon.importer, "timings", {}) or {})
     t = {"total": t1 - t0, "with_cache": t2 - t0, "background_write": t2 - t1,
          "read": steps.get("read", float("nan")), "convert": steps.get("convert", float("nan")),
