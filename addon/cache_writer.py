@@ -75,13 +75,22 @@ def _alive(pid):
     return True
 
 
+TMP_GRACE = 3600.0  # seconds: a temporary file whose writer cannot be probed (another host, Windows) is left
+
+
 def stale_temp(path):
     """Whether a temporary file is left over from a write that will never finish: its writer process (on this
-    machine) is dead, or it is this process's and no write of its cache is running."""
+    machine) is dead, or it is this process's and no write of its cache is running; a writer that cannot be
+    probed (another machine on a shared folder, Windows): the file is older than TMP_GRACE."""
     o = temp_owner(path)
-    if o is None or o[2] != HOST:
+    if o is None:
         return False
-    owner, pid, _ = o
+    owner, pid, host = o
+    if host != HOST or (sys.platform == "win32" and pid != os.getpid()):
+        try:
+            return time.time() - os.path.getmtime(path) > TMP_GRACE
+        except OSError:
+            return False
     if pid == os.getpid():
         folder = os.path.dirname(os.path.abspath(path))
         job = _JOBS.get(os.path.join(folder, owner))
