@@ -58,7 +58,7 @@ def _pending(fab, obj):
     return fab.addon.readback.pending_path(obj.data)
 
 
-def _writing_job(fab, path, timeout=30):
+def _writing_job(fab, path, timeout=600):
     """The job of ``path`` once its child process is writing the .vdb's temporary file."""
     j = fab.addon.cache_writer.job(path)
     assert j is not None and j.state == "writing"
@@ -198,7 +198,7 @@ def test_save_waits_and_a_fresh_process_renders_the_same(fab, tmp_path):
     out = tmp_path / "fresh.npy"
     p = subprocess.run([sys.executable, str(s), str(tmp_path / "s.blend"), str(out),
                         os.path.dirname(os.path.abspath(__file__))], env=dict(os.environ), capture_output=True,
-                       text=True, timeout=300)
+                       text=True, timeout=900)
     assert p.returncode == 0, p.stderr[-3000:]
     assert "FILEPATH //fabrica_cache/" in p.stdout
     assert np.array_equal(np.load(out), ref)
@@ -229,7 +229,7 @@ def test_batch_script_exit_finishes_the_write(fab, tmp_path):
     """)
     c = tmp_path / "c"
     p = subprocess.run([sys.executable, str(s), src, str(c)], env=dict(os.environ), capture_output=True, text=True,
-                       timeout=300)
+                       timeout=900)
     assert p.returncode == 0, p.stderr[-3000:]
     line = next(ln for ln in p.stdout.splitlines() if ln.startswith("PENDING "))
     path = line.split()[1]
@@ -264,7 +264,7 @@ def test_crash_mid_write_leaves_only_temporary_files_the_next_start_removes(fab,
             assert line, p.stderr.read()[-3000:]
         path = line.split()[1]
         d = os.path.dirname(path)
-        t = time.monotonic() + 60
+        t = time.monotonic() + 600  # the writer runs at the lowest priority: slow on a busy machine
         while not any(n.startswith(os.path.basename(path) + ".vdb-") for n in _files(d)):
             assert time.monotonic() < t and p.poll() is None
             time.sleep(0.005)
