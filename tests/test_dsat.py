@@ -319,7 +319,7 @@ def test_disabled_compiles_no_dsat(fab, tmp_out):
 def test_reference_box_sums_equal_bruteforce(fab):
     from samples import phantoms
     D = fab.addon.effects.dsat
-    S_ = fab.addon.effects.sat
+    S_ = fab.addon.lib.sat
     hu, _, aff, _ = phantoms.torso(24)
     arr = hu.astype(np.float32)
     vmin, vmax = float(arr.min()), float(arr.max())
@@ -332,7 +332,7 @@ def test_reference_box_sums_equal_bruteforce(fab):
         v = np.stack([rng.integers(-1, n + 1, 200) for n in arr.shape], axis=-1)  # some outside the volume
         lo, hi = D.boxes(v, D.half_size(size), octants)
         sums, counts = S_.box_sum3d(S, lo, hi, bits=bits)
-        bs, bc = S_.box_sum_bruteforce(q, lo, hi)
+        bs, bc = sat_oracle.box_sum_bruteforce(q, lo, hi)
         assert np.array_equal(sums, bs) and np.array_equal(counts, bc)
         # octants tile the vicinity: each has s^3 voxels when inside
         assert lo.shape[1] == (8 if octants else 1)

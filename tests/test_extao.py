@@ -98,7 +98,7 @@ def _gpu_table(fab, item, plain):
     nz, ny, nx = item.array.shape
     def run(dg):
         fab.addon.render.gpu_raycast.density_texture(item)  # what the march builds first
-        return fab.addon.effects.sat.read_uint32_texture_gpu(E.extinction_table(item, plain), (nz + 1, ny + 1, nx + 1))
+        return fab.addon.lib.sat.read_uint32_texture_gpu(E.extinction_table(item, plain), (nz + 1, ny + 1, nx + 1))
     return in_gpu_context(run)
 
 
@@ -108,7 +108,7 @@ def test_uniform_box_optical_depth_is_exact(fab, tmp_out):
     integral of every box, sigma x (the box's overlap with the block in mm^3), exactly (integer sums), for 400
     random boxes, partly clamped; the reference's own table agrees."""
     E = fab.addon.effects.extao
-    sat = fab.addon.effects.sat
+    sat = fab.addon.lib.sat
     arr = np.zeros((20, 24, 28), np.float32)
     arr[5:14, 3:20, 7:25] = 100.0
     sp = np.array([0.8, 0.8, 2.0])  # x, y, z mm: thick slices

@@ -1,4 +1,4 @@
-"""Exact uint32 summed-area tables (addon/effects/sat.py, gpu_shaders/sat*.glsl): bounds, exactness, GPU build."""
+"""Exact uint32 summed-area tables (addon/lib/sat.py, gpu_shaders/lib/sat*.glsl; the oracle tests/oracles/sat.py): bounds, exactness, GPU build."""
 import importlib
 import time
 
@@ -10,8 +10,8 @@ import bpy
 
 @pytest.fixture(scope="module")
 def sat(fab):
-    # nothing else may import the module yet: import it from the installed package (fab.addon.effects.sat)
-    return importlib.import_module(fab.__name__ + ".addon.effects.sat")
+    # nothing else may import the module yet: import it from the installed package (fab.addon.lib.sat)
+    return importlib.import_module(fab.__name__ + ".addon.lib.sat")
 
 
 def random_boxes(rng, shape, n, max_extent, margin=4):
@@ -107,7 +107,7 @@ def test_random_boxes_3d_exact(sat):
     assert np.array_equal(S, (ref % 2**32).astype(np.uint32))
     lo, hi = random_boxes(rng, shape, 4000, (40, 44, 32))
     s, c = sat.box_sum3d(S, lo, hi)
-    bs, bc = sat.box_sum_bruteforce(q, lo, hi)
+    bs, bc = sat_oracle.box_sum_bruteforce(q, lo, hi)
     assert s.dtype == np.int64 and np.array_equal(s, bs) and np.array_equal(c, bc)
     assert (c == 0).any() and c.max() > 20000  # empty boxes and big ones were both exercised
     # a whole-volume box (44 563 voxels of 16 bits, below the bound) and single voxels
@@ -175,7 +175,7 @@ def test_depth_map_4096_exact(sat):
     lo[:40] = rng.integers(-100, 60, (40, 2))  # boxes overlapping the all-65535 corner
     hi[:40] = lo[:40] + 256
     s, c = sat.box_sum2d(Sd, lo, hi, bits=16)
-    bs, bc = sat.box_sum_bruteforce(qd, lo, hi)
+    bs, bc = sat_oracle.box_sum_bruteforce(qd, lo, hi)
     assert np.array_equal(s, bs) and np.array_equal(c, bc)
     s, c = sat.box_sum2d(Sd, [0, 0], [256, 256])
     assert s == 65535 * 65536  # 4 294 901 760 < 2^32: still exact
@@ -183,10 +183,10 @@ def test_depth_map_4096_exact(sat):
     lo = rng.integers(-50, h + 50, (2000, 2))
     for size in (10, 25, 50):
         s, c = sat.box_sum2d(Sd, lo - size, lo + size + 1, bits=16)
-        bs, bc = sat.box_sum_bruteforce(qd, lo - size, lo + size + 1)
+        bs, bc = sat_oracle.box_sum_bruteforce(qd, lo - size, lo + size + 1)
         assert np.array_equal(s, bs) and np.array_equal(c, bc)
         sm, cm = sat.box_sum2d(Sm, lo - size, lo + size + 1, bits=1)
-        assert np.array_equal(sm, sat.box_sum_bruteforce(mask, lo - size, lo + size + 1)[0])
+        assert np.array_equal(sm, sat_oracle.box_sum_bruteforce(mask, lo - size, lo + size + 1)[0])
     # the 1-bit mask: even the whole image is one exact box
     s, c = sat.box_sum2d(Sm, [0, 0], [h, w], bits=1)
     assert s == int(mask.sum()) and c == h * w

@@ -277,7 +277,7 @@ def test_vom_on_a_synthetic_depth_map_equals_brute_force(fab, cfg):
 def test_box_means_exact_vs_bruteforce(fab, shape):
     """VOM box sums (depth 16 bit, coverage) equal brute force at the image size, clamped borders included."""
     F = fab.addon.effects.vom
-    S_ = fab.addon.effects.sat
+    S_ = fab.addon.lib.sat
     H, W = shape
     rng = np.random.default_rng(1)
     cov = (rng.random(shape) < 0.7).astype(np.uint32)
@@ -289,8 +289,8 @@ def test_box_means_exact_vs_bruteforce(fab, shape):
         pts = np.stack([rng.integers(0, H, 300), rng.integers(0, W, 300)], -1)
         pts = np.concatenate([pts, [[0, 0], [H - 1, W - 1], [0, W - 1], [H - 1, 0]]])
         lo, hi = pts - [sy, sx], pts + [sy + 1, sx + 1]
-        bd, bn = S_.box_sum_bruteforce(dq, lo, hi)
-        bc, _ = S_.box_sum_bruteforce(cov, lo, hi)
+        bd, bn = sat_oracle.box_sum_bruteforce(dq, lo, hi)
+        bc, _ = sat_oracle.box_sum_bruteforce(cov, lo, hi)
         y, x = pts[:, 0], pts[:, 1]
         assert np.array_equal(sd[y, x], bd) and np.array_equal(sc[y, x], bc) and np.array_equal(n[y, x], bn)
         # the means built from them

@@ -18,7 +18,7 @@ def bind(fab):
     global D, sat, _fab
     _fab = fab
     D = fab.addon.effects.dsat
-    sat = fab.addon.effects.sat
+    sat = fab.addon.lib.sat
     return D
 
 
@@ -59,7 +59,7 @@ def mean_opacity_truth(item, v_zyx, s):
     A = _voxel_opacity(item)
     S = np.zeros(tuple(n + 1 for n in A.shape))
     S[1:, 1:, 1:] = A.cumsum(0).cumsum(1).cumsum(2)
-    lo, hi = sat._clamp_boxes(A.shape, np.asarray(v_zyx) - s, np.asarray(v_zyx) + s + 1)
+    lo, hi = sat.clamp_boxes(A.shape, np.asarray(v_zyx) - s, np.asarray(v_zyx) + s + 1)
     acc = np.zeros(len(lo))
     for corner in range(8):
         idx, sign = [], 1

@@ -48,7 +48,7 @@ def timed(fn, repeats, setup=None):
 # ----------------------------------------------------------------------------------------------- hierarchy
 def bench_hierarchy(rep, quick):
     H = _load("hierarchy")
-    sat = _load("effects.sat")
+    sat = _load("lib.sat")
     rng = np.random.default_rng(0)
     res = {}
     for n in ((128,) if quick else (256, 512)):

@@ -1,6 +1,7 @@
-"""Exact summed-area tables (SATs) in uint32 for the VOM (2D) and DSAT (3D) effects.
+"""Exact summed-area tables (SATs) in uint32: the library of the VOM (2D), DSAT, extao and unsharp (3D) effects.
 
-Pure numpy + the GLSL in ``gpu_shaders/sat.glsl`` / ``gpu_shaders/sat_build.comp.glsl``; see ``docs/sat.md``.
+Pure numpy + the GLSL in ``gpu_shaders/lib/sat.glsl`` (box queries) / ``gpu_shaders/lib/sat_build.comp.glsl`` (the
+GPU build); see ``docs/sat.md``. The brute-force oracle of the box sums is the tests' (tests/oracles/sat.py).
 
 Convention: **exclusive tables with a zero pad**. For an input ``q`` of shape ``(n0, n1[, n2])`` the table has
 shape ``(n0+1, n1+1[, n2+1])`` and ``S[a, b, c] = sum(q[:a, :b, :c])`` (so row/plane 0 is all zeros). A box is
@@ -178,7 +179,8 @@ def sat2d_uint32(q):
 
 
 # ----------------------------------------------------------------------------------------------- queries
-def _clamp_boxes(shape, lo, hi):
+def clamp_boxes(shape, lo, hi):
+    """Boxes [lo, hi) (int arrays (..., d)) intersected with an array of ``shape``: (lo, hi) clamped, hi >= lo."""
     n = np.asarray(shape, np.int64)
     lo = np.asarray(lo, np.int64)
     hi = np.asarray(hi, np.int64)
@@ -195,7 +197,7 @@ def _box_sum_nd(sat, lo, hi, ndim: int, bits=None):
     if sat.ndim != ndim or sat.dtype != np.uint32:
         raise ValueError(f"expected a {ndim}D uint32 SAT, got {sat.dtype} {sat.shape}")
     shape = tuple(d - 1 for d in sat.shape)
-    lo_c, hi_c = _clamp_boxes(shape, lo, hi)
+    lo_c, hi_c = clamp_boxes(shape, lo, hi)
     counts = np.prod(hi_c - lo_c, axis=-1)
     if bits is not None and counts.size:
         check_box(int(counts.max()), bits)
@@ -252,23 +254,10 @@ def box_mean3d(sat, lo, hi, lo_value: float, scale: float):
         return lo_value + (s / c) * scale
 
 
-def box_sum_bruteforce(array, lo, hi):
-    """Reference: int64 sums and voxel counts of the same (clamped) boxes, by direct summation."""
-    a = np.asarray(array)
-    lo_c, hi_c = _clamp_boxes(a.shape, lo, hi)
-    flat_lo = lo_c.reshape(-1, a.ndim)
-    flat_hi = hi_c.reshape(-1, a.ndim)
-    sums = np.empty(len(flat_lo), np.int64)
-    for b in range(len(flat_lo)):
-        sl = tuple(slice(int(l), int(h)) for l, h in zip(flat_lo[b], flat_hi[b]))
-        sums[b] = a[sl].sum(dtype=np.int64)
-    return sums.reshape(lo_c.shape[:-1]), np.prod(hi_c - lo_c, axis=-1)
-
-
 # ----------------------------------------------------------------------------------------------- GPU build
 def glsl_library() -> str:
-    """The GLSL box-query functions (``gpu_shaders/sat.glsl``) to prepend to a shader's source."""
-    return (SHADER_DIR / "sat.glsl").read_text()
+    """The GLSL box-query functions (``gpu_shaders/lib/sat.glsl``) to prepend to a shader's source."""
+    return (SHADER_DIR / "lib" / "sat.glsl").read_text()
 
 
 _SHADERS = {}
@@ -284,7 +273,7 @@ gpu_util.on_release(release)
 
 
 def _compute_shader(variant: str):
-    """Compile (once per session) the 'convert' or 'scan' variant of ``gpu_shaders/sat_build.comp.glsl``."""
+    """Compile (once per session) the 'convert' or 'scan' variant of ``gpu_shaders/lib/sat_build.comp.glsl``."""
     sh = _SHADERS.get(variant)
     if sh is not None:
         return sh
@@ -302,7 +291,7 @@ def _compute_shader(variant: str):
         info.image(0, "R32UI", "UINT_3D", "sat_img", qualifiers={"READ", "WRITE"})
         info.push_constant("INT", "axis")
     info.push_constant("IVEC3", "size")  # the table's size (n + 1 per axis), x, y, z
-    info.compute_source((SHADER_DIR / "sat_build.comp.glsl").read_text())
+    info.compute_source((SHADER_DIR / "lib" / "sat_build.comp.glsl").read_text())
     sh = gpu.shader.create_from_info(info)
     _SHADERS[variant] = sh
     return sh

@@ -1,4 +1,4 @@
-/* Exact box sums from uint32 summed-area tables (Fabrica; Python side: addon/effects/sat.py, docs/sat.md).
+/* Exact box sums from uint32 summed-area tables (Fabrica; Python side: addon/lib/sat.py, docs/sat.md).
  *
  * Convention: EXCLUSIVE tables with a zero pad. For data of n = (nx, ny[, nz]) texels the table has n + 1 texels
  * per axis and S(p) = sum of the data over [0, p.x) x [0, p.y) [x [0, p.z)]; S = 0 on the planes p.? = 0.

@@ -1,4 +1,4 @@
-/* Summed-area table build on the GPU (Fabrica, addon/effects/sat.py: build_sat3d_gpu).
+/* Summed-area table build on the GPU (Fabrica, addon/lib/sat.py: build_sat3d_gpu).
  *
  * Table convention: exclusive with a zero pad. For a volume q of nx*ny*nz voxels the R32UI table has
  * (nx+1)*(ny+1)*(nz+1) texels and S(x, y, z) = sum of q over [0, x) x [0, y) x [0, z); the planes x=0, y=0, z=0 are 0.

@@ -50,7 +50,7 @@ def build_rounds(item, bits, n_rounds):
     back (it depends on every pass). The last GPU table is compared with numpy's on the last and middle layer; the
     render path's bit-exact upload of the numpy table (``sat.upload_uint32_texture_gpu``) is timed once."""
     D = FAB.addon.effects.dsat
-    sat = FAB.addon.effects.sat
+    sat = FAB.addon.lib.sat
     derived = FAB.addon.render.derived
 
     def forget():

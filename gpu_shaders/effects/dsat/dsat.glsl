@@ -1,4 +1,4 @@
-/* DSAT volumetric ambient occlusion (thesis 5.3; Python side and numpy reference: addon/effects/dsat.py).
+/* DSAT volumetric ambient occlusion (thesis 5.3; Python side and numpy reference: addon/effects/dsat/).
  * Shade hook dsat_shade, compiled only into variants with USE_DSAT. Per-sample variant: u_dsat is the exclusive
  * uint32 SAT of the quantised densities (R32UI, (n+1) texels per axis); u_dsat_inv_levels = 1 / (2^bits - 1)
  * maps a box mean back to the normalised density that fab_classify() takes (the same TF window/LUT as the ray
@@ -7,7 +7,7 @@
  * dsat_occ.comp.glsl. With precomputed gradients it is read from the gradient texture's w (s.gw; at r > 1 the grid
  * is first interpolated at every voxel by dsat_upsample.comp.glsl); without them from its own R16F grid u_dsat_occ. */
 #ifndef DSAT_OCC_VOLUME
-#include "sat.glsl"
+#include "lib/sat.glsl"
 
 /* TF opacity of the mean density of the box [lo, hi) (x, y, z texels; clamped to the volume); empty -> 0. */
 float dsat_box_opacity(ivec3 lo, ivec3 hi)

@@ -1,5 +1,5 @@
 /* DSAT occlusion volume (thesis eq. 5.13 at voxel centres; Python side and the numpy reference:
- * addon/effects/dsat.py). One invocation per grid point j (u_grid points per axis), at voxel v = u_step * j
+ * addon/effects/dsat/). One invocation per grid point j (u_grid points per axis), at voxel v = u_step * j
  * (the last point per axis may lie beyond the volume by < u_step: its boxes are clamped); work groups of 8^3
  * points. A point whose brick no shaded sample can read from (u_needed: occupancy dilated by one brick) is
  * skipped (at u_step = 1 a whole group at once).

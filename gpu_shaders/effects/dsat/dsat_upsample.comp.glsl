@@ -1,5 +1,5 @@
 /* DSAT coarse occlusion grid -> the gradient texture's w (Python side and the numpy reference:
- * addon/effects/dsat.py, upsample_into_gradient_w / reference_shade). One invocation per grid cell j (corners j and
+ * addon/effects/dsat/, upsample_into_gradient_w / reference_shade). One invocation per grid cell j (corners j and
  * j + 1, clamped to the grid: points every u_step voxels, R16F u_grid_occ): its 8 corner values are fetched once and
  * every voxel v = u_step * j + f (f in [0, u_step)^3, inside the volume) gets their trilinear interpolation at
  * v / u_step, with exact weights f / u_step, rounded to half so the RGBA16F store is exact. A cell none of whose

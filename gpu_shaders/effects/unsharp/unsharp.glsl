@@ -1,5 +1,5 @@
 /* Volumetric unsharp masking (thesis ch. 4; Python side, the numpy reference and the conventions:
- * addon/effects/unsharp.py, docs/unsharp.md). Shade hook unsharp_shade, compiled only into variants with
+ * addon/effects/unsharp/, docs/unsharp.md). Shade hook unsharp_shade, compiled only into variants with
  * USE_UNSHARP; CIELab in the scene's working colour space (the FAB_LAB_* defines of colour.glsl_defines).
  *
  *   UNSHARP_LIGHTEN     eq. 4.4: smoothed signal = L of the Phong colour of the level-k average density
@@ -20,7 +20,7 @@
  */
 #include "lib/cielab.glsl"
 #ifdef UNSHARP_EXACT
-#include "sat.glsl"
+#include "lib/sat.glsl"
 
 /* The exact sliding k^3 box mean at p: box means B(a) of the boxes a .. a+k-1 per axis (clamped to the volume)
  * sit at a + (k-1)/2; trilinear between the 8 around p (clamped to [0, n-1], as hierarchy.sliding_box_mean) */

@@ -1,4 +1,4 @@
-/* VOM pass 1 (thesis 5.2.1; Python side and numpy reference: addon/effects/vom.py, docs/vom.md).
+/* VOM pass 1 (thesis 5.2.1; Python side and numpy reference: addon/effects/vom/, docs/vom.md).
  * Hooks composited (vom_composited) and end (vom_end); compiled only into variants with USE_VOM (DVR only).
  * Besides colour and Depth, the ray march writes out_vom = (eye distance of the first sample where the
  * accumulated opacity reaches min(u_vom_opacity, u_ert), coverage): the Depth pass's units, BACKGROUND_DEPTH and

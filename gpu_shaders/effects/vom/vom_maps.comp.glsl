@@ -1,4 +1,4 @@
-/* VOM maps on the GPU (thesis 5.2.2; the numpy reference: addon/effects/vom.py vom_maps + tables). One
+/* VOM maps on the GPU (thesis 5.2.2; the numpy reference: addon/effects/vom/ vom_maps + tables). One
  * invocation per texel (x, y) of the zero-padded table (W+1) x (H+1): texel (x, y) of layer 1 / 2 holds the
  * quantised depth dq / coverage of pixel (x-1, y-1) (0 on the planes x = 0 and y = 0 and in layer 0); the
  * compute scans along x and y then turn the layers into exclusive SATs. Per pixel: the nearest pass-1 sample over

@@ -1,4 +1,4 @@
-/* VOM screen-space pass (thesis 5.2.3-5.2.4; numpy reference: addon/effects/vom.py apply_numpy).
+/* VOM screen-space pass (thesis 5.2.3-5.2.4; numpy reference: addon/effects/vom/ apply_numpy).
  * One fragment per pixel. u_color: the composited premultiplied RGBA. u_vom: R32UI texture (W+1, H+1, 3),
  * layer 0 zero, layer 1 = exclusive SAT of the 16-bit depth (65535 = nearest, 0 = farthest/background),
  * layer 2 = exclusive SAT of the coverage mask. Every box is 4 texelFetches; boxes are intersected with the
