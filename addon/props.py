@@ -9,16 +9,9 @@ from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProp
 
 from . import tf
 from . import effects as _effects
+from .render.modes import MODE_ITEMS
 
-MODES = [
-    ("DVR", "Direct Volume Rendering", "Shaded compositing with the transfer function"),
-    ("MIP", "MIP", "Maximum intensity projection over the window"),
-    ("MINIP", "MinIP", "Minimum intensity projection over the window"),
-    ("LMIP", "LMIP", "Local MIP: first local maximum above a threshold (Sato 1998)"),
-    ("MIDA", "MIDA", "Maximum intensity difference accumulation; gamma blends DVR-MIDA-MIP"),
-    ("DEMIP", "DeMIP", "Depth-enhanced MIP: brighter where the maximum's material is near"),
-    ("DEMIP_SPHERE", "DeMIP + Colour Sphere", "DeMIP tinted by a front/back colour sphere"),
-]
+MODES = list(MODE_ITEMS)  # the one list of render modes is render/modes.py's
 
 SPHERE_PRESETS = [
     ("RED_BLUE", "Red-Blue", "Front red, back blue"),

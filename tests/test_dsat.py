@@ -173,9 +173,9 @@ def test_coarse_grid_upsampled_into_gradient_w(fab, tmp_out, grid):
     B = R.derived.ESS_BRICK
     vox = np.argwhere(np.repeat(np.repeat(np.repeat(need, B, 0), B, 1), B, 2)[:nz, :ny, :nx])
     assert len(vox) / item.array.size > 0.05
-    gidx, gwt = D._trilinear_corners(vox[:, ::-1] / r, D.grid_dims(item, r))
+    gidx, gwt = D.trilinear_corners(vox[:, ::-1] / r, D.grid_dims(item, r))
     occ_g = D.occlusion(item, plain, r * gidx.reshape(-1, 3), centred=True).reshape(gidx.shape[:2])
-    want = np.sum(gwt * D._half(occ_g), axis=1)
+    want = np.sum(gwt * D.half(occ_g), axis=1)
     got = after[..., 3][tuple(vox.T)]
     err = np.abs(got - want)
     assert want.max() > 0.3 and err.max() < 6e-4, err.max()  # half rounding of values <= 1: 2^-12
@@ -234,7 +234,7 @@ def test_gpu_occlusion_volume_equals_reference_where_read(fab, tmp_out, octants,
     vol = R.desc.quantize_unorm16(item.array, *R.derived.value_range(item)) / 65535.0
     shaded = D.opacity_of(item, R.sampling.trilinear(vol, p)) > plain["min_opacity"]
     assert shaded.sum() > 500
-    idx, _w = D._trilinear_corners(p[shaded], (nx, ny, nz))
+    idx, _w = D.trilinear_corners(p[shaded], (nx, ny, nz))
     b = idx.reshape(-1, 3) // B
     assert need[tuple(b.T)].all()
 

@@ -22,6 +22,20 @@ def bind(fab):
     return D
 
 
+def occlusion_at_voxels(item, plain, v_zyx, S=None, bits=None, centred=False):
+    """occ from the uint32 table the GPU reads (``sat.box_sum3d``): the report's check of the table against the
+    reference's float64 arithmetic (``D.occlusion``)."""
+    bits = D.bits_for(dict(plain, volume=centred)) if bits is None else bits
+    S = D.table(item, bits) if S is None else S
+    s = D.half_size(plain["size"])
+    lo, hi = (D.voxel_boxes if centred else D.boxes)(v_zyx, s, plain.get("octants", True))
+    sums, counts = sat.box_sum3d(S, lo, hi)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        vn = np.where(counts > 0, sums / np.maximum(counts, 1), 0.0) / float((1 << bits) - 1)
+    a = np.where(counts > 0, D.opacity_of(item, vn), 0.0)
+    return np.sqrt(a.mean(axis=-1))
+
+
 # ----------------------------------------------------------------------------------------------- ground truth
 # CT ramp over [-1000, 1500] HU used by the error report (and tests/test_dsat.py): soft tissue transparent,
 # contrast blood translucent, bone opaque.
@@ -151,7 +165,7 @@ def ao_report(item=None, sizes=(5, 10, 20, 40), points=1500, rays=64, seed=0):
             S = D.table(item, bits)
             t_build = time.perf_counter() - t
             t = time.perf_counter()
-            occ = D.occlusion_at_voxels(item, plain, v + 1, S=S, bits=bits)  # corners of the voxel centres
+            occ = occlusion_at_voxels(item, plain, v + 1, S=S, bits=bits)  # corners of the voxel centres
             t_dsat = time.perf_counter() - t
             e = np.abs(occ - gt_mean)
             q = D.quantization(item, plain)

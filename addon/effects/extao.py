@@ -56,7 +56,8 @@ import math
 
 import numpy as np
 
-from . import dsat, sat
+from . import dsat
+from ..lib import sat
 from .common import BoolProperty, EnumProperty, FloatProperty, IntProperty, bpy, section
 from ..render import gpu_util
 
@@ -642,7 +643,7 @@ def reference_grid(item, plain, g_zyx):
         l, m = light_index(item, plain)
         T = reference_transmittance(item, plain, v[:, ::-1].astype(np.float64), l, m)
         F = F * (1.0 - ks * (1.0 - T))
-    return dsat._half(F)
+    return dsat.half(F)
 
 
 def reference_factor(item, plain, p_xyz, settings):
@@ -653,14 +654,14 @@ def reference_factor(item, plain, p_xyz, settings):
     in_w = item.shading and use_gradient_texture(item, settings) and not _dsat_has_w(item)
     if r > 1 and in_w:
         nz, ny, nx = item.array.shape
-        vidx, vw = dsat._trilinear_corners(p_xyz, (nx, ny, nz))
+        vidx, vw = dsat.trilinear_corners(p_xyz, (nx, ny, nz))
         vox, inv = np.unique(vidx.reshape(-1, 3), axis=0, return_inverse=True)
-        gidx, gwt = dsat._trilinear_corners(vox[:, ::-1] / r, dsat.grid_dims(item, r))
+        gidx, gwt = dsat.trilinear_corners(vox[:, ::-1] / r, dsat.grid_dims(item, r))
         flat, ginv = np.unique(gidx.reshape(-1, 3), axis=0, return_inverse=True)
         Fg = reference_grid(item, plain, flat)[ginv.reshape(-1)].reshape(gidx.shape[:2])
-        Fv = dsat._half(np.sum(gwt * Fg, axis=1))
+        Fv = dsat.half(np.sum(gwt * Fg, axis=1))
         return np.sum(vw * Fv[inv.reshape(-1)].reshape(vw.shape), axis=1)
-    idx, w = dsat._trilinear_corners(p_xyz / r, dsat.grid_dims(item, r))
+    idx, w = dsat.trilinear_corners(p_xyz / r, dsat.grid_dims(item, r))
     flat, inv = np.unique(idx.reshape(-1, 3), axis=0, return_inverse=True)
     Fg = reference_grid(item, plain, flat)[inv.reshape(-1)].reshape(w.shape)
     return np.sum(w * Fg, axis=1)

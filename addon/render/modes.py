@@ -46,7 +46,19 @@ import numpy as np
 
 from .desc import BACKGROUND_DEPTH, quantize_unorm16, rays_for, tf_mapping
 
-MODES = ("MIP", "MINIP", "LMIP", "MIDA", "DEMIP", "DEMIP_SPHERE")
+#: The render modes, the one list (id, name, description): the volume settings' Mode items (props.py), ALL_MODES
+#: (an effect that applies in every mode), MODES (those this module implements: every mode but DVR).
+MODE_ITEMS = (
+    ("DVR", "Direct Volume Rendering", "Shaded compositing with the transfer function"),
+    ("MIP", "MIP", "Maximum intensity projection over the window"),
+    ("MINIP", "MinIP", "Minimum intensity projection over the window"),
+    ("LMIP", "LMIP", "Local MIP: first local maximum above a threshold (Sato 1998)"),
+    ("MIDA", "MIDA", "Maximum intensity difference accumulation; gamma blends DVR-MIDA-MIP"),
+    ("DEMIP", "DeMIP", "Depth-enhanced MIP: brighter where the maximum's material is near"),
+    ("DEMIP_SPHERE", "DeMIP + Colour Sphere", "DeMIP tinted by a front/back colour sphere"),
+)
+ALL_MODES = tuple(m for m, _name, _desc in MODE_ITEMS)
+MODES = ALL_MODES[1:]
 
 # Colour-sphere presets: (front, back) in linear RGB.
 SPHERE_PRESETS = {

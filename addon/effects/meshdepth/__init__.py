@@ -5,53 +5,41 @@ depth of that view -- a GPU texture (``texture``) or, for the reference, an arra
 
 interval hook: t1 = min(t1, mesh camera depth * dlen) (t / dlen is the camera depth), every render mode; where no
 mesh is the depth is BACKGROUND_DEPTH and nothing changes.
+
+A single-file room (this module): the part is one interval hook of four GLSL lines, one sampler and one numpy line;
+its picture is tested with the meshes (tests/test_meshes.py, docs/architecture.md "Meshes in the picture").
 """
 from __future__ import annotations
-from ..render.effect import Effect
 
 import numpy as np
 
-NAME = "meshdepth"
-INTERNAL = True  # no Settings / panel: props, snapshot and ui skip it
-DEFINE = "USE_MESH_DEPTH"
-MODES = ("DVR", "MIP", "MINIP", "LMIP", "MIDA", "DEMIP", "DEMIP_SPHERE")
-HOOKS = {"interval": "meshdepth_interval"}
-SAMPLERS = [("FLOAT_2D", "u_mesh_depth")]
-GLSL = """
+from ...render.effect import Effect
+from ...render.modes import ALL_MODES
+
+
+class MeshDepth(Effect):
+    """Internal: rays end at the opaque meshes' depth (render/meshes.py)."""
+    NAME = "meshdepth"
+    INTERNAL = True  # no Settings / panel: props, snapshot and ui skip it
+    DEFINE = "USE_MESH_DEPTH"
+    MODES = ALL_MODES
+    HOOKS = {"interval": "meshdepth_interval"}
+    SAMPLERS = (("FLOAT_2D", "u_mesh_depth"),)
+    GLSL = """
 void meshdepth_interval(FabRay ray, inout float t0, inout float t1)
 {
   t1 = min(t1, texelFetch(u_mesh_depth, ivec2(gl_FragCoord.xy), 0).r * ray.dlen);
 }
 """
 
-
-def defines(plain) -> dict:
-    return {DEFINE: "1"}
-
-
-def bind(shader, item, plain, view):
-    shader.uniform_sampler("u_mesh_depth", plain["texture"])
-
-
-def reference_interval(item, plain, rays, t0, t1):
-    return t0, np.minimum(t1, np.asarray(plain["depth"], np.float64) * rays.dlen)
-
-
-# ----------------------------------------------------------------------------------------- the effect
-class _MeshDepth(Effect):
-    """Internal: rays end at the opaque meshes' depth (render/meshes.py)."""
-    NAME = NAME
-    INTERNAL = INTERNAL
-    DEFINE = DEFINE
-    MODES = MODES
-    HOOKS = HOOKS
-    SAMPLERS = SAMPLERS
-    GLSL = GLSL
-    bind = staticmethod(bind)
-    reference_interval = staticmethod(reference_interval)
-
     def defines(self, plain, settings=None):
-        return defines(plain)
+        return {self.DEFINE: "1"}
+
+    def bind(self, shader, item, plain, view):
+        shader.uniform_sampler("u_mesh_depth", plain["texture"])
+
+    def reference_interval(self, item, plain, rays, t0, t1):
+        return t0, np.minimum(t1, np.asarray(plain["depth"], np.float64) * rays.dlen)
 
 
-EFFECT = _MeshDepth()
+EFFECT = MeshDepth()
