@@ -1,5 +1,5 @@
 """Fabrica core: data model, readers, VDB I/O, render engine, effects. Registered by the package root."""
-from . import caches, colour, compositing, hierarchy, props, region_grow, render  # noqa: F401 (public submodules)
+from . import caches, colour, compositing, props, region_grow, render  # noqa: F401 (public submodules)
 
 
 def registrar(modules):

@@ -1,4 +1,4 @@
-"""Multi-scale hierarchy (addon/hierarchy.py, thesis ch. 4): levels against brute force, exactness at the dtype
+"""Multi-scale hierarchy (addon/effects/unsharp/hierarchy.py, thesis ch. 4): levels against brute force, exactness at the dtype
 limits, the GPU coordinate mapping (checked against a real texture() read), the sliding box mean ground truth."""
 import importlib
 import math
@@ -10,7 +10,7 @@ import bpy
 
 @pytest.fixture(scope="module")
 def H(fab):
-    return importlib.import_module(fab.__name__ + ".addon.hierarchy")
+    return importlib.import_module(fab.__name__ + ".addon.effects.unsharp.hierarchy")
 
 
 def brute_level(a, k):

@@ -261,8 +261,8 @@ def test_level_larger_than_an_axis(fab, tmp_out):
     _ortho_scene(fab, tmp_out, arr, np.eye(4), OPAQUE_WHITE[:1] + [(0.3, (0.9, 0.6, 0.4, 0.0)),
                                                                    (1.0, (0.9, 0.8, 0.7, 1.0))], (0.0, 1000.0))
     item = desc_from_scene(fab).volumes[0]
-    assert fab.addon.hierarchy.level_shape(item.array.shape, 4) == (1, 10, 9)
-    assert fab.addon.hierarchy.level_shape(item.array.shape, 32) == (1, 2, 2)
+    assert fab.addon.effects.unsharp.hierarchy.level_shape(item.array.shape, 4) == (1, 10, 9)
+    assert fab.addon.effects.unsharp.hierarchy.level_shape(item.array.shape, 32) == (1, 2, 2)
     for kl, kd in ((4, 32), (32, 4)):
         desc = with_unsharp(fab, desc_from_scene(fab), lighten_level=kl, darken_level=kd)
         rgba, _ = gpu_frame(fab, desc)
@@ -487,7 +487,7 @@ def test_exact_box_mean_is_close_to_the_levels(fab, tmp_out):
 
 @pytest.mark.parametrize("ks,cap", [((2, 3), None), ((3, 2, 5), None), ((2, 3), 1)])
 def test_levels_built_together_equal_each_alone(fab, ks, cap):
-    """derived.hierarchy_levels builds the missing levels in one pass (slabs of lcm(ks) slices, each quantised
+    """unsharp.hierarchy_levels builds the missing levels in one pass (slabs of lcm(ks) slices, each quantised
     once, on worker threads): bit-equal to each level built alone, partial blocks on every axis; with slabs over
     the size cap it builds them one by one; a level already built is reused, not rebuilt."""
     R = fab.addon.render
@@ -496,40 +496,40 @@ def test_levels_built_together_equal_each_alone(fab, ks, cap):
     item = R.desc.VolumeItem(key=("joint", ks), array=a, index_to_world=np.eye(4), lut=np.zeros((2, 4)),
                              window=(0.0, 1.0))
     R.derived.clear()
-    alone = {k: R.derived.hierarchy_level(item, k).copy() for k in ks}
+    alone = {k: fab.addon.effects.unsharp.hierarchy_level(item, k).copy() for k in ks}
     R.derived.clear()
-    old, old_par = R.derived.LEVEL_SLAB_VOXELS, R.derived.PARALLEL_MIN_VOXELS
+    old, old_par = fab.addon.effects.unsharp.levels.LEVEL_SLAB_VOXELS, R.derived.PARALLEL_MIN_VOXELS
     try:
         if cap is not None:
-            R.derived.LEVEL_SLAB_VOXELS = cap
+            fab.addon.effects.unsharp.levels.LEVEL_SLAB_VOXELS = cap
         R.derived.PARALLEL_MIN_VOXELS = 0  # the slabs on worker threads, as for a large scan
-        got = R.derived.hierarchy_levels(item, ks)
+        got = fab.addon.effects.unsharp.hierarchy_levels(item, ks)
     finally:
-        R.derived.LEVEL_SLAB_VOXELS, R.derived.PARALLEL_MIN_VOXELS = old, old_par
+        fab.addon.effects.unsharp.levels.LEVEL_SLAB_VOXELS, R.derived.PARALLEL_MIN_VOXELS = old, old_par
     assert sorted(got) == sorted(ks) and R.derived.stats["level"] == len(ks)
     for k in ks:
         assert np.array_equal(got[k], alone[k]), k
-    R.derived.hierarchy_levels(item, ks)
+    fab.addon.effects.unsharp.hierarchy_levels(item, ks)
     assert R.derived.stats["level"] == len(ks)
 
 
 @pytest.mark.parametrize("k", [2, 3, 5])
 def test_levels_from_slabs_equal_the_whole_volume_level(fab, k):
-    """derived.hierarchy_level quantises k slices at a time (no unorm16 copy of the volume): bit-equal to the level
+    """unsharp.hierarchy_level quantises k slices at a time (no unorm16 copy of the volume): bit-equal to the level
     of the whole quantised volume, with partial blocks on every axis (shape not a multiple of k), and equal to it
     when the reference's unorm16 copy is already cached."""
     R = fab.addon.render
-    H = fab.addon.hierarchy
+    H = fab.addon.effects.unsharp.hierarchy
     rng = np.random.default_rng(k)
     a = (rng.normal(size=(13, 7, 11)) * 300.0 + 40.0).astype(np.float32)
     a[0, 0, 0], a[-1, -1, -1] = -1000.0, 3000.0
     item = R.desc.VolumeItem(key=("slabs", k), array=a, index_to_world=np.eye(4), lut=np.zeros((2, 4)),
                              window=(0.0, 1.0))
     R.derived.clear()
-    got = R.derived.hierarchy_level(item, k)
+    got = fab.addon.effects.unsharp.hierarchy_level(item, k)
     whole = H.level(R.desc.quantize_unorm16(a, -1000.0, 3000.0), k) / np.float32(65535.0)
     assert got.shape == H.level_shape(a.shape, k) and got.dtype == np.float16
     assert np.array_equal(got, whole.astype(np.float16))
     R.derived.clear()
     R.derived.density_unorm16(item)
-    assert np.array_equal(R.derived.hierarchy_level(item, k), got)
+    assert np.array_equal(fab.addon.effects.unsharp.hierarchy_level(item, k), got)

@@ -33,6 +33,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import harness as H  # noqa: E402  (installs the extension, imports bpy)
+from vom_timing import post_timer  # noqa: E402
 import numpy as np  # noqa: E402
 
 FAB = H.FAB
@@ -519,13 +520,14 @@ def ao_section(ctx):
         truth = T.sphere_ao_truth(vitem, P[:, ::-1], radius, rays=rays, hemisphere=True)
         t_mc = time.perf_counter() - t
         vo.size = (s, s)
-        gpu_ms = ctx.gpu_time() * 1e3
+        with post_timer(FAB) as vom_runs:
+            gpu_ms = ctx.gpu_time() * 1e3
         vrows.append({"size": s, "half_size": s // 2, "radius_vox": radius, "points": len(pix),
                       "mae": float(np.abs(dark - truth).mean()), "max": float(np.abs(dark - truth).max()),
                       "r": _pearson(dark, truth), "mean_dark": float(dark.mean()), "mean_truth": float(truth.mean()),
                       "mae_far": float(np.abs(dark - truth_far).mean()), "r_far": _pearson(dark, truth_far),
                       "numpy_ms": t_np * 1e3, "mc_ms_per_1k": t_mc * 1e3 / len(pix) * 1000, "gpu_ms": gpu_ms,
-                      "overhead": gpu_ms / base2_ms - 1.0, "post_ms": float(V.last_timing.get("total", float("nan"))) * 1e3})
+                      "overhead": gpu_ms / base2_ms - 1.0, "post_ms": (vom_runs[-1]["total"] if vom_runs else float("nan")) * 1e3})
         log(f"VOM {s}px (~{radius:.1f} voxels): MAE {vrows[-1]['mae']:.3f}, r {vrows[-1]['r']:.2f}; frame {gpu_ms:.0f} ms")
     vo.enabled = False
     a_lo, a_hi = T.REPORT_WINDOW

@@ -66,14 +66,14 @@ def shaded_samples(item, view, spv, ert=0.99):
 def level_errors(item, points, ks):
     """Per k: level read (float16 as uploaded, trilinear) - exact sliding box mean, normalised density units; and
     the build times of both (the level; the exact SAT)."""
-    Hh = FAB.addon.hierarchy
+    Hh = FAB.addon.effects.unsharp.hierarchy
     D = FAB.addon.render.derived
     q = D.density_unorm16(item)
     rows = {}
     for k in ks:
         D.forget(("level", item.key, k))
         t0 = time.perf_counter()
-        lv = D.hierarchy_level(item, k)
+        lv = FAB.addon.effects.unsharp.hierarchy_level(item, k)
         t_level = time.perf_counter() - t0
         got = Hh.level_trilinear(lv.astype(np.float64), k, points, q.shape)
         t0 = time.perf_counter()

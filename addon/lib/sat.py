@@ -380,8 +380,9 @@ def read_uint32_texture_gpu(tex, shape_zyx):
     return gpu_util.read_3d(tex, shape_zyx, uint=True)
 
 
-def scan_sat3d_gpu(tex, shape_zyx):
-    """Prefix-sum an R32UI 3D texture of size ``shape_zyx`` (z, y, x) in place along x, y and z (the scans of
-    ``build_sat3d_gpu``): a table whose texels already hold the zero-padded values (pad planes 0) becomes the
-    exclusive SAT. For effects that fill the padded image with a compute pass of their own (extao). GPU context."""
-    _scan_gpu(tex, tuple(int(d) for d in shape_zyx), axes=(0, 1, 2))
+def scan_sat3d_gpu(tex, shape_zyx, axes=(0, 1, 2)):
+    """Prefix-sum an R32UI 3D texture of size ``shape_zyx`` (z, y, x) in place along ``axes`` (0 = x, 1 = y,
+    2 = z; the scans of ``build_sat3d_gpu``): a table whose texels already hold the zero-padded values (pad planes
+    0) becomes the exclusive SAT. For effects that fill the padded image with a compute pass of their own (extao;
+    VOM: a stack of 2D tables, axes x and y). GPU context."""
+    _scan_gpu(tex, tuple(int(d) for d in shape_zyx), axes=tuple(axes))

@@ -4,15 +4,14 @@
                                                          from its texture: render/gpu_raycast.build_gradients)
     brick_minmax(item, B)   -> (min, max) per brick     depends on the voxels only (1-voxel apron)
     occupancy(item, B)      -> uint8 per brick          depends on the voxels, the LUT, window and opacity
-    hierarchy_level(item, k) -> float16 level k          depends on the voxels and k only (unsharp masking)
-    hierarchy_levels(item, ks) -> {k: level}           the same, the missing ones built in one pass
+(effects build theirs through ``cached`` in their rooms: unsharp masking's hierarchy levels in
+effects/unsharp/levels.py, DSAT's table in effects/dsat/build.py)
 
 Every builder is keyed by ``item.key`` plus its own parameters; ``stats`` counts builds so tests can check that
 nothing is rebuilt when only the camera moves.
 """
 from __future__ import annotations
 
-import math
 import time
 from collections import Counter, OrderedDict
 
@@ -62,6 +61,12 @@ def cached(key, build):
     return val
 
 
+def peek(key):
+    """The cached entry of ``key`` or None, without building, counting or touching its age (a builder that can
+    reuse an entry when it exists: the unsharp levels reuse the reference's unorm16 copy)."""
+    return _cache.get(key)
+
+
 def stats_total() -> int:
     return sum(stats.values())
 
@@ -90,58 +95,6 @@ def value_range(item):
 def density_unorm16(item):
     vmin, vmax = value_range(item)
     return cached(("unorm16", item.key), lambda: quantize_unorm16(item.array, vmin, vmax))
-
-
-def hierarchy_level(item, k):
-    """Level k of the multi-scale hierarchy (thesis 4.1.2; addon/hierarchy.py: each voxel the exact mean of its
-    k^3 block of the unorm16 density, partial blocks at the far edges) normalised to [0, 1] and rounded once to
-    float16: the values the R16F level texture holds. Shape ``hierarchy.level_shape(shape, k)``. Keyed by the
-    volume and k only: a TF, window or camera change never rebuilds it."""
-    return cached(("level", item.key, int(k)), lambda: _build_levels(item, [int(k)])[int(k)])
-
-
-def hierarchy_levels(item, ks):
-    """{k: hierarchy_level(item, k)} for several levels; the missing ones are built in one pass over the volume
-    (each slab quantised once for all of them, not once per level)."""
-    ks = sorted({int(k) for k in ks})
-    missing = [k for k in ks if ("level", item.key, k) not in _cache]
-    if len(missing) > 1:
-        built = {}
-
-        def build_all():
-            built.update(_build_levels(item, missing))
-            return built[missing[0]]
-        cached(("level", item.key, missing[0]), build_all)
-        for k in missing[1:]:
-            cached(("level", item.key, k), lambda k=k: built[k])
-    return {k: hierarchy_level(item, k) for k in ks}
-
-
-LEVEL_SLAB_VOXELS = 1 << 25  # at most ~32 M voxels (64 MiB of unorm16) per slab of a joint build
-
-
-def _build_levels(item, ks):
-    from .. import hierarchy
-    nz, ny, nx = item.array.shape
-    L = math.lcm(*ks)
-    if len(ks) > 1 and L * ny * nx > LEVEL_SLAB_VOXELS:  # slabs of lcm(ks) slices would be too large
-        return {k: _build_levels(item, [k])[k] for k in ks}
-    q = _cache.get(("unorm16", item.key))  # the reference's copy, when it exists
-    out = {k: np.empty(hierarchy.level_shape(item.array.shape, k), np.float16) for k in ks}
-    if q is None:
-        vmin, vmax = value_range(item)
-    # one slab of lcm(ks) slices at a time: a level block never straddles two slabs, so the values equal the level
-    # of the whole unorm16 volume, without its copy (256 MiB at 512^3; the renderer quantises on the GPU). Slabs
-    # are independent and write disjoint rows: numpy releases the GIL, so worker threads share them out.
-
-    def one(z):
-        slab = q[z:z + L] if q is not None else quantize_unorm16(item.array[z:z + L], vmin, vmax)
-        for k in ks:
-            lv = hierarchy.level(slab, k)  # float32 in unorm16 units (exact mean, rounded once)
-            np.divide(lv, np.float32(65535.0), out=lv)
-            out[k][z // k:z // k + lv.shape[0]] = lv
-    parallel_map(one, range(0, nz, L), work=item.array.size)
-    return out
 
 
 PARALLEL_MIN_VOXELS = 1 << 22  # below ~4 M voxels threads cost more than they give

@@ -10,6 +10,7 @@ import numpy as np
 
 from . import common as C
 from .common import FAB, H, OUT
+from vom_timing import post_timer
 
 NAME = "ao"
 TARGETS = {
@@ -67,15 +68,10 @@ def run(res, meta, quick):
             raise RuntimeError(f"snapshot effects {fx} for configuration {c}")
         if c.startswith("dsat") and bool(descs[c][0].volumes[0].effects["dsat"].get("volume")) != (c == "dsat"):
             raise RuntimeError(f"DSAT evaluation in the snapshot does not match {c}")
-    vom_mod = FAB.addon.effects.vom
-    vom_t = []
-
-    def after(lb):
-        if lb == "vom":
-            vom_t.append(dict(vom_mod.last_timing))
     labels = C.with_twin(list(CONFIGS), "phong")
     f12, imgs = C.interleaved_f12(labels, apply, R)
-    core = C.interleaved_core(descs, labels, R, what="view", after=after)
+    with post_timer(FAB) as vom_t:  # the VOM post passes of the core runs (only the vom configuration has one)
+        core = C.interleaved_core(descs, labels, R, what="view")
     for c in CONFIGS:
         res[f"ao_{c}_f12_ms"] = C.med_ms(C.pooled(f12, c))
         res[f"ao_{c}_render_view_ms"] = C.med_ms(C.pooled(core, c))

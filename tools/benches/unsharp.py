@@ -183,15 +183,15 @@ def bench_build(res, meta, quick):
         # no density_unorm16 first: the renderer quantises on the GPU, so the levels quantise their own slabs and
         # that time is part of the build
         t0 = time.perf_counter()
-        lv = D.hierarchy_levels(item, ks)  # what the render does (unsharp.bind): one pass for the levels used
+        lv = FAB.addon.effects.unsharp.hierarchy_levels(item, ks)  # what the render does (unsharp.bind): one pass for the levels used
         builds.append(time.perf_counter() - t0)
         for k in ks:  # each level alone as well (its own quantisation of the volume), for the per-level column
             D.clear()
             t1 = time.perf_counter()
-            D.hierarchy_level(item, k)
+            FAB.addon.effects.unsharp.hierarchy_level(item, k)
             per_level.setdefault(k, []).append(time.perf_counter() - t1)
         shape = va.array.shape
-        lv_bytes = {k: int(D.hierarchy_level(item, k).nbytes) for k in (2, 3)}
+        lv_bytes = {k: int(FAB.addon.effects.unsharp.hierarchy_level(item, k).nbytes) for k in (2, 3)}
         os.unlink(FAB.addon.readback.vdb_path(obj.data))
         del va, item, lv
     res[f"hierarchy_build_s_{n}"] = med(builds)

@@ -44,7 +44,7 @@ axis), and the split sits within half a voxel of the sample in every direction.
 
 The room (docs/dsat.md):
     __init__.py   this front door: the settings (PARAMS -> Settings, plain, DEFAULTS), the panel, the effect DSAT
-    table.py      the density table, its bit depth, the boxes, the occlusion grid (step, size, bricks, cache key)
+    build.py      the density table, its bit depth, the boxes, the occlusion grid (step, size, bricks, cache key)
     gpu.py        the variant's resources, the table upload, the occlusion compute pass + upsampling, prepare / bind
     reference.py  the numpy reference of the shade hook (its own float64 table)
     gpu_shaders/effects/dsat/  dsat.glsl (the shade hook), dsat_occ.comp.glsl, dsat_upsample.comp.glsl
@@ -59,7 +59,7 @@ from . import gpu, reference
 from .gpu import (OCC_DEFINE, PUSH, SAMPLERS, fill_occlusion, gradient_w, occlusion_texture,  # noqa: F401
                   stats, table_texture, upsample_into_gradient_w, variant_resources)
 from .reference import half, occlusion, opacity_of, reference_shade, smoothstep, trilinear_corners  # noqa: F401
-from .table import (bits_for, boxes, grid_dims, grid_map, grid_step, half_size, largest_box,  # noqa: F401
+from .build import (bits_for, boxes, grid_dims, grid_map, grid_step, half_size, largest_box,  # noqa: F401
                     needed_bricks, occlusion_key, quantization, quantized, table, voxel_boxes)
 
 NAME = "dsat"

@@ -6,7 +6,7 @@ import numpy as np
 
 from ...lib import sat
 from ...render import gpu_util
-from .table import bits_for, grid_dims, grid_map, grid_step, half_size, needed_bricks, occlusion_key, table
+from .build import bits_for, grid_dims, grid_map, grid_step, half_size, needed_bricks, occlusion_key, table
 
 
 SAMPLERS = [("UINT_3D", "u_dsat")]

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from ...render.desc import use_gradient_texture
-from .table import bits_for, boxes, grid_dims, grid_step, half_size, quantized, voxel_boxes
+from .build import bits_for, boxes, grid_dims, grid_step, half_size, quantized, voxel_boxes
 
 
 def opacity_of(item, vn):

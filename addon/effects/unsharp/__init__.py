@@ -30,87 +30,79 @@ Reference (numpy, ``reference_shade``): its own levels (``hierarchy.level_via_sa
 lookups per block, a different algorithm from the GPU path's ``hierarchy.level``), rounded to float16 as stored,
 read with ``hierarchy.level_trilinear`` (exact weights), the LUT through ``sampling.lut_lookup``, Lab through
 ``colour`` in float64, the sample's lighting from the core (RefSample.light).
+
+The room (docs/unsharp.md):
+    __init__.py   this front door: the settings (PARAMS -> Settings, plain, DEFAULTS), the panel, defines, the
+                  effect Unsharp
+    hierarchy.py  the multi-scale hierarchy (pure numpy: levels, their texel mapping, the exact sliding box mean)
+    levels.py     the levels a setting reads (built in the core's derived-data cache), their textures, bind
+    reference.py  the numpy reference of the shade hook
+    gpu_shaders/effects/unsharp/unsharp.glsl  the shade hook (with lib/cielab.glsl and lib/sat.glsl)
+CIELab (colour.py, lib/cielab.glsl) is shared with the finish and the importer; the SAT library is addon/lib/sat.py.
 """
 from __future__ import annotations
-from ..render.effect import Effect
 
-import numpy as np
-
-from .. import colour, hierarchy
-from .common import BoolProperty, EnumProperty, FloatProperty, bpy, section, toggled
-from ..render import gpu_util
+from ... import colour
+from ...render.effect import Effect
+from ...render.panel import section, toggled
+from ...render.params import Bool, Enum, Float, Params
+from . import hierarchy, levels, reference
+from .levels import (EXACT_BITS, PUSH, hierarchy_level, hierarchy_levels, level_bytes, level_scale,  # noqa: F401
+                     level_texture, levels_used, sat_texture, variant_resources)
+from .reference import L_MIN, factor, reference_box_mean, reference_level, reference_shade, to_rgb  # noqa: F401
 
 NAME = "unsharp"
-SCOPE = "volume"
 DEFINE = "USE_UNSHARP"
-MODES = ("DVR",)
-HOOKS = {"shade": "unsharp_shade"}
-SETTINGS_DEFINES = True  # the CIELab matrices follow settings.working_space
-PUSH = [("VEC4", "u_unsharp_l"), ("VEC4", "u_unsharp_d"), ("VEC4", "u_unsharp_p")]
-L_MIN = 1e-3  # as UNSHARP_L_MIN in the GLSL
-
 LEVELS = hierarchy.LEVELS  # the thesis's set: 2, 3, 4, 5, 6, 8, 16, 32
 _LEVEL_ITEMS = [(str(k), f"Level {k}", f"Mean of {k}x{k}x{k} voxel blocks ({k}x smaller per axis)") for k in LEVELS]
 
-if bpy is not None:
-    class Settings(bpy.types.PropertyGroup):
-        enabled: BoolProperty(name="Unsharp Masking", default=False,
-                              description="Enhance local contrast: lighten salient features and darken shadowed "
-                                          "regions against a coarser level of the volume (thesis ch. 4)")
-        lighten: BoolProperty(name="Lighten", default=True,
-                              description="Lighten samples brighter than the Phong colour of their neighbourhood's "
-                                          "average density (eq. 4.4)")
-        lighten_level: EnumProperty(name="Level", items=_LEVEL_ITEMS, default="3",
-                                    description="Hierarchy level of the neighbourhood: small levels enhance small "
-                                                "details, large ones broad features (thesis: 2 to 5)")
-        lighten_strength: FloatProperty(name="Strength", default=1.0, min=0.0, soft_max=4.0, max=100.0,
-                                        description="Gamma of eq. 4.4: how strongly the luminance difference is added")
-        darken: BoolProperty(name="Darken", default=True,
-                             description="Darken samples whose shaded colour is darker than the unshaded colour of "
-                                         "their neighbourhood's average density (eq. 4.5)")
-        darken_level: EnumProperty(name="Level", items=_LEVEL_ITEMS, default="2",
-                                   description="Hierarchy level for darkening (thesis: 2 or 3; larger levels give "
-                                               "extra, unpleasant shadowed regions)")
-        darken_strength: FloatProperty(name="Strength", default=1.0, min=0.0, soft_max=4.0, max=100.0,
-                                       description="Gamma of eq. 4.5")
-        harmonize: BoolProperty(name="Harmonized Colour", default=False,
-                                description="Where a sample is much denser than its neighbourhood, turn its hue to "
-                                            "the complementary one and emphasise it (thesis 4.2.3; uses the "
-                                            "lightening level and strength)")
-        harmonize_threshold: FloatProperty(name="Threshold", default=0.1, min=0.0, max=1.0, subtype="FACTOR",
-                                           description="Density above the neighbourhood average, as a fraction of "
-                                                       "the TF window, where the hue starts to turn (fully at "
-                                                       "twice this)")
-        evaluation: EnumProperty(
-            name="Neighbourhood", default="LEVEL",
-            items=[("LEVEL", "Hierarchy Level",
-                    "The level-k block means read trilinearly (thesis 4.1.2): 1 texture fetch per level, levels "
-                    "take 1/8 (k = 2) to 1/32768 of the volume's memory"),
-                   ("EXACT", "Exact Box Mean",
-                    "The exact sliding k^3 box mean around every sample from a summed-area table: 64 fetches per "
-                    "level and 4 bytes per voxel (for comparison; docs/unsharp.md)")],
-            description="How the average density of a sample's neighbourhood is computed")
-        air: FloatProperty(name="Empty Neighbourhood", default=0.5, min=0.0, max=1.0, subtype="FACTOR",
-                           description="Where the average density is transparent in the TF, the lightening "
-                                       "compares with this fraction of the sample's luminance (thesis 4.2.1: a "
-                                       "darker colour)")
-
-
-def enabled(settings) -> bool:
-    return bool(settings.enabled) and (bool(settings.lighten) or bool(settings.darken))
+PARAMS = Params(
+    enabled=Bool("Unsharp Masking", False,
+                 description="Enhance local contrast: lighten salient features and darken shadowed "
+                             "regions against a coarser level of the volume (thesis ch. 4)"),
+    lighten=Bool("Lighten", True,
+                 description="Lighten samples brighter than the Phong colour of their neighbourhood's "
+                             "average density (eq. 4.4)"),
+    lighten_level=Enum("Level", "3", items=_LEVEL_ITEMS, plain=("lighten_level", int),
+                       description="Hierarchy level of the neighbourhood: small levels enhance small "
+                                   "details, large ones broad features (thesis: 2 to 5)"),
+    lighten_strength=Float("Strength", 1.0, min=0.0, soft_max=4.0, max=100.0,
+                           description="Gamma of eq. 4.4: how strongly the luminance difference is added"),
+    darken=Bool("Darken", True,
+                description="Darken samples whose shaded colour is darker than the unshaded colour of "
+                            "their neighbourhood's average density (eq. 4.5)"),
+    darken_level=Enum("Level", "2", items=_LEVEL_ITEMS, plain=("darken_level", int),
+                      description="Hierarchy level for darkening (thesis: 2 or 3; larger levels give "
+                                  "extra, unpleasant shadowed regions)"),
+    darken_strength=Float("Strength", 1.0, min=0.0, soft_max=4.0, max=100.0, description="Gamma of eq. 4.5"),
+    harmonize=Bool("Harmonized Colour", False, plain=None,  # in plain only with lighten (below)
+                   description="Where a sample is much denser than its neighbourhood, turn its hue to "
+                               "the complementary one and emphasise it (thesis 4.2.3; uses the "
+                               "lightening level and strength)"),
+    harmonize_threshold=Float("Threshold", 0.1, min=0.0, max=1.0, subtype="FACTOR",
+                              description="Density above the neighbourhood average, as a fraction of "
+                                          "the TF window, where the hue starts to turn (fully at "
+                                          "twice this)"),
+    evaluation=Enum(
+        "Neighbourhood", "LEVEL", plain=("exact", lambda v: v == "EXACT"),
+        items=[("LEVEL", "Hierarchy Level",
+                "The level-k block means read trilinearly (thesis 4.1.2): 1 texture fetch per level, levels "
+                "take 1/8 (k = 2) to 1/32768 of the volume's memory"),
+               ("EXACT", "Exact Box Mean",
+                "The exact sliding k^3 box mean around every sample from a summed-area table: 64 fetches per "
+                "level and 4 bytes per voxel (for comparison; docs/unsharp.md)")],
+        description="How the average density of a sample's neighbourhood is computed"),
+    air=Float("Empty Neighbourhood", 0.5, min=0.0, max=1.0, subtype="FACTOR",
+              description="Where the average density is transparent in the TF, the lightening "
+                          "compares with this fraction of the sample's luminance (thesis 4.2.1: a "
+                          "darker colour)"),
+)
+Settings = PARAMS.property_group("Settings", __name__)  # None outside Blender
+DEFAULTS = PARAMS.defaults(harmonize=False)
 
 
 def plain(settings) -> dict:
-    return {"lighten": bool(settings.lighten), "lighten_level": int(settings.lighten_level),
-            "lighten_strength": float(settings.lighten_strength), "darken": bool(settings.darken),
-            "darken_level": int(settings.darken_level), "darken_strength": float(settings.darken_strength),
-            "harmonize": bool(settings.harmonize) and bool(settings.lighten),
-            "harmonize_threshold": float(settings.harmonize_threshold), "air": float(settings.air),
-            "exact": settings.evaluation == "EXACT"}
-
-
-DEFAULTS = {"lighten": True, "lighten_level": 3, "lighten_strength": 1.0, "darken": True, "darken_level": 2,
-            "darken_strength": 1.0, "harmonize": False, "harmonize_threshold": 0.1, "air": 0.5, "exact": False}
+    return PARAMS.plain(settings, harmonize=bool(settings.harmonize) and bool(settings.lighten))
 
 
 @section
@@ -126,18 +118,6 @@ def draw(box, settings):
     box.prop(settings, "evaluation")
     if settings.lighten and settings.darken and settings.lighten_level != settings.darken_level:
         box.label(text="Two levels: two texture fetches per sample", icon="INFO")
-
-
-# ----------------------------------------------------------------------------------------------- variant
-def levels_used(plain) -> list:
-    """The hierarchy levels a setting reads, in sampler order: [level of lv0 (lightening, else darkening),
-    darkening level when it differs]."""
-    out = []
-    if plain.get("lighten", True):
-        out.append(int(plain["lighten_level"]))
-    if plain.get("darken", True) and int(plain["darken_level"]) not in out:
-        out.append(int(plain["darken_level"]))
-    return out
 
 
 def defines(plain, settings=None) -> dict:
@@ -156,200 +136,25 @@ def defines(plain, settings=None) -> dict:
     return d
 
 
-def variant_resources(attr, defines):
-    """One level sampler, or two when lightening and darkening read different levels (the exact box mean: the
-    summed-area table only)."""
-    if attr == "SAMPLERS":
-        if "UNSHARP_EXACT" in defines:
-            return [("UINT_3D", "u_unsharp_sat")]
-        s = [("FLOAT_3D", "u_unsharp_lv0")]
-        return s + [("FLOAT_3D", "u_unsharp_lv1")] if "UNSHARP_TWO_LEVELS" in defines else s
-    return {"PUSH": PUSH, "OUTPUTS": []}[attr]
-
-
-# ----------------------------------------------------------------------------------------------- GPU
-def level_texture(item, k):
-    """The R16F 3D texture of level k (derived.hierarchy_level), cached by (volume key, k)."""
-    from ..render import derived
-    lv = derived.hierarchy_level(item, k)
-
-    def make():
-        gpu_util.check_texture_size(lv.shape, f"level {k} of the hierarchy")
-        return gpu_util.texture_3d(lv.astype(np.float32), "R16F")
-    return gpu_util.texture(("level", item.key, int(k)), make, depth=lv.shape[0])
-
-
-EXACT_BITS = 16  # the unorm16 density's own resolution: boxes up to 65537 voxels (k <= 40) are exact in uint32
-
-
-def sat_texture(item):
-    """The R32UI summed-area table of the 16-bit density for the exact box means: DSAT's table (the same cache
-    entries, shared when DSAT runs per sample at 16 bits)."""
-    from . import dsat, sat
-    S = dsat.table(item, EXACT_BITS)
-
-    def make():
-        gpu_util.check_texture_size(S.shape, "the summed-area table of the exact box mean (one more voxel per axis)")
-        return sat.upload_uint32_texture_gpu(S)
-    return gpu_util.texture(("dsat", item.key, EXACT_BITS), make, depth=S.shape[0])
-
-
-def level_scale(item, k):
-    """uv scale (x, y, z) of level k: uv = (p + 0.5) * scale (hierarchy.uv_scale)."""
-    scale, _off = hierarchy.uv_scale(k, hierarchy.level_shape(item.array.shape, k))
-    return tuple(float(v) for v in scale)
-
-
-def bind(shader, item, plain, view):
-    ks = levels_used(plain)
-    kd = int(plain["darken_level"]) if plain.get("darken", True) else ks[0]
-    gpu_util.set_uniform(shader, "u_unsharp_l", (*level_scale(item, ks[0]), float(plain["lighten_strength"])))
-    gpu_util.set_uniform(shader, "u_unsharp_d", (*level_scale(item, kd), float(plain["darken_strength"])))
-    gpu_util.set_uniform(shader, "u_unsharp_p", (float(plain["air"]), float(plain["harmonize_threshold"]),
-                                                 float(ks[0]), float(kd)))
-    if plain.get("exact", False):
-        shader.uniform_sampler("u_unsharp_sat", sat_texture(item))
-        return
-    from ..render import derived
-    derived.hierarchy_levels(item, ks)  # both levels in one pass over the volume when neither is built yet
-    shader.uniform_sampler("u_unsharp_lv0", level_texture(item, ks[0]))
-    if len(ks) == 2:
-        shader.uniform_sampler("u_unsharp_lv1", level_texture(item, ks[1]))
-
-
-def level_bytes(item, plain) -> int:
-    """GPU bytes of the levels a setting uses (R16F: 2 per texel)."""
-    return sum(hierarchy.level_bytes(item.array.shape, k, 2) for k in levels_used(plain))
-
-
-# ----------------------------------------------------------------------------------------------- numpy model
-def reference_level(item, k):
-    """The reference's own level k: block sums from the exact uint32 SAT of the unorm16 density (not the GPU
-    path's plane-by-plane sums), normalised in float64 and rounded once to float16 as the R16F texture holds."""
-    from ..render import derived
-
-    def build():
-        from ..render.desc import quantize_unorm16
-        vmin, vmax = float(item.array.min()), float(item.array.max())
-        q = quantize_unorm16(item.array, vmin, vmax)
-        lv = hierarchy.level_via_sat(q, k).astype(np.float64)  # exact means (float32-rounded)
-        return (lv / 65535.0).astype(np.float16)
-    return derived.cached(("level_ref", item.key, int(k)), build)
-
-
-def reference_box_mean(item, k, p):
-    """The exact sliding k^3 box mean (hierarchy.sliding_box_mean) of the 16-bit density the GPU's table holds,
-    normalised, at index-space points p (N, 3)."""
-    from ..render import derived
-    from . import dsat
-    q = dsat.quantized(item, EXACT_BITS)
-    tab = derived.cached(("unsharp_box_ref", item.key, int(k)), lambda: hierarchy.sliding_table(q, k))
-    return hierarchy.sliding_box_mean(q, k, p, table=tab) / 65535.0
-
-
-def _classify(item, v, labels):
-    """TF RGBA of normalised densities v as the ray caster classifies them (+ the label colour mix)."""
-    from ..render import labels as labels_mod
-    from ..render.desc import tf_mapping
-    from ..render.sampling import lut_lookup
-    vmin, vmax = float(item.array.min()), float(item.array.max())
-    tfs, tfo = tf_mapping(vmin, vmax, item.window)
-    c = lut_lookup(np.asarray(item.lut, np.float64), v * tfs + tfo)
-    c[:, 3] = np.clip(c[:, 3] * item.opacity_scale, 0.0, 1.0)
-    if labels_mod.uses_color(item):  # the core rows of the label table are enough for the colour row
-        lc = labels_mod.reference_table_lookup(labels_mod.table(item, []), labels, labels_mod.ROW_COLOR)
-        c[:, :3] = c[:, :3] * (1.0 - lc[:, 3:4]) + lc[:, :3] * lc[:, 3:4]
-    return c, tfs
-
-
-def to_rgb(lab, space):
-    """Lab -> RGB brought into the gamut at constant luminance (towards the grey of the same L in linear RGB)."""
-    rgb = colour.lab_to_rgb(lab, space, clamp=False)
-    m = rgb.min(axis=-1)
-    g = colour.lab_to_rgb(np.stack([lab[:, 0], np.zeros(len(lab)), np.zeros(len(lab))], -1), space, clamp=False)[:, 1]
-    out = rgb.copy()
-    bad = m < 0
-    t = g[bad] / (g[bad] - m[bad])
-    out[bad] = g[bad, None] + t[:, None] * (rgb[bad] - g[bad, None])
-    return np.maximum(out, 0.0)
-
-
-def factor(L, Ls, gamma):
-    """k of eq. 4.3 with the unsharped luminance kept in [0, max(L, 100)]; exactly 1 where L' = L."""
-    Lp = np.clip(L + gamma * (L - Ls), 0.0, np.maximum(L, 100.0))
-    return np.where(Lp == L, 1.0, Lp / L)
-
-
-def reference_shade(item, plain, col, s):
-    """numpy shade hook: col (N, 3) Phong colours at samples s (RefSample, with the sample's lighting)."""
-    col = np.array(col, np.float64, copy=True)
-    if len(col) == 0:
-        return col
-    space = getattr(s.settings, "working_space", None) or colour.DEFAULT_SPACE
-    lab = colour.rgb_to_lab(col, space)
-    L = lab[:, 0]
-    ok = L > L_MIN
-    if not ok.any():
-        return col
-    A, B = s.light if s.light is not None else (np.ones(len(col)), np.zeros(len(col)))
-    idx = np.nonzero(ok)[0]
-    lab, L, p = lab[idx], L[idx], s.p[idx]
-    shape = item.array.shape
-    if plain.get("exact", False):
-        reads = {k: reference_box_mean(item, k, p) for k in levels_used(plain)}
-    else:
-        reads = {k: hierarchy.level_trilinear(reference_level(item, k).astype(np.float64), k, p, shape)
-                 for k in levels_used(plain)}
-    n = len(idx)
-    kl = np.ones(n)
-    kd = np.ones(n)
-    w = np.zeros(n)
-    if plain.get("lighten", True):
-        vk = reads[int(plain["lighten_level"])]
-        c, tfs = _classify(item, vk, s.label[idx])
-        phong = c[:, :3] * A[idx, None] + B[idx, None]
-        Lk = np.where(c[:, 3] > 0, colour.rgb_to_lab(phong, space)[:, 0], plain["air"] * L)
-        kl = factor(L, Lk, plain["lighten_strength"])
-        if plain.get("harmonize", False):
-            thr = max(plain["harmonize_threshold"], 1e-6)
-            x = np.clip(((s.v[idx] - vk) * tfs - thr) / thr, 0.0, 1.0)
-            w = x * x * (3.0 - 2.0 * x)
-    if plain.get("darken", True):
-        vd = reads[int(plain["darken_level"])]
-        c, _ = _classify(item, vd, s.label[idx])
-        Ld = np.where(c[:, 3] > 0, colour.rgb_to_lab(c[:, :3], space)[:, 0], L)
-        kd = factor(L, Ld, plain["darken_strength"])
-    hl = lab.copy()
-    hl[:, 1:] *= (1.0 - 2.0 * w)[:, None]
-    base = col[idx]
-    u = np.where(((kl == 1.0) & (w == 0.0))[:, None], base, to_rgb(kl[:, None] * hl, space))
-    d = np.where(((kd == 1.0) & (w == 0.0))[:, None], base, to_rgb(kd[:, None] * hl, space))
-    if plain.get("lighten", True) and plain.get("darken", True):
-        out = 0.5 * (u + d)
-    elif plain.get("lighten", True):
-        out = u
-    else:
-        out = d
-    col[idx] = out
-    return col
-
-
-# ----------------------------------------------------------------------------------------- the effect
-class _Unsharp(Effect):
+class Unsharp(Effect):
     """Unsharp masking of the shaded colour (thesis ch. 4; docs/unsharp.md)."""
     NAME = NAME
-    SCOPE = SCOPE
+    SCOPE = "volume"
     DEFINE = DEFINE
-    MODES = MODES
-    HOOKS = HOOKS
+    MODES = ("DVR",)
+    HOOKS = {"shade": "unsharp_shade"}
     PUSH = PUSH
     DEFAULTS = DEFAULTS
-    Settings = globals().get("Settings")  # None outside Blender
-    enabled = staticmethod(enabled)
-    plain = staticmethod(plain)
-    draw = staticmethod(draw)
-    bind = staticmethod(bind)
-    reference_shade = staticmethod(reference_shade)
+    Settings = Settings
+
+    def enabled(self, settings):
+        return bool(settings.enabled) and (bool(settings.lighten) or bool(settings.darken))
+
+    def plain(self, settings):
+        return plain(settings)
+
+    def draw(self, layout, settings):
+        draw(layout, settings)
 
     def defines(self, plain, settings=None):
         return defines(plain, settings)
@@ -357,5 +162,11 @@ class _Unsharp(Effect):
     def resources(self, kind, defines):
         return list(variant_resources(kind, defines))
 
+    def bind(self, shader, item, plain, view):
+        levels.bind(shader, item, plain, view)
 
-EFFECT = _Unsharp()
+    def reference_shade(self, item, plain, col, s):
+        return reference.reference_shade(item, plain, col, s)
+
+
+EFFECT = Unsharp()

@@ -44,7 +44,7 @@ volume (the box is clamped to the volume, exactly like the level's partial block
 voxels is centred -- the same lattice as the level's texel centres, so the level is exact at its own texel
 centres. ``sliding_box_mean`` interpolates ``B`` trilinearly on that lattice at arbitrary index-space points
 (points are first clamped to ``[0, n-1]`` per axis, as clamp-to-edge does). Box sums come from an exact integer
-summed-area table (the project's uint32 wrap-around SAT, ``addon/effects/sat.py``, when the box sums fit in 32
+summed-area table (the project's uint32 wrap-around SAT, ``addon/lib/sat.py``, when the box sums fit in 32
 bits; else int64); float input uses a float64 SAT (rounding bounded in docs/numerics.md).
 
 ``level_trilinear(level_array, k, points)``: what the GPU read returns (clamp-to-edge trilinear at
@@ -214,16 +214,16 @@ def levels(array, ks=LEVELS):
 
 # ----------------------------------------------------------------------------------------------- SAT-based build
 def level_from_sat(table, shape, k):
-    """Level k from an exact uint32 wrap-around SAT (``effects.sat.sat3d_uint32`` of the volume): 8 lookups per
+    """Level k from an exact uint32 wrap-around SAT (``lib.sat.sat3d_uint32`` of the volume): 8 lookups per
     level voxel at the block corners. Exact while every block's true sum is < 2^32 (16-bit data: k^3 <= 65537,
-    i.e. k <= 40; checked by the caller through ``effects.sat.max_box_voxels``). Same values as ``level``."""
+    i.e. k <= 40; checked by the caller through ``lib.sat.max_box_voxels``). Same values as ``level``."""
     k = _check_k(k)
     S = np.asarray(table)
     if S.dtype != np.uint32 or S.shape != tuple(int(n) + 1 for n in shape):
         raise ValueError(f"expected a uint32 table of shape {tuple(int(n) + 1 for n in shape)}, got {S.dtype} {S.shape}")
     lo = [np.arange(0, int(n), k, dtype=np.int64) for n in shape]
     hi = [np.minimum(x + k, int(n)) for x, n in zip(lo, shape)]
-    from .effects import sat as _sat  # lazy: keeps this module importable without the effects package
+    from ...lib import sat as _sat  # lazy: the library imports the GPU helpers
     acc = _sat.corner_sum(S, lo, hi, np.zeros(tuple(len(x) for x in lo), np.uint32), lambda ix: np.ix_(*ix))
     return _means(acc, _counts(shape, k))
 
@@ -231,7 +231,7 @@ def level_from_sat(table, shape, k):
 def level_via_sat(array, k):
     """``level`` computed through the project's exact uint32 SAT (for the timing comparison; unsigned integer
     input only). Raises ValueError when a block could overflow 32 bits."""
-    from .effects import sat as _sat  # lazy: keeps this module importable without the effects package
+    from ...lib import sat as _sat  # lazy: the library imports the GPU helpers
 
     a = _as_volume(array)
     if a.dtype.kind != "u" or a.dtype.itemsize > 4:
@@ -327,10 +327,10 @@ def _sat_exact(a, k):
     """A summed-area table in which every k^3 box sum is exact (or, for floats, float64).
 
     Returns ``(S, kind)``; kind 'u32' (wrap-around, exact while box sums < 2^32), 'i64' or 'f64'. Exclusive with
-    a zero pad, ``S[z, y, x] = sum(a[:z, :y, :x])`` (the convention of effects/sat.py)."""
+    a zero pad, ``S[z, y, x] = sum(a[:z, :y, :x])`` (the convention of lib/sat.py)."""
     nvox = min(k ** 3, a.size)
     if a.dtype.kind == "u" and a.dtype.itemsize <= 4:
-        from .effects import sat as _sat
+        from ...lib import sat as _sat
 
         bits = max(1, int(np.iinfo(a.dtype).max).bit_length())
         if nvox <= _sat.max_box_voxels(bits):
@@ -352,7 +352,7 @@ def _sat_exact(a, k):
 
 def _box_sums(S, kind, lo, hi):
     """Sums of half-open boxes lo <= (z, y, x) < hi (already clamped), 8 signed lookups; float64 result."""
-    from .effects import sat as _sat
+    from ...lib import sat as _sat
     acc = _sat.corner_sum(S, lo, hi, np.zeros(lo[0].shape, np.uint32 if kind == "u32" else S.dtype))
     return acc.astype(np.float64)
 
