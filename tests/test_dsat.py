@@ -5,6 +5,7 @@ import bpy
 
 from helpers import (add_camera, add_volume, compare_covered, desc_from_scene, in_gpu_context, render, set_ramp,
                      setup_render)
+from oracles import sat as sat_oracle
 
 # CT-like ramp over [-1000, 1500] HU: soft tissue faint, bone opaque
 RAMP = [(0.0, (0, 0, 0, 0)), (0.44, (0.9, 0.3, 0.25, 0.0)), (0.5, (0.9, 0.35, 0.3, 0.4)),

@@ -1,4 +1,5 @@
-"""Exact uint32 summed-area tables (addon/lib/sat.py, gpu_shaders/lib/sat*.glsl; the oracle tests/oracles/sat.py): bounds, exactness, GPU build."""
+"""Exact uint32 summed-area tables (addon/lib/sat.py, gpu_shaders/lib/sat*.glsl; the oracle tests/oracles/sat.py):
+bounds, exactness, GPU build."""
 import importlib
 import time
 
@@ -6,6 +7,8 @@ import numpy as np
 import pytest
 
 import bpy
+
+from oracles import sat as sat_oracle
 
 
 @pytest.fixture(scope="module")
