@@ -47,7 +47,7 @@ def timed(fn, repeats, setup=None):
 
 # ----------------------------------------------------------------------------------------------- hierarchy
 def bench_hierarchy(rep, quick):
-    H = _load("hierarchy")
+    H = _load("effects.unsharp.hierarchy")
     sat = _load("lib.sat")
     rng = np.random.default_rng(0)
     res = {}

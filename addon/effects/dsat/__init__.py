@@ -57,7 +57,7 @@ from ...render.params import Bool, Color, Enum, Float, Int, Params
 from ...render.panel import section
 from . import gpu, reference
 from .gpu import (OCC_DEFINE, PUSH, SAMPLERS, fill_occlusion, gradient_w, occlusion_texture,  # noqa: F401
-                  stats, table_texture, upsample_into_gradient_w, variant_resources)
+                  table_texture, upsample_into_gradient_w, variant_resources)
 from .reference import half, occlusion, opacity_of, reference_shade, smoothstep, trilinear_corners  # noqa: F401
 from .build import (bits_for, boxes, grid_dims, grid_map, grid_step, half_size, largest_box,  # noqa: F401
                     needed_bricks, occlusion_key, quantization, quantized, table, voxel_boxes)
@@ -129,17 +129,6 @@ def draw(box, settings):
         box.label(text=str(e), icon="ERROR")
 
 
-def defines(plain) -> dict:
-    d = {DEFINE: "1"}
-    if not plain.get("octants", True):
-        d["DSAT_ONE_BOX"] = "1"
-    if plain.get("all_samples", False):
-        d["DSAT_ALL_SAMPLES"] = "1"
-    if plain.get("volume", False):
-        d[OCC_DEFINE] = "1"
-    return d
-
-
 class Dsat(Effect):
     """Volumetric ambient occlusion from a density summed-area table (thesis ch. 5.3; docs/dsat.md)."""
     NAME = NAME
@@ -159,7 +148,14 @@ class Dsat(Effect):
         draw(layout, settings)
 
     def defines(self, plain, settings=None):
-        return defines(plain)
+        d = {DEFINE: "1"}
+        if not plain.get("octants", True):
+            d["DSAT_ONE_BOX"] = "1"
+        if plain.get("all_samples", False):
+            d["DSAT_ALL_SAMPLES"] = "1"
+        if plain.get("volume", False):
+            d[OCC_DEFINE] = "1"
+        return d
 
     def item_defines(self, item, plain):
         """A coarse occlusion grid (step > 1; read from its own texture only without precomputed gradients)."""

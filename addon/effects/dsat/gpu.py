@@ -47,9 +47,6 @@ def table_texture(item, bits):
 OCC_BRICK = 8  # the compute pass's work group: 8^3 points
 
 
-stats = {"occ_passes": 0, "occ_points": 0, "occ_upsamples": 0}
-
-
 _occ_shaders = {}
 
 
@@ -124,8 +121,6 @@ def fill_occlusion(item, plain, target, r=1):
     sh.uniform_float("u_tf", (tfs, tfo, float(item.opacity_scale), float(item.lut.shape[0])))
     g = OCC_BRICK
     gpu.compute.dispatch(sh, -(-mx // g), -(-my // g), -(-mz // g))
-    stats["occ_passes"] += 1
-    stats["occ_points"] += mx * my * mz
 
 
 def gradient_w(item, plain):
@@ -179,7 +174,6 @@ def upsample_into_gradient_w(item, plain, gradient_tex):
     mx, my, mz = grid_dims(item, r)  # one invocation per grid cell
     g = OCC_BRICK
     gpu.compute.dispatch(sh, -(-mx // g), -(-my // g), -(-mz // g))
-    stats["occ_upsamples"] += 1
     del grid
     _drop_grids(item)  # w holds it now: the grid is rebuilt only if the gradient texture itself is
 

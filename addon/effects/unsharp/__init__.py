@@ -120,22 +120,6 @@ def draw(box, settings):
         box.label(text="Two levels: two texture fetches per sample", icon="INFO")
 
 
-def defines(plain, settings=None) -> dict:
-    space = getattr(settings, "working_space", None) or colour.DEFAULT_SPACE
-    d = {DEFINE: "1", **colour.glsl_defines(space)}
-    if plain.get("lighten", True):
-        d["UNSHARP_LIGHTEN"] = "1"
-        if plain.get("harmonize", False):
-            d["UNSHARP_HARMONIZE"] = "1"
-    if plain.get("darken", True):
-        d["UNSHARP_DARKEN"] = "1"
-    if len(levels_used(plain)) == 2:
-        d["UNSHARP_TWO_LEVELS"] = "1"
-    if plain.get("exact", False):
-        d["UNSHARP_EXACT"] = "1"
-    return d
-
-
 class Unsharp(Effect):
     """Unsharp masking of the shaded colour (thesis ch. 4; docs/unsharp.md)."""
     NAME = NAME
@@ -157,7 +141,19 @@ class Unsharp(Effect):
         draw(layout, settings)
 
     def defines(self, plain, settings=None):
-        return defines(plain, settings)
+        space = getattr(settings, "working_space", None) or colour.DEFAULT_SPACE
+        d = {DEFINE: "1", **colour.glsl_defines(space)}
+        if plain.get("lighten", True):
+            d["UNSHARP_LIGHTEN"] = "1"
+            if plain.get("harmonize", False):
+                d["UNSHARP_HARMONIZE"] = "1"
+        if plain.get("darken", True):
+            d["UNSHARP_DARKEN"] = "1"
+        if len(levels_used(plain)) == 2:
+            d["UNSHARP_TWO_LEVELS"] = "1"
+        if plain.get("exact", False):
+            d["UNSHARP_EXACT"] = "1"
+        return d
 
     def resources(self, kind, defines):
         return list(variant_resources(kind, defines))

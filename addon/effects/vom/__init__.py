@@ -122,14 +122,6 @@ def draw(box, settings):
         box.label(text=f"Box of {n} px > {sat.max_box_voxels(DEPTH_BITS)}: too large", icon="ERROR")
 
 
-def defines(plain) -> dict:
-    """Pass-1 variant defines (the ray march only records the VOM depth; the post pass has its own variant)."""
-    d = {DEFINE: "1"}
-    if label_of(plain) > 0:
-        d[LABEL_DEFINE] = "1"
-    return d
-
-
 class Vom(Effect):
     """Vicinity occlusion maps: AO and halos (thesis ch. 5.2; docs/vom.md)."""
     NAME = NAME
@@ -153,7 +145,11 @@ class Vom(Effect):
         draw(layout, settings)
 
     def defines(self, plain, settings=None):
-        return defines(plain)
+        """Pass-1 variant defines (the ray march only records the VOM depth; the post pass has its own variant)."""
+        d = {DEFINE: "1"}
+        if label_of(plain) > 0:
+            d[LABEL_DEFINE] = "1"
+        return d
 
     def resources(self, kind, defines):
         return list(variant_resources(kind, defines))
