@@ -8,8 +8,9 @@ import subprocess
 from pathlib import Path
 
 os.chdir(Path(__file__).resolve().parents[1])
-G = "gpu_shaders/effects/unsharp.glsl"
-P = "addon/effects/unsharp.py"
+G = "gpu_shaders/effects/unsharp/unsharp.glsl"
+P = "addon/effects/unsharp/reference.py"  # the numpy reference
+PL = "addon/effects/unsharp/levels.py"  # the level textures and their uv scale
 MUT = [  # (guard, [(file, text, replacement)], pytest -k of the test that must then fail)
     ("L -> 0: black samples exit early, and k = 1 where L' = L (L = 0 included)",
      [(G, "  if (!(L > UNSHARP_L_MIN)) {\n    return col;\n  }\n", ""), (G, "return Lp == L ? 1.0 : Lp / L;", "return Lp / L;"),
@@ -28,12 +29,12 @@ MUT = [  # (guard, [(file, text, replacement)], pytest -k of the test that must 
       (P, "np.where(c[:, 3] > 0, colour.rgb_to_lab(phong, space)[:, 0], plain[\"air\"] * L)",
        "colour.rgb_to_lab(phong, space)[:, 0]")], "one_voxel_thick"),
     ("level larger than an axis: ceil level shape in the uv scale",
-     [(P, "scale, _off = hierarchy.uv_scale(k, hierarchy.level_shape(item.array.shape, k))",
+     [(PL, "scale, _off = hierarchy.uv_scale(k, hierarchy.level_shape(item.array.shape, k))",
        "scale, _off = hierarchy.uv_scale(k, tuple(max(1, n // k) for n in item.array.shape))")], "larger_than_an_axis"),
-    ("anisotropic spacing: per-axis uv scale", [(P, "    return tuple(float(v) for v in scale)\n",
+    ("anisotropic spacing: per-axis uv scale", [(PL, "    return tuple(float(v) for v in scale)\n",
                                                  "    return tuple(float(scale[0]) for v in scale)\n")], "anisotropic"),
     ("level change between frames: texture keyed by k",
-     [(P, "return gpu_util.texture((\"level\", item.key, int(k)), make", "return gpu_util.texture((\"level\", item.key), make")],
+     [(PL, "return gpu_util.texture((\"level\", item.key, int(k)), make", "return gpu_util.texture((\"level\", item.key), make")],
      "cached_per_volume"),
 ]
 res = []

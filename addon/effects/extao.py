@@ -508,7 +508,7 @@ def _upsample_into_w(item, plain, gradient_tex):
         info.image(0, "RGBA16F", "FLOAT_3D", "occ_img", qualifiers={"READ", "WRITE"})
         info.push_constant("IVEC3", "u_dims")
         info.push_constant("INT", "u_step")
-    sh = _shader("upsample", declare, "effects/dsat_upsample.comp.glsl")
+    sh = _shader("upsample", declare, "effects/dsat/dsat_upsample.comp.glsl")
     nz, ny, nx = item.array.shape
     progress.note("Interpolating the extinction occlusion")
     sh.bind()

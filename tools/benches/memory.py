@@ -69,8 +69,8 @@ def docs(res, meta):
         return []
     L = ["## GPU memory of Fabrica's textures (issue 5)",
          "Every texture Fabrica allocates for the scenes of the modes and AO sections, from the allocation sites "
-         "(`render/gpu_raycast.py` march, `render/frame.py` composite, `effects/dsat.py` occlusion pass and bind, "
-         "`effects/sat.py` upload, `effects/vom.py` maps/table/post pass, `render/modes.py` legend): dims x bytes "
+         "(`render/gpu_raycast.py` march, `render/frame.py` composite, `effects/dsat/` occlusion pass and bind, "
+         "`lib/sat.py` upload, `effects/vom/` maps/table/post pass, `render/modes.py` legend): dims x bytes "
          "per texel (R8 1, R16/R16F 2, R32F/R32UI 4, RG32F/RGBA16F 8, RGBA32F 16). 'cached' textures live in the "
          "texture cache (`gpu_util`, least recently used dropped beyond its byte budget) until the volume, TF or "
          "session changes; 'per frame' ones exist during one frame (the march's targets, the composite pass's "
