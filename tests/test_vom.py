@@ -276,7 +276,6 @@ def test_vom_on_a_synthetic_depth_map_equals_brute_force(fab, cfg):
 def test_box_means_exact_vs_bruteforce(fab, shape):
     """VOM box sums (depth 16 bit, coverage) equal brute force at the image size, clamped borders included."""
     F = fab.addon.effects.vom
-    S_ = fab.addon.lib.sat
     H, W = shape
     rng = np.random.default_rng(1)
     cov = (rng.random(shape) < 0.7).astype(np.uint32)

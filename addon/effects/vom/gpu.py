@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from ...lib import sat
 from ...render import gpu_util
-from .maps import LEVELS, MAX_LABEL, MAX_VOLUMES, active, check_vicinity, depth_range, half_size, label_of, vom_indices
+from .maps import LEVELS, MAX_LABEL, MAX_VOLUMES, depth_range, half_size, label_of, post_runs, vom_indices
 
 PUSH = [("FLOAT", "u_vom_opacity")]
 OUTPUTS = [("VEC2", "out_vom", "RG32F")]  # (eye distance of the VOM sample, coverage)
@@ -121,11 +121,10 @@ def vom_table_gpu(frame, plain):
 
 def post_gpu(frame, plain):
     """The screen-space pass on the GPU: frame.color -> AO / halos."""
-    if not active(plain):
+    if not post_runs(frame, plain):
         return
     from ...render import shaders
     W, H = frame.size
-    check_vicinity(plain, W, H)
     tex = vom_table_gpu(frame, plain)
     frame.extra["vom_table"] = tex
     sh = gpu_util.pass_shader("vom_post", shaders.load_source("effects/vom/vom_post.frag.glsl"),

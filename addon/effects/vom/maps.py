@@ -68,3 +68,11 @@ def depth_range(items, view):
     return near, far
 
 
+def post_runs(frame, plain) -> bool:
+    """Whether the post pass draws anything on this frame (AO or a halo); FabricaError if its vicinity could
+    overflow the frame's tables (both paths check it first)."""
+    if not active(plain):
+        return False
+    W, H = frame.size
+    check_vicinity(plain, W, H)
+    return True

@@ -5,8 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from ...lib import sat
-from .maps import (BACKGROUND_DEPTH, LEVELS, active, check_vicinity, clip_range, half_size, label_of,
-                   vom_indices)
+from .maps import BACKGROUND_DEPTH, LEVELS, clip_range, half_size, label_of, post_runs, vom_indices
 
 
 def reference_depth_range(items, view):
@@ -212,10 +211,8 @@ def reference_end(state, rays, acc, depth):
 
 
 def post_reference(frame, plain):
-    if not active(plain):
+    if not post_runs(frame, plain):
         return
-    W, H = frame.size
-    check_vicinity(plain, W, H)
     m = vom_maps(frame, plain)
     frame.color = apply_numpy(frame.color, m["dq"], m["cov"], plain, dql=m["dql"], covl=m["covl"])
 
