@@ -56,11 +56,11 @@ from ...render.effect import Effect
 from ...render.params import Bool, Color, Enum, Float, Int, Params
 from ...render.panel import section
 from . import gpu, reference
+from .build import (bits_for, boxes, grid_dims, grid_map, grid_step, half_size, largest_box,  # noqa: F401
+                    needed_bricks, occlusion_key, quantization, quantized, table, voxel_boxes)
 from .gpu import (OCC_DEFINE, PUSH, SAMPLERS, fill_occlusion, gradient_w, occlusion_texture,  # noqa: F401
                   table_texture, upsample_into_gradient_w, variant_resources)
 from .reference import half, occlusion, opacity_of, reference_shade, smoothstep, trilinear_corners  # noqa: F401
-from .build import (bits_for, boxes, grid_dims, grid_map, grid_step, half_size, largest_box,  # noqa: F401
-                    needed_bricks, occlusion_key, quantization, quantized, table, voxel_boxes)
 
 NAME = "dsat"
 DEFINE = "USE_DSAT"
