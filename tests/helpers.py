@@ -133,16 +133,17 @@ def render(path_png=None):
     rgba = np.stack([ch("Combined.R"), ch("Combined.G"), ch("Combined.B"), ch("Combined.A")], axis=-1)
     # Blender 5.0's multilayer EXR writer drops custom engines' Depth pass; take the arrays the engine
     # handed to the render result instead (the same buffers Blender shows and the compositor reads).
-    last = fab_engine().last_result
+    last = installed().api.last_render()
     depth = last["Depth"] if last.get("Depth") is not None else None
     if path_png:
         save_png(rgba, path_png)
     return rgba, depth
 
 
-def fab_engine():
+def installed():
+    """The installed extension's package (what the ``fab`` fixture is), for helpers that take no fixture."""
     import importlib
-    return importlib.import_module("bl_ext.user_default.fabrica.addon.render.engine")
+    return importlib.import_module("bl_ext.user_default.fabrica")
 
 
 def srgb(x):
@@ -298,11 +299,11 @@ def two_blobs(n=32):
     return arr.astype(np.float32)
 
 
-def batch_render(blend, out, commands, script):
+def batch_render(blend, out, commands, script, args=()):
     """Render the saved file ``blend`` in a separate headless Blender process (the `blender -b file.blend` path):
     the script ``script`` (a path, written here) enables the installed extension, opens the file, sets the
-    render output path to ``out`` and runs ``commands`` (Python source, ``scene`` bound). Returns the finished
-    process (its output captured as text)."""
+    render output path to ``out`` and runs ``commands`` (Python source, ``scene`` bound; ``args`` follow as
+    sys.argv[3:]). Returns the finished process (its output captured as text)."""
     import subprocess
     import sys
     import textwrap
@@ -314,8 +315,21 @@ def batch_render(blend, out, commands, script):
         scene.render.filepath = sys.argv[2]
     """)
     script.write_text(head + textwrap.dedent(commands))
-    return subprocess.run([sys.executable, str(script), str(blend), str(out)], env=dict(os.environ),
-                          capture_output=True, text=True, timeout=300)
+    return subprocess.run([sys.executable, str(script), str(blend), str(out), *map(str, args)],
+                          env=dict(os.environ), capture_output=True, text=True, timeout=300)
+
+
+# the CT ramp and window of the torso scenes (tests and tools/benches): air clear, skin faint, bone opaque
+CT_RAMP = [(0.0, (0, 0, 0, 0)), (0.44, (0.9, 0.3, 0.25, 0.0)), (0.5, (0.9, 0.35, 0.3, 0.4)),
+           (0.56, (1.0, 0.9, 0.8, 0.7)), (0.7, (1.0, 0.95, 0.85, 1.0)), (1.0, (1, 1, 1, 1.0))]
+CT_WINDOW = (-1000.0, 1500.0)
+# the torso "plate" of the demo, the galleries and the benches (window PLATE_WINDOW): soft tissue clear, kidneys
+# pink, contrast blood red, bone ivory
+PLATE_RAMP = [
+    (0.00, (0.0, 0.0, 0.0, 0.0)), (0.20, (0.6, 0.3, 0.25, 0.0)), (0.235, (0.85, 0.45, 0.40, 0.25)),
+    (0.27, (0.85, 0.45, 0.40, 0.25)), (0.30, (0.80, 0.08, 0.06, 0.7)), (0.40, (0.85, 0.10, 0.08, 0.8)),
+    (0.45, (0.9, 0.8, 0.65, 0.0)), (0.55, (0.95, 0.90, 0.80, 0.8)), (1.00, (1.0, 1.0, 0.95, 1.0))]
+PLATE_WINDOW = (-200.0, 1200.0)
 
 
 GEN_PYTHON = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), ".venv-gen", "bin", "python")

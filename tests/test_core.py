@@ -9,12 +9,8 @@ import numpy as np
 import pytest
 
 import dummy_effects as DE
-from helpers import (add_camera, add_volume, compare_covered, desc_from_scene, gpu_frame, gpu_layer_outputs,
-                     in_gpu_context, set_ramp, setup_render)
-
-CT_RAMP = [(0.0, (0, 0, 0, 0)), (0.44, (0.9, 0.3, 0.25, 0.0)), (0.5, (0.9, 0.35, 0.3, 0.4)),
-           (0.56, (1.0, 0.9, 0.8, 0.7)), (0.7, (1.0, 0.95, 0.85, 1.0)), (1.0, (1, 1, 1, 1.0))]
-CT_WINDOW = (-1000.0, 1500.0)
+from helpers import (CT_RAMP, CT_WINDOW, add_camera, add_volume, compare_covered, desc_from_scene, gpu_frame,
+                     gpu_layer_outputs, in_gpu_context, set_ramp, setup_render)
 
 
 @pytest.fixture
@@ -181,9 +177,9 @@ def test_no_effect_compiles_the_bare_template(fab, tmp_out):
     assert R.gpu_raycast.outputs(d) == []
 
 
-def test_import_graph_has_no_cycles(fab):
-    """Walk every module of the installed package (module-level and function-level relative imports): the graph
-    of Fabrica's own modules is acyclic."""
+def _import_graph(fab):
+    """{module: set of modules} of the installed package's own modules (module-level and function-level relative
+    imports), and {module: its file}."""
     root = os.path.dirname(fab.__file__)
     mods = {}
     for dp, dn, fn in os.walk(root):
@@ -208,22 +204,81 @@ def test_import_graph_has_no_cycles(fab):
                     elif target in mods:
                         edges[m].add(target)
     assert sum(len(e) for e in edges.values()) > 50  # the walk sees the imports
+    return edges, mods
+
+
+def _cycles(edges):
     state, cycles = {}, []
 
     def visit(u, stack):
         state[u] = 1
         stack.append(u)
-        for v in sorted(edges[u]):
+        for v in sorted(edges.get(u, ())):
             if state.get(v) == 1:
                 cycles.append(stack[stack.index(v):] + [v])
             elif v not in state:
                 visit(v, stack)
         stack.pop()
         state[u] = 2
-    for m in sorted(mods):
+    for m in sorted(edges):
         if m not in state:
             visit(m, [])
+    return cycles
+
+
+def _package_graph(fab):
+    """The import graph with every module of a subpackage (addon/render, addon/effects, addon/readers, ...)
+    merged into that package; the add-on's top-level modules (addon/caches.py, ...) stay nodes of their own."""
+    edges, mods = _import_graph(fab)
+
+    def group(m):
+        parts = m.split(".")
+        if len(parts) >= 3 or (len(parts) == 2 and mods[m].endswith("__init__.py")):
+            return ".".join(parts[:2])
+        return m
+    pe = {}
+    for m, es in edges.items():
+        for e in es:
+            a, b = group(m), group(e)
+            if a != b:
+                pe.setdefault(a, set()).add(b)
+                pe.setdefault(b, set())
+    return pe
+
+
+def test_import_graph_has_no_cycles(fab):
+    """Walk every module of the installed package: the graph of Fabrica's own modules is acyclic."""
+    cycles = _cycles(_import_graph(fab)[0])
     assert not cycles, "import cycles: " + "; ".join(" -> ".join(c) for c in cycles)
+
+
+def test_package_graph_finds_a_planted_cycle():
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c", "a"]]
+    assert _cycles({"a": {"b"}, "b": set(), "c": {"a", "b"}}) == []
+
+
+def test_readers_are_a_leaf_package(fab):
+    """The readers (pure Python + numpy, no bpy) import nothing of the add-on but the error class and the volume
+    / VDB plain data: never the renderer, the effects, the importer or the settings."""
+    pe = _package_graph(fab)
+    assert pe["addon.readers"] <= {"addon.errors", "addon.volume", "addon.vdb_io"}, pe["addon.readers"]
+    assert "addon.render" not in pe["addon.vdb_io"] | pe["addon.volume"]
+
+
+def test_render_does_not_import_effects(fab):
+    """The core (render/) knows effects only through its interface (render/effect.py): no module of render/ imports
+    addon/effects/ (effects register themselves)."""
+    assert "addon.effects" not in _package_graph(fab)["addon.render"]
+
+
+@pytest.mark.xfail(strict=True, reason="issue 20: render/ -> caches.py -> render/ (the engine collects the caches, "
+                   "caches.collect drops render's textures) and render/derived -> hierarchy.py -> effects/sat -> "
+                   "render/ (the rooms move hierarchy and sat); strict: remove this marker when it passes")
+def test_package_graph_has_no_cycles(fab):
+    """Subpackages merged (render, effects, readers, operators): no cycle among them and the add-on's top-level
+    modules."""
+    cycles = _cycles(_package_graph(fab))
+    assert not cycles, "package import cycles: " + "; ".join(" -> ".join(c) for c in cycles)
 
 
 # ------------------------------------------------------------------------------------------ opacity per mm

@@ -25,11 +25,7 @@ import numpy as np  # noqa: E402
 FAB = H.FAB
 GALLERY = H.ROOT / "docs" / "gallery"
 
-# torso window -200 .. 1200 HU (tools/demo.py's plate ramp): soft tissue clear, kidneys pink, contrast red, bone
-TORSO_RAMP = [
-    (0.00, (0.0, 0.0, 0.0, 0.0)), (0.20, (0.6, 0.3, 0.25, 0.0)), (0.235, (0.85, 0.45, 0.40, 0.25)),
-    (0.27, (0.85, 0.45, 0.40, 0.25)), (0.30, (0.80, 0.08, 0.06, 0.7)), (0.40, (0.85, 0.10, 0.08, 0.8)),
-    (0.45, (0.9, 0.8, 0.65, 0.0)), (0.55, (0.95, 0.90, 0.80, 0.8)), (1.00, (1.0, 1.0, 0.95, 1.0))]
+TORSO_RAMP = H.helpers.PLATE_RAMP  # the torso plate (tests/helpers.py), window -200 .. 1200 HU
 TORSO_SPHERES = {2: "basic_bright", 3: "basic_bright", 4: "red_wax", 5: "red_wax", 6: "clay_brown"}
 # MNI T1 (0..255; grey matter 132-192, white matter 196-230): background and CSF clear, grey matter a
 # translucent warm shell (alpha 0.15 per mm), white matter opaque ivory from ~205 (inside the white-matter label,
@@ -91,37 +87,16 @@ def swatches(table, size):
 
 
 def strip(paths, out, table, height=384):
-    import OpenImageIO as oiio
-    tiles = []
-    for i, p in enumerate(paths):
-        buf = oiio.ImageBuf(str(p))
-        spec = buf.spec()
-        w = int(round(spec.width * height / spec.height))
-        small = np.asarray(oiio.ImageBufAlgo.resize(buf, roi=oiio.ROI(0, w, 0, height, 0, 1, 0, 3))
-                           .get_pixels(oiio.FLOAT))[..., :3].copy()
+    def inset(i, rgb):
         if i == 1:  # panel b: the spheres used, inset at the bottom (thesis Fig. 7.6b)
             sw, _ = swatches(table, height // 8)
-            small[-sw.shape[0] - 6:-6, 6:6 + sw.shape[1]] = sw
-        tiles.append(small)
-        tiles.append(np.ones((height, 4, 3)))
-    img = np.concatenate(tiles[:-1], axis=1).astype(np.float32)
-    o = oiio.ImageOutput.create(str(out))
-    o.open(str(out), oiio.ImageSpec(img.shape[1], img.shape[0], 3, "uint8"))
-    o.write_image(np.ascontiguousarray(img))
-    o.close()
+            rgb[-sw.shape[0] - 6:-6, 6:6 + sw.shape[1]] = sw
+    H.strip(paths, out, height=height, gap=4, decorate=inset)
     log(f"wrote {out}")
 
 
 def setup(res):
-    bpy.ops.wm.read_homefile(use_empty=True)
-    H.setup_render(res, res, spv=2.0, jitter=False, world=PLAIN_BG)  # jitter noise would feed the Sobel
-    r = bpy.context.scene.render  # no stamps: the PNGs change only with their pixels
-    for attr in dir(r):
-        if attr.startswith("use_stamp"):
-            try:
-                setattr(r, attr, False)
-            except (AttributeError, TypeError):
-                pass
+    H.gallery_scene(res, PLAIN_BG)  # no jitter: its noise would feed the Sobel
 
 
 def torso(res, n, work):

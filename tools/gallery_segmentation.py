@@ -83,15 +83,7 @@ def main(argv=None):
     work = Path(tempfile.mkdtemp(prefix="fabrica-gallery-seg-"))
     t0 = time.perf_counter()
     seg = write_seg(work)
-    bpy.ops.wm.read_homefile(use_empty=True)
-    H.setup_render(a.res, a.res, spv=2.0, jitter=False, world=BG)
-    r = bpy.context.scene.render
-    for attr in dir(r):  # no stamps: the PNGs change only with their pixels
-        if attr.startswith("use_stamp"):
-            try:
-                setattr(r, attr, False)
-            except (AttributeError, TypeError):
-                pass
+    H.gallery_scene(a.res, BG)
     obj, warnings = FAB.addon.importer.import_volume(bpy.context, M.mni_paths()["t1"], labels_path=str(seg),
                                                      modality="MR", directory=str(work), name="MNI T1")
     for w in warnings:
@@ -128,26 +120,9 @@ def main(argv=None):
         paths.append(p)
         log(f"{panel}: {t:.2f} s")
     strip_out = GALLERY / "strip_segmentation_mni.png"
-    _strip(paths, strip_out)
+    H.strip(paths, strip_out, height=384, gap=4)
+    log(f"wrote {strip_out}")
     log(f"done in {time.perf_counter() - t0:.0f} s")
-
-
-def _strip(paths, out, height=384):
-    import OpenImageIO as oiio
-    tiles = []
-    for p in paths:
-        buf = oiio.ImageBuf(str(p))
-        spec = buf.spec()
-        w = int(round(spec.width * height / spec.height))
-        tiles.append(np.asarray(oiio.ImageBufAlgo.resize(buf, roi=oiio.ROI(0, w, 0, height, 0, 1, 0, 3))
-                                .get_pixels(oiio.FLOAT))[..., :3].copy())
-        tiles.append(np.ones((height, 4, 3)))
-    img = np.concatenate(tiles[:-1], axis=1).astype(np.float32)
-    o = oiio.ImageOutput.create(str(out))
-    o.open(str(out), oiio.ImageSpec(img.shape[1], img.shape[0], 3, "uint8"))
-    o.write_image(np.ascontiguousarray(img))
-    o.close()
-    log(f"wrote {out}")
 
 
 if __name__ == "__main__":

@@ -12,8 +12,8 @@ from ..errors import FabricaError
 from . import derived, frame, maps, snapshot
 from .desc import View
 
-last_stats = {}
-viewport_stats = {"updates": 0, "ignored_updates": 0, "frames": 0, "reports": 0}  # tests and the bench read it
+#: The last final render (api.last_render() hands out a copy): its passes as arrays, per view, and its time.
+_last = {}
 
 
 def update_summary(depsgraph):
@@ -44,9 +44,14 @@ def viewport_change_matters(updates) -> bool:
         elif id_type in ("Volume", "Material", "World") or id_type.endswith("NodeTree"):
             return True
     return False
-last_result = {}  # the arrays of the last final render's passes (bottom row first), for scripts and tests
-last_views = {}   # view name -> Combined of the last render, per multiview eye
-last_views_depth = {}
+
+
+def last_render() -> dict:
+    """The last F12 / batch render (docs/scripting.md, ``api.last_render``), a new dict: {} before the first."""
+    out = dict(_last)
+    if "views" in out:
+        out["views"] = {k: dict(v) for k, v in out["views"].items()}
+    return out
 
 
 class FabricaRenderEngine(bpy.types.RenderEngine):
@@ -75,7 +80,7 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
     def render(self, depsgraph):
         from . import progress
         try:
-            with progress.reporting(lambda text: self.update_stats("Fabrica", text)):
+            with progress.reporting(self._status):
                 self._render(depsgraph)
         except FabricaError as e:
             self.report({"ERROR"}, str(e))
@@ -83,16 +88,26 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
             traceback.print_exc()
             self.report({"ERROR"}, f"Fabrica render failed: {e}")
 
+    def _status(self, text):
+        """A progress note on the render's status line; in the background (no status line), on the console."""
+        self.update_stats("Fabrica", text)
+        if bpy.app.background:
+            print(f"Fabrica: {text}", flush=True)
+
     def _render(self, depsgraph):
         scene = depsgraph.scene
         W, H = snapshot.resolution(scene)
         t0 = time.perf_counter()
         multiview = scene.render.use_multiview
         builds_before = derived.stats_total()
+        from . import gpu_util, shaders
+        kinds_before, uploads_before, compiles_before = dict(derived.stats), gpu_util.tex_uploads, shaders.compile_count
         names = [v.name for v in scene.render.views if v.use] if multiview else [""]
         if multiview and scene.render.views_format == "STEREO_3D":
             names = [n for n in ("left", "right") if n in names] or names
         desc = None
+        _last.clear()
+        _last["views"] = {}
         for name in names:
             if name:
                 self.active_view_set(name)
@@ -117,19 +132,20 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
                 if pname in layer.passes:
                     layer.passes[pname].rect.foreach_set(np.ascontiguousarray(arr, dtype=np.float32).ravel())
             for pname, _c, _i, _k in maps.PASSES:
-                last_result.pop(pname, None)
-            last_result.pop("structure_names", None)
-            last_result.update({"Combined": rgba, "Depth": depth if "Depth" in layer.passes else None,
-                                "view": name, **(passes or {})})
-            last_views[name] = rgba
-            last_views_depth[name] = depth
+                _last.pop(pname, None)
+            _last.pop("structure_names", None)
+            _last.update({"Combined": rgba, "Depth": depth if "Depth" in layer.passes else None,
+                          "view": name, **(passes or {})})
+            _last["views"][name] = {"Combined": rgba, "Depth": depth}
             self.end_result(result)
             if passes is not None:  # the structures' names beside the Structure pass (file metadata: the EXR header)
-                last_result["structure_names"] = maps.stamp_structures(self.get_result(), depsgraph)
+                _last["structure_names"] = maps.stamp_structures(self.get_result(), depsgraph)
         if derived.stats_total() != builds_before:  # something was built: hand its temporaries' pages back
             from .. import memory
             memory.trim()
-        last_stats.update(seconds=time.perf_counter() - t0, width=W, height=H, views=len(names))
+        built = {k: n - kinds_before.get(k, 0) for k, n in derived.stats.items() if n != kinds_before.get(k, 0)}
+        _last.update(seconds=time.perf_counter() - t0, width=W, height=H, built=built,
+                     uploads=gpu_util.tex_uploads - uploads_before, compiled=shaders.compile_count - compiles_before)
 
     def _report_warnings(self, desc):
         """Report the effects' warnings (e.g. a lit-sphere file that could not be read: the render fell back)
@@ -148,9 +164,7 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
     def view_update(self, context, depsgraph):
         if getattr(self, "_data_version", None) is None or viewport_change_matters(update_summary(depsgraph)):
             self._data_version = getattr(self, "_data_version", 0) + 1  # data or settings changed: re-render
-            viewport_stats["updates"] += 1
-        else:
-            viewport_stats["ignored_updates"] += 1  # a selection change: the drawn image stays
+        # else a selection change: the drawn image stays
 
     def view_draw(self, context, depsgraph):
         from . import progress
@@ -163,7 +177,6 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
             if msg != getattr(self, "_last_error", None):  # once per distinct problem, not at every redraw
                 traceback.print_exc()
                 self.report({"ERROR"}, msg)
-                viewport_stats["reports"] += 1
             self._last_error = msg
 
     def _refine_later(self):
@@ -195,11 +208,9 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
             self._drawn = fr.color  # stays on the GPU
             self._report_warnings(fr.desc)
             self._drawn_key = key
-            viewport_stats["frames"] += 1
             for msg in last_viewport_problems:  # skipped volumes: once per distinct message
                 if msg not in getattr(self, "_reported_problems", ()):
                     self.report({"WARNING"}, f"Fabrica viewport: {msg}")
-                    viewport_stats["reports"] += 1
             self._reported_problems = set(last_viewport_problems)
         gpu.state.blend_set("ALPHA_PREMULT")
         self.bind_display_space_shader(depsgraph.scene)

@@ -23,7 +23,6 @@ ratio is the median of the per-round ratios and ``<key>_noise`` half their inter
 """
 from __future__ import annotations
 
-import json
 import sys
 import time
 from pathlib import Path
@@ -40,20 +39,11 @@ TARGETS = {
     "grow_1M_voxels_s": ("<=", 0.19, "thesis 7.3: worst case 958K voxels in 0.19 s"),
 }
 FAB = H.FAB
-CT_RAMP = [(0.0, (0, 0, 0, 0)), (0.44, (0.9, 0.3, 0.25, 0.0)), (0.5, (0.9, 0.35, 0.3, 0.4)),
-           (0.56, (1.0, 0.9, 0.8, 0.7)), (0.7, (1.0, 0.95, 0.85, 1.0)), (1.0, (1, 1, 1, 1.0))]
-CT_WINDOW = (-1000.0, 1500.0)
+CT_RAMP, CT_WINDOW = H.helpers.CT_RAMP, H.helpers.CT_WINDOW  # the tests' torso ramp (tests/helpers.py)
 
 
 def log(*a):
     print("[bench xsection]", *a, flush=True)
-
-
-def _fresh():
-    import bpy
-    bpy.ops.wm.read_homefile(use_empty=True)
-    FAB.addon.render.derived.clear()
-    FAB.addon.label_edits.clear()
 
 
 def _plane(name, point, normal):
@@ -83,14 +73,14 @@ def frames(res, meta, quick, directory):
     distances (60, 45, 30 mm); the ratios use the mean over those states. The final state alone is reported too
     (``edit_final_over_clipped_phong``)."""
     import bpy
-    _fresh()
+    H.fresh()
     n, size, rounds = (96, 256, 3) if quick else (256, 512, 7)
     obj, c, hu, lab, aff = _torso(n, directory, size=size)
     st = obj.data.fabrica.clip
     p1 = _plane("Plane 1", tuple(c), (-0.5, -1.0, 0.1))
     p2 = _plane("Plane 2", tuple(c), (0.8, -1.0, 0.0))
     st.plane_1 = p1
-    X = FAB.addon.xsection
+    X = FAB.addon.effects.clip.extrude
     ex = {2: 60.0, 5: 45.0, 4: 30.0}  # ribs, aorta, heart (mm)
     fracs = (0.25, 0.5, 0.75, 1.0)
 
@@ -144,14 +134,14 @@ def frames(res, meta, quick, directory):
 def growth_256(res, meta, quick, directory):
     """Slab-by-slab growth of the aorta on the raw torso, as the tool runs it; then the label texture patch."""
     import bpy
-    _fresh()
+    H.fresh()
     n = 96 if quick else 256
     obj, c, hu, truth, aff = _torso(n, directory, labels=False, size=64)
     # an axial cut (the upper half cut away), the contrast-filled aorta picked on its section (CT ramp: opacity from
     # 100 HU) and grown upwards along it (the arch, the heart and the vessels it meets on the way)
     obj.data.fabrica.clip.plane_1 = _plane("Plane 1", tuple(c - np.array([0, 0, 0.4])), (0.0, 0.0, 1.0))
     bpy.context.view_layer.update()
-    X = FAB.addon.xsection
+    X = FAB.addon.effects.clip.extrude
     it, plain = X.item_and_plain(obj)
     _name, N, C = X.plane_geometry(it, plain, 1)
     a = np.argwhere((truth == 5) & (hu > 150))
@@ -193,12 +183,12 @@ def growth_256(res, meta, quick, directory):
         X.extrude(obj, g.structure, 1, d + slab, seed=tuple(g.seed))
         desc, _view = H.scene_desc()
         item = desc.volumes[0]
-        p0 = FAB.addon.label_edits.stats["patched_voxels"]
+        p0 = FAB.addon.effects.clip.edits.stats["patched_voxels"]
         t0 = time.perf_counter()
         tex = R.labels.labels_texture(item)
         R.gpu_util.read_pixel(R.gpu_util.new_target(1, 1, "R32F"), 0, 0)
         t_patch = time.perf_counter() - t0
-        return t_full, t_patch, FAB.addon.label_edits.stats["patched_voxels"] - p0
+        return t_full, t_patch, FAB.addon.effects.clip.edits.stats["patched_voxels"] - p0
     t_full, t_patch, nv = H.in_gpu_context(gpu)
     res["label_upload_ms_256"] = 1e3 * t_full
     res["label_patch_ms_256"] = 1e3 * t_patch
@@ -208,7 +198,7 @@ def growth_256(res, meta, quick, directory):
 def growth_1m(res, meta, quick, directory):
     """4 slices of 512^2 of one material, grown in one call from the middle of the cut (the thesis's worst case)."""
     import bpy
-    _fresh()
+    H.fresh()
     nx = 256 if quick else 512
     nz = 8
     arr = np.full((nz, nx, nx), 500.0, np.float32)
@@ -224,7 +214,7 @@ def growth_1m(res, meta, quick, directory):
     zw = (np.array(obj.matrix_world) @ np.array([0, 0, kz, 1.0]))[2]
     obj.data.fabrica.clip.plane_1 = _plane("Plane 1", (c[0], c[1], zw), (0, 0, 1.0))
     bpy.context.view_layer.update()
-    X = FAB.addon.xsection
+    X = FAB.addon.effects.clip.extrude
     it, plain = X.item_and_plain(obj)
     seed = (nx / 2, nx / 2, 2.0)
     reps = []
@@ -279,10 +269,4 @@ def docs(res, meta):
 
 
 if __name__ == "__main__":
-    quick = "--quick" in sys.argv
-    res, meta = {}, {"machine": H.machine_info()}
-    run(res, meta, quick)
-    out = H.OUT / ("xsection_quick.json" if quick else "xsection.json")
-    out.write_text(json.dumps({"results": res, "meta": meta}, indent=1, default=str))
-    print("\n".join(docs(res, meta)))
-    print(json.dumps(res, indent=1))
+    H.run_section(NAME, run, docs)

@@ -97,7 +97,7 @@ def fill_occlusion(item, plain, target, r=1):
     gradient texture's w in place when r = 1, or an R16F grid)."""
     import gpu
     from ...render import derived
-    from ...render.desc import tf_mapping
+    from ...render.shared import tf_mapping
     bits = bits_for(dict(plain, volume=True))
     tab = table_texture(item, bits)
     need_tex = _needed_texture(item)

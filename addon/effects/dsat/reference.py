@@ -12,7 +12,7 @@ from .build import bits_for, boxes, grid_dims, grid_step, half_size, quantized, 
 def opacity_of(item, vn):
     """TF opacity (post-classification, as the ray caster) of normalised densities vn in [0, 1]."""
     from ...render import derived
-    from ...render.desc import tf_mapping
+    from ...render.shared import tf_mapping
     vmin, vmax = derived.value_range(item)
     tfs, tfo = tf_mapping(vmin, vmax, item.window)
     lut_a = np.asarray(item.lut, np.float64)[:, 3]

@@ -8,7 +8,7 @@ import math
 import numpy as np
 
 from ...render import derived, gpu_util
-from ...render.desc import quantize_unorm16
+from ...render.shared import quantize_unorm16
 from ..dsat import table as dsat_table
 from ..dsat import table_texture
 from . import hierarchy
