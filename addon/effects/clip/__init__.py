@@ -63,6 +63,7 @@ The room (docs/xsection.md):
 from __future__ import annotations
 
 from ...render.effect import Effect
+from ...render.modes import ALL_MODES
 from ...render.panel import toggled
 from ...render.params import Bool, Collection, Color, Float, Int, Params, Pointer, Str, FloatVector, bpy
 from . import gpu, reference
@@ -183,7 +184,7 @@ class Clip(Effect):
     NAME = NAME
     SCOPE = "volume"
     DEFINE = gpu.DEFINE
-    MODES = ("DVR", "MIP", "MINIP", "LMIP", "MIDA", "DEMIP", "DEMIP_SPHERE")
+    MODES = ALL_MODES
     HOOKS = gpu.HOOKS
     LABEL_ROWS = ("clip",)  # row CLIP: (dist plane A, dist plane B, connectivity bits, 0) per label id
     DEFAULTS = DEFAULTS

@@ -67,6 +67,7 @@ from __future__ import annotations
 
 from ...errors import FabricaError
 from ...render.effect import Effect
+from ...render.modes import ALL_MODES
 from ...render.panel import toggled
 from ...render.params import Bool, Collection, Color, Enum, Float, Int, Params, Pointer, Str
 from . import gpu, images, previews, reference, spheres, ui
@@ -159,7 +160,7 @@ class Finish(Effect):
     """Lit spheres, contours and the canvas (thesis ch. 7.1; docs/finish.md)."""
     NAME = "finish"
     SCOPE = "scene"
-    MODES = ("DVR", "MIP", "MINIP", "LMIP", "MIDA", "DEMIP", "DEMIP_SPHERE")
+    MODES = ALL_MODES
     # no ray-march code of its own (no DEFINE): the maps are core features (needs), the rest is frame-level
     HOOKS = {"background": "fin_canvas"}
     BACKGROUND_GLSL = gpu.CANVAS_GLSL
