@@ -1,4 +1,6 @@
 """DSAT volumetric ambient occlusion (thesis 5.3): GPU vs numpy reference, caching, variants, box sums."""
+import contextlib
+
 import numpy as np
 import pytest
 import bpy
@@ -96,17 +98,28 @@ def test_occlusion_volume_close_to_per_sample(fab, tmp_out):
     render()
     builds, uploads = R.derived.stats["dsat"], R.gpu_util.tex_uploads
     set_ramp(obj, [(p, (c[0], c[1], c[2], min(1.0, c[3] * 1.3))) for p, c in RAMP], WINDOW)
-    render()
-    # a TF edit re-runs the GPU occlusion pass once (the render's status line says so once: its notes are the
-    # last render's); the table is never rebuilt and nothing big is uploaded (the new LUT, the occupancy bricks
-    # and the pass's brick mask: a few KB)
-    assert R.derived.stats["dsat"] == builds and _notes(R, "Computing the ambient occlusion") == 1
+    with _calls(fab.addon.effects.dsat.gpu, "fill_occlusion") as passes:
+        render()
+    # a TF edit re-runs the GPU occlusion pass once; the table is never rebuilt and nothing big is uploaded
+    # (the new LUT, the occupancy bricks and the pass's brick mask: a few KB)
+    assert R.derived.stats["dsat"] == builds and len(passes) == 1
     assert R.gpu_util.tex_uploads - uploads <= 3
 
 
-def _notes(R, start):
-    """How many of the progress notes since they were last cleared (each render clears them) start so."""
-    return sum(1 for t in R.progress.notes if t.startswith(start))
+@contextlib.contextmanager
+def _calls(module, name):
+    """Count the calls of the room's function ``module.name`` (it still runs) while the block runs: a list, one
+    entry per call."""
+    fn, calls = getattr(module, name), []
+
+    def counted(*args, **kw):
+        calls.append(1)
+        return fn(*args, **kw)
+    setattr(module, name, counted)
+    try:
+        yield calls
+    finally:
+        setattr(module, name, fn)
 
 
 def _gpu_occlusion(fab, item, plain, gradients=True):
@@ -166,14 +179,14 @@ def test_coarse_grid_upsampled_into_gradient_w(fab, tmp_out, grid):
     assert "USE_GRADIENT_TEX" in defines and "DSAT_OCC_GRID" in defines
     assert D.variant_resources("SAMPLERS", defines) == []  # no u_dsat_occ: the hook reads s.gw
     nz, ny, nx = item.array.shape
-    R.progress.notes.clear()
 
     def run(dg):
         plain_tex = R.gpu_util.read_3d(R.gpu_raycast.gradient_texture(item), (nz, ny, nx), channels=4)
         tex = R.gpu_raycast.gradient_texture(item, D.gradient_w(item, plain))
         return plain_tex, R.gpu_util.read_3d(tex, (nz, ny, nx), channels=4)
-    before, after = in_gpu_context(run)
-    assert _notes(R, "Interpolating the ambient occlusion") == 1  # the upsampling pass ran once
+    with _calls(D.gpu, "upsample_into_gradient_w") as upsamples:
+        before, after = in_gpu_context(run)
+    assert len(upsamples) == 1  # the upsampling pass ran once
     assert not [k for k in R.gpu_util.cached_keys() if k[:2] == ("dsat_occ", item.key)]  # w holds it: grid dropped
     need = D.needed_bricks(item).astype(bool)
     B = R.derived.ESS_BRICK
