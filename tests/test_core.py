@@ -271,9 +271,6 @@ def test_render_does_not_import_effects(fab):
     assert "addon.effects" not in _package_graph(fab)["addon.render"]
 
 
-@pytest.mark.xfail(strict=True, reason="issue 20: render/ -> caches.py -> render/ (the engine collects the caches, "
-                   "caches.collect drops render's textures) and render/derived -> hierarchy.py -> effects/sat -> "
-                   "render/ (the rooms move hierarchy and sat); strict: remove this marker when it passes")
 def test_package_graph_has_no_cycles(fab):
     """Subpackages merged (render, effects, readers, operators): no cycle among them and the add-on's top-level
     modules."""
