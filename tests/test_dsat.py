@@ -1,10 +1,13 @@
 """DSAT volumetric ambient occlusion (thesis 5.3): GPU vs numpy reference, caching, variants, box sums."""
+import contextlib
+
 import numpy as np
 import pytest
 import bpy
 
 from helpers import (add_camera, add_volume, compare_covered, desc_from_scene, in_gpu_context, render, set_ramp,
                      setup_render)
+from oracles import sat as sat_oracle
 
 # CT-like ramp over [-1000, 1500] HU: soft tissue faint, bone opaque
 RAMP = [(0.0, (0, 0, 0, 0)), (0.44, (0.9, 0.3, 0.25, 0.0)), (0.5, (0.9, 0.35, 0.3, 0.4)),
@@ -92,15 +95,31 @@ def test_occlusion_volume_close_to_per_sample(fab, tmp_out):
     assert d.mean() < 0.5 * effect.mean() and d.mean() < 1 / 255
     assert np.percentile(d, 99) < 12 / 255
     obj.data.fabrica.dsat.enabled = True
-    D = fab.addon.effects.dsat
     render()
-    builds, passes, uploads = R.derived.stats["dsat"], D.stats["occ_passes"], R.gpu_util.tex_uploads
+    builds, uploads = R.derived.stats["dsat"], R.gpu_util.tex_uploads
     set_ramp(obj, [(p, (c[0], c[1], c[2], min(1.0, c[3] * 1.3))) for p, c in RAMP], WINDOW)
-    render()
+    with _calls(fab.addon.effects.dsat.gpu, "fill_occlusion") as passes:
+        render()
     # a TF edit re-runs the GPU occlusion pass once; the table is never rebuilt and nothing big is uploaded
     # (the new LUT, the occupancy bricks and the pass's brick mask: a few KB)
-    assert R.derived.stats["dsat"] == builds and D.stats["occ_passes"] == passes + 1
+    assert R.derived.stats["dsat"] == builds and len(passes) == 1
     assert R.gpu_util.tex_uploads - uploads <= 3
+
+
+@contextlib.contextmanager
+def _calls(module, name):
+    """Count the calls of the room's function ``module.name`` (it still runs) while the block runs: a list, one
+    entry per call."""
+    fn, calls = getattr(module, name), []
+
+    def counted(*args, **kw):
+        calls.append(1)
+        return fn(*args, **kw)
+    setattr(module, name, counted)
+    try:
+        yield calls
+    finally:
+        setattr(module, name, fn)
 
 
 def _gpu_occlusion(fab, item, plain, gradients=True):
@@ -160,22 +179,22 @@ def test_coarse_grid_upsampled_into_gradient_w(fab, tmp_out, grid):
     assert "USE_GRADIENT_TEX" in defines and "DSAT_OCC_GRID" in defines
     assert D.variant_resources("SAMPLERS", defines) == []  # no u_dsat_occ: the hook reads s.gw
     nz, ny, nx = item.array.shape
-    ups = D.stats["occ_upsamples"]
 
     def run(dg):
         plain_tex = R.gpu_util.read_3d(R.gpu_raycast.gradient_texture(item), (nz, ny, nx), channels=4)
         tex = R.gpu_raycast.gradient_texture(item, D.gradient_w(item, plain))
         return plain_tex, R.gpu_util.read_3d(tex, (nz, ny, nx), channels=4)
-    before, after = in_gpu_context(run)
-    assert D.stats["occ_upsamples"] == ups + 1
+    with _calls(D.gpu, "upsample_into_gradient_w") as upsamples:
+        before, after = in_gpu_context(run)
+    assert len(upsamples) == 1  # the upsampling pass ran once
     assert not [k for k in R.gpu_util.cached_keys() if k[:2] == ("dsat_occ", item.key)]  # w holds it: grid dropped
     need = D.needed_bricks(item).astype(bool)
     B = R.derived.ESS_BRICK
     vox = np.argwhere(np.repeat(np.repeat(np.repeat(need, B, 0), B, 1), B, 2)[:nz, :ny, :nx])
     assert len(vox) / item.array.size > 0.05
-    gidx, gwt = D._trilinear_corners(vox[:, ::-1] / r, D.grid_dims(item, r))
+    gidx, gwt = D.trilinear_corners(vox[:, ::-1] / r, D.grid_dims(item, r))
     occ_g = D.occlusion(item, plain, r * gidx.reshape(-1, 3), centred=True).reshape(gidx.shape[:2])
-    want = np.sum(gwt * D._half(occ_g), axis=1)
+    want = np.sum(gwt * D.half(occ_g), axis=1)
     got = after[..., 3][tuple(vox.T)]
     err = np.abs(got - want)
     assert want.max() > 0.3 and err.max() < 6e-4, err.max()  # half rounding of values <= 1: 2^-12
@@ -234,7 +253,7 @@ def test_gpu_occlusion_volume_equals_reference_where_read(fab, tmp_out, octants,
     vol = R.desc.quantize_unorm16(item.array, *R.derived.value_range(item)) / 65535.0
     shaded = D.opacity_of(item, R.sampling.trilinear(vol, p)) > plain["min_opacity"]
     assert shaded.sum() > 500
-    idx, _w = D._trilinear_corners(p[shaded], (nx, ny, nz))
+    idx, _w = D.trilinear_corners(p[shaded], (nx, ny, nz))
     b = idx.reshape(-1, 3) // B
     assert need[tuple(b.T)].all()
 
@@ -319,7 +338,7 @@ def test_disabled_compiles_no_dsat(fab, tmp_out):
 def test_reference_box_sums_equal_bruteforce(fab):
     from samples import phantoms
     D = fab.addon.effects.dsat
-    S_ = fab.addon.effects.sat
+    S_ = fab.addon.lib.sat
     hu, _, aff, _ = phantoms.torso(24)
     arr = hu.astype(np.float32)
     vmin, vmax = float(arr.min()), float(arr.max())
@@ -332,7 +351,7 @@ def test_reference_box_sums_equal_bruteforce(fab):
         v = np.stack([rng.integers(-1, n + 1, 200) for n in arr.shape], axis=-1)  # some outside the volume
         lo, hi = D.boxes(v, D.half_size(size), octants)
         sums, counts = S_.box_sum3d(S, lo, hi, bits=bits)
-        bs, bc = S_.box_sum_bruteforce(q, lo, hi)
+        bs, bc = sat_oracle.box_sum_bruteforce(q, lo, hi)
         assert np.array_equal(sums, bs) and np.array_equal(counts, bc)
         # octants tile the vicinity: each has s^3 voxels when inside
         assert lo.shape[1] == (8 if octants else 1)

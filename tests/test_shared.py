@@ -330,7 +330,7 @@ def test_dsat_bits_for(fab, plain, bits):
 
 def test_sat_quantize_densities_exact(fab, FabricaError):
     """8 bits over 0..255: scale 1, t = x + 0.5 truncated (round half up), clipped to 0..255, NaN -> 0."""
-    sat = fab.addon.effects.sat
+    sat = fab.addon.lib.sat
     x = np.array([0.0, 0.49, 0.5, 1.49, 2.5, 254.6, 300.0, -3.0, np.nan], np.float32)
     q, scale = sat.quantize_densities(x, 0.0, 255.0, 8)
     assert scale == 1.0 and q.dtype == np.uint32 and q.tolist() == [0, 0, 1, 1, 3, 255, 255, 0, 0]

@@ -47,8 +47,8 @@ def timed(fn, repeats, setup=None):
 
 # ----------------------------------------------------------------------------------------------- hierarchy
 def bench_hierarchy(rep, quick):
-    H = _load("hierarchy")
-    sat = _load("effects.sat")
+    H = _load("effects.unsharp.hierarchy")
+    sat = _load("lib.sat")
     rng = np.random.default_rng(0)
     res = {}
     for n in ((128,) if quick else (256, 512)):
