@@ -50,7 +50,8 @@ def test_same_source_same_options_reuses_the_vdb(fab, tmp_path):
     assert np.array_equal(fab.addon.readback.volume_arrays(b)[0], fab.addon.readback.volume_arrays(a)[0])
     sec = b.data["fabrica_import_seconds"]
     assert sec.get("reuse_vdb") is not None and sec["read"] == 0.0 and "write_vdb" not in sec
-    assert "write_vdb" in a.data["fabrica_import_seconds"] and a.data["fabrica_import_seconds"]["read"] > 0
+    # the first import read the scan; its .vdb was written in the background, not during the import
+    assert a.data["fabrica_import_seconds"]["read"] > 0 and "write_vdb" not in a.data["fabrica_import_seconds"]
     ct, _ = I.import_volume(bpy.context, p, directory=str(tmp_path / "c"), modality="CT")
     assert fab.addon.readback.vdb_path(ct.data) != f
     _scan(p, seed=7)  # the source changed (content, time)
