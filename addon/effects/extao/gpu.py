@@ -1,0 +1,289 @@
+"""The GPU side: the variant, the extinction table built on the GPU (extao_sigma.comp.glsl + sat's scans),
+the factor grid (extao_occ.comp.glsl), its place in the gradient texture's w, prepare and bind."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .. import dsat
+from ...lib import sat
+from ...render import gpu_util
+from .shared import _dsat_has_w, _tf_key, H_MAX, MAX_BOXES, NEAR_STEP, TAU_MAX, ao_radii, bits_for, factor, grid_step, half_size, light_index, light_world, near_end, near_samples, voxel_length
+from .consts import DEFINE, PUSH, SAMPLERS
+
+
+_shaders = {}
+
+
+def _in_w(defines):
+    """The variant reads the factor from the gradient texture's w: precomputed gradients, and DSAT's occlusion
+    volume (which rides in w first) is not compiled in."""
+    return "USE_GRADIENT_TEX" in defines and "DSAT_OCC_VOLUME" not in defines
+
+
+def variant_resources(attr, defines):
+    if attr == "SAMPLERS":
+        return [] if _in_w(defines) else SAMPLERS
+    if attr == "PUSH":
+        return PUSH
+    return []
+
+
+def table_key(item, plain):
+    return ("extao_sat", item.key, bits_for(plain)) + _tf_key(item)
+
+
+def volume_key(item, plain):
+    l, m = light_index(item, plain) if plain.get("shadows") else ((0.0, 0.0, 0.0), 0.0)
+    return ("extao_occ", item.key, bits_for(plain), half_size(plain["size"]), bool(plain.get("shadows")),
+            float(plain["softness"]), int(plain["length"]), tuple(np.round(l, 6)), round(m, 9),
+            grid_step(item, plain), float(plain["strength"]),
+            float(plain.get("shadow_strength", 0.7)) if plain.get("shadows") else 0.0) + _tf_key(item)
+
+
+stats = {"sat_builds": 0, "occ_passes": 0, "occ_points": 0, "upsamples": 0, "sigma_bricks": 0}
+
+
+def release():
+    _shaders.clear()
+
+
+def _shader(name, declare, source, defines=None):
+    import gpu
+    from ...render import shaders
+    key = (name, tuple(sorted((defines or {}).items())))
+    sh = _shaders.get(key)
+    if sh is None:
+        info = gpu.types.GPUShaderCreateInfo()
+        info.local_group_size(8, 8, 8)
+        for k, v in (defines or {}).items():
+            info.define(k, v)
+        declare(info)
+        info.compute_source(shaders.load_source(source))
+        sh = _shaders[key] = shaders.compile_pass(info, f"extinction AO pass {name}")
+    return sh
+
+
+def extinction_table(item, plain):
+    """The exclusive uint32 SAT of the quantised extinction (R32UI (nx+1, ny+1, nz+1)), built on the GPU from the
+    density texture, cached by the volume and the TF (a TF edit rebuilds it; nothing but the LUT is uploaded)."""
+    import gpu
+    from ...render import derived, progress
+    from ...render.desc import tf_mapping
+    bits = bits_for(plain)
+    key = table_key(item, plain)
+    nz, ny, nx = item.array.shape
+
+    def make():
+        progress.note("Building the extinction table")
+
+        def declare(info):
+            info.sampler(0, "FLOAT_3D", "u_density")
+            info.sampler(1, "FLOAT_2D", "u_lut")
+            info.sampler(2, "FLOAT_2D", "u_bricks")
+            info.image(0, "R32UI", "UINT_3D", "sat_img", qualifiers={"WRITE"})
+            info.push_constant("IVEC3", "u_size")
+            info.push_constant("IVEC2", "u_list")  # bricks listed, work groups per row of the dispatch
+            info.push_constant("VEC4", "u_tf")  # scale, offset, opacity scale, LUT size
+            info.push_constant("VEC2", "u_q")   # the optical depth cap, levels per unit optical depth
+        sh = _shader("sigma", declare, "effects/extao/extao_sigma.comp.glsl", {"BRICK": str(derived.ESS_BRICK)})
+        gpu_util.check_texture_size((nz + 1, ny + 1, nx + 1), "the extinction table")
+        tex = gpu.types.GPUTexture((nx + 1, ny + 1, nz + 1), format="R32UI")
+        # only the bricks where the TF may see anything are classified (derived.occupancy, conservative: a voxel
+        # with alpha > 0 lies in an occupied brick); the rest of the table is cleared to 0
+        tex.clear(format="UINT", value=(0,))
+        bricks = np.argwhere(derived.occupancy(item, derived.ESS_BRICK) > 0)[:, ::-1].astype(np.float32)  # x, y, z
+        n_b = len(bricks)
+        stats["sigma_bricks"] = n_b
+        vmin, vmax = derived.value_range(item)
+        tfs, tfo = tf_mapping(vmin, vmax, item.window)
+        sh.bind()
+        # the core's density texture, built by the march before gradient_w / prepare run (no import of
+        # gpu_raycast here: it imports the effects)
+        dens = gpu_util.peek(("density", item.key))
+        if dens is None:
+            raise RuntimeError("extao: the volume's density texture is not built yet (gpu_raycast.density_texture)")
+        sh.uniform_sampler("u_density", dens)
+        sh.uniform_sampler("u_lut", gpu_util.lut_texture(item.lut))
+        sh.image("sat_img", tex)
+        sh.uniform_int("u_size", (nx + 1, ny + 1, nz + 1))
+        sh.uniform_float("u_tf", (tfs, tfo, float(item.opacity_scale), float(item.lut.shape[0])))
+        sh.uniform_float("u_q", (TAU_MAX, float((1 << bits) - 1) / TAU_MAX))
+        if n_b:
+            row = min(n_b, 1024)
+            rows = -(-n_b // row)
+            lst = np.zeros((rows * row, 4), np.float32)
+            lst[:n_b, :3] = bricks
+            # kept alive past the dispatch (it may run after Python dropped the texture)
+            sh.uniform_sampler("u_bricks", gpu_util.keep(gpu_util.texture_2d(lst.reshape(rows, row, 4), "RGBA32F")))
+            sh.uniform_int("u_list", (n_b, row))
+            gpu.compute.dispatch(sh, row, rows, 1)
+        sat.scan_sat3d_gpu(tex, (nz + 1, ny + 1, nx + 1))
+        stats["sat_builds"] += 1
+        return tex
+    return gpu_util.texture(key, make, depth=nz + 1,
+                            replaces=lambda k: k[:2] == ("extao_sat", item.key) and k != key)
+
+
+def _needed_texture(item):
+    need = dsat.needed_bricks(item)
+    return gpu_util.texture(("extao_need", item.key, hash(need.tobytes())), lambda: gpu_util.texture_3d(need, "R8"),
+                            depth=need.shape[0], replaces=lambda k: k[:2] == ("extao_need", item.key))
+
+
+def fill_factor(item, plain, target, r):
+    """Run the compute pass: F at every point (step r) of the needed bricks into ``target``: the RGBA16F gradient
+    texture's w in place (r = 1) or an R16F grid."""
+    import gpu
+    from ...render import progress
+    table = extinction_table(item, plain)
+    need = _needed_texture(item)
+    shadows = bool(plain.get("shadows"))
+    fmt = str(target.format)
+
+    def declare(info):
+        info.sampler(0, "UINT_3D", "u_ext")
+        info.sampler(1, "FLOAT_3D", "u_needed")
+        if shadows:
+            info.sampler(2, "FLOAT_3D", "u_density")
+            info.sampler(3, "FLOAT_2D", "u_lut")
+            info.push_constant("VEC4", "u_tf")  # scale, offset, opacity scale, LUT size
+        info.image(0, fmt, "FLOAT_3D", "occ_img", qualifiers={"READ", "WRITE"})
+        info.push_constant("IVEC3", "u_dims")
+        info.push_constant("IVEC3", "u_grid")
+        info.push_constant("INT", "u_step")
+        info.push_constant("FLOAT", "u_inv_levels")  # optical depth per reference length of one level
+        info.push_constant("FLOAT", "u_ao_len")      # reference lengths per voxel
+        info.push_constant("IVEC4", "u_radii")       # the shells' radii, count
+        info.push_constant("VEC2", "u_strength")     # k, ks
+        info.push_constant("VEC4", "u_light_idx")    # xyz unit index direction, w reference lengths per unit
+        info.push_constant("VEC4", "u_cone")         # tan / (1 - tan), length, near samples, near end
+    defs = {"GRADIENT_W" if fmt == "RGBA16F" else "OWN_VOLUME": "1"}
+    if shadows:
+        defs.update(EXTAO_SHADOWS="1", H_MAX=repr(float(H_MAX)), MAX_BOXES=str(MAX_BOXES),
+                    NEAR_STEP=repr(float(NEAR_STEP)), TAU_MAX=repr(float(TAU_MAX)))
+    sh = _shader("occ", declare, "effects/extao/extao_occ.comp.glsl", defs)
+    mx, my, mz = dsat.grid_dims(item, r)
+    progress.note(f"Computing the extinction occlusion ({mx * my * mz / 1e6:.1f} M points)")
+    nz, ny, nx = item.array.shape
+    bits = bits_for(plain)
+    t = math.tan(math.radians(float(plain["softness"])))
+    sh.bind()
+    sh.uniform_sampler("u_ext", table)
+    sh.uniform_sampler("u_needed", need)
+    sh.image("occ_img", target)
+    sh.uniform_int("u_dims", (nx, ny, nz))
+    sh.uniform_int("u_grid", (mx, my, mz))
+    sh.uniform_int("u_step", int(r))
+    sh.uniform_float("u_inv_levels", TAU_MAX / float((1 << bits) - 1))
+    sh.uniform_float("u_ao_len", voxel_length(item))
+    rad = ao_radii(plain)
+    sh.uniform_int("u_radii", (*(rad + [rad[-1]] * (3 - len(rad))), len(rad)))
+    sh.uniform_float("u_strength", factor(plain))
+    if shadows:
+        l, m = light_index(item, plain)
+        sh.uniform_float("u_light_idx", (*map(float, l), float(m)))
+        sh.uniform_float("u_cone", (t / (1.0 - t), float(plain["length"]), float(near_samples(plain)),
+                                    near_end(plain)))
+        dens = gpu_util.peek(("density", item.key))
+        if dens is None:
+            raise RuntimeError("extao: the volume's density texture is not built yet (gpu_raycast.density_texture)")
+        from ...render import derived
+        from ...render.desc import tf_mapping
+        vmin, vmax = derived.value_range(item)
+        tfs, tfo = tf_mapping(vmin, vmax, item.window)
+        sh.uniform_sampler("u_density", dens)
+        sh.uniform_sampler("u_lut", gpu_util.lut_texture(item.lut))
+        sh.uniform_float("u_tf", (tfs, tfo, float(item.opacity_scale), float(item.lut.shape[0])))
+    gpu.compute.dispatch(sh, -(-mx // 8), -(-my // 8), -(-mz // 8))
+    stats["occ_passes"] += 1
+    stats["occ_points"] += mx * my * mz
+
+
+def occlusion_texture(item, plain):
+    """The R16F grid of F at the points of step r (its own texture: a coarse grid, or without the gradient
+    texture's w), filled by the compute pass, cached by volume_key."""
+    key = volume_key(item, plain)
+    r = grid_step(item, plain)
+    mx, my, mz = dsat.grid_dims(item, r)
+
+    def make():
+        tex = gpu_util.texture_3d(np.zeros((mz, my, mx), np.float32), "R16F")
+        fill_factor(item, plain, tex, r)
+        return tex
+    # an older grid of the same kind (with / without shadows) is superseded; the other kind stays (toggling the
+    # shadows does not recompute)
+    return gpu_util.texture(key, make, depth=mz, replaces=lambda k: k[:2] == ("extao_occ", item.key)
+                            and k[4] == key[4] and k != key)
+
+
+def gradient_w(item, plain):
+    """With precomputed gradients F rides in the gradient texture's w (no fetch of its own per shaded sample),
+    unless DSAT's occlusion volume holds w (DSAT comes first in the chain): then its own R16F grid. Step 1: the
+    pass writes w; a coarse grid: the pass fills the R16F grid, which DSAT's upsampling pass
+    (dsat_upsample.comp.glsl) interpolates into w at every needed voxel."""
+    if _dsat_has_w(item):
+        return None
+    r = grid_step(item, plain)
+    key = volume_key(item, plain) + ("w",)
+    if r == 1:
+        return key, lambda tex: fill_factor(item, plain, tex, 1)
+    return key, lambda tex: _upsample_into_w(item, plain, tex)
+
+
+def _upsample_into_w(item, plain, gradient_tex):
+    import gpu
+    from ...render import progress, shaders
+    r = grid_step(item, plain)
+    grid = occlusion_texture(item, plain)
+    need = _needed_texture(item)
+
+    def declare(info):
+        info.sampler(0, "FLOAT_3D", "u_grid_occ")
+        info.sampler(1, "FLOAT_3D", "u_needed")
+        info.image(0, "RGBA16F", "FLOAT_3D", "occ_img", qualifiers={"READ", "WRITE"})
+        info.push_constant("IVEC3", "u_dims")
+        info.push_constant("INT", "u_step")
+    sh = _shader("upsample", declare, "effects/dsat/dsat_upsample.comp.glsl")
+    nz, ny, nx = item.array.shape
+    progress.note("Interpolating the extinction occlusion")
+    sh.bind()
+    sh.uniform_sampler("u_grid_occ", grid)
+    sh.uniform_sampler("u_needed", need)
+    sh.image("occ_img", gradient_tex)
+    sh.uniform_int("u_dims", (nx, ny, nz))
+    sh.uniform_int("u_step", int(r))
+    mx, my, mz = dsat.grid_dims(item, r)
+    gpu.compute.dispatch(sh, -(-mx // 8), -(-my // 8), -(-mz // 8))
+    stats["upsamples"] += 1
+    del grid
+    gpu_util.drop(lambda k: k[:2] == ("extao_occ", item.key))  # w holds it now
+
+
+def prepare(item, plain, view, defines):
+    if not _in_w(defines):
+        occlusion_texture(item, plain)
+
+
+def bind(shader, item, plain, view):
+    if plain.get("shadows"):
+        lw = light_world(item, light_index(item, plain)[0])
+        gpu_util.set_uniform(shader, "u_extao_light", (*map(float, lw), 1.0 if plain.get("head", True) else 0.0))
+    else:
+        gpu_util.set_uniform(shader, "u_extao_light", (0.0, 0.0, 1.0, 1.0))
+    try:
+        shader.uniform_from_name("u_extao")
+    except ValueError:
+        return  # F in the gradient texture's w (filled by the core through gradient_w)
+    scale, offset = dsat.grid_map(item, grid_step(item, plain))
+    gpu_util.set_uniform(shader, "u_extao_scale", (*scale, 0.0))
+    gpu_util.set_uniform(shader, "u_extao_offset", (*offset, 0.0))
+    shader.uniform_sampler("u_extao", occlusion_texture(item, plain))
+
+
+def defines(plain) -> dict:
+    d = {DEFINE: "1"}
+    if plain.get("shadows"):
+        d["EXTAO_SHADOWS"] = "1"
+    return d
