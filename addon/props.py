@@ -168,10 +168,13 @@ class FabricaSceneSettings(bpy.types.PropertyGroup):
     specular: FloatProperty(name="Specular", default=0.25, min=0.0, max=2.0)
     shininess: FloatProperty(name="Shininess", default=32.0, min=1.0, max=512.0)
     gradients: EnumProperty(name="Gradients", default="AUTO", items=[
-        ("AUTO", "Auto", "Precomputed up to 256^3 voxels (128 MiB of RGBA16F), on the fly beyond (as fast there, "
-                         "and no 1 GiB texture to build before the first frame)"),
-        ("PRECOMPUTED", "Precomputed", "An RGBA16F gradient volume: 1 texture fetch per shaded sample"),
-        ("ON_THE_FLY", "On the Fly", "Six density fetches per shaded sample, no extra memory")],
+        ("AUTO", "Auto", "Precomputed up to 256^3 voxels (128 MiB of RGBA16F); larger volumes: after the first frame"),
+        ("PRECOMPUTED", "Precomputed", "An RGBA16F gradient volume (8 bytes per voxel), built before the first frame: "
+                                       "1 texture fetch per shaded sample"),
+        ("ON_THE_FLY", "On the Fly", "Six density fetches per shaded sample, no extra memory"),
+        ("AFTER_FIRST", "After the First Frame", "On the fly in a volume's first frame, so it comes fast; the RGBA16F "
+                                                 "volume is built before the next frame (F12) or the next settled "
+                                                 "viewport frame, where memory allows, and used from then on")],
         description="Where the shading normals come from (the same central differences either way)")
     depth_opacity: FloatProperty(name="Depth Opacity", default=0.5, min=0.01, max=1.0,
                                  description="Accumulated opacity at which the Depth pass records the surface")

@@ -33,24 +33,41 @@ class RenderSettings:
     shininess: float = 32.0
     depth_opacity: float = 0.5
     seed: int = 0
-    gradients: str = "AUTO"  # 'AUTO' | 'PRECOMPUTED' | 'ON_THE_FLY'
+    gradients: str = "AUTO"  # GRADIENT_MODES: 'AUTO' | 'PRECOMPUTED' | 'ON_THE_FLY' | 'AFTER_FIRST'
     selection: bool = False  # write the selection buffer (first visible sample's position and label per pixel)
     normals: bool = False  # write the normal map (+ selection buffer) for the Normal / Structure passes (render/maps.py)
     working_space: str = "Linear Rec.709"  # the scene's working colour space (bpy.data.colorspace.working_space)
 
 
-GRADIENT_TEX_MAX_VOXELS = 2 ** 24  # Auto: precomputed up to 256^3 (an RGBA16F volume of 128 MiB), on the fly above
+GRADIENT_TEX_MAX_VOXELS = 2 ** 24  # Auto: precomputed from the first frame up to 256^3 (128 MiB of RGBA16F)
+GRADIENT_MODES = ("AUTO", "PRECOMPUTED", "ON_THE_FLY", "AFTER_FIRST")
+
+
+def gradient_policy(item, settings) -> str:
+    """Where a volume's shading gradients come from: 'TEXTURE' (the RGBA16F texture, built before the first frame),
+    'ON_THE_FLY' (6 density fetches per shaded sample) or 'DEFERRED' (on the fly in the volume's first frame; the
+    texture is built before a later one and used from then on: render/gpu_raycast.build_deferred_gradients).
+    Auto: TEXTURE up to GRADIENT_TEX_MAX_VOXELS, DEFERRED above (docs/performance.md has the measurements)."""
+    mode = settings.gradients
+    if mode == "ON_THE_FLY":
+        return "ON_THE_FLY"
+    if mode == "PRECOMPUTED":
+        return "TEXTURE"
+    if mode == "AUTO" and item.array.size <= GRADIENT_TEX_MAX_VOXELS:
+        return "TEXTURE"
+    return "DEFERRED"
 
 
 def use_gradient_texture(item, settings) -> bool:
-    """Precomputed gradients (1 RGBA16F fetch per shaded sample) unless asked otherwise or too large. Auto stops
-    at 256^3: measured on this machine, a 256^3 torso frame is 1.5x faster with the texture (built in ~0.4 s), a
-    512^3 CT frame is as fast without it, while the texture would cost 1 GiB and ~3 s before the first frame."""
-    if settings.gradients == "ON_THE_FLY":
-        return False
-    if settings.gradients == "PRECOMPUTED":
-        return True
-    return item.array.size <= GRADIENT_TEX_MAX_VOXELS
+    """Whether this frame's shaded samples read the precomputed gradient texture (1 RGBA16F fetch, w free for an
+    effect's scalar) instead of computing the same central differences from 6 density fetches. A deferred volume
+    reads it once it exists: the GPU texture cache holds it (built between frames, never inside one, so the core,
+    the effects and the numpy reference of a frame all see the same answer)."""
+    policy = gradient_policy(item, settings)
+    if policy != "DEFERRED":
+        return policy == "TEXTURE"
+    from . import gpu_util  # (no bpy: the cache's keys are plain tuples)
+    return gpu_util.peek(("gradient", item.key)) is not None
 
 
 @dataclass

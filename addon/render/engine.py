@@ -9,7 +9,7 @@ import numpy as np
 
 from .. import caches
 from ..errors import FabricaError
-from . import derived, frame, maps, snapshot
+from . import derived, frame, gpu_raycast, maps, snapshot
 from .desc import View
 
 last_stats = {}
@@ -104,6 +104,9 @@ class FabricaRenderEngine(bpy.types.RenderEngine):
                     self.report({"WARNING"}, f"Fabrica: {msg}")
                 desc.settings.normals = maps.requested(scene, depsgraph.view_layer)  # the map passes (issue 11)
                 self._report_warnings(desc)
+                # a volume's first frame shades on the fly (fast); from its second frame on (every frame of a
+                # farm's animation but one) it reads the gradient texture, built here (docs/performance.md)
+                gpu_raycast.build_deferred_gradients(desc.volumes, desc.settings)
             passes = {} if desc.settings.normals else None
             rgba, depth = frame.render_view(desc, view, passes=passes)
             result = self.begin_result(0, 0, W, H, view=name) if name else self.begin_result(0, 0, W, H)
@@ -225,6 +228,8 @@ def viewport_frame(depsgraph, view_matrix, window_matrix, width, height, coarse=
     desc = snapshot.snapshot(None, depsgraph, views=[view])
     last_viewport_problems[:] = getattr(desc, "problems", ())  # view_draw reports them
     desc.settings = snapshot.render_settings(scene, viewport=True)
+    if not coarse:  # a deferred gradient texture is built before a settled frame, never while navigating
+        gpu_raycast.build_deferred_gradients(desc.volumes, desc.settings)
     spv = desc.settings.samples_per_voxel * (0.5 if coarse else 1.0)
     return frame.render_frame(desc, view, spv=spv)
 

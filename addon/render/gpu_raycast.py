@@ -86,6 +86,8 @@ _compute = {}
 def _forget_w():
     _gradient_w.clear()
     _compute.clear()
+    marched.clear()
+    deferred_skipped.clear()
 
 
 def _compute_shader(name, source, declare):
@@ -101,23 +103,103 @@ def _compute_shader(name, source, declare):
     return sh
 
 
+GRADIENT_RUN = 4  # voxels along x per invocation of the gradient build (docs/performance.md)
+
+
 def build_gradients(density_tex, shape_zyx):
     """The RGBA16F gradient texture computed on the GPU from the density texture (gradient_build.comp.glsl): no
     numpy copy (8 bytes per voxel) and no upload."""
     import gpu
     sh = _compute_shader("gradient", "gradient_build.comp.glsl", lambda info: (
-        info.sampler(0, "FLOAT_3D", "u_density"),
+        info.define("GRADIENT_RUN", str(GRADIENT_RUN)),
         info.image(0, "RGBA16F", "FLOAT_3D", "grad_img", qualifiers={"WRITE"}),
-        info.push_constant("IVEC3", "u_dims")))
+        info.image(1, "R16", "FLOAT_3D", "dens_img", qualifiers={"READ"}),
+        info.push_constant("IVEC3", "u_dims"), info.push_constant("INT", "u_z0"), info.push_constant("INT", "u_z1")))
     nz, ny, nx = shape_zyx
-    progress.note("Computing the gradients")
+    progress.note(f"Computing the gradients ({nx * ny * nz * 8 / 2 ** 20:.0f} MiB)")
     tex = gpu.types.GPUTexture((nx, ny, nz), format="RGBA16F")
     sh.bind()
-    sh.uniform_sampler("u_density", density_tex)
+    sh.image("dens_img", density_tex)
     sh.image("grad_img", tex)
     sh.uniform_int("u_dims", (nx, ny, nz))
-    gpu.compute.dispatch(sh, -(-nx // 8), -(-ny // 8), -(-nz // 8))
+    sh.uniform_int("u_z0", 0)
+    sh.uniform_int("u_z1", nz)
+    gpu.compute.dispatch(sh, -(-nx // (8 * GRADIENT_RUN)), -(-ny // 8), -(-nz // 8))
     return tex
+
+
+# ----------------------------------------------------------------------------------------------- deferred gradients
+# A volume whose gradient policy is DEFERRED (desc.gradient_policy: Auto above 256^3, or "After the First Frame")
+# renders its first frame with on-the-fly gradients; the engine calls build_deferred_gradients before a later frame
+# (F12: the next one; the viewport: the next settled one), which builds the texture if memory allows, and every
+# frame from then on reads it (desc.use_gradient_texture asks the texture cache).
+marched = {}  # volume key -> frames marched with shading in DVR (this session); a deferred build waits for one
+MARCHED_KEEP = 256
+GRADIENT_RAM_HEADROOM = 2.0  # software GPU (llvmpipe: textures in system RAM): build when MemAvailable >= 2 x it
+
+
+def gradient_bytes(item) -> int:
+    return int(item.array.size) * 8  # RGBA16F
+
+
+def _available_ram():
+    """Bytes the system can still hand out (Linux MemAvailable), or None where unknown."""
+    try:
+        with open("/proc/meminfo") as f:
+            for ln in f:
+                if ln.startswith("MemAvailable:"):
+                    return int(ln.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def deferred_gradients_fit(item, software=None) -> tuple:
+    """(fits, reason): whether a deferred gradient texture may be built now. Blender tells an add-on nothing about
+    GPU memory, so the rule is Fabrica's own: the texture must fit the texture cache's budget beside what is cached
+    (gpu_util.TEX_BUDGET: it would otherwise push out other textures, maybe the density it is built from), and on a
+    software device (llvmpipe: GPU memory is system RAM) the system must have GRADIENT_RAM_HEADROOM times it
+    available. ``software``: the device type (None: ask the gpu module)."""
+    need = gradient_bytes(item)
+    held = gpu_util.cached_texture_bytes()
+    if held + need > gpu_util.TEX_BUDGET:
+        return False, (f"the gradient texture ({need / 2 ** 30:.2f} GiB) beside the cached textures "
+                       f"({held / 2 ** 30:.2f} GiB) would exceed the texture budget ({gpu_util.TEX_BUDGET / 2 ** 30:.0f} GiB)")
+    if software is None:
+        import gpu
+        software = gpu.platform.device_type_get() == "SOFTWARE"
+    if software:
+        avail = _available_ram()
+        if avail is not None and avail < GRADIENT_RAM_HEADROOM * need:
+            return False, (f"a software GPU keeps textures in system memory: {avail / 2 ** 30:.2f} GiB available, "
+                           f"the gradient texture needs {need / 2 ** 30:.2f} GiB (x{GRADIENT_RAM_HEADROOM:g})")
+    return True, ""
+
+
+deferred_skipped = {}  # volume key -> why its deferred texture was not built (tests, the bench; the status line)
+
+
+def build_deferred_gradients(items, settings):
+    """Before a frame: build the gradient texture of every shaded DVR volume whose policy is DEFERRED, that had a
+    frame before (its first frame stays on the fly: fast) and whose texture fits (deferred_gradients_fit). Returns
+    the keys built. Must run in the GPU context, outside any draw."""
+    from .desc import gradient_policy
+    built = []
+    for item in items:
+        if not (item.shading and item.mode == "DVR") or gradient_policy(item, settings) != "DEFERRED":
+            continue
+        if marched.get(item.key, 0) < 1 or gpu_util.peek(("gradient", item.key)) is not None:
+            continue
+        ok, why = deferred_gradients_fit(item)
+        if not ok:
+            if deferred_skipped.get(item.key) != why:
+                progress.note(f"Gradients of {item.name or 'the volume'} stay on the fly: {why}")
+            deferred_skipped[item.key] = why
+            continue
+        deferred_skipped.pop(item.key, None)
+        gradient_texture(item)
+        built.append(item.key)
+    return built
 
 
 def occupancy_texture(item):
@@ -380,6 +462,10 @@ def march(item, view, settings, spv=None):
         if hasattr(eff, "prepare"):  # its shader: a compute pass in between would rebind texture units
             eff.prepare(item, st, view, defines)
     vals = core_uniforms(item, view, settings, spv, rays, occ_dims, table_info)
+    if "USE_SHADING" in defines:  # a deferred gradient texture waits for a volume's second frame
+        marched[item.key] = marched.pop(item.key, 0) + 1
+        for k in list(marched)[:-MARCHED_KEEP]:  # (the most recent volumes only: keys of deleted ones go)
+            del marched[k]
     ubo = gpu_util.keep(gpu.types.GPUUniformBuf(gpu.types.Buffer("FLOAT", len(vals), vals)))
 
     def bind(shader):
