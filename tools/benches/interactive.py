@@ -2,7 +2,12 @@
 
 - ``tf_edit_over_frame_dsat_<n>``: F12 right after a transfer-function edit (window, ramp, opacity, one each) with
   DSAT on, over an unchanged F12 (medians; interleaved: edit, unchanged, edit, ...);
-- ``first_f12_over_warm_512``: the first F12 after importing a 512^3 scan over a warm F12 (shaded DVR, defaults);
+- ``first_f12_over_warm_512``: the first F12 after importing a 512^3 scan over a warm F12 (shaded DVR, defaults:
+  gradients Auto, so the first frame shades on the fly and the second builds the gradient texture);
+- ``warm_f12_512_over_precomputed``: in the same process, a warm F12 with the defaults (Auto) over the same frame
+  with gradients Precomputed, interleaved with On the Fly (``gradient_gain_512``: on the fly over precomputed, what
+  the deferred texture wins back); ``first_f12_precomputed_512_s`` etc.: the first frame with the texture built before
+  it (the previous release's Auto at 512^3), and at 256^3 both policies (docs/performance.md: how Auto was decided);
 - ``first_frame_rss_over_int16_512``: the process's peak RSS (Blender included: the kernel's VmHWM) over import +
   first frame, over the scan's int16 bytes;
 - ``import_first_frame_over_read_512``: import + first F12 of a 512x512x300 CT over nibabel's own load
@@ -32,6 +37,7 @@ TARGETS = {
     "tf_edit_over_frame_dsat_256": ("<=", 2.0, "issue 12: a TF edit with DSAT on, F12"),
     "tf_edit_over_frame_dsat_512": ("<=", 2.0, "issue 12: a TF edit with DSAT on, F12"),
     "first_f12_over_warm_512": ("<=", 3.0, "issue 12: first F12 after import / warm F12"),
+    "warm_f12_512_over_precomputed": ("<=", 1.05, "issue 21.5: warm F12 (Auto) / the same with precomputed gradients"),
     "first_frame_rss_over_int16_512": ("<=", 8.0, "issue 12: peak RSS import + first frame / int16 bytes"),
     "import_first_frame_over_read_512": ("<=", 3.0, "issue 12: import + first F12 / (nibabel load + warm F12)"),
     "viewport_idle_redraws": ("<=", 0.0, "issue 12: re-renders for a selection change"),
@@ -71,7 +77,11 @@ def write_nifti(path, arr, spacing):
 
 
 # ------------------------------------------------------------------------------------------------ children
-def child(kind, path, reps):
+GRADIENT_LABELS = {"auto": "AUTO", "precomputed": "PRECOMPUTED", "on_the_fly": "ON_THE_FLY",
+                   "after_first": "AFTER_FIRST"}
+
+
+def child(kind, path, reps, gradients="AUTO", grad_rounds=0):
     sys.path.insert(0, str(HERE.parents[1]))
     import harness as H  # noqa: E402 (installs the extension, imports bpy)
     import bpy
@@ -79,6 +89,7 @@ def child(kind, path, reps):
     out = {}
     work = tempfile.mkdtemp(prefix="fabrica-bench-int-")
     bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.context.scene.fabrica.gradients = gradients
     if kind in ("first", "import"):
         import gc
         gc.collect()
@@ -97,9 +108,25 @@ def child(kind, path, reps):
         out["import_s"], out["first_f12_s"] = t_imp, first
         out["import_plus_first_s"] = t_imp + first
         out["peak_rss_mib"] = H.peak_rss_mib()
+        R = FAB.addon.render
+        item_key = H.scene_desc()[0].volumes[0].key
+        out["gradient_texture_after_first"] = R.gpu_util.peek(("gradient", item_key)) is not None
         out["warm_f12_s"] = [H.render()[0] for _ in range(reps)]
+        out["gradient_texture_after_warm"] = R.gpu_util.peek(("gradient", item_key)) is not None
+        out["peak_rss_warm_mib"] = H.peak_rss_mib()
         out["import_timings"] = dict(FAB.addon.importer.timings)
         del t1
+        if grad_rounds > 0:  # warm F12: the defaults (Auto) against Precomputed (+ its twin) and On the Fly
+            from benches import common as C
+            sc = bpy.context.scene.fabrica
+            labels = C.with_twin(["auto", "precomputed", "on_the_fly"], "precomputed")
+            times, imgs = C.interleaved_f12(labels, lambda lb: setattr(sc, "gradients", GRADIENT_LABELS[lb]),
+                                            grad_rounds)
+            sc.gradients = gradients
+            out["grad_times_s"] = times
+            out["grad_auto_vs_precomputed_max"] = float(np.abs(imgs["auto"] - imgs["precomputed"]).max())
+            out["grad_on_the_fly_vs_precomputed_max"] = float(np.abs(imgs["on_the_fly"] - imgs["precomputed"]).max())
+            out["grad_on_the_fly_vs_precomputed_mean"] = float(np.abs(imgs["on_the_fly"] - imgs["precomputed"]).mean())
     elif kind == "tf":
         obj, _ = FAB.addon.importer.import_volume(bpy.context, path, fmt="nifti", directory=work, name="ct",
                                                   modality="CT")
@@ -158,10 +185,10 @@ def child(kind, path, reps):
     print("RESULT " + json.dumps(out))
 
 
-def _run_child(kind, path, reps):
+def _run_child(kind, path, reps, gradients="AUTO", grad_rounds=0):
     env = dict(os.environ)
-    p = subprocess.run([sys.executable, str(HERE), "--child", kind, str(path), str(reps)], capture_output=True,
-                       text=True, env=env, timeout=3000)
+    p = subprocess.run([sys.executable, str(HERE), "--child", kind, str(path), str(reps), gradients, str(grad_rounds)],
+                       capture_output=True, text=True, env=env, timeout=3000)
     for ln in p.stdout.splitlines():
         if ln.startswith("RESULT "):
             return json.loads(ln[7:])
@@ -197,16 +224,35 @@ def run(res, meta, quick):
         res[f"tf_edit_dsat_{key}_f12_ms"] = float(np.median(e)) * 1e3
         res[f"tf_unchanged_dsat_{key}_f12_ms"] = float(np.median(u)) * 1e3
         m[f"tf_{key}"] = r
-    # first frame after import, memory
-    r = _run_child("first", files["512"], max(3, reps // 2))
+    # first frame after import, memory; then warm frames: Auto against Precomputed and On the Fly, interleaved
+    r = _run_child("first", files["512"], max(3, reps // 2), "AUTO", reps)
     warm = float(np.median(r["warm_f12_s"]))
     res["first_f12_over_warm_512"] = r["first_f12_s"] / warm
     res["first_f12_over_warm_512_noise"] = _noise(r["warm_f12_s"])
     res["first_f12_512_s"], res["warm_f12_512_ms"] = r["first_f12_s"], warm * 1e3
+    res["second_f12_512_s"] = r["warm_f12_s"][0]  # the frame before which the deferred gradients are built
+    from benches import common as C
+    gt = r["grad_times_s"]
+    res["warm_f12_512_over_precomputed"] = C.ratio(gt, "auto", "precomputed")
+    res["warm_f12_512_over_precomputed_noise"] = C.noise(gt, "auto", "precomputed")
+    res["gradient_gain_512"] = C.ratio(gt, "on_the_fly", "precomputed")
+    res["gradient_gain_512_noise"] = C.noise(gt, "on_the_fly", "precomputed")
+    for lb in ("auto", "precomputed", "on_the_fly"):
+        res[f"warm_f12_512_{lb}_ms"] = C.med(C.pooled(gt, lb)) * 1e3
+    res["warm_f12_512_peak_rss_mib"] = r["peak_rss_warm_mib"]
     int16 = 512 ** 3 * 2 / 2 ** 20 if not quick else np.prod(big) * 2 / 2 ** 20
     res["first_frame_rss_over_int16_512"] = r["peak_rss_mib"] / int16
     res["first_frame_peak_rss_512_mib"] = r["peak_rss_mib"]
     m["first_512"] = r
+    # how Auto was decided: the first and warm frames with the texture built before the first frame (Precomputed;
+    # the previous release's Auto at any size up to 256^3) and deferred (After the First Frame), at 512^3 and 256^3
+    for key, mode in (("512", "PRECOMPUTED"), ("256", "PRECOMPUTED"), ("256", "AFTER_FIRST")):
+        rr = _run_child("first", files[key], 3, mode)
+        tag = f"{'precomputed' if mode == 'PRECOMPUTED' else 'deferred'}_{key}"
+        res[f"first_f12_{tag}_s"] = rr["first_f12_s"]
+        res[f"warm_f12_{tag}_ms"] = float(np.median(rr["warm_f12_s"])) * 1e3
+        res[f"first_f12_rss_{tag}_mib"] = rr["peak_rss_mib"]
+        m[f"first_{tag}"] = rr
     # import + first frame of the CT over nibabel's load + a warm frame
     t_nib = []
     for _ in range(reps):
@@ -238,8 +284,13 @@ def docs(res, meta):
              f"F12 ({f('tf_edit_dsat_256_f12_ms', 0)} / {f('tf_unchanged_dsat_256_f12_ms', 0)} ms)"),
             ("tf_edit_over_frame_dsat_512", f"the same at 512^3 ({f('tf_edit_dsat_512_f12_ms', 0)} / "
              f"{f('tf_unchanged_dsat_512_f12_ms', 0)} ms)"),
-            ("first_f12_over_warm_512", f"first F12 after importing 512^3 ({f('first_f12_512_s')} s) over a warm one "
-             f"({f('warm_f12_512_ms', 0)} ms)"),
+            ("first_f12_over_warm_512", f"first F12 after importing 512^3 ({f('first_f12_512_s')} s, gradients on the "
+             f"fly) over a warm one ({f('warm_f12_512_ms', 0)} ms, the texture; the second F12, which builds it: "
+             f"{f('second_f12_512_s')} s)"),
+            ("warm_f12_512_over_precomputed", f"warm F12 at 512^3 with the defaults ({f('warm_f12_512_auto_ms', 0)} ms) "
+             f"over the same with gradients Precomputed ({f('warm_f12_512_precomputed_ms', 0)} ms), interleaved"),
+            ("gradient_gain_512", f"the same frame with gradients On the Fly ({f('warm_f12_512_on_the_fly_ms', 0)} ms) "
+             "over Precomputed: what the texture gives a warm frame"),
             ("first_frame_rss_over_int16_512", f"peak RSS of the process over import + first frame "
              f"({f('first_frame_peak_rss_512_mib', 0)} MiB) over the int16 bytes (256 MiB)"),
             ("import_first_frame_over_read_512", f"import + first F12 of a 512x512x300 CT ({f('import_plus_first_ct_s')} "
@@ -247,6 +298,16 @@ def docs(res, meta):
             ("viewport_idle_redraws", "viewport re-renders for 10 selection / active-object changes")]
     for k, what in rows:
         L.append(f"| `{k}` | {f(k)} | {f(k + '_noise')} | {what} |")
+    if g("first_f12_precomputed_512_s") is not None:
+        L += ["", "Gradient policies (first F12 after import / median warm F12 / peak RSS to the first frame):", "",
+              "| volume | texture before the first frame (Precomputed) | after the first frame (deferred) |",
+              "|---|---|---|",
+              f"| 512^3 | {f('first_f12_precomputed_512_s')} s / {f('warm_f12_precomputed_512_ms', 0)} ms / "
+              f"{f('first_f12_rss_precomputed_512_mib', 0)} MiB | {f('first_f12_512_s')} s / "
+              f"{f('warm_f12_512_ms', 0)} ms / {f('first_frame_peak_rss_512_mib', 0)} MiB (Auto) |",
+              f"| 256^3 | {f('first_f12_precomputed_256_s')} s / {f('warm_f12_precomputed_256_ms', 0)} ms / "
+              f"{f('first_f12_rss_precomputed_256_mib', 0)} MiB (Auto) | {f('first_f12_deferred_256_s')} s / "
+              f"{f('warm_f12_deferred_256_ms', 0)} ms / {f('first_f12_rss_deferred_256_mib', 0)} MiB |"]
     tf = m.get("tf_512", {})
     if tf:
         L.append("")
@@ -256,7 +317,7 @@ def docs(res, meta):
 
 if __name__ == "__main__":
     if len(sys.argv) > 1 and sys.argv[1] == "--child":
-        child(sys.argv[2], sys.argv[3], int(sys.argv[4]))
+        child(sys.argv[2], sys.argv[3], int(sys.argv[4]), *(sys.argv[5:6]), *(int(a) for a in sys.argv[6:7]))
     else:  # standalone: run the section and print its keys
         sys.path.insert(0, str(HERE.parents[1]))
         res, meta = {}, {}
