@@ -201,6 +201,15 @@ def _noise(xs):
     return abs(float(np.median(a)) / float(np.median(b)) - 1.0) if len(a) and len(b) else float("nan")
 
 
+def _paired(times, num, base):
+    """(median over rounds of t_num / t_base, its noise floor): the larger of the baseline's twin read the same way
+    (|median of t_base#b / t_base - 1|) and the median's standard error from the per-round ratios' own spread."""
+    from benches import common as C
+    r = np.asarray(times[num]) / np.asarray(times[base])
+    twin = np.asarray(times[base + C.TWIN]) / np.asarray(times[base])
+    return float(np.median(r)), max(abs(float(np.median(twin)) - 1.0), C.median_se(r))
+
+
 def run(res, meta, quick):
     import nibabel as nib
     work = Path(tempfile.mkdtemp(prefix="fabrica-bench-interactive-"))
@@ -233,10 +242,11 @@ def run(res, meta, quick):
     res["second_f12_512_s"] = r["warm_f12_s"][0]  # the frame before which the deferred gradients are built
     from benches import common as C
     gt = r["grad_times_s"]
-    res["warm_f12_512_over_precomputed"] = C.ratio(gt, "auto", "precomputed")
-    res["warm_f12_512_over_precomputed_noise"] = C.noise(gt, "auto", "precomputed")
-    res["gradient_gain_512"] = C.ratio(gt, "on_the_fly", "precomputed")
-    res["gradient_gain_512_noise"] = C.noise(gt, "on_the_fly", "precomputed")
+    # per-round ratios (each round renders the variants back to back, so the load other jobs put on the shared
+    # cores, which drifts from round to round, cancels in the ratio; the pooled medians are kept beside them)
+    for key, num in (("warm_f12_512_over_precomputed", "auto"), ("gradient_gain_512", "on_the_fly")):
+        res[key], res[key + "_noise"] = _paired(gt, num, "precomputed")
+        res[key + "_pooled"] = C.ratio(gt, num, "precomputed")
     for lb in ("auto", "precomputed", "on_the_fly"):
         res[f"warm_f12_512_{lb}_ms"] = C.med(C.pooled(gt, lb)) * 1e3
     res["warm_f12_512_peak_rss_mib"] = r["peak_rss_warm_mib"]
@@ -288,9 +298,11 @@ def docs(res, meta):
              f"fly) over a warm one ({f('warm_f12_512_ms', 0)} ms, the texture; the second F12, which builds it: "
              f"{f('second_f12_512_s')} s)"),
             ("warm_f12_512_over_precomputed", f"warm F12 at 512^3 with the defaults ({f('warm_f12_512_auto_ms', 0)} ms) "
-             f"over the same with gradients Precomputed ({f('warm_f12_512_precomputed_ms', 0)} ms), interleaved"),
+             f"over the same with gradients Precomputed ({f('warm_f12_512_precomputed_ms', 0)} ms), interleaved: the "
+             f"median of the per-round ratios (of the pooled medians: {f('warm_f12_512_over_precomputed_pooled')})"),
             ("gradient_gain_512", f"the same frame with gradients On the Fly ({f('warm_f12_512_on_the_fly_ms', 0)} ms) "
-             "over Precomputed: what the texture gives a warm frame"),
+             f"over Precomputed: what the texture gives a warm frame (per round; pooled medians: "
+             f"{f('gradient_gain_512_pooled')})"),
             ("first_frame_rss_over_int16_512", f"peak RSS of the process over import + first frame "
              f"({f('first_frame_peak_rss_512_mib', 0)} MiB) over the int16 bytes (256 MiB)"),
             ("import_first_frame_over_read_512", f"import + first F12 of a 512x512x300 CT ({f('import_plus_first_ct_s')} "
