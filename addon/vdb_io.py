@@ -5,7 +5,13 @@ Grid conventions: Fabrica writes the grid in the array's own memory order, so no
 way (it was the largest cost of an import): the VDB index (a, b, c) is the voxel (k, j, i) of VolumeData, and the
 grid transform is the VolumeData affine times the axis permutation P (i <-> k), so every voxel still lands at its
 true position in millimetres (LPS) for any VDB reader (Blender, Cycles, Houdini). The ``fabrica_axes`` metadata
-("kji") marks this; VDBs without it are read in the usual (i, j, k) order. The background value is the volume's minimum, so air and padding are
+("kji") marks this; VDBs without it are read in the usual (i, j, k) order. The swap i <-> k is a reflection: with
+the (usual) right-handed scan affine the grid transform would have a negative determinant, and Cycles renders such
+a grid as nothing (measured, bpy 5.0.1: any mirrored transform, Fabrica's or not). So when det(affine P) < 0 the
+slowest index axis is stored negated, a = 7 - k (``PERM_FLIP``, det +1; ``fabrica_flip`` = 1 in the metadata;
+the 7 keeps the 8^3 leaf nodes on the same voxels as without the flip, so Blender's leaf-aligned bounds stay the
+same): the slabs go in blocks of 8 (one leaf layer), each block reversed (a copy of 8 slabs, not of the volume; one
+slab per call was 4x slower). Reading undoes both; what is read is unchanged. The background value is the volume's minimum, so air and padding are
 inactive tiles (sparse, smaller files); the full dimensions are kept in the ``fabrica_dims`` metadata so that
 reading back restores the whole box exactly. Foreign VDB files (no Fabrica metadata) are read over their active
 bounding box.
@@ -24,6 +30,11 @@ from .volume import VolumeData, finalize
 DENSITY = "density"
 AXES_KJI = "kji"
 PERM = np.array([[0, 0, 1, 0], [0, 1, 0, 0], [1, 0, 0, 0], [0, 0, 0, 1]], dtype=np.float64)  # (a,b,c) <-> (i,j,k)
+# (a, b, c) = (7 - k, j, i): the same swap with the slowest axis negated, a proper rotation (det +1; Cycles); the 7
+# keeps the leaf nodes (a in [8m, 8m + 8)) on the voxels k in [-8m, -8m + 8), as without the flip
+FLIP_OFFSET = 7
+PERM_FLIP = np.array([[0, 0, 1, 0], [0, 1, 0, 0], [-1, 0, 0, FLIP_OFFSET], [0, 0, 0, 1]], dtype=np.float64)
+PERM_FLIP_INV = np.linalg.inv(PERM_FLIP)  # exact: a signed permutation and an integer shift
 LABELS = "labels"
 FORMAT_VERSION = 1
 
@@ -55,12 +66,31 @@ def _affine_of(grid, offset=(0, 0, 0)):
     return a
 
 
+def flips(affine) -> bool:
+    """Whether the grid stores the slowest axis negated (PERM_FLIP): when the plain swap's transform would be a
+    reflection (Cycles renders a grid with a negative-determinant transform empty)."""
+    return bool(np.linalg.det(np.asarray(affine, dtype=np.float64)[:3, :3] @ PERM[:3, :3]) < 0)
+
+
+def _flip_blocks(nz, block=8):
+    """Slab ranges [k0, k1) = one leaf layer each (a = 7 - k in [8 - k1, 7 - k0])."""
+    return [(k0, min(nz, k0 + block)) for k0 in range(0, nz, block)]
+
+
 def _grid_from(vdb, cls, arr_zyx, background, affine, name):
     g = cls(background=background)
     # copyFromArray needs a C-contiguous array (a transposed *view* is read wrongly): give it the array as it is
-    # in memory, index (a, b, c) = (k, j, i), and fold the axis swap into the transform.
-    g.copyFromArray(np.ascontiguousarray(arr_zyx))
-    g.transform = _transform(vdb, np.asarray(affine, dtype=np.float64) @ PERM)
+    # in memory, index (a, b, c) = (k, j, i), and fold the axis swap into the transform. Flipped: a = 7 - k, one
+    # leaf layer of slabs at a time, reversed.
+    arr = np.ascontiguousarray(arr_zyx)
+    flip = flips(affine)
+    if flip:
+        for k0, k1 in _flip_blocks(arr.shape[0]):
+            g.copyFromArray(np.ascontiguousarray(arr[k0:k1][::-1]), ijk=(FLIP_OFFSET + 1 - k1, 0, 0))
+        g["fabrica_flip"] = 1
+    else:
+        g.copyFromArray(arr)
+    g.transform = _transform(vdb, np.asarray(affine, dtype=np.float64) @ (PERM_FLIP if flip else PERM))
     g["fabrica_axes"] = AXES_KJI
     g.name = name
     return g
@@ -118,6 +148,12 @@ def _read_grid(vdb, grid, dtype):
     if meta.get("fabrica_axes") == AXES_KJI and "fabrica_dims" in meta:
         nx, ny, nz = json.loads(meta["fabrica_dims"])
         buf = np.full((nz, ny, nx), grid.background, dtype=dtype)
+        if meta.get("fabrica_flip"):
+            for k0, k1 in _flip_blocks(nz):
+                blk = np.full((k1 - k0, ny, nx), grid.background, dtype=dtype)
+                grid.copyToArray(blk, ijk=(FLIP_OFFSET + 1 - k1, 0, 0))
+                buf[k0:k1] = blk[::-1]
+            return buf, _affine_of(grid) @ PERM_FLIP_INV
         grid.copyToArray(buf)
         return buf, _affine_of(grid) @ PERM
     if "fabrica_dims" in meta:

@@ -239,9 +239,46 @@ def test_cube_shadow_on_plane_matches_analytic_penumbra(fab, tmp_out):
     assert widths[12.0] > widths[3.0] + 2, widths  # softer: a wider penumbra
 
 
+def test_uniform_medium_shadow_is_exact(fab, tmp_out):
+    """In a uniform medium both parts of the shadow are exact: the near ray's post-classified samples and every
+    box's mean are the medium's own extinction, so T = exp(-tau x (path length in voxels) x m) with the path from
+    0.5 voxel out to the last box's end (near samples x 0.5 + sum of 2 h). A 0.8 x 0.8 x 2 mm grid, the light along
+    +z (m = 2 / 0.8 reference lengths per voxel: the opacity reference is the smallest spacing), alpha 0.02 per
+    reference length; the GPU's T at points of the middle column against that."""
+    E = fab.addon.effects.extao
+    R = fab.addon.render
+    arr = np.full((40, 12, 12), 60.0, np.float32)
+    ramp = [(0.0, (1, 1, 1, 0.02)), (1.0, (1, 1, 1, 0.02))]
+    item, plain = block_scene(fab, tmp_out, arr, spacing=(0.8, 0.8, 2.0), ramp=ramp, shadows=True,
+                              light_dir=(0.0, 0.0, 1.0))
+    pl = dict(plain, softness=8.0, length=12, grid="1", size=4, strength=0.0, shadow_strength=1.0)  # F = T
+    l, m = E.light_index(item, pl)
+    assert np.allclose(l, (0, 0, 1)) and m == pytest.approx(2.0 / 0.8)
+    n_near = E.near_samples(pl)
+    boxes = E.shadow_boxes(pl)
+    assert n_near == 8 and boxes[0][0] == pytest.approx(4.5)
+    path = n_near * E.NEAR_STEP + sum(2 * h for _e, h in boxes)
+    assert boxes[-1][0] + 2 * boxes[-1][1] == pytest.approx(0.5 + path)
+    a = fab.addon.effects.dsat.opacity_of(item, np.array([0.6]))[0]
+    assert a == pytest.approx(0.02, abs=1e-6)
+    want = math.exp(-(-math.log1p(-a)) * path * m)
+    assert 0.3 < want < 0.7
+
+    def run(dg):
+        R.gpu_raycast.density_texture(item)
+        return R.gpu_util.read_3d(E.occlusion_texture(item, pl), item.array.shape)
+    grid = in_gpu_context(run)
+    T_gpu = grid[2:20, 6, 6]  # z = 2 .. 19: the whole path inside the volume (the last box ends below z = 36)
+    T_ref = E.reference_transmittance(item, pl, np.array([[6.0, 6.0, z] for z in range(2, 20)]), l, m)
+    print(f"uniform medium: T want {want:.5f}, GPU {T_gpu.min():.5f} .. {T_gpu.max():.5f}, reference "
+          f"{T_ref.min():.5f} .. {T_ref.max():.5f}")
+    # float16 storage (5e-4 relative) and the 16-bit levels of the boxes (half a level: 0.35 % of tau)
+    assert np.abs(T_ref - want).max() < 2e-3 and np.abs(T_gpu - want).max() < 2.5e-3
+
+
 def test_tf_edit_rebuilds_table_and_pass_once(fab, tmp_out):
     """An unchanged frame rebuilds nothing; a TF edit rebuilds the extinction table (on the GPU, from the density
-    texture: nothing uploaded but the LUT and brick masks) and re-runs the pass once; the picture follows."""
+    texture, the occupied bricks only: nothing uploaded but the LUT, brick masks and the brick list) and re-runs the pass once; the picture follows."""
     E = fab.addon.effects.extao
     R = fab.addon.render
     obj = torso_scene(fab, tmp_out, n=32, shadows=True, sun=(0.6, 0.1, 0.8))
@@ -257,3 +294,90 @@ def test_tf_edit_rebuilds_table_and_pass_once(fab, tmp_out):
     compare_covered(fab, b, min_cover=0.2, mean=2e-5, mx=1e-3, label="after the TF edit")
     keys = [k for k in R.gpu_util.cached_keys() if k[0] == "extao_sat"]
     assert len(keys) == 1  # the old table was replaced, not kept
+
+
+@pytest.mark.parametrize("handed", ["right", "left"])
+def test_cycles_renders_fabricas_vdb_in_place(fab, tmp_out, handed):
+    """Cycles renders a grid with a mirrored (negative-determinant) transform as nothing; Fabrica's axis swap
+    (vdb_io.PERM) is a mirror, so a right-handed scan's .vdb rendered empty in Cycles (the gallery's 4th panel).
+    The writer now stores the slowest axis negated when needed (det +1). A ball of 6 mm on an anisotropic grid
+    (0.8 x 0.7 x 2 mm; left-handed: x negated), imported like a user's: the .vdb reads back exactly, its transform
+    is a proper rotation, and Cycles (CPU, an absorbing Principled Volume on a white world, orthographic from +Z)
+    draws the ball where it is: the dark pixels are the projected disc (IoU, centroid)."""
+    V = fab.addon.vdb_io
+    n = (14, 40, 36)  # nz, ny, nx
+    sp = np.array([0.8, 0.7, 2.0])
+    aff = np.diag([*sp, 1.0])
+    aff[:3, 3] = (5.0, -3.0, 1.0)
+    if handed == "left":
+        aff[0] *= -1.0
+    c_idx = np.array([20.0, 17.0, 6.5])  # x, y, z: off-centre
+    k, j, i = np.mgrid[:n[0], :n[1], :n[2]]
+    c_mm = aff[:3, :3] @ c_idx + aff[:3, 3]
+    pos = np.stack([i, j, k], -1) @ aff[:3, :3].T + aff[:3, 3]
+    arr = (np.linalg.norm(pos - c_mm, axis=-1) < 6.0).astype(np.float32)
+    obj = add_volume(fab, arr, aff, tmp_out, name=f"ball_{handed}", scale=0.01)
+    path = bpy.path.abspath(obj.data.filepath)
+    vol, _ = V.read_vdb(path)
+    assert np.array_equal(vol.array, arr) and np.allclose(vol.affine, aff, atol=1e-12)
+    vdb = V.openvdb()
+    grid = vdb.readAll(path)[0][0]
+    G = V._affine_of(grid)
+    assert np.linalg.det(G[:3, :3]) > 0
+    assert bool(grid.metadata.get("fabrica_flip", 0)) == (handed == "right")
+    # Cycles: absorption only, white world, orthographic from +Z
+    mat = bpy.data.materials.new("absorb")
+    mat.use_nodes = True
+    nt = mat.node_tree
+    for nd in list(nt.nodes):
+        nt.nodes.remove(nd)
+    out = nt.nodes.new("ShaderNodeOutputMaterial")
+    at = nt.nodes.new("ShaderNodeAttribute")
+    at.attribute_name = "density"
+    mul = nt.nodes.new("ShaderNodeMath")
+    mul.operation = "MULTIPLY"
+    mul.inputs[1].default_value = 400.0  # per Blender unit: optical depth ~48 through the ball's centre
+    pv = nt.nodes.new("ShaderNodeVolumePrincipled")
+    pv.inputs["Density Attribute"].default_value = ""  # it would multiply Density by the attribute once more
+    pv.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
+    nt.links.new(at.outputs["Fac"], mul.inputs[0])
+    nt.links.new(mul.outputs[0], pv.inputs["Density"])
+    nt.links.new(pv.outputs["Volume"], out.inputs["Volume"])
+    obj.data.materials.clear()
+    obj.data.materials.append(mat)
+    M = np.array(obj.matrix_world)
+    s = np.cbrt(abs(np.linalg.det(M[:3, :3])))
+    assert np.allclose(M[:3, :3] @ M[:3, :3].T, s * s * np.eye(3), atol=1e-9)  # a similarity
+    cw = (M @ np.array([*c_mm, 1.0]))[:3]
+    W, scale = 48, 0.3
+    add_camera(tuple(cw + np.array([0, 0, 1.0])), tuple(cw), ortho_scale=scale)
+    sc = bpy.context.scene
+    world = bpy.data.worlds.new("white")
+    world.use_nodes = True
+    world.node_tree.nodes["Background"].inputs["Color"].default_value = (1, 1, 1, 1)
+    sc.world = world
+    sc.render.engine = "CYCLES"
+    sc.cycles.device = "CPU"
+    sc.cycles.samples = 16
+    sc.cycles.use_denoising = False
+    sc.render.resolution_x = sc.render.resolution_y = W
+    sc.render.resolution_percentage = 100
+    sc.render.film_transparent = False
+    sc.view_settings.view_transform = "Standard"
+    p = str(tmp_out / f"cycles_{handed}.png")
+    sc.render.filepath = p
+    sc.render.image_settings.file_format = "PNG"
+    bpy.context.view_layer.update()
+    bpy.ops.render.render(write_still=True)
+    img = bpy.data.images.load(p)
+    px = np.array(img.pixels[:], np.float32).reshape(W, W, 4)[..., 0]  # row 0 = bottom
+    dark = px < 0.5
+    # the projected disc: pixel centres in world x, y (camera right = +x, up = +y), radius 6 mm x s
+    u = (np.arange(W) + 0.5 - W / 2) / W * scale
+    X, Y = np.meshgrid(u, u)  # Y rows from the bottom
+    disc = X ** 2 + Y ** 2 < (6.0 * s) ** 2
+    assert disc.sum() > 100
+    iou = (dark & disc).sum() / (dark | disc).sum()
+    assert iou > 0.85, f"Cycles drew {dark.sum()} dark pixels, the disc has {disc.sum()}: IoU {iou:.2f}"
+    cy, cx = np.argwhere(dark).mean(0)
+    assert abs(cx - (W / 2 - 0.5)) < 1.0 and abs(cy - (W / 2 - 0.5)) < 1.0

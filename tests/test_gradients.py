@@ -115,7 +115,7 @@ def test_after_first_frame_on_the_fly_then_the_texture(fab, tmp_out):
     assert np.array_equal(again, first)
 
 
-def test_deferred_texture_waits_for_memory(fab, tmp_out, monkeypatch):
+def test_deferred_texture_waits_for_memory(fab, tmp_out, monkeypatch, capfd):
     """The memory rule: a deferred texture that would not fit the texture budget beside the cached textures, or
     (software GPU: textures in system RAM) the available memory with headroom, is not built: the frames stay on the
     fly, correct, and the status line says why; once it fits, the next frame builds it."""
@@ -132,10 +132,12 @@ def test_deferred_texture_waits_for_memory(fab, tmp_out, monkeypatch):
     monkeypatch.setattr(R.gpu_util, "TEX_BUDGET", held + need - 1)
     ok, why = G.deferred_gradients_fit(item, software=False)
     assert not ok and "texture budget" in why
+    capfd.readouterr()
     rgba, _ = render()
+    out = capfd.readouterr()
     assert not _cached_gradient(R, item.key)
     assert "texture budget" in G.deferred_skipped[item.key]
-    assert any("stay on the fly" in n for n in R.progress.notes)
+    assert "stay on the fly" in out.out + out.err  # the status line; in a background render, the console
     compare_covered(fab, rgba, desc, mean=3e-6, mx=2e-4, min_cover=0.3, label="over budget (on the fly)")
     monkeypatch.setattr(R.gpu_util, "TEX_BUDGET", held + need)
     assert G.deferred_gradients_fit(item, software=False)[0]

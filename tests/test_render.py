@@ -222,25 +222,22 @@ def test_film_transparent(fab, tmp_out):
 
 
 def test_camera_move_rebuilds_nothing(fab, tmp_out):
-    R = fab.addon.render
+    """What each F12 had to make, as the render reports it (api.last_render): the first frame builds, uploads and
+    compiles what it has not yet; after a camera move nothing; after a TF change only what depends on the TF (the occupancy bricks),
+    never the density."""
     obj, c, ext = _scene(fab, tmp_out)
     cam = add_camera(tuple(c + np.array([0, -1.0, 0]) * ext * 0.8), tuple(c))
     setup_render(32, 32)
     render()
-    builds = sum(R.derived.stats.values())
-    uploads = R.gpu_util.tex_uploads
-    compiles = R.shaders.compile_count
+    first = fab.api.last_render()
+    assert first["built"].get("range") == 1 and first["uploads"] > 0, first["built"]  # (variants: maybe cached)
     cam.location.x += ext * 0.3
     render()
-    assert sum(R.derived.stats.values()) == builds
-    assert R.gpu_util.tex_uploads == uploads
-    assert R.shaders.compile_count == compiles
-    # a TF change rebuilds only what depends on the TF (the occupancy bricks), never the density
-    dens_builds = R.derived.stats["unorm16"]
+    moved = fab.api.last_render()
+    assert (moved["built"], moved["uploads"], moved["compiled"]) == ({}, 0, 0)
     set_ramp(obj, [(0.0, (0, 0, 0, 0)), (1.0, (1, 0, 0, 0.5))], (0, 1000))
     render()
-    assert R.derived.stats["unorm16"] == dens_builds  # the density is never rebuilt for a TF change
-    assert sum(R.derived.stats.values()) == builds + 1
+    assert fab.api.last_render()["built"] == {"occupancy": 1}
 
 
 def test_precomputed_gradients_equal_on_the_fly(fab, tmp_out):
@@ -410,20 +407,25 @@ def test_zero_scale_object_is_skipped(fab, tmp_out):
     assert np.allclose(rgba[..., :3], 0.0)
 
 
-def test_builds_are_reported_while_rendering(fab, tmp_out):
-    """What a first frame builds is said on Blender's render status line (RenderEngine.update_stats), step by step;
-    a second frame builds nothing and says nothing of it."""
-    P = fab.addon.render.progress
+def test_builds_are_reported_while_rendering(fab, tmp_out, capfd):
+    """What a first frame builds is said on Blender's render status line (RenderEngine.update_stats), step by step,
+    and in a background render on the console (``Fabrica: ...`` lines); a second frame builds nothing and says
+    nothing of it."""
     obj, c, ext = _scene(fab, tmp_out)
     obj.data.fabrica.dsat.enabled = True
     add_camera(tuple(c + np.array([0.3, -1.0, 0.4]) * ext * 0.8), tuple(c))
     setup_render(24, 24)
+
+    def notes():
+        return [ln[len("Fabrica: "):] for ln in capfd.readouterr().out.splitlines() if ln.startswith("Fabrica: ")]
+    notes()
     render()
-    first = list(P.notes)
+    first = notes()
     assert any("density" in n or "Uploading" in n for n in first), first
     assert any("ambient occlusion" in n for n in first) and any("gradients" in n for n in first), first
     render()
-    assert not any(n.startswith(("Building", "Uploading", "Computing")) for n in P.notes), P.notes
+    again = notes()
+    assert not any(n.startswith(("Building", "Uploading", "Computing")) for n in again), again
 
 
 @pytest.mark.parametrize("threads", [False, True])

@@ -3,13 +3,13 @@
     thesis DSAT | extinction AO | extinction AO + soft shadows (a sun) | Cycles, the same .vdb, a matching volume
 
     FABRICA_ZIP=dist/fabrica-0.1.0.zip .venv/bin/python tools/gallery_extao.py [--res 384] [--torso 128]
-        [--cycles-samples 32]
+        [--cycles-samples 16] [--cycles-res 160]
 
-Writes docs/gallery/strip_extao_torso.png (every frame, full size, in out/gallery_extao/). Known gap: with the bpy
-5.0.1 wheel here Cycles renders the imported .vdb as nothing (the world only), with this material and with the
-importer's own Principled Volume alike (not investigated further: whether the grid's axis-swapping transform or
-the attribute lookup is the cause). The Cycles panel is then left out (a warning says so). Fabrica frames: F12 at 2
-samples per voxel. The Cycles frame renders the same Volume object (the same .vdb) with a Principled Volume whose
+Writes docs/gallery/strip_extao_torso.png (every frame, full size, in out/gallery_extao/). Cycles renders a grid
+whose transform is a mirror (negative determinant) as nothing; Fabrica's .vdb used to be one for every right-handed
+scan (the k <-> i axis swap), which is why this panel was missing: vdb_io now stores such grids with the slowest
+axis negated (a proper rotation; tests/test_extao.py renders a ball through Cycles). Should Cycles still draw a
+uniform image, the panel is left out with a warning. Fabrica frames: F12 at 2 samples per voxel. The Cycles frame renders the same Volume object (the same .vdb) with a Principled Volume whose
 density is the TF's extinction coefficient, in Blender units: sigma = min(-ln(1 - alpha_TF(HU)), ln 1e4) / ref_mm x
 (mm per Blender unit), colour = the TF colour as albedo, lit by the same sun (CPU, few samples, small image).
 """
@@ -105,6 +105,9 @@ def cycles_material(obj, ref_mm, mm_per_bu):
     scale.operation = "MULTIPLY"
     scale.inputs[1].default_value = -mm_per_bu / ref_mm
     vol = nt.nodes.new("ShaderNodeVolumePrincipled")
+    # the node multiplies Density by its Density Attribute, "density" by default: our HU values (x 1200 in bone,
+    # negative in soft tissue) -- the density is computed above, so no attribute here
+    vol.inputs["Density Attribute"].default_value = ""
     L = nt.links
     L.new(attr.outputs["Fac"], rng.inputs["Value"])
     L.new(rng.outputs["Result"], ramp.inputs["Fac"])
@@ -124,7 +127,9 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--res", type=int, default=384)
     ap.add_argument("--torso", type=int, default=128)
-    ap.add_argument("--cycles-samples", type=int, default=32)
+    ap.add_argument("--cycles-samples", type=int, default=16)
+    ap.add_argument("--cycles-res", type=int, default=160, help="Cycles image size (CPU path tracing of a dense "
+                    "volume: ~10 min at 320^2 x 24 samples on this machine)")
     a = ap.parse_args()
     OUT.mkdir(parents=True, exist_ok=True)
     GALLERY.mkdir(parents=True, exist_ok=True)
@@ -163,8 +168,14 @@ def main():
     sc.render.engine = "CYCLES"
     sc.cycles.device = "CPU"
     sc.cycles.samples = a.cycles_samples
-    sc.cycles.use_denoising = False
-    sc.cycles.volume_bounces = 0
+    sc.render.resolution_x = sc.render.resolution_y = a.cycles_res
+    # a scattering volume reflects ~albedo / (4 pi) of a sun where Phong's diffuse surface gives albedo / pi: the sun
+    # 4x brighter for Cycles (the Fabrica frames' ambient has no counterpart here); one volume bounce; denoised
+    # (OpenImageDenoise: 16 samples of a dense volume are speckle otherwise)
+    sun = bpy.data.objects["sun"]
+    sun.data.energy *= 4.0
+    sc.cycles.use_denoising = True
+    sc.cycles.volume_bounces = 1
     sc.cycles.max_bounces = 2
     sc.render.image_settings.file_format = "PNG"
     p = OUT / "torso_cycles.png"
@@ -176,12 +187,13 @@ def main():
     px = np.array(img.pixels[:], np.float32).reshape(-1, 4)[:, :3]
     if float(np.mean(np.abs(px - np.median(px, axis=0)).max(-1) > 0.03)) > 0.01:  # more than sampling noise
         paths.append(p)
-    else:  # measured with bpy 5.0.1 (2026-12-18): only the world shows, for our material and the importer's alike
+    else:  # before vdb_io's PERM_FLIP (a mirrored grid transform) Cycles showed only the world here
         print("[gallery] WARNING: Cycles rendered no volume (a uniform image): its panel is left out of the strip",
               flush=True)
     obj.data.materials.clear()
     for m in old:
         obj.data.materials.append(m)
+    sun.data.energy /= 4.0
     sc.render.engine = "FABRICA"
     strip(paths, GALLERY / "strip_extao_torso.png")
     print(f"[gallery] strip in {GALLERY / 'strip_extao_torso.png'}")

@@ -129,9 +129,47 @@ def repeat(fn, reps=5, warmup=1):
 
 # ------------------------------------------------------------------------------------------- scenes
 def fresh():
+    """The one fresh start of tools/ (the tests' autouse fixture does the same per test): an empty file, no cached
+    textures, derived data or label edits left from the last scene."""
     bpy.ops.wm.read_homefile(use_empty=True)
     FAB.addon.render.gpu_util.clear()
     FAB.addon.render.derived.clear()
+    FAB.addon.effects.clip.edits.clear()
+
+
+def gallery_scene(res, world, spv=2.0):
+    """A fresh file set up for a gallery picture: res x res, ``spv`` samples per voxel, no jitter, the world colour,
+    and no render stamps (the PNGs change only with their pixels)."""
+    fresh()
+    setup_render(res, res, spv=spv, jitter=False, world=world)
+    r = bpy.context.scene.render
+    for attr in dir(r):
+        if attr.startswith("use_stamp"):
+            try:
+                setattr(r, attr, False)
+            except (AttributeError, TypeError):
+                pass
+
+
+def strip(paths, out, height=256, gap=2, decorate=None):
+    """The galleries' strips: the images at ``paths`` side by side, each scaled to ``height`` rows, ``gap`` white
+    columns between them, as an 8-bit PNG at ``out``. ``decorate(i, rgb)`` may draw into panel i (an inset)."""
+    import OpenImageIO as oiio
+    tiles = []
+    for i, p in enumerate(paths):
+        buf = oiio.ImageBuf(str(p))
+        spec = buf.spec()
+        w = int(round(spec.width * height / spec.height))
+        small = oiio.ImageBufAlgo.resize(buf, roi=oiio.ROI(0, w, 0, height, 0, 1, 0, 3))
+        rgb = np.asarray(small.get_pixels(oiio.FLOAT))[..., :3].copy()
+        if decorate is not None:
+            decorate(i, rgb)
+        tiles += [rgb, np.ones((height, gap, 3), np.float32)]
+    img = np.concatenate(tiles[:-1], axis=1).astype(np.float32)
+    o = oiio.ImageOutput.create(str(out))
+    o.open(str(out), oiio.ImageSpec(img.shape[1], img.shape[0], 3, "uint8"))
+    o.write_image(np.ascontiguousarray(img))
+    o.close()
 
 
 def add_volume(array, affine, directory, name="vol", preset="CT_SKIN_BONE", scale=0.01, labels=None,
@@ -187,14 +225,13 @@ def frame_camera(obj, shape, direction=(0.45, -1.0, 0.35), fill=0.95, lens=50.0)
 def render():
     """F12 through the real engine (no file written). Returns (seconds of bpy.ops.render.render(), engine's own
     seconds, rgba (H, W, 4) linear premultiplied, bottom row first)."""
-    eng = FAB.addon.render.engine
-    eng.last_result.clear()
     t0 = time.perf_counter()
     r = bpy.ops.render.render()
     t = time.perf_counter() - t0
-    if r != {"FINISHED"} or eng.last_result.get("Combined") is None:
+    last = FAB.api.last_render()
+    if r != {"FINISHED"} or last.get("Combined") is None:
         raise RuntimeError(f"render failed: {r} (see the console for the engine's report)")
-    return t, float(eng.last_stats.get("seconds", float("nan"))), np.array(eng.last_result["Combined"])
+    return t, float(last.get("seconds", float("nan"))), np.array(last["Combined"])
 
 
 def render_times(reps=5, warmup=1):
@@ -244,6 +281,47 @@ def run_parts(meta, prefix, parts, log=print):
             fn(d)
             log(f"{name}: {time.perf_counter() - t0:.1f} s")
     meta["uptime_end"] = os.popen("uptime").read().strip()
+
+
+def torso_bench(quick, prefix, reps):
+    """The bench sections' torso scene set-up: the synthetic CT torso at 128^3 for a 256^2 image with --quick, else
+    256^3 for 512^2, in a fresh file. Returns (n, image size, rounds (3 with --quick, else ``reps``), hu, labels,
+    affine, a new work folder fabrica-bench-<prefix>-...)."""
+    from samples import phantoms
+    n = 128 if quick else 256
+    hu, labels, aff, _ = phantoms.torso(n)
+    work = Path(tempfile.mkdtemp(prefix=f"fabrica-bench-{prefix}-"))
+    fresh()
+    return n, (256 if quick else 512), (3 if quick else reps), hu, labels, aff, work
+
+
+def run_section(name, run, docs):
+    """A bench section on its own (``python tools/benches/<name>.py [--quick]``): run(res, meta, quick), the
+    results into out/bench/<name>[_quick].json, its docs lines and the results printed."""
+    import json
+    quick = "--quick" in sys.argv
+    res, meta = {}, {"machine": machine_info(), "date": time.strftime("%Y-%m-%d %H:%M")}
+    run(res, meta, quick)
+    try:
+        meta["load_avg_1min_at_end"] = os.getloadavg()[0]
+    except OSError:
+        pass
+    out = OUT / (f"{name}_quick.json" if quick else f"{name}.json")
+    out.write_text(json.dumps({"results": res, "meta": meta}, indent=1, default=str))
+    print("\n".join(docs(res, meta)))
+    print(json.dumps(res, indent=1))
+
+
+def fastest_and_load_lines(key, res, section_meta):
+    """The docs lines under a key: its value from each configuration's fastest round (``<key>_min``, with its
+    noise) and the load average at the end of the section, where measured."""
+    L = []
+    if f"{key}_min" in res:
+        L.append(f"- From each configuration's fastest round: `{key}_min` = {res[key + '_min']:.3f} "
+                 f"(`{key}_min_noise` = {res.get(key + '_min_noise', float('nan')):.3f}).")
+    if "load_avg_1min" in section_meta:
+        L.append(f"- Load average (1 min) at the end: {section_meta['load_avg_1min']:.2f} on {os.cpu_count()} cores.")
+    return L
 
 
 def target_verdict(targets, res, key):

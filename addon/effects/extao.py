@@ -25,11 +25,14 @@ with the nested radii r_k = s/4, s/2, s (``ao_radii``; g: geometric mean voxel s
 cross the shells in turn, each through its mean extinction (exact for a uniform box; the shells restore the rays'
 weighting of near material that one box's volume mean misses). Directional soft shadow toward a light (unit index-space direction l,
 ``m`` = mm per index unit along l): a cone of boxes along the ray p + t l, box k covering [e_k, e_k + 2 h_k] with
-e_0 = 0.5 (the voxel's own half-width), h_k = max(1, e_k tan(theta) / (1 - tan(theta))) (so the box's
-half-width is tan(theta) times its centre distance: a cone of half-angle theta), capped at H_MAX, until e reaches
-the shadow length:
+e_0 = e_near, h_k = max(1, e_k tan(theta) / (1 - tan(theta))) (so the box's half-width is tan(theta) times its
+centre distance: a cone of half-angle theta), capped at H_MAX, until e reaches the shadow length. Before e_near the
+cone is narrower than a voxel: there the central ray samples the density texture like the ray caster does
+(trilinear density, then the TF: post-classified), every NEAR_STEP from 0.5 voxel out (midpoints), e_near =
+0.5 + NEAR_STEP x n_near, n_near = floor((min(1 / tan(theta), NEAR_MAX) - 0.5) / NEAR_STEP):
 
-    T = exp(-sum_k mean_tau_k * 2 h_k * m / ref_mm),  box k = per axis [round(c - h), round(c + h)), c = p + (e + h) l
+    T = exp(-(sum_s tau(TF(density(p + t_s l))) NEAR_STEP + sum_k mean_tau_k 2 h_k) * m / ref_mm)
+    box k = per axis [round(c - h), round(c + h)), c = p + (e + h) l
 
 Both go into one shading factor F = (1 - k occ) (1 - ks (1 - T)) (k = strength, ks = shadow strength), computed
 on the GPU by a compute pass (extao_occ.comp.glsl) at the points of a grid of step r (voxel centres; the needed
@@ -37,8 +40,9 @@ bricks only, as DSAT's occlusion volume), rebuilt with the table when the TF cha
 F rides in the gradient texture's w (r = 1: written in place; r > 1: an R16F grid upsampled into w by DSAT's
 upsampling shader), so a shaded sample fetches nothing extra; without them (or when DSAT's occlusion volume holds
 w) its own R16F grid is read trilinearly. The table is built on the GPU from the density texture
-(extao_sigma.comp.glsl: classification + quantisation into the zero-padded R32UI image, then
-sat.scan_sat3d_gpu's three scans): nothing is uploaded on a TF edit but the LUT.
+(extao_sigma.comp.glsl: classification + quantisation of the occupied bricks only into the cleared, zero-padded
+R32UI image, then sat.scan_sat3d_gpu's three scans): nothing is uploaded on a TF edit but the LUT and the brick
+list.
 
 Shading (shade hook ``extao_shade``): ``col * F``; with a sun (not the head light) the head light's diffuse term is
 first replaced by the sun's, ``col + tf.rgb (ka + kd |n.L| - A)`` (A = the core's ambient + diffuse; the
@@ -50,6 +54,7 @@ walk; the grid points' values rounded to float16 as stored, interpolated triline
 shadow on a plane against the cone model's analytic penumbra (box / cube overlap volumes).
 """
 from __future__ import annotations
+from ..render.effect import Effect
 
 import math
 
@@ -71,6 +76,8 @@ ALPHA_MAX = 1.0 - 1e-4          # opacity cap per reference length: the extincti
 TAU_MAX = -math.log1p(-ALPHA_MAX)  # = ln(1e4) = 9.2103 optical depth per reference length (the cap is on tau)
 H_MAX = 16                      # largest shadow box half-width (voxels): boxes up to 33^3
 H_MIN = 1.0                     # smallest: 2 x 2 x 2 voxels
+NEAR_STEP = 0.5                 # the near part of the shadow ray: samples every half voxel ...
+NEAR_MAX = 4.5                  # ... up to 4.5 voxels out (or where the cone is 1 voxel wide, if nearer)
 MAX_BOXES = 32                  # shadow boxes per point at most (the loop bound of the pass)
 GRID_BUDGET = 45_000_000        # table fetches a TF edit may spend in the occlusion pass (Auto grid)
 
@@ -262,13 +269,25 @@ def light_world(item, l_idx):
     return v / np.linalg.norm(v)
 
 
+def near_samples(plain) -> int:
+    """Samples of the shadow ray's near part (post-classified density, NEAR_STEP apart from 0.5 voxel out): while
+    the cone is narrower than a voxel (e tan(theta) < 1), at most up to NEAR_MAX. The boxes start after them."""
+    t = math.tan(math.radians(float(plain["softness"])))
+    e = min(1.0 / t, NEAR_MAX, float(plain["length"]))
+    return max(0, int(math.floor((e - 0.5) / NEAR_STEP + 1e-9)))
+
+
+def near_end(plain) -> float:
+    return 0.5 + NEAR_STEP * near_samples(plain)
+
+
 def shadow_boxes(plain):
     """The cone's boxes along the ray: (e_k start, h_k half-width) in index units, float64 (the GPU loop runs the
     same recurrence in float32). h >= H_MIN = 1: the first boxes are the 2 x 2 x 2 voxels a trilinear fetch at the
     box centre reads (a 1-voxel box is a nearest-voxel sample: twice the error against Monte-Carlo, docs/extao.md)."""
     t = math.tan(math.radians(float(plain["softness"])))
     g = t / (1.0 - t)
-    e, out = 0.5, []
+    e, out = near_end(plain), []
     length = float(plain["length"])
     while e < length and len(out) < MAX_BOXES:
         h = min(float(H_MAX), max(H_MIN, e * g))
@@ -300,7 +319,8 @@ def grid_step(item, plain) -> int:
     from ..render import derived
     need = derived.cached(("extao_need_count", item.key, _tf_key(item)), lambda: int(dsat.needed_bricks(item).sum()))
     voxels = need * derived.ESS_BRICK ** 3
-    fetches = 64 * len(ao_radii(plain)) + (8 * len(shadow_boxes(plain)) if plain.get("shadows") else 0)
+    fetches = 64 * len(ao_radii(plain)) + (8 * len(shadow_boxes(plain)) + 2 * near_samples(plain)
+                                           if plain.get("shadows") else 0)
     r_max = max(1, half_size(plain["size"]) // 2)
     for r in range(1, 5):
         if voxels / r ** 3 * fetches <= GRID_BUDGET or r >= r_max:
@@ -326,7 +346,7 @@ def volume_key(item, plain):
 
 
 # ----------------------------------------------------------------------------------------------- GPU
-stats = {"sat_builds": 0, "occ_passes": 0, "occ_points": 0, "upsamples": 0}
+stats = {"sat_builds": 0, "occ_passes": 0, "occ_points": 0, "upsamples": 0, "sigma_bricks": 0}
 _shaders = {}
 
 
@@ -369,13 +389,21 @@ def extinction_table(item, plain):
         def declare(info):
             info.sampler(0, "FLOAT_3D", "u_density")
             info.sampler(1, "FLOAT_2D", "u_lut")
+            info.sampler(2, "FLOAT_2D", "u_bricks")
             info.image(0, "R32UI", "UINT_3D", "sat_img", qualifiers={"WRITE"})
             info.push_constant("IVEC3", "u_size")
+            info.push_constant("IVEC2", "u_list")  # bricks listed, work groups per row of the dispatch
             info.push_constant("VEC4", "u_tf")  # scale, offset, opacity scale, LUT size
             info.push_constant("VEC2", "u_q")   # the optical depth cap, levels per unit optical depth
-        sh = _shader("sigma", declare, "effects/extao_sigma.comp.glsl")
+        sh = _shader("sigma", declare, "effects/extao_sigma.comp.glsl", {"BRICK": str(derived.ESS_BRICK)})
         gpu_util.check_texture_size((nz + 1, ny + 1, nx + 1), "the extinction table")
         tex = gpu.types.GPUTexture((nx + 1, ny + 1, nz + 1), format="R32UI")
+        # only the bricks where the TF may see anything are classified (derived.occupancy, conservative: a voxel
+        # with alpha > 0 lies in an occupied brick); the rest of the table is cleared to 0
+        tex.clear(format="UINT", value=(0,))
+        bricks = np.argwhere(derived.occupancy(item, derived.ESS_BRICK) > 0)[:, ::-1].astype(np.float32)  # x, y, z
+        n_b = len(bricks)
+        stats["sigma_bricks"] = n_b
         vmin, vmax = derived.value_range(item)
         tfs, tfo = tf_mapping(vmin, vmax, item.window)
         sh.bind()
@@ -390,7 +418,15 @@ def extinction_table(item, plain):
         sh.uniform_int("u_size", (nx + 1, ny + 1, nz + 1))
         sh.uniform_float("u_tf", (tfs, tfo, float(item.opacity_scale), float(item.lut.shape[0])))
         sh.uniform_float("u_q", (TAU_MAX, float((1 << bits) - 1) / TAU_MAX))
-        gpu.compute.dispatch(sh, -(-(nx + 1) // 8), -(-(ny + 1) // 8), -(-(nz + 1) // 8))
+        if n_b:
+            row = min(n_b, 1024)
+            rows = -(-n_b // row)
+            lst = np.zeros((rows * row, 4), np.float32)
+            lst[:n_b, :3] = bricks
+            # kept alive past the dispatch (it may run after Python dropped the texture)
+            sh.uniform_sampler("u_bricks", gpu_util.keep(gpu_util.texture_2d(lst.reshape(rows, row, 4), "RGBA32F")))
+            sh.uniform_int("u_list", (n_b, row))
+            gpu.compute.dispatch(sh, row, rows, 1)
         sat.scan_sat3d_gpu(tex, (nz + 1, ny + 1, nx + 1))
         stats["sat_builds"] += 1
         return tex
@@ -422,6 +458,10 @@ def fill_factor(item, plain, target, r):
     def declare(info):
         info.sampler(0, "UINT_3D", "u_ext")
         info.sampler(1, "FLOAT_3D", "u_needed")
+        if shadows:
+            info.sampler(2, "FLOAT_3D", "u_density")
+            info.sampler(3, "FLOAT_2D", "u_lut")
+            info.push_constant("VEC4", "u_tf")  # scale, offset, opacity scale, LUT size
         info.image(0, fmt, "FLOAT_3D", "occ_img", qualifiers={"READ", "WRITE"})
         info.push_constant("IVEC3", "u_dims")
         info.push_constant("IVEC3", "u_grid")
@@ -431,10 +471,11 @@ def fill_factor(item, plain, target, r):
         info.push_constant("IVEC4", "u_radii")       # the shells' radii, count
         info.push_constant("VEC2", "u_strength")     # k, ks
         info.push_constant("VEC4", "u_light_idx")    # xyz unit index direction, w reference lengths per unit
-        info.push_constant("VEC4", "u_cone")         # tan / (1 - tan), length, H_MAX, MAX_BOXES
+        info.push_constant("VEC4", "u_cone")         # tan / (1 - tan), length, near samples, near end
     defs = {"GRADIENT_W" if fmt == "RGBA16F" else "OWN_VOLUME": "1"}
     if shadows:
-        defs["EXTAO_SHADOWS"] = "1"
+        defs.update(EXTAO_SHADOWS="1", H_MAX=repr(float(H_MAX)), MAX_BOXES=str(MAX_BOXES),
+                    NEAR_STEP=repr(float(NEAR_STEP)), TAU_MAX=repr(float(TAU_MAX)))
     sh = _shader("occ", declare, "effects/extao_occ.comp.glsl", defs)
     mx, my, mz = dsat.grid_dims(item, r)
     progress.note(f"Computing the extinction occlusion ({mx * my * mz / 1e6:.1f} M points)")
@@ -456,7 +497,18 @@ def fill_factor(item, plain, target, r):
     if shadows:
         l, m = light_index(item, plain)
         sh.uniform_float("u_light_idx", (*map(float, l), float(m)))
-        sh.uniform_float("u_cone", (t / (1.0 - t), float(plain["length"]), float(H_MAX), float(MAX_BOXES)))
+        sh.uniform_float("u_cone", (t / (1.0 - t), float(plain["length"]), float(near_samples(plain)),
+                                    near_end(plain)))
+        dens = gpu_util.peek(("density", item.key))
+        if dens is None:
+            raise RuntimeError("extao: the volume's density texture is not built yet (gpu_raycast.density_texture)")
+        from ..render import derived
+        from ..render.desc import tf_mapping
+        vmin, vmax = derived.value_range(item)
+        tfs, tfo = tf_mapping(vmin, vmax, item.window)
+        sh.uniform_sampler("u_density", dens)
+        sh.uniform_sampler("u_lut", gpu_util.lut_texture(item.lut))
+        sh.uniform_float("u_tf", (tfs, tfo, float(item.opacity_scale), float(item.lut.shape[0])))
     gpu.compute.dispatch(sh, -(-mx // 8), -(-my // 8), -(-mz // 8))
     stats["occ_passes"] += 1
     stats["occ_points"] += mx * my * mz
@@ -617,10 +669,19 @@ def reference_occ(item, plain, v_zyx, table=None):
 def reference_transmittance(item, plain, p_xyz, l_idx, m_ref, table=None):
     """Transmittance of the shadow cone from points p (N, 3; x, y, z index space, float) toward l (unit index
     direction); m_ref: reference lengths per index unit along l."""
+    from ..render import derived
+    from ..render.sampling import trilinear
     T = reference_table(item, plain) if table is None else table
     p = np.asarray(p_xyz, np.float64)
     l = np.asarray(l_idx, np.float64)
     tau = np.zeros(len(p))
+    n_near = near_samples(plain)
+    if n_near:  # the near part: the central ray through the post-classified density (the ray caster's field)
+        vn = derived.density_unorm16(item).astype(np.float64) / 65535.0
+        for s in range(n_near):
+            a = dsat.opacity_of(item, trilinear(vn, p + (0.5 + (s + 0.5) * NEAR_STEP) * l))
+            with np.errstate(divide="ignore"):
+                tau += np.minimum(-np.log1p(-a), TAU_MAX) * (NEAR_STEP * m_ref)
     for e, h in shadow_boxes(plain):
         c = p + (e + h) * l
         lo = np.floor(c - h + 0.5).astype(np.int64)[:, ::-1]
@@ -682,3 +743,34 @@ def reference_shade(item, plain, col, s):
         # the sun's diffuse term instead of the head light's (s.light[0] = ka + kd |n.V|); the highlight stays
         col = col + s.tf[:, :3] * (ka + kd * ndl - s.light[0])[:, None]
     return col * F
+
+
+# ----------------------------------------------------------------------------------------- the effect
+class _ExtAO(Effect):
+    """Extinction-SAT ambient occlusion and soft shadows (docs/extao.md)."""
+    NAME = NAME
+    SCOPE = SCOPE
+    DEFINE = DEFINE
+    MODES = MODES
+    HOOKS = HOOKS
+    SAMPLERS = SAMPLERS
+    PUSH = PUSH
+    DEFAULTS = DEFAULTS
+    Settings = globals().get("Settings")  # None outside Blender
+    enabled = staticmethod(enabled)
+    plain = staticmethod(plain)
+    draw = staticmethod(draw)
+    adjust_item = staticmethod(adjust_item)
+    gradient_w = staticmethod(gradient_w)
+    prepare = staticmethod(prepare)
+    bind = staticmethod(bind)
+    reference_shade = staticmethod(reference_shade)
+
+    def defines(self, plain, settings=None):
+        return defines(plain)
+
+    def resources(self, kind, defines):
+        return list(variant_resources(kind, defines))
+
+
+EFFECT = _ExtAO()

@@ -43,6 +43,7 @@ float32 and the reference's float64, so a depth on a rounding boundary may quant
 Up to MAX_VOLUMES volumes with VOM per frame.
 """
 from __future__ import annotations
+from ..render.effect import Effect
 
 import time
 
@@ -410,11 +411,11 @@ def _label_after_termination(state, rays):
     from ..render import sampling as R
     from ..render.desc import quantize_unorm16, tf_mapping
     from ..render.labels import nearest_label
+    from ..render.sampling import classify
     item = state["item"]
     vmin, vmax = float(item.array.min()), float(item.array.max())
     vol = quantize_unorm16(item.array, vmin, vmax).astype(np.float64) / 65535.0
     tfs, tfo = tf_mapping(vmin, vmax, item.window)
-    lut = np.asarray(item.lut, np.float64)
     zl = state["zl"]
     active = (zl == BACKGROUND_DEPTH) & (state["k"] >= 0) & (state["A"] > state["ert"])
     k = state["k"] + 1
@@ -427,7 +428,7 @@ def _label_after_termination(state, rays):
         lab = nearest_label(item.labels, p)
         hit = (lab == state["label"]) & rays.visible(ii, p, t, lab)
         if hit.any():
-            ca = np.clip(R.lut_lookup(lut, R.trilinear(vol, p[hit]) * tfs + tfo)[:, 3] * item.opacity_scale, 0, 1)
+            ca = classify(item, R.trilinear(vol, p[hit]), (tfs, tfo))[:, 3]
             hit[hit] = ca > 0
             ca = ca[ca > 0]
         if hit.any():
@@ -566,3 +567,37 @@ def post_gpu(frame, plain):
 def read_vom_texture_gpu(tex, H, W, layers=3):
     """Read the VOM texture back (layers, H+1, W+1) uint32 (tests)."""
     return sat.read_uint32_texture_gpu(tex, (layers, H + 1, W + 1))
+
+
+# ----------------------------------------------------------------------------------------- the effect
+class _Vom(Effect):
+    """Volumetric obscurance maps: AO and halos (thesis ch. 6; docs/vom.md)."""
+    NAME = NAME
+    SCOPE = SCOPE
+    DEFINE = DEFINE
+    MODES = MODES
+    HOOKS = HOOKS
+    PUSH = PUSH
+    OUTPUTS = OUTPUTS
+    DEFAULTS = DEFAULTS
+    Settings = globals().get("Settings")  # None outside Blender
+    POST = True
+    enabled = staticmethod(enabled)
+    plain = staticmethod(plain)
+    draw = staticmethod(draw)
+    needs = staticmethod(needs)
+    bind = staticmethod(bind)
+    reference_begin = staticmethod(reference_begin)
+    reference_composited = staticmethod(reference_composited)
+    reference_end = staticmethod(reference_end)
+    post_reference = staticmethod(post_reference)
+    post_gpu = staticmethod(post_gpu)
+
+    def defines(self, plain, settings=None):
+        return defines(plain)
+
+    def resources(self, kind, defines):
+        return list(variant_resources(kind, defines))
+
+
+EFFECT = _Vom()

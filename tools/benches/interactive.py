@@ -88,7 +88,7 @@ def child(kind, path, reps, gradients="AUTO", grad_rounds=0):
     FAB = H.FAB
     out = {}
     work = tempfile.mkdtemp(prefix="fabrica-bench-int-")
-    bpy.ops.wm.read_homefile(use_empty=True)
+    H.fresh()
     bpy.context.scene.fabrica.gradients = gradients
     if kind in ("first", "import"):
         import gc
@@ -114,7 +114,7 @@ def child(kind, path, reps, gradients="AUTO", grad_rounds=0):
         out["warm_f12_s"] = [H.render()[0] for _ in range(reps)]
         out["gradient_texture_after_warm"] = R.gpu_util.peek(("gradient", item_key)) is not None
         out["peak_rss_warm_mib"] = H.peak_rss_mib()
-        out["import_timings"] = dict(FAB.addon.importer.timings)
+        out["import_timings"] = obj.data["fabrica_import_seconds"].to_dict()
         del t1
         if grad_rounds > 0:  # warm F12: the defaults (Auto) against Precomputed (+ its twin) and On the Fly
             from benches import common as C
