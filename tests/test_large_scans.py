@@ -73,7 +73,7 @@ def test_box_reduce_is_the_block_mean(fab, dtype, factor):
 def test_box_reduce_agrees_with_the_hierarchy(fab):
     """The same definition as the unsharp hierarchy's levels (k on every axis)."""
     slabs = mods(fab)[0]
-    hier = importlib.import_module(f"{fab.__name__}.addon.hierarchy")
+    hier = importlib.import_module(f"{fab.__name__}.addon.effects.unsharp.hierarchy")
     a = np.random.default_rng(3).integers(-1000, 2000, (17, 10, 23)).astype(np.int16)
     for k in (2, 3, 5):
         assert np.array_equal(slabs.box_reduce(a, (k, k, k)), hier.level(a, k))

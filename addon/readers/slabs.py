@@ -10,7 +10,7 @@ the full-resolution float32 array is never made. Formats without a slab path (en
 .vdb, Fortran-ordered .npy, NRRD with a frame axis or skips) are read whole and then reduced (``Header.slabs``
 False: the estimate counts the whole source array then).
 
-Box filter: the hierarchy's definition (``addon/hierarchy.py``) per axis: output voxel ``b`` along an axis with
+Box filter: the hierarchy's definition (``addon/boxfilter.py``, also the unsharp hierarchy's) per axis: output voxel ``b`` along an axis with
 factor ``f`` is the mean of source voxels ``[s + b*f, min(s + (b+1)*f, e))`` (``s .. e``: the crop box), the
 last block ragged when ``f`` does not divide the box (the mean of the voxels present, nothing padded). Integer
 voxels are summed exactly (the hierarchy's accumulator rule), floats in float64; one float64 division, then
@@ -26,6 +26,8 @@ import zlib
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from ..boxfilter import acc_dtype, reduce_axis
 
 from ..errors import FabricaError
 from ..volume import MAX_VOXELS, finalize
@@ -175,18 +177,16 @@ def reduced_affine(affine, red: Reduction):
 
 # ----------------------------------------------------------------------------------------------- box filter
 def _acc(dtype, nvox):
-    from ..hierarchy import _acc_dtype
-    return _acc_dtype(np.empty(0, dtype), nvox)
+    return acc_dtype(np.empty(0, dtype), nvox)
 
 
 def block_sums(a, factor, acc):
     """Sums of consecutive blocks of ``factor`` = (fz, fy, fx) along each axis of ``a`` (the last ragged) in
     dtype ``acc``: the hierarchy's per-axis reduction with a factor per axis."""
-    from ..hierarchy import _reduce_axis
     s = a
     for axis, f in enumerate(factor):
         if f > 1 or s is a:
-            s = _reduce_axis(s, f, axis, acc) if f > 1 else np.asarray(s, dtype=acc)
+            s = reduce_axis(s, f, axis, acc) if f > 1 else np.asarray(s, dtype=acc)
     return s
 
 

@@ -57,9 +57,10 @@ import math
 
 import numpy as np
 
+from ...boxfilter import acc_dtype, reduce_axis
+
 LEVELS = (2, 3, 4, 5, 6, 8, 16, 32)
 
-_U32_MAX = 0xFFFFFFFF
 
 
 # ----------------------------------------------------------------------------------------------- checks
@@ -102,45 +103,6 @@ def block_counts(n: int, k: int):
 
 
 # ----------------------------------------------------------------------------------------------- block sums
-def _acc_dtype(a, nvox: int):
-    """Accumulator dtype in which sums of ``nvox`` values of ``a`` are exact (floats: float64)."""
-    dt = a.dtype
-    if dt.kind == "f":
-        return np.dtype(np.float64)
-    info = np.iinfo(dt)
-    if dt.itemsize <= 4:
-        if dt.kind == "u":
-            return np.dtype(np.uint32 if int(info.max) * nvox <= _U32_MAX else np.uint64)
-        m = max(-int(info.min), int(info.max))
-        return np.dtype(np.int32 if m * nvox <= 2 ** 31 - 1 else np.int64)
-    # 64-bit integers: exact in int64/uint64 only if the actual values allow it
-    if dt.kind == "u":
-        if int(a.max()) * nvox <= 2 ** 64 - 1:
-            return np.dtype(np.uint64)
-    elif max(-int(a.min()), int(a.max())) * nvox <= 2 ** 63 - 1:
-        return np.dtype(np.int64)
-    raise OverflowError(f"block sums of {nvox} {dt} values may overflow 64 bits")
-
-
-def _reduce_axis(s, k: int, axis: int, acc):
-    """Sum consecutive groups of k along ``axis`` (the last group may be shorter) into dtype ``acc``.
-
-    Strided slices ``r::k`` (r = 0..k-1) are added into the output: each input element is read once; along the
-    slow axes (z, y) the slices are whole planes/rows, so the reads stay contiguous."""
-    n = s.shape[axis]
-    idx = [slice(None)] * s.ndim
-    idx[axis] = slice(0, None, k)
-    out = np.array(s[tuple(idx)], dtype=acc, copy=True)  # r = 0: length ceil(n/k)
-    for r in range(1, min(k, n)):
-        idx[axis] = slice(r, None, k)
-        part = s[tuple(idx)]
-        t_idx = [slice(None)] * s.ndim
-        t_idx[axis] = slice(0, part.shape[axis])
-        t = out[tuple(t_idx)]
-        np.add(t, part, out=t)
-    return out
-
-
 def block_sums(array, k, acc=None):
     """Exact sums of the level-k blocks (see the module doc) and their voxel counts.
 
@@ -151,7 +113,7 @@ def block_sums(array, k, acc=None):
     written."""
     a = _as_volume(array)
     k = _check_k(k)
-    acc = _acc_dtype(a, k ** 3) if acc is None else np.dtype(acc)
+    acc = acc_dtype(a, k ** 3) if acc is None else np.dtype(acc)
     if k == 1:
         return a.astype(acc), _counts(a.shape, k)
     nz, ny, nx = a.shape
@@ -163,8 +125,8 @@ def block_sums(array, k, acc=None):
         plane[...] = a[z0]
         for z in range(z0 + 1, z1):
             np.add(plane, a[z], out=plane)
-        rows = _reduce_axis(plane[None], k, 1, acc)
-        out[b] = _reduce_axis(rows, k, 2, acc)[0]
+        rows = reduce_axis(plane[None], k, 1, acc)
+        out[b] = reduce_axis(rows, k, 2, acc)[0]
     return out, _counts(a.shape, k)
 
 
@@ -196,7 +158,7 @@ def levels(array, ks=LEVELS):
     the volume; 4, 8, 16, 32 come from 2, 4, 8, 16 and 6 from 3."""
     a = _as_volume(array)
     ks = sorted({_check_k(k) for k in ks})
-    acc = _acc_dtype(a, max(ks) ** 3)
+    acc = acc_dtype(a, max(ks) ** 3)
     sums = {}
     out = {}
     for k in ks:
@@ -206,7 +168,7 @@ def levels(array, ks=LEVELS):
         else:
             s = sums[base]
             for axis in (0, 1, 2):
-                s = _reduce_axis(s, k // base, axis, acc)
+                s = reduce_axis(s, k // base, axis, acc)
         sums[k] = s
         out[k] = _means(s, _counts(a.shape, k))
     return out
