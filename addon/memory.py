@@ -178,9 +178,11 @@ class Estimate:
 
     @property
     def import_peak(self):
-        """The import's own peak (read / write), without the first render."""
+        """The import process's own peak (read / convert), without the first render: the .vdb's dense grids are
+        built in the background writer's process (addon/cache_writer.py), so ``vdb`` and the label grid's half of
+        ``labels`` are not in it (``ram`` still counts them: they are on the same machine)."""
         p = self.parts
-        return max(p["read"], p["held"] + p["float32"] + p["vdb"] + p["labels"])
+        return max(p["read"], p["held"] + p["float32"] + p["labels"] // 2)
 
     @property
     def fits(self):
@@ -215,7 +217,7 @@ def estimate(source_shape, source_dtype, out_shape=None, *, slabs=True, reduced=
                = o N + SLAB_WORK * slab_bytes            (slab read: the result + one slab's working set)
                  + RESCALE_WORK per voxel read at once when the header asks for an integer rescale (the
                  int32 temporary and the result: a CT's RescaleIntercept, NIfTI's scl_slope / scl_inter)
-        write  = held + float32 + vdb + labels: held = the read's array while its float32 copy exists (o N;
+        write  = held + float32 + vdb + labels (vdb and the label grid in the background writer's process): held = the read's array while its float32 copy exists (o N;
                  0 when it is float32 itself), float32 = 4 N, vdb = 4 N (OpenVDB's dense FloatGrid copy),
                  labels = 8 N (int32 + Int32Grid)
         GPU    = 2 N (the R16 density texture) + 8 N if N <= 256^3 (RGBA16F gradients) + 2 N with labels

@@ -109,6 +109,7 @@ def test_failure_after_vdb_write_cleans_up(fab, tmp_path, monkeypatch):
     """A failure while creating datablocks removes the written VDB and every datablock."""
     p = tmp_path / "v.npy"
     np.save(p, np.ones((3, 3, 3), np.float32))
+    fab.addon.cache_writer.wait()  # earlier tests' background writes land first (they share the cache folder)
     before, files = _datablocks(), _cache_files(fab)
     imp = fab.addon.importer
 
@@ -117,6 +118,7 @@ def test_failure_after_vdb_write_cleans_up(fab, tmp_path, monkeypatch):
     monkeypatch.setattr(imp.tf, "ensure_material", boom)
     with pytest.raises(fab.addon.errors.FabricaError):
         imp.import_volume(bpy.context, str(p))
+    fab.addon.cache_writer.wait()  # a write the failed import had started would land here: none may
     assert _datablocks() == before and _cache_files(fab) == files
 
 

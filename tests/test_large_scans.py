@@ -207,7 +207,8 @@ def test_estimate_formula(fab):
     base = memory.RENDER_BASE
     assert e.parts == {"read": 4 * n, "held": 2 * n, "float32": 4 * n, "vdb": 4 * n, "labels": 0,
                        "render": base + 20 * n}
-    assert e.ram == base + 20 * n and e.gpu == 10 * n and e.import_peak == 10 * n
+    # the import's own peak: the source + float32 (the grids are built in the background writer's process)
+    assert e.ram == base + 20 * n and e.gpu == 10 * n and e.import_peak == 6 * n
     big = memory.estimate((300, 300, 300), "int16")
     nb = 300 ** 3
     assert big.parts["render"] == base + 12 * nb and big.ram == base + 12 * nb and big.gpu == 2 * nb
@@ -416,6 +417,7 @@ def test_formats_without_a_slab_path_are_read_whole_then_reduced(fab, gen_dir, t
     assert e.parts["read"] >= memory.READ_COPIES * a.nbytes
     # a .vdb written by an import, imported again downsampled (its header: the fabrica_dims metadata)
     obj = fab.api.import_volume(scan(gen_dir, "nii"), directory=str(tmp_path), setup_scene=False)
+    fab.addon.cache_writer.wait()  # the cache is written in the background (docs/import.md)
     vdb = bpy.path.abspath(obj.data.filepath)
     hv = slabs.header(vdb)
     assert hv.shape == (9, 11, 13) and not hv.slabs
