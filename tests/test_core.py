@@ -258,11 +258,13 @@ def test_package_graph_finds_a_planted_cycle():
 
 
 def test_readers_are_a_leaf_package(fab):
-    """The readers (pure Python + numpy, no bpy) import nothing of the add-on but the error class and the volume
-    / VDB plain data: never the renderer, the effects, the importer or the settings."""
+    """The readers (pure Python + numpy, no bpy) import nothing of the add-on but the error class, the volume /
+    VDB plain data and the box filter (numpy only): never the renderer, the effects, the importer or the settings."""
     pe = _package_graph(fab)
-    assert pe["addon.readers"] <= {"addon.errors", "addon.volume", "addon.vdb_io"}, pe["addon.readers"]
+    assert pe["addon.readers"] <= {"addon.errors", "addon.volume", "addon.vdb_io", "addon.boxfilter"}, \
+        pe["addon.readers"]
     assert "addon.render" not in pe["addon.vdb_io"] | pe["addon.volume"]
+    assert not pe.get("addon.boxfilter")  # numpy only
 
 
 def test_render_does_not_import_effects(fab):
