@@ -55,7 +55,7 @@ def ao_rows(item, sizes=(5, 10, 20, 40), points=1500, rays=64, seed=0):
         truth = ao_truth.sphere_ao_truth(item, v, s, rays=rays, seed=seed)
         t_mc = time.perf_counter() - t
         plain = dict(E.DEFAULTS, size=size)
-        _fab.addon.render.derived.forget(("extao_ref", item.key, E.bits_for(plain)) + E._tf_key(item))
+        _fab.addon.render.derived.forget(("extao_ref", item.key, E.bits_for(plain)) + E.shared._tf_key(item))
         t = time.perf_counter()
         table = E.reference_table(item, plain)
         t_table = time.perf_counter() - t
@@ -63,7 +63,7 @@ def ao_rows(item, sizes=(5, 10, 20, 40), points=1500, rays=64, seed=0):
         occ = E.reference_occ(item, plain, v, table=table)
         t_occ = time.perf_counter() - t
         dplain = dict(D.DEFAULTS, size=size, octants=True)
-        docc = D.occlusion_at_voxels(item, dplain, v + 1, bits=D.bits_for(dplain))
+        docc = ao_truth.occlusion_at_voxels(item, dplain, v + 1, bits=D.bits_for(dplain))
         rows.append({"size": size, "half_size": s, "points": len(v), "bits": E.bits_for(plain),
                      "mae": float(np.abs(occ - truth).mean()), "max": float(np.abs(occ - truth).max()),
                      "r": _pearson(occ, truth), "r_dsat": _pearson(docc, truth),

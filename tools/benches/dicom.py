@@ -49,6 +49,7 @@ def run(res, meta, quick):
 
     def importer(label):
         def fn():
+            FAB.addon.cache_writer.wait()  # the last round's background write: else the import shares it (0 s)
             H.fresh()
             for f in glob.glob(str(work / "*.vdb")):
                 os.unlink(f)

@@ -178,6 +178,7 @@ def bench_build(res, meta, quick):
             per_level.setdefault(k, []).append(time.perf_counter() - t1)
         shape = va.array.shape
         lv_bytes = {k: int(FAB.addon.effects.unsharp.hierarchy_level(item, k).nbytes) for k in (2, 3)}
+        FAB.addon.cache_writer.wait()  # the cache is written in the background (docs/import.md)
         os.unlink(FAB.addon.readback.vdb_path(obj.data))
         del va, item, lv
     res[f"hierarchy_build_s_{n}"] = med(builds)
