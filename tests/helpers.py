@@ -348,3 +348,12 @@ def run_gen(*args, timeout=600):
         raise RuntimeError(f"{' '.join(map(str, args))} failed (rc {r.returncode}):\n{r.stdout[-2000:]}\n"
                            f"{r.stderr[-4000:]}")
     return r.stdout
+
+
+def cache_files(fab):
+    """The files of the shared cache folder once every background write has landed (an earlier test's write
+    finishing mid-test would look like a file this test left)."""
+    import os
+    fab.addon.cache_writer.wait()
+    d = fab.addon.importer.cache_dir()
+    return sorted(os.listdir(d)) if os.path.isdir(d) else []

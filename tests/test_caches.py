@@ -99,6 +99,7 @@ def test_clean_removes_what_no_volume_uses(fab, tmp_path):
 def test_import_undo_clean_leaves_no_file(fab, tmp_path):
     """Import, undo: the volume is gone and so, after Clean (the session's caches), is its file."""
     d = fab.addon.importer.cache_dir()
+    fab.addon.cache_writer.wait()  # earlier tests' background writes land (else one could land mid-test)
     bpy.ops.fabrica.clean_caches()  # what earlier tests of this session left
     before = _files(d)
     bpy.ops.ed.undo_push(message="before import")

@@ -12,6 +12,8 @@ import bpy
 import numpy as np
 import pytest
 
+import helpers as H
+
 from helpers import bad_input, run_gen
 from test_readers import Err, R  # noqa: F401  (fixtures: the readers, their error class)
 
@@ -209,8 +211,7 @@ def _datablocks():
 
 
 def _cache_files(fab):
-    d = fab.addon.importer.cache_dir()
-    return sorted(os.listdir(d)) if os.path.isdir(d) else []
+    return H.cache_files(fab)
 
 
 @pytest.mark.parametrize("kind", ["spacing", "missing"])

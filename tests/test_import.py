@@ -5,14 +5,15 @@ import bpy
 import numpy as np
 import pytest
 
+import helpers as H
+
 
 def _datablocks():
     return (len(bpy.data.objects), len(bpy.data.volumes), len(bpy.data.materials))
 
 
 def _cache_files(fab):
-    d = fab.addon.importer.cache_dir()
-    return sorted(os.listdir(d)) if os.path.isdir(d) else []
+    return H.cache_files(fab)
 
 
 def _nifti(path, arr_zyx, affine_ras, dtype=np.int16):
