@@ -258,27 +258,6 @@ def read_cached(path, grid=None) -> VolumeArrays:
     return va
 
 
-def seed(path, array, grid_affine, meta, labels=None):
-    """Put what a just-written VDB holds into the cache (the importer has it in memory), so the first render
-    does not read the file back. The entry is keyed like read_cached's (path, mtime, size)."""
-    import json
-    path = os.path.abspath(path)
-    st = os.stat(path)
-    key = (path, st.st_mtime_ns, st.st_size)
-    arr = np.ascontiguousarray(array, dtype=np.float32)
-    arr.setflags(write=False)
-    if labels is not None:
-        labels = np.ascontiguousarray(labels, dtype=np.int32)
-        labels.setflags(write=False)
-    va = VolumeArrays(key, arr, np.asarray(grid_affine, np.float64), json.loads(json.dumps(dict(meta))), labels)
-    for k in [k for k in _CACHE if k[0] == path]:
-        del _CACHE[k]
-    _CACHE[key] = va
-    while len(_CACHE) > _CACHE_MAX:
-        _CACHE.popitem(last=False)
-    return va
-
-
 def seed_pending(path, array, grid_affine, meta, labels=None):
     """What an import has in memory for a cache whose write has only started: served by ``read_cached`` (and so
     by every frame) until ``landed``. Its key is (path, 0, 0) -- no file has that time and size -- and stays
