@@ -517,7 +517,8 @@ def _prepare(path, vdb_file, opts, t0, *, fmt, series_uid, frame, raw, spacing, 
         if st is not None:  # small (the table, the overlap voxels), and the first frame needs it
             write_segments(vdb_file, st)
         # the volume renders from these arrays while the cache is written (cache_writer), then from the cache
-        va = readback.seed_pending(vdb_file, dens, vol.affine, vol.meta, labels_written)
+        known = (vol.meta["value_min"], vol.meta["value_max"]) if "value_max" in vol.meta else None
+        va = readback.seed_pending(vdb_file, dens, vol.affine, vol.meta, labels_written, value_range=known)
         del dens, labels_written
     except BaseException:
         _discard(vdb_file)

@@ -36,6 +36,7 @@ class VolumeArrays:
     grid_affine: np.ndarray  # voxel index -> millimetres (LPS), from the VDB grid transform
     meta: dict
     labels: np.ndarray | None
+    value_range: tuple | None = None  # (min, max) of ``array`` when the import knows it (saves a pass per frame 1)
 
 
 _PENDING: "dict[str, VolumeArrays]" = {}  # cache path -> what the import seeded while its write runs
@@ -258,10 +259,13 @@ def read_cached(path, grid=None) -> VolumeArrays:
     return va
 
 
-def seed_pending(path, array, grid_affine, meta, labels=None):
+def seed_pending(path, array, grid_affine, meta, labels=None, value_range=None):
     """What an import has in memory for a cache whose write has only started: served by ``read_cached`` (and so
     by every frame) until ``landed``. Its key is (path, 0, 0) -- no file has that time and size -- and stays
-    the entry's key after the landing, so nothing derived from it is rebuilt."""
+    the entry's key after the landing, so nothing derived from it is rebuilt. ``value_range``: the (min, max)
+    the reader measured on the array before its float32 conversion (volume.finalize); rounding to float32 is
+    monotonic, so the rounded pair is the float32 array's exact min and max and the first frame need not scan
+    134 M voxels for it again."""
     import json
     path = os.path.abspath(path)
     arr = np.ascontiguousarray(array, dtype=np.float32)
@@ -269,8 +273,9 @@ def seed_pending(path, array, grid_affine, meta, labels=None):
     if labels is not None:
         labels = np.ascontiguousarray(labels, dtype=np.int32)
         labels.setflags(write=False)
+    vr = None if value_range is None else tuple(float(np.float32(v)) for v in value_range)
     va = VolumeArrays((path, 0, 0), arr, np.asarray(grid_affine, np.float64),
-                      json.loads(json.dumps(dict(meta))), labels)
+                      json.loads(json.dumps(dict(meta))), labels, vr)
     forget(path)
     _PENDING[path] = va
     return va

@@ -313,3 +313,34 @@ def test_import_job_reports_progress_and_cancels_cleanly(fab, tmp_path, when):
     assert os.listdir(out) == []
     assert not any(k[0].startswith(str(out)) for k in fab.addon.readback._CACHE)
     assert len(bpy.data.volumes) == 0 and len(bpy.data.objects) == 0
+
+
+@pytest.mark.parametrize("dtype", ["int16", "uint8", "float32", "float64_nan", "float64_tiny"])
+def test_import_measured_range_is_the_arrays(fab, tmp_path, dtype):
+    """The import hands the reader's measured (min, max) to the first frame (readback.seed_pending), so the frame
+    does not scan the array for it again: it must be the float32 array's exact min and max -- also where the
+    reader replaced NaN/Inf, and for float64 values that float32 rounds (rounding is monotonic)."""
+    rng = np.random.default_rng(3)
+    a = rng.normal(0.0, 1.0, (6, 7, 8))
+    if dtype == "int16":
+        a = np.rint(a * 900).astype(np.int16)
+    elif dtype == "uint8":
+        a = np.clip(np.rint(a * 60 + 128), 0, 255).astype(np.uint8)
+    elif dtype == "float32":
+        a = a.astype(np.float32)
+    elif dtype == "float64_nan":
+        a[1, 2, 3], a[4, 5, 6], a[0, 0, 0] = np.nan, np.inf, -np.inf
+    else:  # values float32 cannot hold: the extremes differ from their float64 values in the last bits
+        a = 1.0 + a * 1e-9
+    p = tmp_path / f"r_{dtype}.npy"
+    np.save(p, a)
+    obj, _ = fab.addon.importer.import_volume(bpy.context, str(p))
+    va = fab.addon.readback.read_cached(fab.addon.readback.vdb_path(obj.data))
+    arr = va.array
+    assert arr.dtype == np.float32 and va.value_range is not None
+    assert va.value_range == (float(arr.min()), float(arr.max()))
+    snap = fab.addon.render.snapshot
+    dg = bpy.context.evaluated_depsgraph_get()
+    items = [v for v in snap.snapshot(None, dg, views=[]).volumes if v.name == obj.name]
+    assert len(items) == 1 and items[0].known_range == va.value_range  # what the frame uses
+    assert fab.addon.render.derived.value_range(items[0]) == (float(arr.min()), float(arr.max()))

@@ -230,7 +230,9 @@ def test_camera_move_rebuilds_nothing(fab, tmp_out):
     setup_render(32, 32)
     render()
     first = fab.api.last_render()
-    assert first["built"].get("range") == 1 and first["uploads"] > 0, first["built"]  # (variants: maybe cached)
+    # (variants: maybe cached); the value range is not among them: the import measured it (readback.seed_pending)
+    assert first["built"].get("bricks") == 1 and "range" not in first["built"] and first["uploads"] > 0, \
+        first["built"]
     cam.location.x += ext * 0.3
     render()
     moved = fab.api.last_render()

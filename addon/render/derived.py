@@ -89,6 +89,8 @@ def clear():
 
 
 def value_range(item):
+    if item.known_range is not None:  # measured by the import on the same array (readback.seed_pending)
+        return item.known_range
     return cached(("range", item.key), lambda: (float(item.array.min()), float(item.array.max())))
 
 

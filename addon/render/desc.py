@@ -92,9 +92,12 @@ class VolumeItem:
     opacity_reference: float = 0.0  # mm of tissue the TF opacity is defined for; 0: the smallest spacing
     labels_key: tuple | None = None  # identity of the label data (edits bump it); None: derived from key
     label_style: dict = field(default_factory=dict)  # {"color": {id: (r, g, b, w)}, "hidden": [ids]}
+    known_range: tuple | None = None  # (min, max) of ``array`` when the import measured it (readback.seed_pending)
 
     @property
     def value_range(self):
+        if self.known_range is not None:
+            return self.known_range
         return float(self.array.min()), float(self.array.max())
 
 

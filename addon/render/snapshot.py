@@ -99,7 +99,8 @@ def volume_items(depsgraph, problems=None):
                                 name=obj.name, labels=va.labels, effects={**_effect_settings(fs), **scene_fx},
                                 mode_params=_mode_params(fs), index_to_mm=va.grid_affine,
                                 opacity_reference=float(fs.opacity_reference),
-                                label_style=label_style(fs) if va.labels is not None else {}))
+                                label_style=label_style(fs) if va.labels is not None else {},
+                                known_range=va.value_range))
         for eff in effects.ALL:  # effects that refine the item from the object (clip: the edited label volume)
             eff.adjust_item(items[-1], obj, va)
         if va.labels is not None:  # overlapping structures: the list's order and visibility (docs/segmentations.md)

@@ -234,10 +234,11 @@ def run(res, meta, quick):
         res[f"tf_unchanged_dsat_{key}_f12_ms"] = float(np.median(u)) * 1e3
         m[f"tf_{key}"] = r
     # first frame after import, memory; then warm frames: Auto against Precomputed and On the Fly, interleaved
-    r = _run_child("first", files["512"], max(3, reps // 2), "AUTO", reps)
-    warm = float(np.median(r["warm_f12_s"]))
+    r = _run_child("first", files["512"], max(5, reps // 2 + 2), "AUTO", reps)
+    warm_frames = r["warm_f12_s"][1:]  # the second F12 builds the deferred gradient texture: not a warm frame
+    warm = float(np.median(warm_frames))
     res["first_f12_over_warm_512"] = r["first_f12_s"] / warm
-    res["first_f12_over_warm_512_noise"] = _noise(r["warm_f12_s"])
+    res["first_f12_over_warm_512_noise"] = _noise(warm_frames)
     res["first_f12_512_s"], res["warm_f12_512_ms"] = r["first_f12_s"], warm * 1e3
     res["second_f12_512_s"] = r["warm_f12_s"][0]  # the frame before which the deferred gradients are built
     from benches import common as C
