@@ -157,7 +157,9 @@ def main():
         H.save_png(rgba, p)
         paths.append(p)
         print(f"[gallery] {name}: {t:.2f} s", flush=True)
-    # Cycles: the same object (the same .vdb), a matching principled volume
+    # Cycles: the same object (the same .vdb), a matching principled volume. Cycles reads the file, which the
+    # import writes in the background (docs/import.md): wait until the datablock points at it
+    FAB.addon.cache_writer.wait()
     d, _v = H.in_gpu_context(lambda dg: H.scene_desc(dg))
     item = d.volumes[0]
     ref_mm = FAB.addon.effects.extao.ref_mm(item)
