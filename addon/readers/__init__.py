@@ -17,7 +17,7 @@ import os
 import numpy as np
 
 from ..errors import FabricaError
-from ._common import check_path
+from ._common import MAX_LABEL_ID, check_path, int_labels  # noqa: F401 - MAX_LABEL_ID: the package's API
 from .dicom import is_dicom_file, list_dicom_series
 from .raw import RawOptions
 from .tiff import TIFF_EXT
@@ -171,7 +171,17 @@ def _reorient(arr, aff, like_aff):
     return np.ascontiguousarray(out.transpose(2, 1, 0))
 
 
-MAX_LABEL_ID = 65535  # = render.labels.MAX_ID (16-bit label texture)
+def load_labels(path, fmt, frame, kind):
+    """(int32 labels (nz, ny, nx), affine) of the NIfTI / NRRD label file ``path`` on its own grid, checked by
+    ``_common.int_labels``; ``kind`` names it in the messages ("label volume", "label map")."""
+    fmt = fmt or detect_format(path)
+    try:
+        arr, aff, _meta = _load(path, fmt, frame=frame)
+    except FabricaError:
+        raise
+    except Exception as e:  # noqa: BLE001 - a reader library failing in an unforeseen way: its message
+        raise FabricaError(f"cannot read the {kind} '{path}': {type(e).__name__}: {e}") from None
+    return int_labels(arr, f"{kind} '{path}'", kind), aff
 
 
 def read_labels(path, like, **kw) -> np.ndarray:
@@ -182,47 +192,22 @@ def read_labels(path, like, **kw) -> np.ndarray:
     or flipped axes on the same grid is reoriented. Returns int32 with shape ``like.array.shape``.
     """
     p = check_path(path, "file")
-    fmt = kw.pop("fmt", None) or detect_format(p)
+    fmt = kw.pop("fmt", None)
     frame = kw.pop("frame", None)
     if kw:
         raise FabricaError(f"read_labels: unknown options {', '.join(sorted(kw))}")
-    try:
-        arr, aff, _meta = _load(p, fmt, frame=frame)
-    except FabricaError:
-        raise
-    except Exception as e:
-        raise FabricaError(f"cannot read the label volume '{p}': {type(e).__name__}: {e}") from None
-    arr = np.asarray(arr)
+    arr, aff = load_labels(p, fmt, frame, "label volume")
     what = f"label volume '{p}'"
-    if arr.dtype.kind == "b":
-        arr = arr.astype(np.uint8)
-    if arr.dtype.kind not in "iuf":
-        raise FabricaError(f"{what}: voxel type {arr.dtype} cannot hold labels (need integers)")
-    if arr.ndim != 3 or 0 in arr.shape:
-        raise FabricaError(f"{what}: expected a non-empty 3D volume, got shape {arr.shape[::-1]}")
-    if arr.dtype.kind == "f":
-        if not np.all(np.isfinite(arr)):
-            raise FabricaError(f"{what}: contains NaN or infinite values; labels must be integers")
-        frac = arr != np.round(arr)
-        if np.any(frac):
-            n = int(np.count_nonzero(frac))
-            raise FabricaError(f"{what}: {n} voxels have non-integer values (e.g. {float(arr[frac][0]):g}); "
-                               "a label volume must hold integer label numbers")
-    if arr.size:
-        lo, hi = float(arr.min()), float(arr.max())
-        if lo < 0 or hi > MAX_LABEL_ID:
-            raise FabricaError(f"{what}: label values {lo:g} .. {hi:g}; Fabrica takes label ids 0 .. {MAX_LABEL_ID} "
-                               "(0 = no structure; the GPU label texture holds 16-bit ids): renumber the labels")
     like_aff = np.asarray(like.affine, dtype=np.float64)
     sp = np.linalg.norm(like_aff[:3, :3], axis=0)
     tol = 1e-3 * float(sp.max())
     like_shape = tuple(like.array.shape)
     if arr.shape == like_shape and np.max(np.abs(aff - like_aff)) <= tol:
-        return np.ascontiguousarray(arr.astype(np.int32))
+        return arr
     if sorted(arr.shape) == sorted(like_shape):
         re = _reorient(arr, aff, like_aff)
         if re is not None and re.shape == like_shape:
-            return np.ascontiguousarray(re.astype(np.int32))
+            return np.ascontiguousarray(re)
     if arr.shape != like_shape:
         raise FabricaError(f"{what}: its dimensions {arr.shape[::-1]} differ from the scan's {like_shape[::-1]} "
                            "(x, y, z); the labels must be on the scan's voxel grid")

@@ -150,6 +150,40 @@ def int_type(lo, hi):
     return None
 
 
+MAX_LABEL_ID = 65535  # = render.labels.MAX_ID (16-bit label texture)
+
+
+def int_labels(arr, what, kind="label map"):
+    """A label volume (nz, ny, nx) as contiguous int32, checked: 3D and not empty, integer values (booleans are
+    0 / 1; a float array is taken when every value is an integer) in 0 .. MAX_LABEL_ID. ``what`` names the file
+    in the messages, ``kind`` what it is ("label map", "label volume")."""
+    arr = np.asarray(arr)
+    if arr.ndim != 3 or 0 in arr.shape:
+        raise FabricaError(f"{what}: expected a non-empty 3D volume, got shape {arr.shape[::-1]}")
+    if arr.dtype.kind == "b":
+        arr = arr.astype(np.uint8)
+    if arr.dtype.kind not in "iuf":
+        raise FabricaError(f"{what}: voxel type {arr.dtype} cannot hold labels (need integers)")
+    if arr.dtype.kind == "f":
+        if not np.all(np.isfinite(arr)):
+            n = int(np.count_nonzero(~np.isfinite(arr)))
+            raise FabricaError(f"{what}: {n} voxels are NaN or infinite; labels must be integers")
+        frac = arr != np.round(arr)
+        if np.any(frac):
+            n = int(np.count_nonzero(frac))
+            raise FabricaError(f"{what}: {n} voxels have non-integer values (e.g. {float(arr[frac][0]):g}); "
+                               f"a {kind} must hold integer label numbers")
+    lo, hi = float(arr.min()), float(arr.max())
+    if lo < 0:
+        n = int(np.count_nonzero(arr < 0))
+        raise FabricaError(f"{what}: {n} voxels have negative labels (down to {lo:g}); labels are 0 (none) "
+                           f"or 1 .. {MAX_LABEL_ID}")
+    if hi > MAX_LABEL_ID:
+        raise FabricaError(f"{what}: label values up to {hi:g}; Fabrica takes label ids 0 .. {MAX_LABEL_ID} (the "
+                           "GPU label texture holds 16-bit ids): renumber the labels")
+    return np.ascontiguousarray(arr.astype(np.int32))
+
+
 def apply_scaling(raw, slope, inter):
     """raw * slope + inter: integer data with integer slope / intercept stay integers (the smallest type that
     holds the result), anything else becomes float32."""

@@ -25,7 +25,8 @@ from ..errors import FabricaError
 from . import dicom_multiframe, dicomdir
 from . import dicom_codecs as codecs
 from ._common import apply_scaling, as_native, check_path, finalized, io_failure, lib
-from .dicom_geometry import fmt as _fmt, stack_affine as _stack_affine
+from .dicom_geometry import fmt as _fmt, grey_images, image_size, numbers, plane_axes
+from .dicom_geometry import stack_affine as _stack_affine
 from .dicom_multiframe import is_multiframe as _is_multiframe
 
 SKIP_NAMES = {"dicomdir"}
@@ -188,13 +189,7 @@ def _floats(ds, key, n, f):
     v = ds.get(key)
     if v is None:
         raise FabricaError(f"{f}: the DICOM tag {key} is missing; the slice geometry is unknown")
-    try:
-        v = [float(x) for x in (v if n > 1 else [v])]
-    except (TypeError, ValueError):
-        raise FabricaError(f"{f}: the DICOM tag {key} has an unreadable value {v!r}") from None
-    if len(v) != n or not np.all(np.isfinite(v)):
-        raise FabricaError(f"{f}: the DICOM tag {key} should hold {n} numbers, got {v!r}")
-    return np.array(v)
+    return numbers(v, n, f"{f}: the DICOM tag {key}")
 
 
 def _num(ds, key, default):
@@ -394,18 +389,9 @@ def classic_geometry(path, series_uid=None, frame=None):
     items = entry["items"]
     what = f"DICOM series {uid or '(no UID)'} in '{folder}'"
 
-    for f, ds in items:
-        if int(ds.get("SamplesPerPixel", 1) or 1) != 1:
-            raise FabricaError(f"{f}: colour DICOM images ({ds.get('PhotometricInterpretation')}) are not "
-                               "supported as a density volume")
-    sizes = {}
-    for f, ds in items:
-        sizes.setdefault((int(ds.Rows), int(ds.Columns)), []).append(f)
-    if len(sizes) > 1:
-        desc = ", ".join(f"{len(v)} of {c}x{r}" for (r, c), v in sizes.items())
-        raise FabricaError(f"{what}: the slices have different image sizes ({desc} pixels); "
-                           "the series mixes different images (e.g. a localizer) — remove the odd ones")
-    rows, cols = next(iter(sizes))
+    grey_images(items)
+    rows, cols = image_size(items, what, "slices", lambda c, r, files: f"{len(files)} of {c}x{r}",
+                            "the series mixes different images (e.g. a localizer) — remove the odd ones")
 
     if len(items) == 1 and "ImageOrientationPatient" not in items[0][1]:
         iop = np.array([1.0, 0, 0, 0, 1, 0])
@@ -418,13 +404,7 @@ def classic_geometry(path, series_uid=None, frame=None):
             raise FabricaError(f"{what}: the slices have different orientations ({f} has "
                                f"{_fmt(o)}, the first slice {_fmt(iop)}); remove the odd slices "
                                "(e.g. a localizer)")
-    row_cos, col_cos = iop[:3], iop[3:]
-    if abs(np.linalg.norm(row_cos) - 1) > 1e-2 or abs(np.linalg.norm(col_cos) - 1) > 1e-2 \
-            or abs(np.dot(row_cos, col_cos)) > 1e-2:
-        raise FabricaError(f"{what}: ImageOrientationPatient {_fmt(iop)} is not two orthogonal unit vectors")
-    row_cos = row_cos / np.linalg.norm(row_cos)
-    col_cos = col_cos / np.linalg.norm(col_cos)
-    normal = np.cross(row_cos, col_cos)
+    row_cos, col_cos, normal = plane_axes(iop, what)
 
     ps = None
     for f, ds in items:

@@ -1,5 +1,8 @@
-"""Slice-stack checks shared by the classic series reader (dicom.py) and the multi-frame reader
-(dicom_multiframe.py): positions along the slice normal must be distinct, without gaps and evenly spaced."""
+"""Geometry checks shared by the DICOM readers: the classic series reader (dicom.py), the multi-frame reader
+(dicom_multiframe.py) and the SEG reader (dicom_seg.py). A geometry tag holds n finite numbers (``numbers``),
+ImageOrientationPatient two orthogonal unit vectors (``plane_axes``), the images of one stack are grey and of one
+size (``grey_images``, ``image_size``), and the positions along the slice normal are distinct, without gaps and
+evenly spaced (``check_steps``, ``stack_affine``)."""
 from __future__ import annotations
 
 import numpy as np
@@ -9,6 +12,48 @@ from ..errors import FabricaError
 
 def fmt(v):
     return "(" + ", ".join(f"{x:.2f}" for x in v) + ")"
+
+
+def numbers(v, n, where):
+    """``v`` (a DICOM value: one number or a multi-value) as an array of ``n`` finite floats; ``where`` names
+    the file and the tag in the messages ("<file>: the DICOM tag X")."""
+    try:
+        out = [float(x) for x in (v if n > 1 else [v])]
+    except (TypeError, ValueError):
+        raise FabricaError(f"{where} has an unreadable value {v!r}") from None
+    if len(out) != n or not np.all(np.isfinite(out)):
+        raise FabricaError(f"{where} should hold {n} numbers, got {out!r}")
+    return np.array(out)
+
+
+def plane_axes(iop, where):
+    """Row and column cosines (made unit) and the normal row x column of an ImageOrientationPatient; it must
+    be two orthogonal unit vectors (within 1e-2)."""
+    r, c = iop[:3], iop[3:]
+    if abs(np.linalg.norm(r) - 1) > 1e-2 or abs(np.linalg.norm(c) - 1) > 1e-2 or abs(np.dot(r, c)) > 1e-2:
+        raise FabricaError(f"{where}: ImageOrientationPatient {fmt(iop)} is not two orthogonal unit vectors")
+    r, c = r / np.linalg.norm(r), c / np.linalg.norm(c)
+    return r, c, np.cross(r, c)
+
+
+def grey_images(items):
+    """Every file of ``items`` [(path, header)] holds one sample per pixel (a density volume, not colour)."""
+    for f, ds in items:
+        if int(ds.get("SamplesPerPixel", 1) or 1) != 1:
+            raise FabricaError(f"{f}: colour DICOM images ({ds.get('PhotometricInterpretation')}) are not "
+                               "supported as a density volume")
+
+
+def image_size(items, what, planes, group, advice):
+    """The one (Rows, Columns) of the files ``items`` [(path, header)]. When they differ: "<what>: the
+    <planes> have different image sizes (<group(cols, rows, files)>, ... pixels); <advice>"."""
+    sizes = {}
+    for f, ds in items:
+        sizes.setdefault((int(ds.Rows), int(ds.Columns)), []).append(f)
+    if len(sizes) > 1:
+        desc = ", ".join(group(c, r, v) for (r, c), v in sizes.items())
+        raise FabricaError(f"{what}: the {planes} have different image sizes ({desc} pixels); {advice}")
+    return next(iter(sizes))
 
 
 def check_steps(d, ipp, what):

@@ -28,6 +28,8 @@ import numpy as np
 
 from ..errors import FabricaError
 from ._common import apply_scaling, as_native, io_failure, lib, pick_frame
+from .dicom_geometry import fmt as _fmt, grey_images, image_size, numbers, plane_axes
+from .dicom_geometry import stack_affine as _stack_affine
 
 # Dimension Index Pointers that place a frame in space (not a frame axis of their own)
 SPATIAL_DIMS = {0x00200032, 0x00209057, 0x00209056, 0x00201041, 0x00200037}
@@ -66,13 +68,17 @@ def _group_item(g, seq_kw):
     return seq[0] if seq is not None and len(seq) else None
 
 
+def _frame_groups(ds, i):
+    """The functional groups of frame ``i`` (0-based) in the order they are searched: its per-frame item, then
+    the shared item (either None when the file has none)."""
+    pf = ds.get("PerFrameFunctionalGroupsSequence")
+    sh = ds.get("SharedFunctionalGroupsSequence")
+    return (pf[i] if pf is not None and i < len(pf) else None), (sh[0] if sh is not None and len(sh) else None)
+
+
 def _lookup(ds, i, seq_kw, attr):
     """The value of ``attr`` for frame ``i`` (0-based): per-frame group, shared group, then the top level."""
-    pf = ds.get("PerFrameFunctionalGroupsSequence")
-    fg = pf[i] if pf is not None and i < len(pf) else None
-    sh = ds.get("SharedFunctionalGroupsSequence")
-    sh = sh[0] if sh is not None and len(sh) else None
-    for g in (fg, sh):
+    for g in _frame_groups(ds, i):
         it = _group_item(g, seq_kw)
         if it is not None and attr in it and it[attr].value not in (None, ""):
             return it[attr].value
@@ -81,11 +87,9 @@ def _lookup(ds, i, seq_kw, attr):
 
 
 def _lookup_tag(ds, i, group_tag, tag):
-    pf = ds.get("PerFrameFunctionalGroupsSequence")
-    fg = pf[i] if pf is not None and i < len(pf) else None
-    sh = ds.get("SharedFunctionalGroupsSequence")
-    sh = sh[0] if sh is not None and len(sh) else None
-    for g in (fg, sh):
+    """The value of ``tag`` (in the functional group ``group_tag``, or directly in the group item when None)
+    for frame ``i``: per-frame group, shared group, then the top level; an empty value is kept."""
+    for g in _frame_groups(ds, i):
         if g is None:
             continue
         if group_tag is not None and group_tag in g:
@@ -98,15 +102,7 @@ def _lookup_tag(ds, i, group_tag, tag):
 
 
 def _numbers(v, n, f, i, what):
-    if v is None:
-        return None
-    try:
-        out = np.array([float(x) for x in (v if n > 1 else [v])])
-    except (TypeError, ValueError):
-        raise FabricaError(f"{f}: frame {i + 1}: {what} has an unreadable value {v!r}") from None
-    if out.size != n or not np.all(np.isfinite(out)):
-        raise FabricaError(f"{f}: frame {i + 1}: {what} should hold {n} numbers, got {v!r}")
-    return out
+    return None if v is None else numbers(v, n, f"{f}: frame {i + 1}: {what}")
 
 
 def _sort_key(v):
@@ -199,7 +195,6 @@ def stacks(records):
 
 def _geometry(what, recs, notes):
     """Sort the frames of one time point along the normal; return (sorted records, affine)."""
-    from .dicom_geometry import fmt as _fmt, stack_affine as _stack_affine
     f0 = recs[0]["file"]
     have_pos = [r["ipp"] is not None for r in recs]
     if not all(have_pos):
@@ -217,13 +212,7 @@ def _geometry(what, recs, notes):
         if r["iop"] is not None and np.max(np.abs(r["iop"] - iop)) > 1e-3:
             raise FabricaError(f"{r['file']}: frame {r['index'] + 1} has the orientation {_fmt(r['iop'])}, frame "
                                f"{recs[0]['index'] + 1} {_fmt(iop)}: the frames of {what} disagree in orientation")
-    row_cos, col_cos = iop[:3], iop[3:]
-    if abs(np.linalg.norm(row_cos) - 1) > 1e-2 or abs(np.linalg.norm(col_cos) - 1) > 1e-2 \
-            or abs(np.dot(row_cos, col_cos)) > 1e-2:
-        raise FabricaError(f"{f0}: ImageOrientationPatient {_fmt(iop)} is not two orthogonal unit vectors")
-    row_cos = row_cos / np.linalg.norm(row_cos)
-    col_cos = col_cos / np.linalg.norm(col_cos)
-    normal = np.cross(row_cos, col_cos)
+    row_cos, col_cos, normal = plane_axes(iop, f0)
     ps = recs[0]["ps"]
     for r in recs:
         v = r["ps"]
@@ -302,19 +291,11 @@ def load(items, key, series_uid, frame=None, *, pixels):
     what = f"the multi-frame DICOM {'file ' + repr(files[0]) if len(files) == 1 else 'series ' + series_uid}"
     if entry["stack"] is not None and len(entries) > 1:
         what += f" (stack {entry['stack']})"
-    for f, ds in items:
-        if int(ds.get("SamplesPerPixel", 1) or 1) != 1:
-            raise FabricaError(f"{f}: colour DICOM images ({ds.get('PhotometricInterpretation')}) are not "
-                               "supported as a density volume")
-    sizes = {}
-    for f, ds in items:
-        sizes.setdefault((int(ds.Rows), int(ds.Columns)), []).append(f)
-    if len(sizes) > 1:
-        desc = ", ".join(f"{len(v)} file{'s' if len(v) > 1 else ''} of {c}x{r} ({v[0]})"
-                         for (r, c), v in sizes.items())
-        raise FabricaError(f"{what}: the frames have different image sizes ({desc} pixels); Fabrica needs one "
-                           "regular grid")
-    rows, cols = next(iter(sizes))
+    grey_images(items)
+    rows, cols = image_size(items, what, "frames",
+                            lambda c, r, files: f"{len(files)} file{'s' if len(files) > 1 else ''} of {c}x{r} "
+                                                f"({files[0]})",
+                            "Fabrica needs one regular grid")
 
     recs = []
     for f, ds in items:

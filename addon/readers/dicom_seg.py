@@ -31,7 +31,8 @@ import numpy as np
 
 from ..errors import FabricaError
 from ._common import check_path, io_failure, lib
-from .segdata import Segment, SegmentationData
+from .dicom_geometry import numbers, plane_axes
+from .segdata import Segment, SegmentationData, first_fit
 
 SEG_CLASSES = {"1.2.840.10008.5.1.4.1.1.66.4": "Segmentation Storage",
                "1.2.840.10008.5.1.4.1.1.66.7": "Label Map Segmentation Storage"}
@@ -103,31 +104,13 @@ def dicom_lab_to_srgb(v, white=None):
 # ---------------------------------------------------------------------------------------------- geometry
 def _floats(item, key, n, where):
     v = item.get(key) if item is not None else None
-    if v is None:
-        return None
-    try:
-        v = np.array([float(x) for x in (v if n > 1 else [v])])
-    except (TypeError, ValueError):
-        raise FabricaError(f"{where}: the DICOM tag {key} has an unreadable value {v!r}") from None
-    if v.size != n or not np.all(np.isfinite(v)):
-        raise FabricaError(f"{where}: the DICOM tag {key} should hold {n} numbers, got {list(v)}")
-    return v
+    return None if v is None else numbers(v, n, f"{where}: the DICOM tag {key}")
 
 
 def _group(fg, seq):
     if fg is None or seq not in fg or not len(fg.get(seq)):
         return None
     return fg.get(seq)[0]
-
-
-def plane_axes(iop, where):
-    """Row and column cosines (unit, orthogonal) and the normal row x column of an ImageOrientationPatient."""
-    r, c = iop[:3], iop[3:]
-    if abs(np.linalg.norm(r) - 1) > 1e-2 or abs(np.linalg.norm(c) - 1) > 1e-2 or abs(np.dot(r, c)) > 1e-2:
-        raise FabricaError(f"{where}: ImageOrientationPatient {list(np.round(iop, 4))} is not two orthogonal unit "
-                           "vectors")
-    r, c = r / np.linalg.norm(r), c / np.linalg.norm(c)
-    return r, c, np.cross(r, c)
 
 
 def scan_uids(like):
@@ -137,6 +120,33 @@ def scan_uids(like):
         return None
     return {"series": str(m.get("series_uid") or ""), "for": str(m.get("frame_of_reference_uid") or ""),
             "study": str(m.get("study_uid") or ""), "sops": [str(u) for u in (m.get("sop_instance_uids") or [])]}
+
+
+def match_scan(p, like, noun, ref_series, ref_sops, ref_for, placed, warnings):
+    """Does the file ``p`` (a ``noun``: "SEG", "structure set") belong to the scan ``like``? Its references: the
+    series UIDs ``ref_series``, image (SOP instance) UIDs ``ref_sops``, frames of reference ``ref_for`` (sets).
+    A scan without DICOM UIDs: a warning (matched by patient coordinates), returns None. A file that references
+    neither the scan's series, one of its images nor its frame of reference belongs to another scan: an error.
+    Only the frame of reference shared: a warning (``placed`` says how: "placed" / "drawn"). Else returns
+    (the scan's uids (scan_uids), series referenced, an image referenced)."""
+    uids = scan_uids(like)
+    series_txt = ", ".join(sorted(ref_series))
+    if uids is None:
+        warnings.append(f"{p}: the scan {scan_name(like)} is not a DICOM series (it has no UIDs); the {noun} "
+                        f"(series {series_txt or 'unknown'}) is matched to it by patient coordinates only")
+        return None
+    series_ok = uids["series"] in ref_series
+    sop_ok = bool(ref_sops & set(uids["sops"]))
+    if not (series_ok or sop_ok or uids["for"] in ref_for):
+        raise FabricaError(
+            f"'{p}' belongs to a different scan: it references series {series_txt or '(none)'} in frame of "
+            f"reference {', '.join(sorted(ref_for)) or '(none)'}, but the scan {scan_name(like)} is series "
+            f"{uids['series']} in frame of reference {uids['for'] or '(none)'}")
+    if not (series_ok or sop_ok):
+        warnings.append(f"{p}: the {noun} references series {series_txt or '(none)'}, not the scan's series "
+                        f"{uids['series']}; both share frame of reference {uids['for']}: {placed} by patient "
+                        "coordinates")
+    return uids, series_ok, sop_ok
 
 
 def scan_name(like):
@@ -160,22 +170,7 @@ def pack_sparse(voxels, shape, segments):
     """Like segdata.pack_masks, from each segment's flat voxel indices (sorted, unique) instead of full boolean
     masks (a SEG with a hundred segments on a 512 x 512 x 300 grid would need gigabytes of masks): first fit in
     the given order, value 1, 2, ... within each layer."""
-    layers, used = [], []
-    size = int(np.prod(shape))
-    for idx, s in zip(voxels, segments):
-        for li, L in enumerate(layers):
-            if not np.any(L[idx]):
-                break
-        else:
-            layers.append(np.zeros(size, np.uint16))
-            used.append(0)
-            li = len(layers) - 1
-        used[li] += 1
-        layers[li][idx] = used[li]
-        s.layer, s.value = li, used[li]
-    if not layers:
-        raise FabricaError("the segmentation holds no segment")
-    return [L.reshape(shape) for L in layers]
+    return [L.reshape(shape) for L in first_fit(voxels, segments, int(np.prod(shape)))]
 
 
 # ---------------------------------------------------------------------------------------------- reading
@@ -383,28 +378,15 @@ def read(path, like=None) -> SegmentationData:
         meta["maximum_fractional_value"] = maxf
         meta["fractional_type"] = str(ds.get("SegmentationFractionalType", "") or "")
         meta["fractional_threshold"] = 0.5
-    uids = scan_uids(like) if like is not None else None
+    all_refs = set().union(*refs) if refs else set()
+    match = None
     if like is None:
         warnings.append(f"{p}: no scan was given; the segmentation keeps its own grid")
-    elif uids is None:
-        warnings.append(f"{p}: the scan {scan_name(like)} is not a DICOM series (it has no UIDs); the SEG "
-                        "(series " + (", ".join(sorted(ref_series)) or "unknown") + ") is matched to it by "
-                        "patient coordinates only")
     else:
-        all_refs = set().union(*refs) if refs else set()
-        series_ok = uids["series"] in ref_series
-        sop_ok = bool(all_refs & set(uids["sops"]))
-        for_ok = bool(seg_for) and seg_for == uids["for"]
-        if not (series_ok or sop_ok or for_ok):
-            raise FabricaError(
-                f"'{p}' belongs to a different scan: it references series "
-                f"{', '.join(sorted(ref_series)) or '(none)'} in frame of reference {seg_for or '(none)'}, but the "
-                f"scan {scan_name(like)} is series {uids['series']} in frame of reference {uids['for'] or '(none)'}")
-        if not (series_ok or sop_ok):
-            warnings.append(f"{p}: the SEG references series {', '.join(sorted(ref_series)) or '(none)'}, not "
-                            f"the scan's series {uids['series']}; both share frame of reference {seg_for}: placed "
-                            "by patient coordinates")
-        elif seg_for and uids["for"] and seg_for != uids["for"]:
+        match = match_scan(p, like, "SEG", ref_series, all_refs, {seg_for} - {""}, "placed", warnings)
+    if match is not None:
+        uids, series_ok, sop_ok = match
+        if (series_ok or sop_ok) and seg_for and uids["for"] and seg_for != uids["for"]:
             warnings.append(f"{p}: the SEG's frame of reference {seg_for} differs from the scan's {uids['for']} "
                             "although it references the scan's images; placed by patient coordinates")
         missing = all_refs - set(uids["sops"])

@@ -26,7 +26,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import FabricaError
-from .dicom_seg import RTSTRUCT_CLASS, SEG_CLASSES, _open, pack_sparse, scan_name, scan_uids, sop_class
+from .dicom_seg import RTSTRUCT_CLASS, SEG_CLASSES, _open, match_scan, pack_sparse, scan_name, sop_class
 from .segdata import Segment, SegmentationData
 
 PLANE_TOL = 0.05    # slice steps: a contour whose points all lie within this of slice k is on slice k
@@ -214,29 +214,14 @@ def read(path, like=None) -> SegmentationData:
                 if ci.get("ReferencedSOPInstanceUID"):
                     ref_sops.add(str(ci.ReferencedSOPInstanceUID))
 
-    uids = scan_uids(like)
     meta = {"format": "rtstruct", "source": p, "sop_class_uid": uid,
             "series_uid": str(ds.get("SeriesInstanceUID", "") or ""),
             "frame_of_reference_uid": ", ".join(sorted(ref_for)), "referenced_series_uids": sorted(ref_series),
             "color_space": "sRGB", "grid": "scan", "structure_set_label": str(ds.get("StructureSetLabel", "") or "")}
     sop_slice = {}
-    if uids is None:
-        warnings.append(f"{p}: the scan {scan_name(like)} is not a DICOM series (it has no UIDs); the structure "
-                        "set (series " + (", ".join(sorted(ref_series)) or "unknown") + ") is matched to it by "
-                        "patient coordinates only")
-    else:
-        series_ok = uids["series"] in ref_series
-        sop_ok = bool(ref_sops & set(uids["sops"]))
-        for_ok = uids["for"] in ref_for
-        if not (series_ok or sop_ok or for_ok):
-            raise FabricaError(
-                f"'{p}' belongs to a different scan: it references series {', '.join(sorted(ref_series)) or '(none)'}"
-                f" in frame of reference {', '.join(sorted(ref_for)) or '(none)'}, but the scan {scan_name(like)} "
-                f"is series {uids['series']} in frame of reference {uids['for'] or '(none)'}")
-        if not (series_ok or sop_ok):
-            warnings.append(f"{p}: the structure set references series {', '.join(sorted(ref_series)) or '(none)'}"
-                            f", not the scan's series {uids['series']}; both share frame of reference "
-                            f"{uids['for']}: drawn by patient coordinates")
+    match = match_scan(p, like, "structure set", ref_series, ref_sops, ref_for, "drawn", warnings)
+    if match is not None:
+        uids, series_ok, sop_ok = match
         missing = ref_sops - set(uids["sops"])
         if (series_ok or sop_ok) and missing:
             warnings.append(f"{p}: {len(missing)} image(s) the contours were drawn on are not in the scan's series "

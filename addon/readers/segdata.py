@@ -9,6 +9,7 @@ layers (Slicer's own model: a 4D .seg.nrrd stores one layer per 3D volume). A pl
     Segment(value, name, color, layer=0, source_id="")   color: (r, g, b) in 0..1, or None (not in the file)
     SegmentationData(layers, affine, segments, meta, warnings)
     pack_masks(masks, affine, segments) -> SegmentationData     # boolean masks (one per segment) -> fewest layers
+    first_fit(selections, segments, shape) -> layers           # the packing itself (masks or flat voxel indices)
 
 No bpy; pure numpy. Readers raise FabricaError for bad input (see errors.py).
 """
@@ -65,26 +66,33 @@ class SegmentationData:
         return self
 
 
-def pack_masks(masks, affine, segments, meta=None, warnings=None) -> SegmentationData:
-    """Boolean masks (one per segment, same shape) into the fewest layers, first fit in the given order: a
-    segment goes into the first layer where it overlaps no segment already there. ``segments[i].layer`` and
-    ``.value`` are set here (value = 1, 2, ... within each layer)."""
-    if len(masks) != len(segments):
-        raise FabricaError(f"pack_masks: {len(masks)} masks for {len(segments)} segments")
+def first_fit(selections, segments, shape):
+    """Pack segments into the fewest layers, first fit in the given order: a segment goes into the first layer
+    where it overlaps no segment already there (value 1, 2, ... within each layer; ``segments[i].layer`` and
+    ``.value`` are set here). ``selections[i]`` picks segment i's voxels of a layer of ``shape`` (a boolean mask
+    of that shape, or flat indices into a flat layer). Returns the uint16 layers."""
     layers, used = [], []
-    for m, s in zip(masks, segments):
-        m = np.asarray(m, dtype=bool)
+    for sel, s in zip(selections, segments):
         for li, L in enumerate(layers):
-            if not np.any(L[m]):
+            if not np.any(L[sel]):
                 break
         else:
-            layers.append(np.zeros(m.shape, np.uint16))
+            layers.append(np.zeros(shape, np.uint16))
             used.append(0)
             li = len(layers) - 1
         used[li] += 1
-        layers[li][m] = used[li]
+        layers[li][sel] = used[li]
         s.layer, s.value = li, used[li]
     if not layers:
         raise FabricaError("the segmentation holds no segment")
+    return layers
+
+
+def pack_masks(masks, affine, segments, meta=None, warnings=None) -> SegmentationData:
+    """Boolean masks (one per segment, same shape) into the fewest layers (``first_fit``)."""
+    if len(masks) != len(segments):
+        raise FabricaError(f"pack_masks: {len(masks)} masks for {len(segments)} segments")
+    masks = [np.asarray(m, dtype=bool) for m in masks]
+    layers = first_fit(masks, segments, masks[0].shape if masks else ())
     return SegmentationData(layers, np.asarray(affine, float), list(segments), dict(meta or {}),
                             list(warnings or []))

@@ -27,13 +27,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import FabricaError
-from ._common import check_path
+from ._common import MAX_LABEL_ID, check_path, int_labels
 from .segdata import Segment, SegmentationData
 
 SOP_SEG = "1.2.840.10008.5.1.4.1.1.66.4"
 SOP_LABELMAP_SEG = "1.2.840.10008.5.1.4.1.1.66.7"  # Label Map Segmentation Storage (readers/dicom_seg.py reads both)
 SOP_RTSTRUCT = "1.2.840.10008.5.1.4.1.1.481.3"
-MAX_ID = 65535
 
 
 def _is_seg_nrrd(p):
@@ -99,33 +98,6 @@ def _dicom_reader(kind, p, like):
     return seg
 
 
-def _int_layer(arr, what):
-    arr = np.asarray(arr)
-    if arr.dtype.kind == "b":
-        arr = arr.astype(np.uint8)
-    if arr.dtype.kind not in "iuf":
-        raise FabricaError(f"{what}: voxel type {arr.dtype} cannot hold labels (need integers)")
-    if arr.dtype.kind == "f":
-        if not np.all(np.isfinite(arr)):
-            n = int(np.count_nonzero(~np.isfinite(arr)))
-            raise FabricaError(f"{what}: {n} voxels are NaN or infinite; labels must be integers")
-        frac = arr != np.round(arr)
-        if np.any(frac):
-            n = int(np.count_nonzero(frac))
-            raise FabricaError(f"{what}: {n} voxels have non-integer values (e.g. {float(arr[frac][0]):g}); "
-                               "a label map must hold integer label numbers")
-    if arr.size:
-        lo, hi = float(arr.min()), float(arr.max())
-        if lo < 0:
-            n = int(np.count_nonzero(arr < 0))
-            raise FabricaError(f"{what}: {n} voxels have negative labels (down to {lo:g}); labels are 0 (none) "
-                               f"or 1 .. {MAX_ID}")
-        if hi > MAX_ID:
-            raise FabricaError(f"{what}: label values up to {hi:g}; Fabrica takes label ids 0 .. {MAX_ID} (the GPU "
-                               "label texture holds 16-bit ids): renumber the labels")
-    return np.ascontiguousarray(arr.astype(np.int32))
-
-
 def _read_seg_nrrd(p):
     from ._common import lib
     slicerio = lib("slicerio", "slicerio")
@@ -146,7 +118,7 @@ def _read_seg_nrrd(p):
         layers = [vox[i].transpose(2, 1, 0) for i in range(vox.shape[0])]
     else:
         raise FabricaError(f"{what}: expected 3D voxels or 4D layers, got shape {vox.shape}")
-    layers = [_int_layer(L, what) for L in layers]
+    layers = [int_labels(L, what) for L in layers]
     aff = np.asarray(s["ijkToLPS"], np.float64)
     segs, warnings = [], []
     for n, si in enumerate(s.get("segments") or []):
@@ -163,20 +135,10 @@ def _read_seg_nrrd(p):
 
 
 def _read_labelmap(p, table, frame):
-    from . import _load, detect_format
+    from . import load_labels
     from .label_tables import read_table
-    fmt = detect_format(p)
-    try:
-        arr, aff, _meta = _load(p, fmt, frame=frame)
-    except FabricaError:
-        raise
-    except Exception as e:  # noqa: BLE001
-        raise FabricaError(f"cannot read the label map '{p}': {type(e).__name__}: {e}") from None
     what = f"label map '{p}'"
-    arr = np.asarray(arr)
-    if arr.ndim != 3 or 0 in arr.shape:
-        raise FabricaError(f"{what}: expected a non-empty 3D volume, got shape {arr.shape[::-1]}")
-    lab = _int_layer(arr, what)
+    lab, aff = load_labels(p, None, frame, "label map")
     present = np.flatnonzero(np.bincount(lab.ravel(), minlength=1))
     present = present[present > 0]
     tab = read_table(table) if table else None
@@ -354,8 +316,8 @@ def structures(seg: SegmentationData, like_shape=None) -> Structures:
         vals = [s.value for s in segs]
         own = own and len(set(vals)) == len(vals)
     ids = [s.value if own else n + 1 for n, s in enumerate(segs)]
-    if max(ids, default=0) > MAX_ID:
-        raise FabricaError(f"the segmentation has {len(ids)} segments; Fabrica takes at most {MAX_ID}")
+    if max(ids, default=0) > MAX_LABEL_ID:
+        raise FabricaError(f"the segmentation has {len(ids)} segments; Fabrica takes at most {MAX_LABEL_ID}")
     id_layers = []
     for li, L in enumerate(seg.layers):
         lut = np.zeros(int(L.max()) + 1 if L.size else 1, np.uint16)

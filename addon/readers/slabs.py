@@ -218,26 +218,18 @@ def header(path, *, fmt=None, series_uid=None, frame=None, raw=None, spacing=Non
     from . import detect_format
     p = check_path(path, "any")
     fmt = detect_format(p) if fmt is None else str(fmt).lower()
+    readers = {"nifti": lambda: _nifti_header(p, frame), "nrrd": lambda: _nrrd_header(p, frame),
+               "raw": lambda: _raw_header(p, raw, spacing), "npy": lambda: _npy_header(p, spacing),
+               "tiff": lambda: _tiff_header(p, spacing), "dicom": lambda: _dicom_header(p, series_uid, frame),
+               "vdb": lambda: _vdb_header(p)}
+    if fmt not in readers:
+        raise FabricaError(f"unknown format '{fmt}'")
     try:
-        if fmt == "nifti":
-            return _nifti_header(p, frame)
-        if fmt == "nrrd":
-            return _nrrd_header(p, frame)
-        if fmt == "raw":
-            return _raw_header(p, raw, spacing)
-        if fmt == "npy":
-            return _npy_header(p, spacing)
-        if fmt == "tiff":
-            return _tiff_header(p, spacing)
-        if fmt == "dicom":
-            return _dicom_header(p, series_uid, frame)
-        if fmt == "vdb":
-            return _vdb_header(p)
+        return readers[fmt]()
     except FabricaError:
         raise
     except Exception as e:  # noqa: BLE001 - a header that cannot be read: the reader's message
         raise io_failure(p, e, fmt) from None
-    raise FabricaError(f"unknown format '{fmt}'")
 
 
 def _nifti_open(p):
