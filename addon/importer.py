@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import cache_writer, caches, colour, readback, readers, tf, vdb_io
+from . import cache_writer, caches, colour, readback, readers, tf, vdb_io, vdb_write
 from .errors import FabricaError
 
 DEFAULT_SCALE = 0.01  # Blender units per millimetre: a 200 mm head is 2 units, like the default cube
@@ -57,7 +57,7 @@ def _cache_name(path, name, opts):
     lab, tab = opts.get("labels"), opts.get("labels_table")
     tab = tab and (os.path.abspath(tab) if os.path.exists(tab) else str(tab))  # a file, or a built-in table's name
     key = (os.path.abspath(path), _stat(path), lab and os.path.abspath(lab), lab and _stat(lab),
-           sorted((k, repr(v)) for k, v in opts.items()), vdb_io.FORMAT_VERSION) + ((tab, _stat(tab)) if tab else ())
+           sorted((k, repr(v)) for k, v in opts.items()), vdb_write.FORMAT_VERSION) + ((tab, _stat(tab)) if tab else ())
     h = hashlib.sha1(repr(key).encode()).hexdigest()[:12]
     safe = "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in name)[:48]
     return f"{safe}-{h}.vdb"

@@ -8,7 +8,7 @@ true position in millimetres (LPS) for any VDB reader (Blender, Cycles, Houdini)
 ("kji") marks this; VDBs without it are read in the usual (i, j, k) order. The swap i <-> k is a reflection: with
 the (usual) right-handed scan affine the grid transform would have a negative determinant, and Cycles renders such
 a grid as nothing (measured, bpy 5.0.1: any mirrored transform, Fabrica's or not). So when det(affine P) < 0 the
-slowest index axis is stored negated, a = 7 - k (``PERM_FLIP``, det +1; ``fabrica_flip`` = 1 in the metadata;
+slowest index axis is stored negated, a = 7 - k (``vdb_write.PERM_FLIP``, det +1; ``fabrica_flip`` = 1 in the metadata;
 the 7 keeps the 8^3 leaf nodes on the same voxels as without the flip, so Blender's leaf-aligned bounds stay the
 same): the slabs go in blocks of 8 (one leaf layer), each block reversed (a copy of 8 slabs, not of the volume; one
 slab per call was 4x slower). Reading undoes both; what is read is unchanged. The background value is the volume's minimum, so air and padding are
@@ -28,16 +28,6 @@ from . import vdb_write
 from .errors import FabricaError
 from .volume import VolumeData, finalize
 
-DENSITY = vdb_write.DENSITY
-AXES_KJI = vdb_write.AXES_KJI
-PERM = vdb_write.PERM  # (a,b,c) <-> (i,j,k)
-LABELS = vdb_write.LABELS
-FORMAT_VERSION = vdb_write.FORMAT_VERSION
-FLIP_OFFSET = vdb_write.FLIP_OFFSET
-PERM_FLIP = vdb_write.PERM_FLIP
-PERM_FLIP_INV = vdb_write.PERM_FLIP_INV
-flips = vdb_write.flips
-_flip_blocks = vdb_write.flip_blocks
 
 
 def openvdb():
@@ -48,10 +38,6 @@ def openvdb():
         bpy.utils.expose_bundled_modules()
         import openvdb as m
     return m
-
-
-def _transform(vdb, affine):
-    return vdb_write._transform(vdb, affine)
 
 
 def _affine_of(grid, offset=(0, 0, 0)):
@@ -112,17 +98,17 @@ def _read_grid(vdb, grid, dtype):
     if not grid.transform.isLinear:
         raise FabricaError(f"grid '{grid.name}' has a non-linear (frustum) transform: Fabrica renders volumes on a "
                            "linear voxel grid only (resample it to a linear transform in the tool that wrote it)")
-    if meta.get("fabrica_axes") == AXES_KJI and "fabrica_dims" in meta:
+    if meta.get("fabrica_axes") == vdb_write.AXES_KJI and "fabrica_dims" in meta:
         nx, ny, nz = json.loads(meta["fabrica_dims"])
         buf = np.full((nz, ny, nx), grid.background, dtype=dtype)
         if meta.get("fabrica_flip"):
-            for k0, k1 in _flip_blocks(nz):
+            for k0, k1 in vdb_write.flip_blocks(nz):
                 blk = np.full((k1 - k0, ny, nx), grid.background, dtype=dtype)
-                grid.copyToArray(blk, ijk=(FLIP_OFFSET + 1 - k1, 0, 0))
+                grid.copyToArray(blk, ijk=(vdb_write.FLIP_OFFSET + 1 - k1, 0, 0))
                 buf[k0:k1] = blk[::-1]
-            return buf, _affine_of(grid) @ PERM_FLIP_INV
+            return buf, _affine_of(grid) @ vdb_write.PERM_FLIP_INV
         grid.copyToArray(buf)
-        return buf, _affine_of(grid) @ PERM
+        return buf, _affine_of(grid) @ vdb_write.PERM
     if "fabrica_dims" in meta:
         nx, ny, nz = json.loads(meta["fabrica_dims"])
         off = (0, 0, 0)
@@ -157,7 +143,7 @@ def read_vdb(path, with_labels=True, grid=None):
             raise FabricaError(f"'{path}' has no float grid named '{grid}' (float grids: "
                                f"{', '.join(g.name for g in floats) or 'none'})")
     else:
-        dens = next((g for g in floats if g.name == DENSITY), None)
+        dens = next((g for g in floats if g.name == vdb_write.DENSITY), None)
     if dens is None:
         dens = next((g for g in grids if g.valueTypeName in ("float", "double")), None)
     if dens is None:
@@ -171,7 +157,7 @@ def read_vdb(path, with_labels=True, grid=None):
         meta = {"format": "vdb", "source": str(path), "grid": dens.name, "foreign": True}  # not Fabrica's
     labels = None
     if with_labels:
-        lg = next((g for g in grids if g.name == LABELS and g.valueTypeName.startswith("int")), None)
+        lg = next((g for g in grids if g.name == vdb_write.LABELS and g.valueTypeName.startswith("int")), None)
         if lg is not None:
             labels, _ = _read_grid(vdb, lg, np.int32)
     if "fabrica_meta" in dens.metadata:
@@ -189,7 +175,7 @@ def read_warnings(path):
     except Exception:  # noqa: BLE001 - an unreadable file has no warnings to give
         return []
     for g in grids:
-        if g.name == DENSITY and "fabrica_warnings" in g.metadata:
+        if g.name == vdb_write.DENSITY and "fabrica_warnings" in g.metadata:
             try:
                 return list(json.loads(g.metadata["fabrica_warnings"]))
             except ValueError:

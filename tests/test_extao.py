@@ -299,7 +299,7 @@ def test_tf_edit_rebuilds_table_and_pass_once(fab, tmp_out):
 @pytest.mark.parametrize("handed", ["right", "left"])
 def test_cycles_renders_fabricas_vdb_in_place(fab, tmp_out, handed):
     """Cycles renders a grid with a mirrored (negative-determinant) transform as nothing; Fabrica's axis swap
-    (vdb_io.PERM) is a mirror, so a right-handed scan's .vdb rendered empty in Cycles (the gallery's 4th panel).
+    (vdb_write.PERM) is a mirror, so a right-handed scan's .vdb rendered empty in Cycles (the gallery's 4th panel).
     The writer now stores the slowest axis negated when needed (det +1). A ball of 6 mm on an anisotropic grid
     (0.8 x 0.7 x 2 mm; left-handed: x negated), imported like a user's: the .vdb reads back exactly, its transform
     is a proper rotation, and Cycles (CPU, an absorbing Principled Volume on a white world, orthographic from +Z)

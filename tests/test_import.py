@@ -43,11 +43,11 @@ def test_operator_imports_nifti(fab, tmp_path):
     lps = ras * np.array([-1, -1, 1, 1])
     assert np.allclose(m @ np.array([5, 4, 3, 1.0]), np.r_[lps[:3] * 0.01, 1], atol=1e-9)
     # Blender's own volume grid puts that voxel at the same place (its index order is (k, j, i), or (7 - k, j, i)
-    # when the swap alone would mirror the transform: vdb_io.PERM_FLIP, which Cycles needs)
+    # when the swap alone would mirror the transform: vdb_write.PERM_FLIP, which Cycles needs)
     fab.addon.cache_writer.wait()  # the cache is written in the background (docs/import.md)
     grid = obj.data.grids[0]
     assert grid.name == "density"
-    a = 7 - 3 if fab.addon.vdb_io.flips(np.diag([0.8, 0.9, 2.5, 1.0])) else 3  # the LPS affine's 3 x 3
+    a = 7 - 3 if fab.addon.vdb_write.flips(np.diag([0.8, 0.9, 2.5, 1.0])) else 3  # the LPS affine's 3 x 3
     assert a == 4  # right-handed: flipped
     assert np.allclose(np.array(obj.matrix_world) @ np.array(grid.matrix_object) @ np.array([a, 4, 5, 1.0]),
                        m @ np.array([5, 4, 3, 1.0]), atol=1e-6)

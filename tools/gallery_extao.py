@@ -189,7 +189,7 @@ def main():
     px = np.array(img.pixels[:], np.float32).reshape(-1, 4)[:, :3]
     if float(np.mean(np.abs(px - np.median(px, axis=0)).max(-1) > 0.03)) > 0.01:  # more than sampling noise
         paths.append(p)
-    else:  # before vdb_io's PERM_FLIP (a mirrored grid transform) Cycles showed only the world here
+    else:  # before vdb_write's PERM_FLIP (a mirrored grid transform) Cycles showed only the world here
         print("[gallery] WARNING: Cycles rendered no volume (a uniform image): its panel is left out of the strip",
               flush=True)
     obj.data.materials.clear()

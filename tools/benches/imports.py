@@ -62,7 +62,7 @@ def split_import(path, directory, memory=False):
     def grid():
         g = vdb.FloatGrid(background=float(state["dens"].min()))
         g.copyFromArray(state["xyz"])
-        g.transform = FAB.addon.vdb_io._transform(vdb, state["vol"].affine)
+        g.transform = FAB.addon.vdb_write._transform(vdb, state["vol"].affine)
         g.name = "density"
         state["g"] = g
 
