@@ -55,7 +55,7 @@ def volume(obj):
 # ------------------------------------------------------------------------------------------------ import
 def import_volume(path, *, labels=None, labels_table=None, modality=None, preset="AUTO",
                   scale=importer.DEFAULT_SCALE, name=None, setup_scene=True, directory=None, context=None,
-                  **reader_options):
+                  wait_for_cache=False, **reader_options):
     """Import a scan (NIfTI, NRRD/NHDR, a DICOM folder, TIFF, raw, .npy, .vdb) as the operator does: the Volume
     object with its TF material and, with ``setup_scene`` (default), the scene set to the Fabrica engine and its
     camera (made when there is none) framing the volume. ``labels``: a segmentation (a .seg.nrrd, a NIfTI / NRRD
@@ -69,17 +69,49 @@ def import_volume(path, *, labels=None, labels_table=None, modality=None, preset
     not) are applied while reading; an import whose estimated memory exceeds the available RAM (or
     FABRICA_MEMORY_LIMIT_MB) is refused with the numbers and a suggested factor (``importer.TooLarge``) unless
     ``check_memory=False``; ``max_texture``: the GPU's 3D texture size limit (default 2048). Returns the object; the
-    reader's warnings are in ``api.last_warnings``."""
+    reader's warnings are in ``api.last_warnings``.
+    The .vdb cache is written in the background (docs/import.md): the object renders from memory at once and its
+    datablock gets the file's path once the file is complete. ``wait_for_cache=True`` returns only then (the
+    datablock points at the finished, loaded cache), for scripts that copy or pack the file right after the import
+    (farm jobs); a write that fails raises FabricaError naming the cache and the reason and removes the import."""
     ctx = _context(context)
     obj, warnings = importer.import_volume(ctx, str(path), labels_path=str(labels) if labels else None,
                                            labels_table=str(labels_table) if labels_table else None,
                                            modality=modality, preset=preset, scale=scale, name=name,
                                            directory=directory, setup_scene=setup_scene, **reader_options)
     last_warnings[:] = list(warnings)
+    if wait_for_cache:
+        _finish_cache(obj)
     for w in warnings:
         print(f"Fabrica: {obj.name}: {w}")
     ctx.view_layer.update()
     return obj
+
+
+def _finish_cache(obj):
+    """Wait for the background write of ``obj``'s cache and point its datablock at it (cache_writer.wait lands
+    it); a write that failed or was cancelled: the object, its datablock and its TF material are removed and
+    FabricaError says why."""
+    from . import cache_writer, readback
+    vd = obj.data
+    path = readback.pending_path(vd)
+    if path is None:  # a reused cache or one already landed: the datablock has its file
+        return
+    cache_writer.wait([path])
+    if readback.pending_path(vd) is None and vd.filepath:
+        return
+    j = cache_writer.job(path)
+    reason = (j.error or j.state) if j is not None else "the write did not finish"
+    name = obj.name
+    bpy = _bpy()
+    mat = tfmod.find_material(vd)
+    bpy.data.objects.remove(obj)
+    if vd.users == 0:
+        readback.forget(path)
+        bpy.data.volumes.remove(vd)
+    if mat is not None and mat.users == 0:
+        bpy.data.materials.remove(mat)
+    raise FabricaError(f"the cache '{path}' of '{name}' could not be written: {reason}")
 
 
 # ------------------------------------------------------------------------------------------------ transfer function

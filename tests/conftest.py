@@ -1,6 +1,7 @@
 """Test session: build-or-take the extension zip, install and enable it headless, test the installed module.
 
-Every test starts from a fresh empty file (autouse fixture ``fresh_file``). The installed package is the
+Every test starts from a fresh empty file, every earlier background cache write landed (autouse fixture
+``fresh_file``). The installed package is the
 ``fab`` fixture (``bl_ext.user_default.fabrica``); tests never import the source tree directly.
 """
 import importlib
@@ -57,6 +58,9 @@ def FabricaError(fab):
 
 @pytest.fixture(autouse=True)
 def fresh_file():
+    """An empty file, with no background cache write of an earlier test still running (the caches share one folder
+    and the read-back cache: a write landing mid-test would look like something this test made)."""
+    FAB.addon.cache_writer.wait()
     bpy.ops.wm.read_homefile(use_empty=True)
     yield
 

@@ -52,16 +52,16 @@ def set_output(image_settings, kind):
 
 
 def add_volume(fab, array, affine, tmpdir, name="vol", preset="LINEAR_GREY", scale=1.0, labels=None,
-               modality="OT"):
-    """Write `array` (nz, ny, nx) with `affine` (index -> mm) as a VDB and import it like a user would."""
+               modality="OT", wait_for_cache=False):
+    """Write `array` (nz, ny, nx) with `affine` (index -> mm) as a VDB and import it like a user would.
+    ``wait_for_cache``: return once the imported volume's own .vdb cache is on disk and its datablock points at it
+    (api.import_volume's; for a test that reads, damages, packs or hands that file to Cycles)."""
     V = fab.addon.volume
     vol = V.finalize(np.asarray(array), np.asarray(affine, float), {"modality": modality, "format": "test"})
     path = os.path.join(str(tmpdir), f"{name}.vdb")
     fab.addon.vdb_io.write_vdb(path, vol, labels)
-    obj, _ = fab.addon.importer.import_volume(bpy.context, path, fmt="vdb", scale=scale, name=name,
-                                              preset=preset, directory=str(tmpdir))
-    bpy.context.view_layer.update()  # matrix_world is stale until the depsgraph evaluates
-    return obj
+    return fab.api.import_volume(path, fmt="vdb", scale=scale, name=name, preset=preset, directory=str(tmpdir),
+                                 setup_scene=False, wait_for_cache=wait_for_cache)
 
 
 def set_ramp(obj, stops, window):
@@ -348,6 +348,16 @@ def run_gen(*args, timeout=600):
         raise RuntimeError(f"{' '.join(map(str, args))} failed (rc {r.returncode}):\n{r.stdout[-2000:]}\n"
                            f"{r.stderr[-4000:]}")
     return r.stdout
+
+
+def landed(fab, *objs):
+    """Wait for the background writes of these volumes' .vdb caches (docs/import.md) and check that each datablock
+    points at its finished file: for a volume imported through the operator (api.import_volume has
+    ``wait_for_cache``) when a test reads, damages or packs that file."""
+    paths = [fab.addon.readback.vdb_path(o.data) for o in objs]
+    assert fab.addon.cache_writer.wait(paths) == []
+    for o, p in zip(objs, paths):
+        assert o.data.filepath and bpy.path.abspath(o.data.filepath) == p, (o.name, o.data.filepath, p)
 
 
 def cache_files(fab):

@@ -170,6 +170,39 @@ def test_failed_write_names_the_reason_and_keeps_rendering(fab, tmp_path):
     _check_picture(fab, render()[0], "failed write: from memory")
 
 
+def test_api_import_waits_for_its_cache_when_asked(fab, tmp_path):
+    """``api.import_volume(..., wait_for_cache=True)`` (a farm script that copies or packs the file right after the
+    import) returns with the datablock pointing at the complete, loaded cache and no temporary file; a copy made at
+    once is a valid .vdb with the volume's voxels. Without it the same call returns while the write runs (no path
+    yet). A write that fails raises FabricaError naming the cache and the reason, and leaves no object, datablock,
+    material or file."""
+    import shutil
+    RB, CW, UI = fab.addon.readback, fab.addon.cache_writer, fab.addon.render.ui
+    later = fab.api.import_volume(_scan(tmp_path / "t.nii.gz", seed=5), directory=str(tmp_path / "c"),
+                                  scale=0.08, setup_scene=False)
+    assert later.data.filepath == "" and CW.busy(_pending(fab, later))
+    obj = fab.api.import_volume(_scan(tmp_path / "s.nii.gz"), directory=str(tmp_path / "c"), scale=0.08,
+                                setup_scene=False, wait_for_cache=True)
+    path = RB.vdb_path(obj.data)
+    assert os.path.dirname(path) == str(tmp_path / "c") and os.path.isfile(path)
+    assert obj.data.filepath == path and _pending(fab, obj) is None and RB.PENDING_PROP not in obj.data
+    assert obj.data.grids.is_loaded and UI.volume_status(obj.data)[0] == "OK"
+    copy = shutil.copyfile(path, tmp_path / "copy.vdb")
+    disk, labels = fab.addon.vdb_io.read_vdb(str(copy))
+    assert np.array_equal(disk.array, RB.volume_arrays(obj)[0]) and labels is None
+    assert float(disk.array.max()) > 0
+    assert CW.wait() == [] and sorted(_files(tmp_path / "c")) == sorted([os.path.basename(path),
+                                                                         os.path.basename(RB.vdb_path(later.data))])
+    bpy.ops.wm.read_homefile(use_empty=True)
+    (tmp_path / "blocked").write_text("not a folder")
+    with pytest.raises(fab.addon.errors.FabricaError, match="blocked") as e:
+        fab.api.import_volume(_scan(tmp_path / "u.nii.gz", seed=9), directory=str(tmp_path / "blocked" / "c"),
+                              scale=0.08, setup_scene=False, wait_for_cache=True)
+    assert str(tmp_path / "blocked" / "c") in str(e.value) and "could not be written" in str(e.value)
+    assert len(bpy.data.objects) == 0 and len(bpy.data.volumes) == 0 and len(bpy.data.materials) == 0
+    assert not (tmp_path / "blocked" / "c").exists()
+
+
 def test_save_waits_and_a_fresh_process_renders_the_same(fab, tmp_path):
     """Import into a saved file and save at once: saving waits for the write (a line per cache), the saved file
     points at the complete cache; a fresh Blender process opening it renders bit for bit what this one rendered

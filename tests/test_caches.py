@@ -7,7 +7,7 @@ import bpy
 import numpy as np
 import pytest
 
-from helpers import add_camera, render, set_ramp, setup_render
+from helpers import add_camera, landed, render, set_ramp, setup_render
 
 RAMP = [(0.0, (0, 0, 0, 0)), (0.3, (0.9, 0.5, 0.3, 0.0)), (1.0, (1, 1, 0.9, 0.8))]
 
@@ -41,8 +41,7 @@ def test_same_source_same_options_reuses_the_vdb(fab, tmp_path):
     again (its time stays); other options or a changed source make a new one."""
     I = fab.addon.importer
     p = _scan(tmp_path / "head.nii.gz")
-    a, _ = I.import_volume(bpy.context, p, directory=str(tmp_path / "c"))
-    fab.addon.cache_writer.wait()  # the cache is written in the background (docs/import.md)
+    a = fab.api.import_volume(p, directory=str(tmp_path / "c"), setup_scene=False, wait_for_cache=True)
     f = fab.addon.readback.vdb_path(a.data)
     t = os.stat(f).st_mtime_ns
     b, _ = I.import_volume(bpy.context, p, directory=str(tmp_path / "c"))
@@ -52,13 +51,12 @@ def test_same_source_same_options_reuses_the_vdb(fab, tmp_path):
     assert sec.get("reuse_vdb") is not None and sec["read"] == 0.0 and "write_vdb" not in sec
     # the first import read the scan; its .vdb was written in the background, not during the import
     assert a.data["fabrica_import_seconds"]["read"] > 0 and "write_vdb" not in a.data["fabrica_import_seconds"]
-    ct, _ = I.import_volume(bpy.context, p, directory=str(tmp_path / "c"), modality="CT")
+    ct = fab.api.import_volume(p, directory=str(tmp_path / "c"), modality="CT", setup_scene=False, wait_for_cache=True)
     assert fab.addon.readback.vdb_path(ct.data) != f
     _scan(p, seed=7)  # the source changed (content, time)
     os.utime(p, ns=(t + 10 ** 9, t + 10 ** 9))
-    d, _ = I.import_volume(bpy.context, p, directory=str(tmp_path / "c"))
+    d = fab.api.import_volume(p, directory=str(tmp_path / "c"), setup_scene=False, wait_for_cache=True)
     assert fab.addon.readback.vdb_path(d.data) not in (f, fab.addon.readback.vdb_path(ct.data))
-    fab.addon.cache_writer.wait()  # the cache is written in the background (docs/import.md)
     assert len(_files(tmp_path / "c")) == 3
 
 
@@ -66,8 +64,7 @@ def test_failed_import_never_removes_a_reused_cache(fab, tmp_path, monkeypatch):
     """An import that fails after reusing an existing .vdb leaves it: the first volume still uses it."""
     I = fab.addon.importer
     p = _scan(tmp_path / "head.nii.gz")
-    a, _ = I.import_volume(bpy.context, p, directory=str(tmp_path))
-    fab.addon.cache_writer.wait()  # the cache is written in the background (docs/import.md)
+    a = fab.api.import_volume(p, directory=str(tmp_path), setup_scene=False, wait_for_cache=True)
     f = fab.addon.readback.vdb_path(a.data)
 
     def boom(*a, **k):
@@ -85,7 +82,7 @@ def test_clean_removes_what_no_volume_uses(fab, tmp_path):
     bpy.ops.fabrica.clean_caches()  # what earlier tests of this session left
     a = _import(fab, _scan(tmp_path / "a.nii.gz"))
     b = _import(fab, _scan(tmp_path / "b.nii.gz", seed=3))
-    fab.addon.cache_writer.wait()  # the cache is written in the background (docs/import.md)
+    landed(fab, a, b)
     fa, fb = (fab.addon.readback.vdb_path(o.data) for o in (a, b))
     side = fab.addon.effects.clip.edits.sidecar_path(fb, "t0")
     np.save(side, np.arange(3))
@@ -99,12 +96,11 @@ def test_clean_removes_what_no_volume_uses(fab, tmp_path):
 def test_import_undo_clean_leaves_no_file(fab, tmp_path):
     """Import, undo: the volume is gone and so, after Clean (the session's caches), is its file."""
     d = fab.addon.importer.cache_dir()
-    fab.addon.cache_writer.wait()  # earlier tests' background writes land (else one could land mid-test)
     bpy.ops.fabrica.clean_caches()  # what earlier tests of this session left
     before = _files(d)
     bpy.ops.ed.undo_push(message="before import")
     assert bpy.ops.fabrica.import_volume("EXEC_DEFAULT", True, filepath=_scan(tmp_path / "u.nii.gz")) == {"FINISHED"}
-    fab.addon.cache_writer.wait()  # the cache is written in the background (docs/import.md)
+    landed(fab, bpy.context.view_layer.objects.active)
     assert len(bpy.data.volumes) == 1 and len(_files(d)) == len(before) + 1
     bpy.ops.ed.undo()
     assert len(bpy.data.volumes) == 0
@@ -162,7 +158,7 @@ def test_save_elsewhere_and_relocate_keep_rendering(fab, tmp_path):
     a.mkdir()
     bpy.ops.wm.save_as_mainfile(filepath=str(a / "scene.blend"))
     obj = _import(fab, _scan(tmp_path / "scan.nii.gz"))
-    fab.addon.cache_writer.wait()  # the cache is written in the background (docs/import.md)
+    landed(fab, obj)
     assert obj.data.filepath.startswith("//fabrica_cache/")
     _view(obj)
     bpy.ops.wm.save_mainfile()
@@ -187,13 +183,12 @@ def test_missing_cache_is_said_and_reimported_in_one_click(fab, tmp_path, capfd)
     UI = fab.addon.render.ui
     bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "scene.blend"))
     src = _scan(tmp_path / "scan.nii.gz")
-    obj, _ = fab.addon.importer.import_volume(bpy.context, src, modality="CT")
+    obj = fab.api.import_volume(src, modality="CT", setup_scene=False, wait_for_cache=True)
     _view(obj)
     fs = obj.data.fabrica
     fs.window_center, fs.window_width, fs.opacity_scale, fs.shading = 420.0, 900.0, 1.7, False
     ref, _ = render()
     tf_before = list(fab.addon.tf.lut_from_ramp(fab.addon.tf.find_ramp(obj.data)).ravel())
-    fab.addon.cache_writer.wait()  # the cache is written in the background (docs/import.md)
     f = fab.addon.readback.vdb_path(obj.data)
     os.unlink(f)
     fab.addon.readback.clear_cache()
@@ -227,7 +222,7 @@ def test_deleted_volume_leaves_nothing_in_memory(fab, tmp_path):
     """Render a volume, delete it, render again: its read-back arrays, derived arrays and textures are gone."""
     R = fab.addon.render
     obj = _import(fab, _scan(tmp_path / "m.nii.gz"))
-    fab.addon.cache_writer.wait()  # the cache is written in the background (docs/import.md)
+    landed(fab, obj)
     _view(obj)
     render()
     path = fab.addon.readback.vdb_path(obj.data)

@@ -227,19 +227,18 @@ def test_htj2k_decodes_through_openjpeg_where_the_wheel_has_no_openjph(fab, corp
 
 
 def test_whole_imports_write_the_same_volume_for_every_lossless_syntax(fab, corpus, tmp_path):
-    """The whole import (importer.prepare: read, decode, VDB; importer.create: the Blender object): the .vdb read
+    """The whole import (api.import_volume: read, decode, the Blender object, the .vdb written): the .vdb read
     back from disk holds the same voxels and grid transform for every lossless syntax as for the uncompressed
     series."""
-    import bpy
-    I, RB = fab.addon.importer, fab.addon.readback
+    RB = fab.addon.readback
     out, m = corpus
 
     def imported(folder, name):
-        prep = I.prepare(str(folder), directory=str(tmp_path), name=name)
-        obj, _ = I.create(bpy.context, prep)
-        fab.addon.cache_writer.wait()  # the cache is written in the background (docs/import.md)
-        RB.forget(prep.vdb_file)  # read the file itself, not the array the import seeded
-        return obj, RB.read_cached(prep.vdb_file)
+        obj = fab.api.import_volume(str(folder), directory=str(tmp_path), name=name, setup_scene=False,
+                                    wait_for_cache=True)
+        path = RB.vdb_path(obj.data)
+        RB.forget(path)  # read the file itself, not the array the import seeded
+        return obj, RB.read_cached(path)
 
     refs = {s: imported(out / r["folder"], f"ref_{s}")[1] for s, r in m["references"].items()}
     n = 0

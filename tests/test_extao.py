@@ -316,8 +316,7 @@ def test_cycles_renders_fabricas_vdb_in_place(fab, tmp_out, handed):
     c_mm = aff[:3, :3] @ c_idx + aff[:3, 3]
     pos = np.stack([i, j, k], -1) @ aff[:3, :3].T + aff[:3, 3]
     arr = (np.linalg.norm(pos - c_mm, axis=-1) < 6.0).astype(np.float32)
-    obj = add_volume(fab, arr, aff, tmp_out, name=f"ball_{handed}", scale=0.01)
-    fab.addon.cache_writer.wait()  # the cache is written in the background (docs/import.md); Cycles reads the file
+    obj = add_volume(fab, arr, aff, tmp_out, name=f"ball_{handed}", scale=0.01, wait_for_cache=True)  # Cycles reads it
     path = bpy.path.abspath(obj.data.filepath)
     vol, _ = V.read_vdb(path)
     assert np.array_equal(vol.array, arr) and np.allclose(vol.affine, aff, atol=1e-12)

@@ -145,14 +145,13 @@ def test_one_bad_volume_is_skipped_and_the_rest_renders(fab, tmp_path, tmp_out, 
     says which volume was skipped and why, and the good one is drawn exactly as the reference draws it alone."""
     from test_render import RAMP, blob
     good = add_volume(fab, blob(), np.eye(4), tmp_path, name="good", scale=0.1)
-    bad = add_volume(fab, blob(), np.eye(4), tmp_path, name="bad", scale=0.1)
+    bad = add_volume(fab, blob(), np.eye(4), tmp_path, name="bad", scale=0.1, wait_for_cache=True)
     for o in (good, bad):
         set_ramp(o, RAMP, (0, 1000))
     bad.location = (3.0, 0.0, 0.0)
     add_camera((2.6, -7.0, 1.2), (2.6, 1.2, 1.2))
     setup_render(48, 32)
     both, _ = render()
-    fab.addon.cache_writer.wait()  # the cache is written in the background (docs/import.md)
     path = fab.addon.readback.vdb_path(bad.data)
     if damage == "missing":
         os.unlink(path)
@@ -179,12 +178,11 @@ def test_packed_volume_renders_without_its_file(fab, tmp_path):
     the packed data and gives the same picture."""
     from test_render import RAMP, blob
     bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "scene.blend"))
-    obj = add_volume(fab, blob(), np.eye(4), tmp_path, name="v", scale=0.1)
+    obj = add_volume(fab, blob(), np.eye(4), tmp_path, name="v", scale=0.1, wait_for_cache=True)
     set_ramp(obj, RAMP, (0, 1000))
     add_camera((1.2, -4.0, 1.4), (1.2, 1.2, 1.2))
     setup_render(32, 32)
     before, _ = render()
-    fab.addon.cache_writer.wait()  # the cache is written in the background (docs/import.md)
     assert bpy.ops.file.pack_all() == {"FINISHED"}
     assert obj.data.packed_file is not None
     os.unlink(fab.addon.readback.vdb_path(obj.data))

@@ -44,7 +44,7 @@ def test_operator_imports_nifti(fab, tmp_path):
     assert np.allclose(m @ np.array([5, 4, 3, 1.0]), np.r_[lps[:3] * 0.01, 1], atol=1e-9)
     # Blender's own volume grid puts that voxel at the same place (its index order is (k, j, i), or (7 - k, j, i)
     # when the swap alone would mirror the transform: vdb_io.PERM_FLIP, which Cycles needs)
-    fab.addon.cache_writer.wait()  # the cache is written in the background (docs/import.md)
+    H.landed(fab, obj)
     grid = obj.data.grids[0]
     assert grid.name == "density"
     a = 7 - 3 if fab.addon.vdb_io.flips(np.diag([0.8, 0.9, 2.5, 1.0])) else 3  # the LPS affine's 3 x 3
@@ -110,7 +110,6 @@ def test_failure_after_vdb_write_cleans_up(fab, tmp_path, monkeypatch):
     """A failure while creating datablocks removes the written VDB and every datablock."""
     p = tmp_path / "v.npy"
     np.save(p, np.ones((3, 3, 3), np.float32))
-    fab.addon.cache_writer.wait()  # earlier tests' background writes land first (they share the cache folder)
     before, files = _datablocks(), _cache_files(fab)
     imp = fab.addon.importer
 
@@ -119,8 +118,7 @@ def test_failure_after_vdb_write_cleans_up(fab, tmp_path, monkeypatch):
     monkeypatch.setattr(imp.tf, "ensure_material", boom)
     with pytest.raises(fab.addon.errors.FabricaError):
         imp.import_volume(bpy.context, str(p))
-    fab.addon.cache_writer.wait()  # a write the failed import had started would land here: none may
-    assert _datablocks() == before and _cache_files(fab) == files
+    assert _datablocks() == before and _cache_files(fab) == files  # (it waits: a write the import started lands)
 
 
 def test_labels_imported_aligned(fab, tmp_path):
@@ -267,7 +265,7 @@ def test_import_seeds_the_readback_cache_with_what_the_file_holds(fab, tmp_path)
     obj, _ = fab.addon.importer.import_volume(bpy.context, str(p), labels_path=str(pl), directory=str(tmp_path))
     path = RB.vdb_path(obj.data)
     seeded = RB.read_cached(path)
-    fab.addon.cache_writer.wait()  # the cache is written in the background (docs/import.md)
+    fab.addon.cache_writer.wait()  # the background write lands (docs/import.md): what this test checks
     assert RB.read_cached(path) is seeded  # the landed cache keeps the seeded entry (and its key)
     RB.clear_cache()
     disk = RB.read_cached(path)

@@ -416,8 +416,8 @@ def test_formats_without_a_slab_path_are_read_whole_then_reduced(fab, gen_dir, t
     e = memory.estimate(h.shape, h.dtype, red.out_shape(), slabs=False, reduced=True, downsampled=True)
     assert e.parts["read"] >= memory.READ_COPIES * a.nbytes
     # a .vdb written by an import, imported again downsampled (its header: the fabrica_dims metadata)
-    obj = fab.api.import_volume(scan(gen_dir, "nii"), directory=str(tmp_path), setup_scene=False)
-    fab.addon.cache_writer.wait()  # the cache is written in the background (docs/import.md)
+    obj = fab.api.import_volume(scan(gen_dir, "nii"), directory=str(tmp_path), setup_scene=False,
+                                wait_for_cache=True)
     vdb = bpy.path.abspath(obj.data.filepath)
     hv = slabs.header(vdb)
     assert hv.shape == (9, 11, 13) and not hv.slabs

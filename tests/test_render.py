@@ -5,7 +5,7 @@ import bpy
 from bpy_extras.object_utils import world_to_camera_view
 from mathutils import Vector
 
-from helpers import (add_camera, add_volume, compare_covered, coverage, desc_from_scene, render, set_ramp,
+from helpers import (add_camera, add_volume, landed, compare_covered, coverage, desc_from_scene, render, set_ramp,
                      setup_render)
 
 RAMP = [(0.0, (0, 0, 0, 0)), (0.25, (0.9, 0.4, 0.2, 0.0)), (0.6, (0.9, 0.8, 0.6, 0.3)), (1.0, (1, 1, 1, 0.9))]
@@ -287,7 +287,7 @@ def test_missing_vdb_reports_error_and_keeps_running(fab, tmp_out, capfd):
     obj, c, ext = _scene(fab, tmp_out)
     add_camera(tuple(c + np.array([0, -1.0, 0]) * ext * 0.8), tuple(c))
     setup_render(16, 16)
-    fab.addon.cache_writer.wait()  # the cache is written in the background (docs/import.md)
+    landed(fab, obj)
     path = fab.addon.readback.vdb_path(obj.data)
     shutil.move(path, path + ".bak")
     fab.addon.readback.clear_cache()
