@@ -23,10 +23,22 @@ def mm_distance(M, p0, n):
     return lambda i, j, k: float(nm @ (M @ np.array([i, j, k], float) - x0))
 
 
+def passable_neighbours(dens, labels, ijk, lo, hi, skip):
+    """The face neighbours (x, y, z) of voxel ``ijk`` inside the grid, not in ``skip``, with label 0 and
+    lo <= density <= hi (the growth's passable voxels)."""
+    nz, ny, nx = dens.shape
+    i, j, k = ijk
+    for di, dj, dk in ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)):
+        a, b, c = i + di, j + dj, k + dk
+        if not (0 <= a < nx and 0 <= b < ny and 0 <= c < nz) or (a, b, c) in skip:
+            continue
+        if labels[c, b, a] == 0 and lo <= dens[c, b, a] <= hi:
+            yield a, b, c
+
+
 def brute_region(dens, labels, seed_ijk, lo, hi, dist, d):
     """Pure-Python deque BFS of Props. 1-3: face-connected, label 0, lo <= density <= hi, 0 < dist <= d. A seed on
     the kept side (dist <= 0) starts the search but is not part of the region; a seed beyond d gives nothing."""
-    nz, ny, nx = dens.shape
     i, j, k = seed_ijk
     sd = dist(i, j, k)
     out = set()
@@ -37,13 +49,7 @@ def brute_region(dens, labels, seed_ijk, lo, hi, dist, d):
     seen = {(i, j, k)}
     q = deque([(i, j, k)])
     while q:
-        i, j, k = q.popleft()
-        for di, dj, dk in ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)):
-            a, b, c = i + di, j + dj, k + dk
-            if not (0 <= a < nx and 0 <= b < ny and 0 <= c < nz) or (a, b, c) in seen:
-                continue
-            if labels[c, b, a] != 0 or not (lo <= dens[c, b, a] <= hi):
-                continue
+        for a, b, c in passable_neighbours(dens, labels, q.popleft(), lo, hi, seen):
             if not 0 < dist(a, b, c) <= d:
                 continue
             seen.add((a, b, c))
@@ -115,15 +121,9 @@ def test_growth_matches_brute_force_bfs(R, oblique, aniso):
 def brute_rim(dens, labels, path, lo, hi, dist, d, h):
     """The rim of a brute-force path: passable voxels (label 0, density in range) face-adjacent to it with
     -h < dist <= 0 or d < dist <= d + h."""
-    nz, ny, nx = dens.shape
     out = set()
-    for i, j, k in path:
-        for di, dj, dk in ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)):
-            a, b, c = i + di, j + dj, k + dk
-            if not (0 <= a < nx and 0 <= b < ny and 0 <= c < nz) or (a, b, c) in path:
-                continue
-            if labels[c, b, a] != 0 or not (lo <= dens[c, b, a] <= hi):
-                continue
+    for v in path:
+        for a, b, c in passable_neighbours(dens, labels, v, lo, hi, path):
             x = dist(a, b, c)
             if -h < x <= 0 or d < x <= d + h:
                 out.add((a, b, c))
