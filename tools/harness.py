@@ -129,8 +129,10 @@ def repeat(fn, reps=5, warmup=1):
 
 # ------------------------------------------------------------------------------------------- scenes
 def fresh():
-    """The one fresh start of tools/ (the tests' autouse fixture does the same per test): an empty file, no cached
-    textures, derived data or label edits left from the last scene."""
+    """The one fresh start of tools/ (the tests' autouse fixture does the same per test): every background cache
+    write of the last scene landed (none runs beside what is timed next, none lands into it), an empty file, no
+    cached textures, derived data or label edits left from the last scene."""
+    FAB.addon.cache_writer.wait()
     bpy.ops.wm.read_homefile(use_empty=True)
     FAB.addon.render.gpu_util.clear()
     FAB.addon.render.derived.clear()
@@ -264,6 +266,27 @@ def frame_times(names, rounds, apply):
     return times, imgs
 
 
+def tf_edit(obj, opacities):
+    """``edit(i)``: the i-th of the benches' transfer-function edits of ``obj`` (a TF edit's cost, issues 12 and
+    21), in turn the window centre (+-15), the middle ColorRamp stop (+-0.01) and the opacity factor (set to
+    ``opacities[i % 2]``)."""
+    fs = obj.data.fabrica
+    tree = obj.data.materials[0].node_tree
+    ramp = tree.nodes["Fabrica TF"].color_ramp
+
+    def edit(i):
+        k = i % 3
+        if k == 0:
+            fs.window_center += 15.0 * (1 if i % 2 else -1)
+        elif k == 1:
+            el = ramp.elements[len(ramp.elements) // 2]
+            el.position = min(0.99, max(0.01, el.position + (0.01 if i % 2 else -0.01)))
+            tree.update_tag()
+        else:
+            fs.opacity_scale = opacities[i % 2]
+    return edit
+
+
 def paired(times, c, base):
     """The median over rounds of t_c / t_base - 1 (``frame_times``: each round renders every configuration back to
     back, so a load that drifts between rounds -- a shared machine -- cancels in the per-round ratio)."""
@@ -310,6 +333,29 @@ def run_section(name, run, docs):
     out.write_text(json.dumps({"results": res, "meta": meta}, indent=1, default=str))
     print("\n".join(docs(res, meta)))
     print(json.dumps(res, indent=1))
+
+
+def note_load(section_meta):
+    """The 1-minute load average at the end of a section into its meta (``load_avg_1min``), where the system has
+    one."""
+    try:
+        section_meta["load_avg_1min"] = os.getloadavg()[0]
+    except OSError:
+        pass
+
+
+def table_docs(title, key, res, section_meta, body):
+    """A bench section's part of docs/bench.md for one interleaved key: '## title', 'Not measured in this run.'
+    when ``res`` lacks ``key`` (--only, an older docs/bench.json), else ``body()`` -> (intro, column headers, rows of
+    cells, the key's verdict line), the table, then ``fastest_and_load_lines``."""
+    L = [f"## {title}", ""]
+    if key not in res:
+        return L + ["Not measured in this run.", ""]
+    intro, columns, rows, verdict = body()
+    L += [intro, "", "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    L += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    L += ["", verdict] + fastest_and_load_lines(key, res, section_meta)
+    return L + [""]
 
 
 def fastest_and_load_lines(key, res, section_meta):

@@ -24,15 +24,16 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import harness as H  # noqa: E402  (installs the extension, imports bpy)
+from benches import targets  # noqa: E402
 import numpy as np  # noqa: E402
 
 NAME = "animation"
 KINDS = ("camera", "plane", "extrude", "tf")
-TARGETS = {
-    "anim_camera_builds_per_frame": ("<=", 0.0, "issue 18: a camera move rebuilds nothing"),
-    "anim_camera_uploads_per_frame": ("<=", 0.0, "issue 18: a camera move uploads nothing"),
-    "anim_tf_builds_per_frame": ("<=", 1.0, "issue 18: a TF change rebuilds only what depends on it"),
-}
+TARGETS = targets("""
+anim_camera_builds_per_frame  <= 0.0   issue 18: a camera move rebuilds nothing
+anim_camera_uploads_per_frame <= 0.0   issue 18: a camera move uploads nothing
+anim_tf_builds_per_frame      <= 1.0   issue 18: a TF change rebuilds only what depends on it
+""")
 FAB = H.FAB
 CT_RAMP, CT_WINDOW = H.helpers.CT_RAMP, H.helpers.CT_WINDOW  # the tests' torso ramp (tests/helpers.py)
 FRAMES = 8

@@ -8,15 +8,15 @@ from pathlib import Path
 
 import numpy as np
 
-from . import common as C
+from . import common as C, targets
 from .common import FAB, H, OUT
 from vom_timing import post_timer
 
 NAME = "ao"
-TARGETS = {
-    "dsat_overhead_f12": ("<=", 0.10, "issue 5 (F12; core `dsat_overhead` beside)"),
-    "vom_overhead_f12": ("<=", 0.15, "issue 5 (F12; core `vom_overhead` beside)"),
-}
+TARGETS = targets("""
+dsat_overhead_f12 <= 0.1   issue 5 (F12; core `dsat_overhead` beside)
+vom_overhead_f12  <= 0.15  issue 5 (F12; core `vom_overhead` beside)
+""")
 CONFIGS = ("phong", "dsat", "dsat_per_sample", "vom")
 LABELS = {"phong": "Phong (no effect)", "dsat": "DSAT AO (occlusion volume, the default)",
           "dsat_per_sample": "DSAT AO, per sample (27 table fetches)", "vom": "VOM AO + halos"}
@@ -103,10 +103,8 @@ def run(res, meta, quick):
     shutil.rmtree(work, ignore_errors=True)
 
 
-def docs(res, meta):
-    a = meta.get("ao")
-    if not a:
-        return []
+@C.docs_of("ao")
+def docs(res, meta, a):
     g = res.get
     ds, vo = a["dsat"], a["vom"]
     L = ["## Ambient-occlusion frame overhead (issue 5)",
@@ -136,14 +134,12 @@ def docs(res, meta):
         C.fmt(g(f"{k}_f12_noise", "n/a"), 3) for k in KEYS.values()) + " | " + " / ".join(
         C.fmt(g(f"{k}_noise", "n/a"), 3) for k in KEYS.values()) + " |")
     L.append("")
-    dl = C.verdict_line("dsat_overhead_f12", res, TARGETS, "t_DSAT / t_Phong - 1, F12")
-    dl += C.core_line("dsat_overhead", res, "render_view")
-    if "dsat_overhead_f12" in res and not C.met("dsat_overhead_f12", res, TARGETS):
-        dl += (" Why: with the occlusion volume in the gradient texture's w DSAT adds no fetch, only a smoothstep "
-               "and a subtraction per shaded sample, and its compute pass runs on a TF change, not per frame; on "
-               "llvmpipe a branch's code runs for every lane of a SIMD group, so the 'opaque samples only' test "
-               "saves nothing there.")
-    L.append(dl)
+    L.append(C.verdict_with_core(
+        "dsat_overhead_f12", res, TARGETS, "t_DSAT / t_Phong - 1, F12", "dsat_overhead", "render_view",
+        why=" Why: with the occlusion volume in the gradient texture's w DSAT adds no fetch, only a smoothstep and a "
+            "subtraction per shaded sample, and its compute pass runs on a TF change, not per frame; on llvmpipe a "
+            "branch's code runs for every lane of a SIMD group, so the 'opaque samples only' test saves nothing "
+            "there."))
     L.append(f"- `dsat_per_sample_overhead_f12` = {C.fmt(g('dsat_per_sample_overhead_f12', 'n/a'), 3)} (core "
              f"{C.fmt(g('dsat_per_sample_overhead', 'n/a'), 3)}; no target): the setting for editing the TF, "
              "nothing rebuilt on a TF change. Mean |occlusion volume - per sample| of the images: "

@@ -474,6 +474,18 @@ def within_noise(key, res, targets):
     return tgt != 0 and abs(v / tgt - 1.0) <= n
 
 
+def docs_of(meta_key):
+    """Decorator of a section's ``docs``: no lines when ``meta`` holds nothing under ``meta_key`` (the section did not
+    run, or an older docs/bench.json), else ``docs(res, meta, part)`` with ``part = meta[meta_key]``."""
+    def wrap(fn):
+        def docs(res, meta):
+            part = meta.get(meta_key)
+            return fn(res, meta, part) if part else []
+        docs.__doc__, docs.__name__ = fn.__doc__, fn.__name__
+        return docs
+    return wrap
+
+
 def verdict(key, res, targets):
     if key not in res:
         return "not measured"
@@ -492,6 +504,15 @@ def verdict_line(key, res, targets, what):
     op, tgt, _ = targets[key]
     return (f"- `{key}` = {res[key]:.3f} ({what}; target {op} {tgt:g}; {noise_text(key, res)}): "
             f"**{verdict(key, res, targets)}**.")
+
+
+def verdict_with_core(key, res, targets, what, core, core_what, more="", why=""):
+    """``verdict_line`` of ``key``, the core figure ``core`` beside it, ``more`` and, when the target is missed in
+    this run, ``why`` (the section's explanation of the miss)."""
+    line = verdict_line(key, res, targets, what) + core_line(core, res, core_what) + more
+    if why and key in res and not met(key, res, targets):
+        line += why
+    return line
 
 
 def core_line(key, res, what):

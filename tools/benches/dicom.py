@@ -14,13 +14,13 @@ from pathlib import Path
 
 import numpy as np
 
-from . import common as C
+from . import common as C, targets
 from .common import FAB, H
 
 NAME = "dicom"
-TARGETS = {
-    "import_j2k_over_raw_300": ("<=", 2.5, "issue 19 (decode on worker threads)"),
-}
+TARGETS = targets("""
+import_j2k_over_raw_300 <= 2.5   issue 19 (decode on worker threads)
+""")
 GEN = C.ROOT / "tests" / "gen" / "dicom_codecs.py"
 GEN_PY = C.ROOT / ".venv-gen" / "bin" / "python"
 ROUNDS = 5  # an import of the J2K series takes tens of seconds here: 5 interleaved rounds
@@ -49,8 +49,7 @@ def run(res, meta, quick):
 
     def importer(label):
         def fn():
-            FAB.addon.cache_writer.wait()  # the last round's background write: else the import shares it (0 s)
-            H.fresh()
+            H.fresh()  # it lets the last round's background write land: else the import would share it (0 s)
             for f in glob.glob(str(work / "*.vdb")):
                 os.unlink(f)
             gc.collect()

@@ -7,14 +7,14 @@ import time
 
 import numpy as np
 
-from . import common as C
+from . import common as C, targets
 from .common import FAB, H
 
 NAME = "dsat"
-TARGETS = {
-    "dsat_build_s_256": ("<=", 0.3, "issue 5 (s, faster path)"),
-    "dsat_build_s_512": ("<=", 3.0, "issue 5 (s, faster path)"),
-}
+TARGETS = targets("""
+dsat_build_s_256 <= 0.3   issue 5 (s, faster path)
+dsat_build_s_512 <= 3.0   issue 5 (s, faster path)
+""")
 
 
 def cases(quick):
@@ -148,10 +148,8 @@ def run(res, meta, quick):
         gc.collect()
 
 
-def docs(res, meta):
-    d = meta.get("dsat_build")
-    if not d:
-        return []
+@C.docs_of("dsat_build")
+def docs(res, meta, d):
     g = res.get
     L = ["## DSAT table build (issue 5)",
          f"The exclusive uint32 summed-area table ((n+1)^3) of the densities quantised to {d['bits']} bits over "

@@ -8,15 +8,15 @@ from pathlib import Path
 
 import numpy as np
 
-from . import common as C
+from . import common as C, targets
 from .common import FAB, H, OUT
 
 NAME = "dvr"
-TARGETS = {
-    "dvr_vs_vtk_gpu_speedup": (">=", 3.0, "issue 3: >= 3x faster than VTK's GPU mapper (F12)"),
-    "dvr_vs_vtk_cpu_speedup": (">=", 1.0, "issue 3: faster than VTK's CPU mapper (F12)"),
-    "disabled_effects_overhead": ("<=", 0.03, "issue 3: disabled effects cost <= 3 % (F12)"),
-}
+TARGETS = targets("""
+dvr_vs_vtk_gpu_speedup    >= 3.0   issue 3: >= 3x faster than VTK's GPU mapper (F12)
+dvr_vs_vtk_cpu_speedup    >= 1.0   issue 3: faster than VTK's CPU mapper (F12)
+disabled_effects_overhead <= 0.03  issue 3: disabled effects cost <= 3 % (F12)
+""")
 SPVS = (1.0, 2.0)
 
 
@@ -231,11 +231,9 @@ def _disabled_effects(res, meta, obj, obj_fx, R):
           f"{res['disabled_effects_overhead_noise']:.3f}); core {res['disabled_effects_overhead_core']:+.3f}")
 
 
-def docs(res, meta):
+@C.docs_of("dvr")
+def docs(res, meta, d):
     g = res.get
-    d = meta.get("dvr")
-    if not d:
-        return []
     size = d.get("image", ["?"])[0]
     R = d.get("rounds", d.get("reps"))
     L = ["## DVR against VTK 9 (issue 3)",

@@ -24,18 +24,18 @@ from pathlib import Path
 
 import numpy as np
 
-from . import common as C
+from . import common as C, targets
 from .common import FAB, H, OUT
 
 NAME = "extao"
-TARGETS = {
-    "ext_ao_r_vs_mc_10": (">=", 0.8, "issue 21: Pearson r vs Monte-Carlo sphere AO, torso 128, 10^3"),
-    "ext_ao_r_vs_mc_20": (">=", 0.8, "issue 21: Pearson r vs Monte-Carlo sphere AO, torso 128, 20^3"),
-    "ext_shadow_mae_vs_mc": ("<=", 0.05, "issue 21: shadow transmittance MAE vs Monte-Carlo"),
-    "tf_edit_over_frame_ext_256": ("<=", 2.0, "issue 21: a TF edit with AO + shadows on, F12"),
-    "tf_edit_over_frame_ext_512": ("<=", 2.0, "issue 21: a TF edit with AO + shadows on, F12"),
-    "ext_overhead_f12": ("<=", 0.15, "issue 21: AO + shadows over Phong, F12"),
-}
+TARGETS = targets("""
+ext_ao_r_vs_mc_10          >= 0.8   issue 21: Pearson r vs Monte-Carlo sphere AO, torso 128, 10^3
+ext_ao_r_vs_mc_20          >= 0.8   issue 21: Pearson r vs Monte-Carlo sphere AO, torso 128, 20^3
+ext_shadow_mae_vs_mc       <= 0.05  issue 21: shadow transmittance MAE vs Monte-Carlo
+tf_edit_over_frame_ext_256 <= 2.0   issue 21: a TF edit with AO + shadows on, F12
+tf_edit_over_frame_ext_512 <= 2.0   issue 21: a TF edit with AO + shadows on, F12
+ext_overhead_f12           <= 0.15  issue 21: AO + shadows over Phong, F12
+""")
 CONFIGS = ("phong", "ext_ao", "ext_shadows")
 SUN = (0.55, 0.25, 0.6)  # Euler angles of the bench's sun
 
@@ -144,18 +144,7 @@ def _tf_edit(res, meta, quick):
         fs.extao.shadows = True
         H.render()
         H.render()
-        ramp = obj.data.materials[0].node_tree.nodes["Fabrica TF"].color_ramp
-
-        def edit(i):
-            k = i % 3
-            if k == 0:
-                fs.window_center += 15.0 * (1 if i % 2 else -1)
-            elif k == 1:
-                el = ramp.elements[len(ramp.elements) // 2]
-                el.position = min(0.99, max(0.01, el.position + (0.01 if i % 2 else -0.01)))
-                obj.data.materials[0].node_tree.update_tag()
-            else:
-                fs.opacity_scale = 1.0 + (0.05 if i % 2 else 0.1)  # never the start value: every edit changes the TF
+        edit = H.tf_edit(obj, opacities=(1.1, 1.05))  # never the start value: every edit changes the TF
         E = FAB.addon.effects.extao
         builds = E.stats["sat_builds"]
         t_edit, t_same = [], []

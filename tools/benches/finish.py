@@ -20,20 +20,20 @@ numbers and the markdown lines and writes out/bench/finish.json (harness.run_sec
 """
 from __future__ import annotations
 
-import os
 import shutil
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import harness as H  # noqa: E402  (installs the extension, imports bpy)
+from benches import targets  # noqa: E402
 
 import numpy as np  # noqa: E402
 
 NAME = "finish"
-TARGETS = {
-    "finish_overhead": ("<=", 0.05, "issue 11: contours + lit spheres + canvas together, F12, interleaved"),
-}
+TARGETS = targets("""
+finish_overhead <= 0.05  issue 11: contours + lit spheres + canvas together, F12, interleaved
+""")
 RAMP = H.helpers.PLATE_RAMP  # the torso plate (tests/helpers.py), window -200 .. 1200 HU
 SPHERES = {2: "basic_bright", 3: "basic_bright", 4: "red_wax", 5: "red_wax", 6: "clay_brown"}
 CONFIGS = ("phong", "phong_b", "finish", "contours", "spheres", "canvas")
@@ -88,10 +88,7 @@ def run(res, meta, quick):
                       "per_round_ratio_finish_over_phong": [round(float(r), 4) for r in ratios],
                       "per_round_ratio_iqr": [round(float(np.percentile(ratios, q)), 4) for q in (25, 75)],
                       "spheres": SPHERES}
-    try:
-        meta["finish"]["load_avg_1min"] = os.getloadavg()[0]
-    except OSError:
-        pass
+    H.note_load(meta["finish"])
     _apply("phong")
     shutil.rmtree(work, ignore_errors=True)
     log(", ".join(f"{c} {med[c] * 1e3:.0f} ms" for c in CONFIGS))
@@ -102,25 +99,19 @@ def docs(res, meta):
     """Markdown lines for docs/bench.md."""
     m = meta.get("finish", {})
     g = res.get
-    L = ["## Illustrative finish (issue 11)", ""]
-    if "finish_overhead" not in res:
-        return L + ["Not measured in this run.", ""]
-    L.append(f"{m.get('volume', 'torso')} at {m.get('image', ['?'])[0]}^2, 1 sample per voxel, F12 "
-             f"(`bpy.ops.render.render()`), {m.get('rounds')} interleaved rounds after a warm-up; medians.")
-    L.append("")
-    L.append("| configuration | F12 ms | overhead vs Phong |")
-    L.append("|---|---|---|")
-    for c in CONFIGS:
-        ov = "" if c == "phong" else f"{g(f'finish_{c}_f12_ms') / g('finish_phong_f12_ms') - 1.0:+.1%}"
-        L.append(f"| {c} | {g(f'finish_{c}_f12_ms'):.0f} | {ov} |")
-    L.append("")
-    L.append(f"- `finish_overhead` = {g('finish_overhead'):.3f} (`finish_overhead_noise` = "
-             f"{g('finish_overhead_noise'):.3f}, the A/A ratio of two identical Phong configurations; per-round "
-             f"ratio IQR {m.get('per_round_ratio_iqr')}; target <= 0.05): "
-             f"{H.target_verdict(TARGETS, res, 'finish_overhead')}.")
-    L += H.fastest_and_load_lines("finish_overhead", res, m)
-    L.append("")
-    return L
+
+    def body():
+        rows = [(c, f"{g(f'finish_{c}_f12_ms'):.0f}",
+                 "" if c == "phong" else f"{g(f'finish_{c}_f12_ms') / g('finish_phong_f12_ms') - 1.0:+.1%}")
+                for c in CONFIGS]
+        return (f"{m.get('volume', 'torso')} at {m.get('image', ['?'])[0]}^2, 1 sample per voxel, F12 "
+                f"(`bpy.ops.render.render()`), {m.get('rounds')} interleaved rounds after a warm-up; medians.",
+                ("configuration", "F12 ms", "overhead vs Phong"), rows,
+                f"- `finish_overhead` = {g('finish_overhead'):.3f} (`finish_overhead_noise` = "
+                f"{g('finish_overhead_noise'):.3f}, the A/A ratio of two identical Phong configurations; per-round "
+                f"ratio IQR {m.get('per_round_ratio_iqr')}; target <= 0.05): "
+                f"{H.target_verdict(TARGETS, res, 'finish_overhead')}.")
+    return H.table_docs("Illustrative finish (issue 11)", "finish_overhead", res, m, body)
 
 
 if __name__ == "__main__":

@@ -19,14 +19,14 @@ from pathlib import Path
 
 import numpy as np
 
-from . import common as C
+from . import common as C, targets
 from .common import FAB, H
 
 NAME = "import"
-TARGETS = {
-    "import_over_read_512": ("<=", 3.0, "issue 2, issue 21 item 4: import to a renderable object"),
-    "import_over_read_512_dataobj": ("<=", 3.0, "issue 2 (stricter denominator)"),
-}
+TARGETS = targets("""
+import_over_read_512         <= 3.0   issue 2, issue 21 item 4: import to a renderable object
+import_over_read_512_dataobj <= 3.0   issue 2 (stricter denominator)
+""")
 
 
 def split_import(path, directory, memory=False):

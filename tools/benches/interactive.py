@@ -32,16 +32,20 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve()
+if str(HERE.parents[1]) not in sys.path:  # tools/ (run as a script or as the bench's child process)
+    sys.path.insert(0, str(HERE.parents[1]))
+from benches import targets  # noqa: E402  (bpy-free)
+
 NAME = "interactive"
-TARGETS = {
-    "tf_edit_over_frame_dsat_256": ("<=", 2.0, "issue 12: a TF edit with DSAT on, F12"),
-    "tf_edit_over_frame_dsat_512": ("<=", 2.0, "issue 12: a TF edit with DSAT on, F12"),
-    "first_f12_over_warm_512": ("<=", 3.0, "issue 12: first F12 after import / warm F12"),
-    "warm_f12_512_over_precomputed": ("<=", 1.05, "issue 21.5: warm F12 (Auto) / the same with precomputed gradients"),
-    "first_frame_rss_over_int16_512": ("<=", 8.0, "issue 12: peak RSS import + first frame / int16 bytes"),
-    "import_first_frame_over_read_512": ("<=", 3.0, "issue 12: import + first F12 / (nibabel load + warm F12)"),
-    "viewport_idle_redraws": ("<=", 0.0, "issue 12: re-renders for a selection change"),
-}
+TARGETS = targets("""
+tf_edit_over_frame_dsat_256      <= 2.0   issue 12: a TF edit with DSAT on, F12
+tf_edit_over_frame_dsat_512      <= 2.0   issue 12: a TF edit with DSAT on, F12
+first_f12_over_warm_512          <= 3.0   issue 12: first F12 after import / warm F12
+warm_f12_512_over_precomputed    <= 1.05  issue 21.5: warm F12 (Auto) / the same with precomputed gradients
+first_frame_rss_over_int16_512   <= 8.0   issue 12: peak RSS import + first frame / int16 bytes
+import_first_frame_over_read_512 <= 3.0   issue 12: import + first F12 / (nibabel load + warm F12)
+viewport_idle_redraws            <= 0.0   issue 12: re-renders for a selection change
+""")
 
 
 def ct_like(shape, seed=0):
@@ -139,20 +143,7 @@ def child(kind, path, reps, gradients="AUTO", grad_rounds=0):
         H.render()
         H.render()
         edits = []
-        ramp = obj.data.materials[0].node_tree.nodes["Fabrica TF"].color_ramp
-        opac = [fs.opacity_scale]
-
-        def edit(i):
-            k = i % 3
-            if k == 0:
-                fs.window_center += 15.0 * (1 if i % 2 else -1)
-            elif k == 1:
-                el = ramp.elements[len(ramp.elements) // 2]
-                el.position = min(0.99, max(0.01, el.position + (0.01 if i % 2 else -0.01)))
-                obj.data.materials[0].node_tree.update_tag()
-            else:
-                opac[0] = 1.0 + (0.05 if i % 2 else 0.0)
-                fs.opacity_scale = opac[0]
+        edit = H.tf_edit(obj, opacities=(1.0, 1.05))
         t_edit, t_same = [], []
         for i in range(reps):
             edit(i)

@@ -16,20 +16,20 @@ round (``labels_100_over_3_frame_min`` + ``_noise``), the medians in ms, ``label
 """
 from __future__ import annotations
 
-import os
 import shutil
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import harness as H  # noqa: E402  (installs the extension, imports bpy)
+from benches import targets  # noqa: E402
 
 import numpy as np  # noqa: E402
 
 NAME = "labels"
-TARGETS = {
-    "labels_100_over_3_frame": ("<=", 1.10, "issue 17: F12, 100 structures vs 3, torso 256^3, lit spheres on"),
-}
+TARGETS = targets("""
+labels_100_over_3_frame <= 1.1   issue 17: F12, 100 structures vs 3, torso 256^3, lit spheres on
+""")
 RAMP = H.helpers.PLATE_RAMP  # the torso plate (tests/helpers.py), window -200 .. 1200 HU
 MATCAPS = ("basic_bright", "red_wax", "clay_brown", "resin")
 CONFIGS = ("three", "three_b", "hundred")
@@ -132,10 +132,7 @@ def run(res, meta, quick):
     meta["labels"] = {"volume": f"torso({n}) int16 HU {hu.shape[::-1]}", "image": [size, size], "spv": 1.0,
                       "rounds": reps, "structures": n_ids,
                       "f12_ms": {c: [round(t * 1e3, 1) for t in times[c]] for c in CONFIGS}}
-    try:
-        meta["labels"]["load_avg_1min"] = os.getloadavg()[0]
-    except OSError:
-        pass
+    H.note_load(meta["labels"])
     shutil.rmtree(work, ignore_errors=True)
     log(", ".join(f"{c} {med[c] * 1e3:.0f} ms" for c in CONFIGS))
     log(f"labels_100_over_3_frame {res['labels_100_over_3_frame']:.3f} "
@@ -146,23 +143,15 @@ def docs(res, meta):
     """Markdown lines for docs/bench.md."""
     m = meta.get("labels", {})
     g = res.get
-    L = ["## Many structures (issue 17)", ""]
-    if "labels_100_over_3_frame" not in res:
-        return L + ["Not measured in this run.", ""]
-    L.append(f"{m.get('volume', 'torso')} at {m.get('image', ['?'])[0]}^2, 1 sample per voxel, own colours + lit "
-             f"spheres per structure, F12, {m.get('rounds')} interleaved rounds after a warm-up; medians.")
-    L.append("")
-    L.append("| configuration | F12 ms |")
-    L.append("|---|---|")
-    for c in CONFIGS:
-        L.append(f"| {c} | {g(f'labels_{c}_f12_ms'):.0f} |")
-    L.append("")
-    L.append(f"- `labels_100_over_3_frame` = {g('labels_100_over_3_frame'):.3f} (`labels_100_over_3_frame_noise` = "
-             f"{g('labels_100_over_3_frame_noise'):.3f}, the A/A ratio; target <= 1.10): "
-             f"{H.target_verdict(TARGETS, res, 'labels_100_over_3_frame')}.")
-    L += H.fastest_and_load_lines("labels_100_over_3_frame", res, m)
-    L.append("")
-    return L
+    key = "labels_100_over_3_frame"
+
+    def body():
+        return (f"{m.get('volume', 'torso')} at {m.get('image', ['?'])[0]}^2, 1 sample per voxel, own colours + lit "
+                f"spheres per structure, F12, {m.get('rounds')} interleaved rounds after a warm-up; medians.",
+                ("configuration", "F12 ms"), [(c, f"{g(f'labels_{c}_f12_ms'):.0f}") for c in CONFIGS],
+                f"- `{key}` = {g(key):.3f} (`{key}_noise` = {g(key + '_noise'):.3f}, the A/A ratio; target <= 1.10): "
+                f"{H.target_verdict(TARGETS, res, key)}.")
+    return H.table_docs("Many structures (issue 17)", key, res, m, body)
 
 
 if __name__ == "__main__":

@@ -63,10 +63,8 @@ def run(res, meta, quick):
     meta["memory"] = {"scenes": scenes}
 
 
-def docs(res, meta):
-    mem = meta.get("memory")
-    if not mem:
-        return []
+@C.docs_of("memory")
+def docs(res, meta, mem):
     L = ["## GPU memory of Fabrica's textures (issue 5)",
          "Every texture Fabrica allocates for the scenes of the modes and AO sections, from the allocation sites "
          "(`render/gpu_raycast.py` march, `render/frame.py` composite, `effects/dsat/` occlusion pass and bind, "

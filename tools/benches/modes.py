@@ -8,15 +8,15 @@ from pathlib import Path
 
 import numpy as np
 
-from . import common as C
+from . import common as C, targets
 from .common import FAB, H, OUT
 
 NAME = "modes"
-TARGETS = {
-    "demip_over_mip_f12": ("<=", 1.25, "issue 4 (F12; core `demip_over_mip` beside)"),
-    "mida_over_dvr_f12": ("<=", 1.0, "issue 4 (F12; core `mida_over_dvr` beside)"),
-    "mip_vs_vtk_gpu_speedup": (">=", 2.0, "issue 4: Fabrica MIP <= 0.5x VTK GPU MIP (F12)"),
-}
+TARGETS = targets("""
+demip_over_mip_f12     <= 1.25  issue 4 (F12; core `demip_over_mip` beside)
+mida_over_dvr_f12      <= 1.0   issue 4 (F12; core `mida_over_dvr` beside)
+mip_vs_vtk_gpu_speedup >= 2.0   issue 4: Fabrica MIP <= 0.5x VTK GPU MIP (F12)
+""")
 MODE_LIST = ("MIP", "DEMIP", "DEMIP_SPHERE", "MIDA", "LMIP", "DVR")
 NAMES = {"MIP": "MIP", "DEMIP": "DeMIP", "DEMIP_SPHERE": "DeMIP + colour sphere", "MIDA": "MIDA", "LMIP": "LMIP",
          "DVR": "DVR (shaded)"}
@@ -129,10 +129,8 @@ def run(res, meta, quick):
     shutil.rmtree(work, ignore_errors=True)
 
 
-def docs(res, meta):
-    m = meta.get("modes")
-    if not m:
-        return []
+@C.docs_of("modes")
+def docs(res, meta, m):
     g = res.get
     n = m["volume"].split("(")[1].split(")")[0]
     size = m["image"][0]
@@ -171,17 +169,15 @@ def docs(res, meta):
              + "; ".join(f"`{k}` {C.fmt(g(f'{k}_f12_noise', 'n/a'), 3)} / {C.fmt(g(f'{k}_noise', 'n/a'), 3)}"
                          for k in RATIOS) + ".")
     L.append("")
-    dl = C.verdict_line("demip_over_mip_f12", res, TARGETS, "DeMIP F12 / MIP F12")
-    dl += (C.core_line("demip_over_mip", res, "render_item") +
-           f" With the colour sphere: F12 {C.fmt(g('demip_sphere_over_mip_f12', 'n/a'))}, core "
-           f"{C.fmt(g('demip_sphere_over_mip', 'n/a'))}. DeMIP does MIP's work plus, at every new running maximum, "
-           "one TF lookup and a material comparison (and the depth/sphere colour once per ray). ")
-    if "demip_over_mip_f12" in res and not C.met("demip_over_mip_f12", res, TARGETS):
-        dl += ("Likely why it costs more than 1.25x here: on llvmpipe a branch taken by any lane of a SIMD group of "
-               "pixels is executed by the whole group, and with 8 HU noise the running maximum rises often in the "
-               "first part of every ray, so the 'new maximum' branch is nearly always taken by some lane (not "
-               "profiled further).")
-    L.append(dl)
+    L.append(C.verdict_with_core(
+        "demip_over_mip_f12", res, TARGETS, "DeMIP F12 / MIP F12", "demip_over_mip", "render_item",
+        more=f" With the colour sphere: F12 {C.fmt(g('demip_sphere_over_mip_f12', 'n/a'))}, core "
+             f"{C.fmt(g('demip_sphere_over_mip', 'n/a'))}. DeMIP does MIP's work plus, at every new running maximum, "
+             "one TF lookup and a material comparison (and the depth/sphere colour once per ray). ",
+        why="Likely why it costs more than 1.25x here: on llvmpipe a branch taken by any lane of a SIMD group of "
+            "pixels is executed by the whole group, and with 8 HU noise the running maximum rises often in the "
+            "first part of every ray, so the 'new maximum' branch is nearly always taken by some lane (not "
+            "profiled further)."))
     mida = C.verdict_line("mida_over_dvr_f12", res, TARGETS, "MIDA F12 / DVR F12") + \
         C.core_line("mida_over_dvr", res, "render_item")
     if "mida_over_dvr_f12" in res and not C.met("mida_over_dvr_f12", res, TARGETS):

@@ -37,18 +37,19 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import harness as H  # noqa: E402  (installs the extension, imports bpy)
+from benches import targets  # noqa: E402
 import numpy as np  # noqa: E402
 
 import bpy  # noqa: E402
 
 NAME = "soak"
-TARGETS = {
-    "soak_rss_growth": ("<=", 0.05, "issue 13: RSS growth over 200 F12s with random settings, after a warm-up"),
-    "soak_gpu_tex_growth": ("<=", 0.05, "issue 13: GPU texture memory growth over the same F12s"),
-    "soak_leaked_datablocks": ("<=", 0.0, "issue 13: datablocks left by 20 import/delete cycles"),
-    "soak_files_left": ("<=", 0.0, "issue 13: files left in the cache folder after the cycles"),
-    "soak_f12_failed": ("<=", 0.0, "every F12 of the soak finishes and draws"),
-}
+TARGETS = targets("""
+soak_rss_growth        <= 0.05  issue 13: RSS growth over 200 F12s with random settings, after a warm-up
+soak_gpu_tex_growth    <= 0.05  issue 13: GPU texture memory growth over the same F12s
+soak_leaked_datablocks <= 0.0   issue 13: datablocks left by 20 import/delete cycles
+soak_files_left        <= 0.0   issue 13: files left in the cache folder after the cycles
+soak_f12_failed        <= 0.0   every F12 of the soak finishes and draws
+""")
 FAB = H.FAB
 N_F12, N_WARM, N_CYCLES = 200, 60, 20  # warm-up: until the TF-keyed caches are at their caps (32 LUTs, 4 per volume)
 MODES = ("DVR", "MIP", "MINIP", "LMIP", "MIDA", "DEMIP", "DEMIP_SPHERE")

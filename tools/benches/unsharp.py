@@ -27,16 +27,17 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import harness as H  # noqa: E402  (installs the extension, imports bpy)
+from benches import targets  # noqa: E402
 import numpy as np  # noqa: E402
 
 FAB = H.FAB
 NAME = "unsharp"
-TARGETS = {
-    "unsharp_1level_overhead": ("<=", 0.20, "issue 9 (thesis Table 4.2: up to 20 % with one level; F12)"),
-    "unsharp_2level_overhead": ("<=", 0.50, "issue 9 (thesis Table 4.2: up to 50 % with two levels; F12)"),
-    "hierarchy_build_over_import_512": ("<=", 0.10, "issue 9 (thesis Table 4.1: ~10x faster than loading)"),
-    "hierarchy_23_memory_fraction": ("<=", 1.0 / 6.0, "thesis 4.3: levels 2 + 3 < 1/6 of the volume"),
-}
+TARGETS = targets("""
+unsharp_1level_overhead         <= 0.2   issue 9 (thesis Table 4.2: up to 20 % with one level; F12)
+unsharp_2level_overhead         <= 0.5   issue 9 (thesis Table 4.2: up to 50 % with two levels; F12)
+hierarchy_build_over_import_512 <= 0.1   issue 9 (thesis Table 4.1: ~10x faster than loading)
+hierarchy_23_memory_fraction    <= 1/6   thesis 4.3: levels 2 + 3 < 1/6 of the volume
+""")
 CONFIGS = {  # name -> unsharp settings (None: plain Phong)
     "phong": None,
     "one_level": dict(lighten=True, darken=True, lighten_level="2", darken_level="2"),
@@ -158,7 +159,9 @@ def bench_build(res, meta, quick):
     imports, builds, per_level = [], [], {}
     ks = U.levels_used(U.DEFAULTS)
     for r in range(reps):
-        H.fresh()
+        H.fresh()  # the last round's cache landed: remove it, so that this import reads the scan again
+        for f in work.glob("*.vdb"):
+            os.unlink(f)
         t0 = time.perf_counter()
         obj, _ = FAB.addon.importer.import_volume(bpy.context, str(path), fmt="nifti", directory=str(work),
                                                   name="ct", modality="CT")
@@ -178,8 +181,6 @@ def bench_build(res, meta, quick):
             per_level.setdefault(k, []).append(time.perf_counter() - t1)
         shape = va.array.shape
         lv_bytes = {k: int(FAB.addon.effects.unsharp.hierarchy_level(item, k).nbytes) for k in (2, 3)}
-        FAB.addon.cache_writer.wait()  # the cache is written in the background (docs/import.md)
-        os.unlink(FAB.addon.readback.vdb_path(obj.data))
         del va, item, lv
     res[f"hierarchy_build_s_{n}"] = med(builds)
     res[f"import_s_{n}"] = med(imports)

@@ -29,15 +29,16 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import harness as H  # noqa: E402  (installs the extension, imports bpy)
+from benches import targets  # noqa: E402
 import numpy as np  # noqa: E402
 
 NAME = "xsection"
-TARGETS = {
-    "edit_over_clipped_phong": ("<=", 1.45, "thesis Table 7.1: editing costs 1.1-1.45x the clipped Phong frame"),
-    "two_planes_over_one": ("<=", 1.10, "thesis Table 7.1: almost no difference between one and two planes"),
-    "slab_grow_ms_256": ("<=", 12.0, "thesis 7.3: 8-12 ms per slab"),
-    "grow_1M_voxels_s": ("<=", 0.19, "thesis 7.3: worst case 958K voxels in 0.19 s"),
-}
+TARGETS = targets("""
+edit_over_clipped_phong <= 1.45  thesis Table 7.1: editing costs 1.1-1.45x the clipped Phong frame
+two_planes_over_one     <= 1.1   thesis Table 7.1: almost no difference between one and two planes
+slab_grow_ms_256        <= 12.0  thesis 7.3: 8-12 ms per slab
+grow_1M_voxels_s        <= 0.19  thesis 7.3: worst case 958K voxels in 0.19 s
+""")
 FAB = H.FAB
 CT_RAMP, CT_WINDOW = H.helpers.CT_RAMP, H.helpers.CT_WINDOW  # the tests' torso ramp (tests/helpers.py)
 
