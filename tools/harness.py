@@ -62,6 +62,12 @@ def machine_info():
     return info
 
 
+def machine_text(m, g):
+    """'N cores (cpu), renderer (a CPU rasteriser: ...), bpy X' from ``machine_info()`` and ``gpu_info()``."""
+    return (f"{m.get('nproc')} cores ({m.get('cpu', '?')}), {g.get('renderer', '?')} (a CPU rasteriser: 'GPU' times "
+            f"are shader code on these cores), bpy {m.get('bpy')}")
+
+
 def gpu_info():
     """Vendor/renderer strings, read inside a GPU context."""
     def fn(_dg):
