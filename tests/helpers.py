@@ -278,6 +278,30 @@ def bad_input(err_type, path, reason):
     assert re.search(reason, msg), f"the message does not say {reason!r}: {msg}"
 
 
+@contextmanager
+def label_patches(fab):
+    """Record the label texture's patches while the block runs (render/labels.py's registered patchers, wrapped;
+    they still run, nothing extra inside the block): a list, after the block one (patched?, voxels changed since
+    the cached upload, None when unknown) per call."""
+    L, E = fab.addon.render.labels, fab.addon.effects.clip.edits
+    calls, real = [], list(L._patchers)
+
+    def counted(fn):
+        def patch(item, old_key, tex):
+            ok = fn(item, old_key, tex)
+            calls.append((bool(ok), tuple(item.key), tuple(old_key)))
+            return ok
+        return patch
+    L._patchers[:] = [counted(fn) for fn in real]
+    try:
+        yield calls
+    finally:
+        L._patchers[:] = real
+    for n, (ok, key, old) in enumerate(calls):
+        ch = E.changes_since(key, old)
+        calls[n] = (ok, None if ch is None else int(ch[0].size))
+
+
 def gpu_layer_outputs(fab, item, view, settings):
     """One volume's ray march on the GPU, its extra outputs (selection buffer, effects' outputs) read back."""
     R = fab.addon.render

@@ -7,7 +7,7 @@ import bpy
 import numpy as np
 import pytest
 
-from helpers import compare_covered, desc_from_scene, gpu_frame, in_gpu_context, render, save_png
+from helpers import compare_covered, desc_from_scene, gpu_frame, in_gpu_context, label_patches, render, save_png
 from modal_driver import Ctx, drive, ev
 from xs_helpers import add_plane, cut, extrude, torso
 
@@ -366,9 +366,9 @@ def test_raw_scan_grows_on_demand_with_undo_and_save_reload(fab, tmp_out):
     def read_labels(dg):
         tex = R.labels.labels_texture(item)
         return R.gpu_util.read_3d(tex, item.labels.shape)
-    p0, v0 = E.stats["patches"], E.stats["patched_voxels"]
-    got = in_gpu_context(read_labels)  # the frame above uploaded the labels before this growth: patched, not
-    assert E.stats["patches"] == p0 + 1 and 0 < E.stats["patched_voxels"] - v0 < item.labels.size // 10
+    with label_patches(fab) as patches:
+        got = in_gpu_context(read_labels)  # the frame above uploaded the labels before this growth: patched, not
+    assert len(patches) == 1 and patches[0][0] and 0 < patches[0][1] < item.labels.size // 10
     assert np.array_equal(np.rint(got * 65535).astype(np.int64), item.labels.astype(np.int64))
     grown_more = item.labels.copy()
     assert (grown_more == 1).sum() > (labels_after == 1).sum()
@@ -397,7 +397,8 @@ def test_raw_scan_grows_on_demand_with_undo_and_save_reload(fab, tmp_out):
     obj = bpy.data.objects["torso"]
     assert len(obj.data.fabrica.clip.edits) == 2
     it, _ = X(fab).item_and_plain(obj)
-    assert np.array_equal(it.labels, saved) and E.stats["loaded_steps"] >= 2
+    # a raw scan has no labels of its own: what it shows now came from the two files beside the .vdb
+    assert np.array_equal(it.labels, saved) and (saved == 1).any()
     again, _ = gpu_frame(fab, desc_from_scene(fab))
     assert np.abs(again - pic).max() < 1e-6
 

@@ -76,10 +76,15 @@ def forget(key):
     _cache.pop(key, None)
 
 
+def drop_keys(mapping, predicate):
+    """Delete every key of ``mapping`` that satisfies ``predicate(key)`` (this cache's and the rooms' own)."""
+    for k in [k for k in mapping if predicate(k)]:
+        del mapping[k]
+
+
 def drop(predicate):
     """Drop every cached entry whose key satisfies ``predicate(key)`` (a newer build supersedes them)."""
-    for k in [k for k in _cache if predicate(k)]:
-        del _cache[k]
+    drop_keys(_cache, predicate)
 
 
 def clear():

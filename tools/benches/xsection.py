@@ -183,12 +183,12 @@ def growth_256(res, meta, quick, directory):
         X.extrude(obj, g.structure, 1, d + slab, seed=tuple(g.seed))
         desc, _view = H.scene_desc()
         item = desc.volumes[0]
-        p0 = FAB.addon.effects.clip.edits.stats["patched_voxels"]
-        t0 = time.perf_counter()
-        tex = R.labels.labels_texture(item)
-        R.gpu_util.read_pixel(R.gpu_util.new_target(1, 1, "R32F"), 0, 0)
-        t_patch = time.perf_counter() - t0
-        return t_full, t_patch, FAB.addon.effects.clip.edits.stats["patched_voxels"] - p0
+        with H.helpers.label_patches(FAB) as patches:
+            t0 = time.perf_counter()
+            R.labels.labels_texture(item)
+            R.gpu_util.read_pixel(R.gpu_util.new_target(1, 1, "R32F"), 0, 0)
+            t_patch = time.perf_counter() - t0
+        return t_full, t_patch, sum(v for ok, v in patches if ok)
     t_full, t_patch, nv = H.in_gpu_context(gpu)
     res["label_upload_ms_256"] = 1e3 * t_full
     res["label_patch_ms_256"] = 1e3 * t_patch

@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ...errors import FabricaError
+from ...render import derived
 from ...render import labels as labels_mod
 
 _version = itertools.count(1)  # global, so a labels_key is never reused for different contents
@@ -70,7 +71,6 @@ class Work:
 _steps: dict = {}   # token -> Step
 _work: dict = {}    # data key -> Work
 _live: set = set()  # tokens of steps a drag is still growing (owned by xsection.Growth, never undone here)
-stats = {"patches": 0, "patched_voxels": 0, "loaded_steps": 0}  # read by tests and the xsection bench
 
 
 def new_token() -> str:
@@ -83,8 +83,7 @@ def sidecar_path(vdb_path, token) -> str:
 
 def forget(mentions):
     """Drop the working copies of dead data (Effect.forget)."""
-    for k in [k for k in _work if mentions(k)]:
-        del _work[k]
+    derived.drop_keys(_work, mentions)
 
 
 def clear():
@@ -156,7 +155,6 @@ def _load(token, structure, voxels, vdb_path, n, name):
                            f"voxels inside its {n})")
     st = Step(token, int(structure), [idx])
     _steps[token] = st
-    stats["loaded_steps"] += 1
     return st
 
 
@@ -343,8 +341,6 @@ def gpu_patch(item, old_key, tex):
         sh.image("u_labels_img", tex)
         sh.uniform_int("u_count", int(idx.size))
         gpu.compute.dispatch(sh, PATCH_WIDTH // 64, rows, 1)
-    stats["patches"] += 1
-    stats["patched_voxels"] += int(idx.size)
     return True
 
 
