@@ -92,15 +92,16 @@ class Color(FloatVector):
 
 
 class Pointer(Param):
-    """A nested PropertyGroup (never in plain by itself: use ``plain(settings, **extra)``)."""
+    """A nested PropertyGroup (never in plain by itself: use ``plain(settings, **extra)``) or a datablock
+    (``label``: its UI name, none by default)."""
     kind = "PointerProperty"
 
-    def __init__(self, type_, **kw):
-        super().__init__("", None, None, **kw)
+    def __init__(self, type_, label="", **kw):
+        super().__init__(label, None, None, **kw)
         self.type_ = type_
 
     def prop(self):
-        return _props.PointerProperty(type=self.type_, **self.kw)
+        return _props.PointerProperty(type=self.type_, **({"name": self.label} if self.label else {}), **self.kw)
 
 
 class Collection(Pointer):

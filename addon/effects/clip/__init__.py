@@ -83,15 +83,7 @@ def _is_plane_object(self, obj):
     return obj.type == "EMPTY"
 
 
-class _ObjectPointer(Pointer):
-    """A named pointer to an object (render/params.Pointer takes no ``name``: its keyword clashes with Param's)."""
-
-    def __init__(self, label, **kw):
-        super().__init__(bpy.types.Object if bpy is not None else None, **kw)
-        self.label = label
-
-    def prop(self):
-        return bpy.props.PointerProperty(type=self.type_, name=self.label, **self.kw)
+_OBJECT = bpy.types.Object if bpy is not None else None
 
 
 #: The Extrusion Distance of one structure from one plane (thesis 7.2.1, table ED).
@@ -123,9 +115,9 @@ PARAMS = Params(
     enabled=Bool("Cross-Sections", True,
                  description="Cut the volume with the clipping planes below and pull structures out of the cut "
                              "(thesis ch. 7); nothing is compiled without a plane"),
-    plane_1=_ObjectPointer("Plane 1", poll=_is_plane_object, update=_tag,
+    plane_1=Pointer(_OBJECT, label="Plane 1", poll=_is_plane_object, update=_tag,
                     description="Clipping plane: an Empty whose local +Z points into the part that is cut away"),
-    plane_2=_ObjectPointer("Plane 2", poll=_is_plane_object, update=_tag,
+    plane_2=Pointer(_OBJECT, label="Plane 2", poll=_is_plane_object, update=_tag,
                     description="Second clipping plane: the cut-away part is where both planes cut (the "
                                 "intersection of their positive sides)"),
     extrusions=Collection(FabricaExtrusion),

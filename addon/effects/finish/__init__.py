@@ -75,23 +75,15 @@ from .images import bpy, resample, srgb_to_linear  # noqa: F401 (re-exported: to
 from .spheres import DEFAULT_MATCAP, MATCAP_PREFIX, load_sphere  # noqa: F401 (re-exported: the same)
 
 
-class _Image(Pointer):
-    """An Image datablock pointer with its UI name (render/params.Pointer takes none)."""
-
-    def __init__(self, name, **kw):
-        super().__init__(bpy.types.Image if bpy is not None else None, **kw)
-        self.label = name
-
-    def prop(self):
-        return bpy.props.PointerProperty(type=self.type_, name=self.label, **self.kw)
+_IMAGE = bpy.types.Image if bpy is not None else None
 
 
 SPHERE_PARAMS = Params(  # one structure's lit sphere (label id -> matcap or image file)
     label_id=Int("Label", 1, min=0, max=65535, description="Label id of the structure (in every volume of the scene)"),
     matcap=Enum("Sphere", previews.default_index(), items=previews.matcap_items,
                 description="The structure's lit sphere"),
-    image=_Image("Image", update=images.image_update,
-                 description="Lit-sphere image (when the sphere is 'Image')"),
+    image=Pointer(_IMAGE, label="Image", update=images.image_update,
+                  description="Lit-sphere image (when the sphere is 'Image')"),
     path=Str("Image Path", "", subtype="FILE_PATH", update=images.legacy_path("path", "image"),
              description="Deprecated (older files and scripts): a path set here becomes the Image datablock 'image'"),
 )
@@ -119,8 +111,8 @@ PARAMS = Params(
     # the sphere and canvas sources are files read from these (plain: default_sphere, label_spheres, canvas_path)
     default_matcap=Enum("Default Sphere", previews.default_index(), plain=None, items=previews.matcap_items,
                         description="Sphere of every structure without its own"),
-    default_image=_Image("Image", update=images.image_update,
-                         description="Default lit-sphere image (when the default sphere is 'Image')"),
+    default_image=Pointer(_IMAGE, label="Image", update=images.image_update,
+                          description="Default lit-sphere image (when the default sphere is 'Image')"),
     default_path=Str("Image Path", "", plain=None, subtype="FILE_PATH",
                      update=images.legacy_path("default_path", "default_image"),
                      description="Deprecated: a path set here becomes the Image 'default_image'"),
@@ -131,8 +123,8 @@ PARAMS = Params(
     canvas_kind=Enum("Canvas", "PAPER", items=[
         ("PAPER", "Paper", "Procedural paper (seeded, the same at every resolution, no seams)"),
         ("IMAGE", "Image", "An image file, scaled to cover the frame")]),
-    canvas_image=_Image("Image", update=images.image_update,
-                        description="Canvas image (when the canvas is 'Image')"),
+    canvas_image=Pointer(_IMAGE, label="Image", update=images.image_update,
+                         description="Canvas image (when the canvas is 'Image')"),
     canvas_path=Str("Image Path", "", plain=None, subtype="FILE_PATH",
                     update=images.legacy_path("canvas_path", "canvas_image"),
                     description="Deprecated: a path set here becomes the Image 'canvas_image'"),
