@@ -48,6 +48,7 @@ def _scene(kind, directory, n, size):
     H.fresh()
     obj, c, *_ = H.torso_scene(n, directory, CT_RAMP, CT_WINDOW, (0.35, -1.0, 0.3), 2.6, 0.5, size, 1.0,
                                name=f"torso{n}")
+    FAB.addon.cache_writer.wait()  # the import writes the cache in the background (docs/import.md): not while timed
     plane = api.add_clipping_plane(obj, normal=(-0.5, -1.0, 0.1), point=tuple(c))
     api.extrude(obj, 2, 1, 20.0)
     scene = bpy.context.scene

@@ -57,6 +57,7 @@ def run(res, meta, quick):
     import bpy
     n, size, reps, hu, labels, aff, work = H.torso_bench(quick, "finish", 15)
     obj = H.add_volume(hu, aff, work, name="torso", labels=labels.astype(np.int32))
+    H.FAB.addon.cache_writer.wait()  # the import writes the cache in the background (docs/import.md): not while timed
     H.helpers.set_ramp(obj, RAMP, (-200.0, 1200.0))
     H.frame_camera(obj, hu.shape, direction=(0.35, -1.0, 0.15), fill=1.2)
     H.setup_render(size, size, spv=1.0, jitter=False, world=(0.8, 0.79, 0.76))

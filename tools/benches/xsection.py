@@ -12,7 +12,9 @@ tool runs per mouse move:
   filled aorta (picked on an axial cut, grown upwards along it) on the raw 256^3 torso, as the tool runs it (xsection.Growth.grow: the grower +
   the label edit log), median over the slabs after the first that still add voxels; thesis 8-12 ms.
 - ``grow_1M_voxels_s``: the thesis's worst case, air-like material filling 4 slices of 512^2 (1 048 576 voxels)
-  grown in one call; thesis 958K voxels in 0.19 s.
+  grown in one call as the tool grows it: with the rim of half a voxel diagonal on both ends of the path (issue 20
+  item 4), 6 slices (1 572 864 voxels); thesis 958K voxels in 0.19 s. ``grow_1M_norim_s`` (interleaved): the
+  grower alone without the rim, the thesis's 4 slices.
 - extra: ``label_patch_ms_256`` (the GPU patch of the label texture after one slab) against
   ``label_upload_ms_256`` (a full re-upload), ``grow_first_slab_ms_256``.
 
@@ -29,6 +31,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import harness as H  # noqa: E402  (installs the extension, imports bpy)
+from benches import common as C  # noqa: E402
 import numpy as np  # noqa: E402
 
 NAME = "xsection"
@@ -57,8 +60,10 @@ def _plane(name, point, normal):
 
 
 def _torso(n, directory, labels=True, size=512):
-    return H.torso_scene(n, directory, CT_RAMP, CT_WINDOW, (0.35, -1.0, 0.3), 2.6, 0.5, size, 1.0, name=f"torso{n}",
-                         labels=labels)
+    out = H.torso_scene(n, directory, CT_RAMP, CT_WINDOW, (0.35, -1.0, 0.3), 2.6, 0.5, size, 1.0, name=f"torso{n}",
+                        labels=labels)
+    FAB.addon.cache_writer.wait()  # the import writes the cache in the background (docs/import.md): not while timed
+    return out
 
 
 def _ratios(a, b):
@@ -205,6 +210,7 @@ def growth_1m(res, meta, quick, directory):
     arr[0, 0, 0] = 0.0
     aff = np.eye(4)
     obj = H.add_volume(arr, aff, directory, name="slab1m", labels=None, preset="LINEAR_GREY", modality="OT")
+    FAB.addon.cache_writer.wait()  # (as _torso)
     H.helpers.set_ramp(obj, [(0.0, (1, 1, 1, 0.0)), (0.2, (1, 1, 1, 0.5)), (1.0, (1, 1, 1, 0.5))], (0.0, 1000.0))
     c, r = H.volume_box_world(obj, arr.shape)
     H.add_camera(tuple(c + np.array([0.3, -1.0, 1.5]) * r), tuple(c))
@@ -217,18 +223,34 @@ def growth_1m(res, meta, quick, directory):
     X = FAB.addon.effects.clip.extrude
     it, plain = X.item_and_plain(obj)
     seed = (nx / 2, nx / 2, 2.0)
-    reps = []
-    added = 0
-    for rep in range(1 if quick else 5):
+    reps, bare = [], []
+    added = bare_added = 0
+    G = FAB.addon.effects.clip.grow
+    for rep in range(1 if quick else 7):
+        # as the tool grows: the path through 0 < Pi <= 4 mm (slices 2..5) plus the rim of half a voxel diagonal
+        # on both ends (issue 20 item 4: slice 1 on the kept side, slice 6 past d), 6 slices in all
         g = X.Growth(obj, it, plain, 1, seed, budget=5_000_000)
-        g.h = 0.0  # the thesis's slab: exactly the 4 slices above the cut (no half-voxel cell margin)
         t0 = time.perf_counter()
         added = g.grow(4.0 - 1e-9)
         reps.append(time.perf_counter() - t0)
+        gr = g.grower
         g.cancel()
+        # interleaved: the grower alone without the rim, exactly the thesis's 4 slices above the cut
+        lab = np.zeros(it.array.shape, np.uint16)
+        t0 = time.perf_counter()
+        r = G.RegionGrower(it.array, lab, g.seed, gr.density_range, gr.plane_point, gr.plane_normal, 1,
+                           index_to_mm=gr.index_to_mm, budget=None, rim_mm=0.0).grow_to(4.0 - 1e-9)
+        bare.append(time.perf_counter() - t0)
+        bare_added = int(r.indices.size)
     res["grow_1M_voxels_s"] = float(np.median(reps))
+    # a time's noise floor (benches/common): its odd vs even repetitions and its median's standard error
+    res["grow_1M_voxels_s_noise"] = max(C.split_noise(reps), C.median_se(reps))
     res["grow_1M_voxels"] = float(added)
-    meta["growth_1m"] = {"volume": f"{nx} x {nx} x {nz}", "voxels": int(added), "seconds": reps}
+    res["grow_1M_norim_s"] = float(np.median(bare))
+    res["grow_1M_norim_s_noise"] = max(C.split_noise(bare), C.median_se(bare))
+    res["grow_1M_norim_voxels"] = float(bare_added)
+    meta["growth_1m"] = {"volume": f"{nx} x {nx} x {nz}", "voxels": int(added), "seconds": reps,
+                         "norim_voxels": bare_added, "norim_seconds": bare}
 
 
 def run(res, meta, quick):
@@ -261,7 +283,9 @@ def docs(res, meta):
               f"{res.get('slab_grow_ms_256', 0):.2f} ms per slab (p90 {res.get('slab_grow_ms_256_p90', 0):.2f}, "
               f"median {res.get('slab_grow_voxels_256', 0):.0f} voxels, {res.get('slab_grow_slabs_256', 0):.0f} "
               f"slabs); 4 x 512^2 slices: "
-              f"{res.get('grow_1M_voxels', 0):.0f} voxels in {res.get('grow_1M_voxels_s', 0):.3f} s. Label texture "
+              f"{res.get('grow_1M_voxels', 0):.0f} voxels with the rim in {res.get('grow_1M_voxels_s', 0):.3f} s, "
+              f"the grower without the rim {res.get('grow_1M_norim_voxels', 0):.0f} voxels in "
+              f"{res.get('grow_1M_norim_s', 0):.3f} s. Label texture "
               f"after a slab: patched {res.get('label_patch_ms_256', 0):.1f} ms "
               f"({res.get('label_patch_voxels_256', 0):.0f} voxels) vs full upload "
               f"{res.get('label_upload_ms_256', 0):.1f} ms."]
