@@ -12,7 +12,8 @@ builds by kind (``render.derived.stats``), the textures uploaded through the tex
 
 Per frame means the mean over frames 2..8 (frame 1 builds what the scene needs). Counts are exact (their noise is
 0); ``anim_<kind>_frame_ms`` (median of frames 2..8) and ``anim_<kind>_over_camera`` (that median over the
-turntable's, ``_noise`` from the per-frame spread) are for reading, without targets.
+turntable's; ``_noise`` the larger of half the per-frame ratios' interquartile range and the A/A
+``anim_camera_b_over_camera``: the turntable rendered again last) are for reading, without targets.
 
     FABRICA_ZIP=dist/fabrica-0.1.0.zip .venv/bin/python tools/bench.py --only animation
 """
@@ -108,10 +109,12 @@ def run(res, meta, quick):
     logs = {}
 
     def part(d):
-        for kind in KINDS:
-            logs[kind] = measure(kind, d, n, size)
+        for kind in KINDS + ("camera_b",):  # the turntable again last: the A/A of the frame times
+            logs[kind] = measure(kind.split("_")[0], d, n, size)
     H.run_parts(meta, "fabrica-animation-", [("animations", part)], log)
     for kind, lg in logs.items():
+        if kind not in KINDS:
+            continue
         rest = lg[1:]
         res[f"anim_{kind}_builds_per_frame"] = float(np.mean([sum(e["builds"].values()) for e in rest]))
         res[f"anim_{kind}_builds_per_frame_noise"] = 0.0
@@ -123,12 +126,16 @@ def run(res, meta, quick):
             "frames": len(lg)}
         res[f"anim_{kind}_frame_ms"] = 1e3 * float(np.median([e["seconds"] for e in rest]))
     cam = np.array([e["seconds"] for e in logs["camera"][1:]])
+    # the same turntable rendered again after the others: what two identical animations read as in this run (the
+    # animations run one after another, not interleaved, so drift between them is noise the per-frame spread misses)
+    aa = float(np.median([e["seconds"] for e in logs["camera_b"][1:]]) / np.median(cam))
+    res["anim_camera_b_over_camera"] = aa
     for kind in KINDS[1:]:
         t = np.array([e["seconds"] for e in logs[kind][1:]])
         r = t / np.median(cam)
         q25, q50, q75 = np.percentile(r, [25, 50, 75])
         res[f"anim_{kind}_over_camera"] = float(q50)
-        res[f"anim_{kind}_over_camera_noise"] = float((q75 - q25) / 2)
+        res[f"anim_{kind}_over_camera_noise"] = max(float((q75 - q25) / 2), abs(aa - 1.0))
     meta.setdefault("animation", {})["setup"] = {"volume": f"torso {n}", "image": f"{size}^2", "frames": FRAMES}
 
 
@@ -150,6 +157,10 @@ def docs(res, meta):
                      f"{res.get(k + '_uploads_per_frame', float('nan')):.2f} | "
                      f"{', '.join(an.get(kind, {}).get('built_kinds', [])) or 'nothing'} | "
                      f"{res.get(k + '_frame_ms', float('nan')):.0f} | {over} |")
+    if "anim_camera_b_over_camera" in res:
+        lines.append(f"\nThe turntable rendered again after the others reads {res['anim_camera_b_over_camera']:.2f}x "
+                     "the first (A/A: the animations run one after another, so that much drift is noise; the ± above "
+                     "includes it).")
     lines.append("")
     for k, (op, tgt, src) in TARGETS.items():
         lines.append(f"- `{k}` = {res.get(k, float('nan')):.2f} ({op} {tgt:g}, {src}): "

@@ -10,10 +10,12 @@ jobs hits all alike:
 - ``finish``: contours + lit spheres (one per structure: bone, vessels, kidneys, the default) + the paper canvas;
 - ``contours``, ``spheres``, ``canvas``: each alone (where the time goes).
 
-Keys: ``finish_overhead`` = median(finish) / median(phong) - 1 (target <= 0.05), ``finish_overhead_noise`` =
-|median(phong_b) / median(phong) - 1|, the parts' ``finish_<part>_overhead`` (+ ``_noise``: the same A/A figure),
-``finish_overhead_min`` (+ ``_noise``): the same from each configuration's fastest round (robuster against other
-jobs' bursts), medians in ms, ``finish_rounds``.
+Keys: ``finish_overhead`` = the median over rounds of finish / phong - 1 (target <= 0.05), ``finish_overhead_noise``
+= the larger of the A/A read the same way (|median over rounds of phong_b / phong - 1|) and that median's standard
+error; the parts' ``finish_<part>_overhead`` (+ ``_noise``), ``finish_overhead_pooled`` (+ ``_noise``: the A/A of
+the pooled medians): median(finish) / median(phong) - 1, the key's definition until issue 20 (drifting load moves
+it: docs/finish.md), ``finish_overhead_min`` (+ ``_noise``): the same from each configuration's fastest round,
+medians in ms, ``finish_rounds``.
 
 Standalone: ``FABRICA_ZIP=dist/fabrica-0.1.0-linux_x64.zip .venv/bin/python tools/benches/finish.py [--quick]`` prints the
 numbers and the markdown lines and writes out/bench/finish.json (harness.run_section).
@@ -27,6 +29,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import harness as H  # noqa: E402  (installs the extension, imports bpy)
+from benches import common as C  # noqa: E402
 
 import numpy as np  # noqa: E402
 
@@ -70,12 +73,19 @@ def run(res, meta, quick):
     for c in CONFIGS:
         H.save_png(imgs[c], H.OUT / f"finish_{c}.png")
     med = {c: float(np.median(times[c])) for c in CONFIGS}
-    noise = abs(med["phong_b"] / med["phong"] - 1.0)
-    res["finish_overhead"] = med["finish"] / med["phong"] - 1.0
-    res["finish_overhead_noise"] = noise
-    for part in ("contours", "spheres", "canvas"):
-        res[f"finish_{part}_overhead"] = med[part] / med["phong"] - 1.0
-        res[f"finish_{part}_overhead_noise"] = noise
+    # per round (as interactive's gradient keys and xsection's ratios): every round renders all configurations back
+    # to back, so load that drifts between rounds -- other jobs on 2 shared cores -- cancels in the round's ratio.
+    # Measured at load 15-20: the pooled medians' A/A read 0.043 / 0.202 in two runs, the per-round A/A -0.015 /
+    # -0.002. Noise: the larger of the A/A read the same way and the per-round median's standard error.
+    aa = H.paired(times, "phong_b", "phong")
+    for part in ("finish", "contours", "spheres", "canvas"):
+        key = "finish_overhead" if part == "finish" else f"finish_{part}_overhead"
+        r = np.asarray(times[part]) / np.asarray(times["phong"])
+        res[key] = H.paired(times, part, "phong")
+        res[key + "_noise"] = max(abs(aa), C.median_se(r))
+    res["finish_overhead_pooled"] = med["finish"] / med["phong"] - 1.0  # the key before issue 20's re-measurement
+    res["finish_overhead_pooled_noise"] = abs(med["phong_b"] / med["phong"] - 1.0)
+    noise = res["finish_overhead_noise"]
     for c in CONFIGS:
         res[f"finish_{c}_f12_ms"] = med[c] * 1e3
     res["finish_rounds"] = reps
@@ -109,16 +119,20 @@ def docs(res, meta):
     L.append(f"{m.get('volume', 'torso')} at {m.get('image', ['?'])[0]}^2, 1 sample per voxel, F12 "
              f"(`bpy.ops.render.render()`), {m.get('rounds')} interleaved rounds after a warm-up; medians.")
     L.append("")
-    L.append("| configuration | F12 ms | overhead vs Phong |")
-    L.append("|---|---|---|")
+    L.append("| configuration | F12 ms | overhead vs Phong (pooled medians) | per round (the keys) |")
+    L.append("|---|---|---|---|")
     for c in CONFIGS:
         ov = "" if c == "phong" else f"{g(f'finish_{c}_f12_ms') / g('finish_phong_f12_ms') - 1.0:+.1%}"
-        L.append(f"| {c} | {g(f'finish_{c}_f12_ms'):.0f} | {ov} |")
+        key = "finish_overhead" if c == "finish" else f"finish_{c}_overhead"
+        pr = f"{g(key):+.1%}" if key in res else ""
+        L.append(f"| {c} | {g(f'finish_{c}_f12_ms'):.0f} | {ov} | {pr} |")
     L.append("")
-    L.append(f"- `finish_overhead` = {g('finish_overhead'):.3f} (`finish_overhead_noise` = "
-             f"{g('finish_overhead_noise'):.3f}, the A/A ratio of two identical Phong configurations; per-round "
-             f"ratio IQR {m.get('per_round_ratio_iqr')}; target <= 0.05): "
-             f"{H.target_verdict(TARGETS, res, 'finish_overhead')}.")
+    L.append(f"- `finish_overhead` = {g('finish_overhead'):.3f}, the median over rounds of finish / Phong - 1 "
+             f"(`finish_overhead_noise` = {g('finish_overhead_noise'):.3f}: the A/A of two identical Phong "
+             f"configurations read the same way, or the median's standard error; per-round ratio IQR "
+             f"{m.get('per_round_ratio_iqr')}; target <= 0.05): {H.target_verdict(TARGETS, res, 'finish_overhead')}. "
+             f"Of the pooled medians (the key until issue 20): {g('finish_overhead_pooled', float('nan')):.3f} "
+             f"(A/A {g('finish_overhead_pooled_noise', float('nan')):.3f}).")
     L += H.fastest_and_load_lines("finish_overhead", res, m)
     L.append("")
     return L
