@@ -223,24 +223,26 @@ def growth_1m(res, meta, quick, directory):
     X = FAB.addon.effects.clip.extrude
     it, plain = X.item_and_plain(obj)
     seed = (nx / 2, nx / 2, 2.0)
-    reps, bare = [], []
+    reps, bare, cpu, bare_cpu = [], [], [], []
     added = bare_added = 0
     G = FAB.addon.effects.clip.grow
     for rep in range(1 if quick else 7):
         # as the tool grows: the path through 0 < Pi <= 4 mm (slices 2..5) plus the rim of half a voxel diagonal
         # on both ends (issue 20 item 4: slice 1 on the kept side, slice 6 past d), 6 slices in all
         g = X.Growth(obj, it, plain, 1, seed, budget=5_000_000)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         added = g.grow(4.0 - 1e-9)
         reps.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
         gr = g.grower
         g.cancel()
         # interleaved: the grower alone without the rim, exactly the thesis's 4 slices above the cut
         lab = np.zeros(it.array.shape, np.uint16)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         r = G.RegionGrower(it.array, lab, g.seed, gr.density_range, gr.plane_point, gr.plane_normal, 1,
                            index_to_mm=gr.index_to_mm, budget=None, rim_mm=0.0).grow_to(4.0 - 1e-9)
         bare.append(time.perf_counter() - t0)
+        bare_cpu.append(time.process_time() - c0)
         bare_added = int(r.indices.size)
     res["grow_1M_voxels_s"] = float(np.median(reps))
     # a time's noise floor (benches/common): its odd vs even repetitions and its median's standard error
@@ -249,8 +251,13 @@ def growth_1m(res, meta, quick, directory):
     res["grow_1M_norim_s"] = float(np.median(bare))
     res["grow_1M_norim_s_noise"] = max(C.split_noise(bare), C.median_se(bare))
     res["grow_1M_norim_voxels"] = float(bare_added)
+    # the process's CPU time beside (the growth is one thread of numpy: on an idle machine wall = CPU; other jobs
+    # on the 2 shared cores stretch the wall time, hardly this)
+    for key, ts in (("grow_1M_voxels_cpu_s", cpu), ("grow_1M_norim_cpu_s", bare_cpu)):
+        res[key], res[key + "_noise"] = float(np.median(ts)), max(C.split_noise(ts), C.median_se(ts))
     meta["growth_1m"] = {"volume": f"{nx} x {nx} x {nz}", "voxels": int(added), "seconds": reps,
-                         "norim_voxels": bare_added, "norim_seconds": bare}
+                         "norim_voxels": bare_added, "norim_seconds": bare, "cpu_seconds": cpu,
+                         "norim_cpu_seconds": bare_cpu}
 
 
 def run(res, meta, quick):
@@ -283,9 +290,10 @@ def docs(res, meta):
               f"{res.get('slab_grow_ms_256', 0):.2f} ms per slab (p90 {res.get('slab_grow_ms_256_p90', 0):.2f}, "
               f"median {res.get('slab_grow_voxels_256', 0):.0f} voxels, {res.get('slab_grow_slabs_256', 0):.0f} "
               f"slabs); 4 x 512^2 slices: "
-              f"{res.get('grow_1M_voxels', 0):.0f} voxels with the rim in {res.get('grow_1M_voxels_s', 0):.3f} s, "
-              f"the grower without the rim {res.get('grow_1M_norim_voxels', 0):.0f} voxels in "
-              f"{res.get('grow_1M_norim_s', 0):.3f} s. Label texture "
+              f"{res.get('grow_1M_voxels', 0):.0f} voxels with the rim in {res.get('grow_1M_voxels_s', 0):.3f} s "
+              f"(CPU {res.get('grow_1M_voxels_cpu_s', 0):.3f} s), the grower without the rim "
+              f"{res.get('grow_1M_norim_voxels', 0):.0f} voxels in {res.get('grow_1M_norim_s', 0):.3f} s (CPU "
+              f"{res.get('grow_1M_norim_cpu_s', 0):.3f} s). Label texture "
               f"after a slab: patched {res.get('label_patch_ms_256', 0):.1f} ms "
               f"({res.get('label_patch_voxels_256', 0):.0f} voxels) vs full upload "
               f"{res.get('label_upload_ms_256', 0):.1f} ms."]
