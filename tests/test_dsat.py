@@ -201,6 +201,53 @@ def test_coarse_grid_upsampled_into_gradient_w(fab, tmp_out, grid):
     assert np.array_equal(after[..., :3], before[..., :3])  # the gradients themselves are untouched
 
 
+@contextlib.contextmanager
+def _own_grid_above(fab, voxels):
+    """Volumes above ``voxels`` keep a coarse grid in its own texture (build.OWN_GRID_MIN_VOXELS, 256^3 in the
+    add-on: the suite's phantoms are far smaller)."""
+    B = fab.addon.effects.dsat.build
+    old = B.OWN_GRID_MIN_VOXELS
+    B.OWN_GRID_MIN_VOXELS = voxels
+    try:
+        yield
+    finally:
+        B.OWN_GRID_MIN_VOXELS = old
+
+
+def test_large_volume_keeps_its_coarse_grid_apart(fab, tmp_out):
+    """Above 256^3 (where Auto defers the gradient texture) a coarse grid stays in its own R16F texture beside the
+    gradient texture: a TF edit re-runs the occlusion pass only, never the upsampling pass that would rewrite the
+    texture's w (1 GiB at 512^3); the frame reads the grid (one trilinear fetch) and equals the reference. Step 1
+    and volumes up to the threshold keep w; the threshold is the gradient policy's."""
+    R = fab.addon.render
+    D = fab.addon.effects.dsat
+    assert D.build.OWN_GRID_MIN_VOXELS == R.desc.GRADIENT_TEX_MAX_VOXELS
+    obj = torso_scene(fab, tmp_out, n=40, size=8)
+    obj.data.fabrica.dsat.grid = "2"
+    desc = desc_from_scene(fab)
+    item = desc.volumes[0]
+    plain = item.effects["dsat"]
+    with _own_grid_above(fab, item.array.size):  # the boundary: a volume of exactly the threshold keeps w
+        assert not D.own_grid(item, plain) and D.gradient_w(item, plain) is not None
+    with _own_grid_above(fab, item.array.size - 1):
+        assert D.own_grid(item, plain) and D.gradient_w(item, plain) is None
+        assert not D.own_grid(item, dict(plain, grid="1"))  # step 1 writes w in place
+        assert not D.own_grid(item, dict(plain, volume=False))
+        defines = R.gpu_raycast.variant_defines(item, desc.settings)
+        assert {"USE_GRADIENT_TEX", "DSAT_OCC_GRID", "DSAT_OWN_GRID"} <= set(defines)
+        assert D.variant_resources("SAMPLERS", defines) == D.gpu.OCC_SAMPLERS
+        with _calls(D.gpu, "upsample_into_gradient_w") as ups, _calls(D.gpu, "fill_occlusion") as passes:
+            rgba, _ = render(str(tmp_out / "dsat_own_grid.png"))
+            compare(fab, rgba, label="own grid beside the gradient texture")
+            set_ramp(obj, [(p, (c[0], c[1], c[2], min(1.0, c[3] * 1.3))) for p, c in RAMP], WINDOW)
+            edited, _ = render()
+            compare(fab, edited, label="own grid after a TF edit")
+        assert len(passes) == 2 and not ups  # the pass once per TF; w never rewritten
+    obj.data.fabrica.dsat.enabled = False
+    off, _ = render()
+    assert np.abs(off - edited).max() > 0.03
+
+
 def test_coarse_grid_error_against_step_one_is_bounded(fab, tmp_out):
     """The coarse occlusion grid (Auto picks r = 2-4 on large scans so TF edits stay cheap) against the step-1
     occlusion volume, in the picture: the difference on the covered pixels stays a fraction of the effect itself

@@ -57,7 +57,7 @@ from ...render.params import Bool, Color, Enum, Float, Int, Params
 from ...render.panel import section
 from . import gpu, reference
 from .build import (bits_for, boxes, grid_dims, grid_map, grid_step, half_size, largest_box,  # noqa: F401
-                    needed_bricks, occlusion_key, quantization, quantized, table, voxel_boxes)
+                    needed_bricks, occlusion_key, own_grid, quantization, quantized, table, voxel_boxes)
 from .gpu import (OCC_DEFINE, PUSH, SAMPLERS, fill_occlusion, gradient_w, occlusion_texture,  # noqa: F401
                   table_texture, upsample_into_gradient_w, variant_resources)
 from .reference import half, occlusion, opacity_of, reference_shade, smoothstep, trilinear_corners  # noqa: F401
@@ -158,9 +158,10 @@ class Dsat(Effect):
         return d
 
     def item_defines(self, item, plain):
-        """A coarse occlusion grid (step > 1; read from its own texture only without precomputed gradients)."""
+        """A coarse occlusion grid (step > 1), and whether it stays in its own texture beside the gradient texture
+        (build.own_grid: volumes above 256^3)."""
         if plain.get("volume", False) and grid_step(item, plain) > 1:
-            return {"DSAT_OCC_GRID": "1"}
+            return {"DSAT_OCC_GRID": "1", **({gpu.OWN_GRID_DEFINE: "1"} if own_grid(item, plain) else {})}
         return {}
 
     def resources(self, kind, defines):

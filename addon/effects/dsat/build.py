@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from ...lib import sat
+from ...render.desc import GRADIENT_TEX_MAX_VOXELS
 
 
 def half_size(size) -> int:
@@ -102,6 +103,19 @@ def grid_step(item, plain) -> int:
         if voxels / r ** 3 <= GRID_BUDGET or r >= r_max:
             return min(r, 4)
     return 4
+
+
+OWN_GRID_MIN_VOXELS = GRADIENT_TEX_MAX_VOXELS  # above it a coarse grid keeps its own texture (own_grid)
+
+
+def own_grid(item, plain) -> bool:
+    """Whether shaded samples read the coarse grid (step > 1) from its own R16F texture even when the gradient
+    texture exists, instead of having it upsampled into the texture's w: for volumes above OWN_GRID_MIN_VOXELS
+    (256^3, where Auto defers the gradient texture). There the upsampling pass rewrites every needed voxel of the
+    RGBA16F texture (1 GiB at 512^3) after each TF edit, which costs the edit more than the one trilinear fetch
+    per shaded sample costs a frame (docs/dsat.md, measured). Step 1 always writes w in place."""
+    return (bool(plain.get("volume")) and item.array.size > OWN_GRID_MIN_VOXELS
+            and grid_step(item, plain) > 1)
 
 
 def grid_dims(item, r):

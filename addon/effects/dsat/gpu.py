@@ -6,7 +6,8 @@ import numpy as np
 
 from ...lib import sat
 from ...render import gpu_util
-from .build import bits_for, grid_dims, grid_map, grid_step, half_size, needed_bricks, occlusion_key, table
+from .build import (bits_for, grid_dims, grid_map, grid_step, half_size, needed_bricks, occlusion_key, own_grid,
+                    table)
 
 
 SAMPLERS = [("UINT_3D", "u_dsat")]
@@ -16,6 +17,7 @@ OCC_SAMPLERS = [("FLOAT_3D", "u_dsat_occ")]
 
 
 OCC_DEFINE = "DSAT_OCC_VOLUME"
+OWN_GRID_DEFINE = "DSAT_OWN_GRID"  # a coarse grid read from its own texture beside the gradient texture (own_grid)
 
 
 GRID_PUSH = [("VEC4", "u_dsat_grid_scale"), ("VEC4", "u_dsat_grid_offset")]  # uv = p * scale + offset
@@ -26,9 +28,10 @@ PUSH = [("INT", "u_dsat_half"), ("FLOAT", "u_dsat_inv_levels"), ("FLOAT", "u_dsa
 
 
 def variant_resources(attr, defines):
-    """The occlusion-volume variant reads the gradient texture's w (shaded with precomputed gradients, any grid
-    step) or its own R16F volume u_dsat_occ, never the table."""
-    own = OCC_DEFINE in defines and "USE_GRADIENT_TEX" not in defines
+    """The occlusion-volume variant reads the gradient texture's w (shaded with the gradient texture, any grid
+    step, unless build.own_grid keeps a coarse grid apart: DSAT_OWN_GRID) or its own R16F volume u_dsat_occ,
+    never the table."""
+    own = OCC_DEFINE in defines and ("USE_GRADIENT_TEX" not in defines or OWN_GRID_DEFINE in defines)
     if attr == "SAMPLERS":
         if OCC_DEFINE in defines:
             return OCC_SAMPLERS if own else []
@@ -128,7 +131,7 @@ def gradient_w(item, plain):
     gpu_raycast. Step 1: the compute pass writes eq. 5.13 into w. A coarse grid (step > 1): the pass fills the
     R16F grid, then upsample_into_gradient_w interpolates it at every needed voxel into w, so a shaded sample
     fetches nothing extra in either case (docs/dsat.md: what the two passes cost on a TF edit)."""
-    if not plain.get("volume"):
+    if not plain.get("volume") or own_grid(item, plain):
         return None
     r = grid_step(item, plain)
     if r == 1:
@@ -196,8 +199,8 @@ def prepare(item, plain, view, defines):
     """Before the draw binds its shader: build / fill the textures this draw reads (the occlusion pass is a compute
     dispatch with samplers of its own, which must not run between the ray march's bind and draw)."""
     if plain.get("volume"):
-        if "USE_GRADIENT_TEX" not in defines:  # else the core's gradient_w fill has built it
-            occlusion_texture(item, plain)
+        if "USE_GRADIENT_TEX" not in defines or OWN_GRID_DEFINE in defines:  # its own grid (else the core's
+            occlusion_texture(item, plain)                                     # gradient_w fill has built w)
     else:
         table_texture(item, bits_for(plain))
 
@@ -208,7 +211,7 @@ def bind(shader, item, plain, view):
     gpu_util.set_uniform(shader, "u_dsat_min_dark", float(plain["min_dark"]))
     gpu_util.set_uniform(shader, "u_dsat_color", tuple(float(c) for c in plain["color"]))
     if plain.get("volume"):
-        try:  # the variant without precomputed gradients: its own R16F texture (any step)
+        try:  # the variant with its own R16F texture (no gradient texture, any step; or DSAT_OWN_GRID)
             shader.uniform_from_name("u_dsat_occ")
         except ValueError:
             return  # in the gradient texture's w (filled by the core through gradient_w)

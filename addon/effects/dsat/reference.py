@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from ...render.desc import use_gradient_texture
-from .build import bits_for, boxes, grid_dims, grid_step, half_size, quantized, voxel_boxes
+from .build import bits_for, boxes, grid_dims, grid_step, half_size, own_grid, quantized, voxel_boxes
 
 
 def opacity_of(item, vn):
@@ -113,7 +113,8 @@ def reference_shade(item, plain, col, s):
     if plain.get("volume"):  # the occlusion grid: exact occ at the 8 points read, float16 as stored, trilinear
         r = grid_step(item, plain)
         p = s.p[mask]
-        if r > 1 and item.shading and use_gradient_texture(item, s.settings):  # the grid upsampled into the gradient's w first
+        if r > 1 and item.shading and use_gradient_texture(item, s.settings) and not own_grid(item, plain):
+            # the grid upsampled into the gradient's w first
             nz, ny, nx = item.array.shape
             vidx, vw = trilinear_corners(p, (nx, ny, nz))  # the voxels (z, y, x) the sample reads w from
             vox, inv = np.unique(vidx.reshape(-1, 3), axis=0, return_inverse=True)

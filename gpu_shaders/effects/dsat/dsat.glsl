@@ -5,7 +5,8 @@
  * caster). Box sums are exact: the bit depth is chosen on the Python side for the largest box queried.
  * Occlusion-volume variant (DSAT_OCC_VOLUME): occ was computed at grid points (every r-th voxel centre) by
  * dsat_occ.comp.glsl. With precomputed gradients it is read from the gradient texture's w (s.gw; at r > 1 the grid
- * is first interpolated at every voxel by dsat_upsample.comp.glsl); without them from its own R16F grid u_dsat_occ. */
+ * is first interpolated at every voxel by dsat_upsample.comp.glsl); without them, or for a coarse grid of a volume
+ * above 256^3 (DSAT_OWN_GRID), from its own R16F grid u_dsat_occ. */
 #ifndef DSAT_OCC_VOLUME
 #include "lib/sat.glsl"
 
@@ -28,12 +29,13 @@ vec3 dsat_shade(vec3 col, FabSample s, FabRay ray)
     return col;
   }
 #endif
-#if defined(DSAT_OCC_VOLUME) && defined(USE_GRADIENT_TEX)
+#if defined(DSAT_OCC_VOLUME) && defined(USE_GRADIENT_TEX) && !defined(DSAT_OWN_GRID)
   /* occ at the voxel centres (step 1: eq. 5.13; a coarse grid: upsampled by dsat_upsample.comp.glsl), interpolated
    * with the gradient: no fetch of its own */
   float occ = s.gw;
 #elif defined(DSAT_OCC_VOLUME)
-  /* its own R16F grid (points every r voxels; r = 1 without precomputed gradients): uv = p * scale + offset */
+  /* its own R16F grid (points every r voxels; r = 1 without the gradient texture; DSAT_OWN_GRID: a coarse grid
+   * of a volume above 256^3 beside the gradient texture, not upsampled into its w): uv = p * scale + offset */
   float occ = texture(u_dsat_occ, s.p * u_dsat_grid_scale.xyz + u_dsat_grid_offset.xyz).r;
 #else
   ivec3 c = ivec3(floor(s.p)) + 1; /* split corner: octants [c - s, c) and [c, c + s) per axis */
