@@ -207,12 +207,10 @@ void main()
   ivec3 hi = ivec3(imageLoad(boxes, ivec2(b, 3)).r, imageLoad(boxes, ivec2(b, 4)).r, imageLoad(boxes, ivec2(b, 5)).r);
   int count;
   imageStore(result, ivec2(b, 0), uvec4(sat3_box_n(sat_tex, lo, hi, count)));
-  imageStore(result, ivec2(b, 1), uvec4(satf3_box(satf_tex, lo, hi)));
   imageStore(result, ivec2(b, 2), uvec4(uint(count)));
   ivec2 lo2 = lo.xy, hi2 = hi.xy;
   int count2;
   imageStore(result, ivec2(b, 3), uvec4(sat2_box_n(sat2_tex, lo2, hi2, count2)));
-  imageStore(result, ivec2(b, 4), uvec4(satf2_box(satf2_tex, lo2, hi2)));
   imageStore(result, ivec2(b, 5), uvec4(uint(count2)));
 }
 """
@@ -249,24 +247,16 @@ def _gpu_checks(sat, out):
     info = gpu.types.GPUShaderCreateInfo()
     info.local_group_size(64, 1, 1)
     info.sampler(0, "UINT_3D", "sat_tex")
-    info.sampler(1, "FLOAT_3D", "satf_tex")
-    info.sampler(2, "UINT_2D", "sat2_tex")
-    info.sampler(3, "FLOAT_2D", "satf2_tex")
+    info.sampler(1, "UINT_2D", "sat2_tex")
     info.image(0, "R32F", "FLOAT_2D", "boxes", qualifiers={"READ"})
     info.image(1, "R32UI", "UINT_2D", "result", qualifiers={"WRITE"})
     info.push_constant("INT", "nboxes")
     info.compute_source(sat.glsl_library() + _GLSL_TEST)
     sh = gpu.shader.create_from_info(info)
     S2u = _uint_texture_2d(sat, S2)
-    satf = gpu.types.GPUTexture(S.shape[::-1], format="R32F",
-                                data=gpu.types.Buffer("FLOAT", S.size, S.view(np.float32).ravel()))
-    satf2 = gpu.types.GPUTexture(S2.shape[::-1], format="R32F",
-                                 data=gpu.types.Buffer("FLOAT", S2.size, S2.view(np.float32).ravel()))
     sh.bind()
     sh.uniform_sampler("sat_tex", tex)
-    sh.uniform_sampler("satf_tex", satf)
     sh.uniform_sampler("sat2_tex", S2u)
-    sh.uniform_sampler("satf2_tex", satf2)
     sh.image("boxes", btex)
     sh.image("result", res)
     sh.uniform_int("nboxes", nb)
@@ -278,8 +268,8 @@ def _gpu_checks(sat, out):
     got = np.asarray(buf, dtype=np.uint32).reshape(6, nb).astype(np.int64)
     s3, c3 = sat.box_sum3d(S, lo[:, ::-1], hi[:, ::-1])
     s2, c2 = sat.box_sum2d(S2, lo[:, 1::-1], hi[:, 1::-1])
-    out["glsl3_equal"] = np.array_equal(got[0], s3) and np.array_equal(got[1], s3) and np.array_equal(got[2], c3)
-    out["glsl2_equal"] = np.array_equal(got[3], s2) and np.array_equal(got[4], s2) and np.array_equal(got[5], c2)
+    out["glsl3_equal"] = np.array_equal(got[0], s3) and np.array_equal(got[2], c3)
+    out["glsl2_equal"] = np.array_equal(got[3], s2) and np.array_equal(got[5], c2)
     out["glsl_nonempty"] = int((c3 > 0).sum())
 
 

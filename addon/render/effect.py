@@ -10,6 +10,8 @@ Declarations (class attributes):
     NAME      short identifier: the Settings' property name, the GLSL file ``gpu_shaders/effects/<NAME>.glsl``
     SCOPE     'volume' or 'scene': where its Settings PropertyGroup hangs (props.py)
     INTERNAL  True: no Settings, no panel; the frame switches it on (mesh depth)
+    PARAMS    its settings declared once (render/params.Params): a subclass gets Settings, DEFAULTS and plain()
+              derived from it (``__init_subclass__``) unless it defines them itself
     Settings  its bpy PropertyGroup (None outside Blender); DEFAULTS: its plain defaults
     CLASSES / UI_CLASSES  its own PropertyGroups (registered before Settings) / UI classes (UIList, operators)
     DEFINE    the define that marks it as compiled into a ray-march variant (None: no ray-march code)
@@ -30,6 +32,7 @@ class Effect:
     NAME = ""
     SCOPE = "volume"
     INTERNAL = False
+    PARAMS = None
     Settings = None
     DEFAULTS: dict = {}
     CLASSES: tuple = ()
@@ -47,14 +50,25 @@ class Effect:
     BACKGROUND_SAMPLERS: tuple = ()
     BACKGROUND_PUSH: tuple = ()
 
+    def __init_subclass__(cls, **kw):
+        """Settings (the PropertyGroup "Settings" of the subclass's module) and DEFAULTS from the class's own
+        PARAMS, where the class does not define them itself; plain() reads PARAMS (below)."""
+        super().__init_subclass__(**kw)
+        params = vars(cls).get("PARAMS")
+        if params is not None:
+            if "Settings" not in vars(cls):
+                cls.Settings = params.property_group("Settings", cls.__module__)
+            if "DEFAULTS" not in vars(cls):
+                cls.DEFAULTS = params.defaults()
+
     # ------------------------------------------------------------------ settings (render/snapshot.py, ui.py)
     def enabled(self, settings) -> bool:
         """Whether the effect is on (every effect's Settings has the toggle ``enabled``)."""
         return bool(settings.enabled)
 
     def plain(self, settings) -> dict:
-        """Its settings as plain values for the SceneDesc (no bpy after the snapshot)."""
-        return {}
+        """Its settings as plain values for the SceneDesc (no bpy after the snapshot): PARAMS's, if declared."""
+        return self.PARAMS.plain(settings) if self.PARAMS is not None else {}
 
     def draw(self, layout, settings):
         """Its panel section."""

@@ -13,10 +13,10 @@
  *   B = 1 (coverage mask): 2^32 - 1.
  * The Python side chooses B (sat.choose_bits) from the largest box the effect queries; do not query larger.
  *
- * Texture forms:
- *   usampler3D / usampler2D  R32UI table (built by build_sat3d_gpu or uploaded by upload_uint32_texture_gpu).
- *   sampler3D / sampler2D    R32F texture holding the uint32 BIT PATTERN (numpy: sat.view(np.float32));
- *                            texelFetch + floatBitsToUint only (never texture(): filtering destroys the bits).
+ * Texture form: usampler3D / usampler2D, an R32UI table (built by build_sat3d_gpu or uploaded by
+ * upload_uint32_texture_gpu, which reads an R32F bit pattern only to convert it). The sampler3D / sampler2D forms
+ * reading such a bit pattern directly (satf3_* / satf2_*, the same inclusion-exclusion again) are gone: no shader
+ * read a table that way.
  */
 
 /* ---- 3D, R32UI ---- */
@@ -51,21 +51,6 @@ uint sat3_box_n(usampler3D s, ivec3 lo, ivec3 hi, out int count)
   return sat3_box(s, lo, hi);
 }
 
-/* ---- 3D, R32F bit pattern ---- */
-uint satf3_fetch(sampler3D s, ivec3 p)
-{
-  return floatBitsToUint(texelFetch(s, p, 0).r);
-}
-
-uint satf3_box(sampler3D s, ivec3 lo, ivec3 hi)
-{
-  ivec3 n = textureSize(s, 0) - 1;
-  sat3_clamp(n, lo, hi);
-  return satf3_fetch(s, hi) - satf3_fetch(s, ivec3(lo.x, hi.y, hi.z)) - satf3_fetch(s, ivec3(hi.x, lo.y, hi.z)) -
-         satf3_fetch(s, ivec3(hi.x, hi.y, lo.z)) + satf3_fetch(s, ivec3(lo.x, lo.y, hi.z)) +
-         satf3_fetch(s, ivec3(lo.x, hi.y, lo.z)) + satf3_fetch(s, ivec3(hi.x, lo.y, lo.z)) - satf3_fetch(s, lo);
-}
-
 /* ---- 2D, R32UI ---- */
 uint sat2_fetch(usampler2D s, ivec2 p)
 {
@@ -92,18 +77,4 @@ uint sat2_box_n(usampler2D s, ivec2 lo, ivec2 hi, out int count)
 {
   count = sat2_clamp(textureSize(s, 0) - 1, lo, hi);
   return sat2_box(s, lo, hi);
-}
-
-/* ---- 2D, R32F bit pattern ---- */
-uint satf2_fetch(sampler2D s, ivec2 p)
-{
-  return floatBitsToUint(texelFetch(s, p, 0).r);
-}
-
-uint satf2_box(sampler2D s, ivec2 lo, ivec2 hi)
-{
-  ivec2 n = textureSize(s, 0) - 1;
-  sat2_clamp(n, lo, hi);
-  return satf2_fetch(s, hi) - satf2_fetch(s, ivec2(lo.x, hi.y)) - satf2_fetch(s, ivec2(hi.x, lo.y)) +
-         satf2_fetch(s, lo);
 }

@@ -100,8 +100,7 @@ PARAMS = Params(
                ("4", "Every 4th Voxel", "64x fewer points, interpolated")],
         description="Spacing of the occlusion volume's points (Occlusion Volume evaluation)"),
 )
-Settings = PARAMS.property_group("Settings", __name__)  # None outside Blender
-plain, DEFAULTS = PARAMS.plain, PARAMS.defaults()
+plain = PARAMS.plain
 
 
 @section
@@ -131,21 +130,10 @@ def draw(box, settings):
 
 class Dsat(Effect):
     """Volumetric ambient occlusion from a density summed-area table (thesis ch. 5.3; docs/dsat.md)."""
-    NAME = NAME
-    SCOPE = "volume"
-    DEFINE = DEFINE
-    MODES = ("DVR",)
+    NAME, DEFINE, PARAMS = NAME, DEFINE, PARAMS  # (Settings, DEFAULTS, plain: from PARAMS)
     HOOKS = {"shade": "dsat_shade"}
-    SAMPLERS = SAMPLERS
-    PUSH = PUSH
-    DEFAULTS = DEFAULTS
-    Settings = Settings
-
-    def plain(self, settings):
-        return PARAMS.plain(settings)
-
-    def draw(self, layout, settings):
-        draw(layout, settings)
+    SAMPLERS, PUSH = SAMPLERS, PUSH
+    draw = staticmethod(draw)
 
     def defines(self, plain, settings=None):
         d = {DEFINE: "1"}
@@ -181,3 +169,4 @@ class Dsat(Effect):
 
 
 EFFECT = Dsat()
+Settings, DEFAULTS = Dsat.Settings, Dsat.DEFAULTS  # (Settings: None outside Blender)

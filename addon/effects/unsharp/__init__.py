@@ -56,25 +56,30 @@ DEFINE = "USE_UNSHARP"
 LEVELS = hierarchy.LEVELS  # the thesis's set: 2, 3, 4, 5, 6, 8, 16, 32
 _LEVEL_ITEMS = [(str(k), f"Level {k}", f"Mean of {k}x{k}x{k} voxel blocks ({k}x smaller per axis)") for k in LEVELS]
 
+
+def _pass(name, label, level, about, level_about, strength_about):
+    """The toggle, hierarchy level (an int in plain) and strength (the gamma of eq. 4.4 / 4.5) of one of the two
+    passes, lighten and darken: {name, name_level, name_strength}."""
+    return {name: Bool(label, True, description=about),
+            f"{name}_level": Enum("Level", level, items=_LEVEL_ITEMS, plain=(f"{name}_level", int),
+                                  description=level_about),
+            f"{name}_strength": Float("Strength", 1.0, min=0.0, soft_max=4.0, max=100.0, description=strength_about)}
+
+
 PARAMS = Params(
     enabled=Bool("Unsharp Masking", False,
                  description="Enhance local contrast: lighten salient features and darken shadowed "
                              "regions against a coarser level of the volume (thesis ch. 4)"),
-    lighten=Bool("Lighten", True,
-                 description="Lighten samples brighter than the Phong colour of their neighbourhood's "
-                             "average density (eq. 4.4)"),
-    lighten_level=Enum("Level", "3", items=_LEVEL_ITEMS, plain=("lighten_level", int),
-                       description="Hierarchy level of the neighbourhood: small levels enhance small "
-                                   "details, large ones broad features (thesis: 2 to 5)"),
-    lighten_strength=Float("Strength", 1.0, min=0.0, soft_max=4.0, max=100.0,
-                           description="Gamma of eq. 4.4: how strongly the luminance difference is added"),
-    darken=Bool("Darken", True,
-                description="Darken samples whose shaded colour is darker than the unshaded colour of "
-                            "their neighbourhood's average density (eq. 4.5)"),
-    darken_level=Enum("Level", "2", items=_LEVEL_ITEMS, plain=("darken_level", int),
-                      description="Hierarchy level for darkening (thesis: 2 or 3; larger levels give "
-                                  "extra, unpleasant shadowed regions)"),
-    darken_strength=Float("Strength", 1.0, min=0.0, soft_max=4.0, max=100.0, description="Gamma of eq. 4.5"),
+    **_pass("lighten", "Lighten", "3",
+            "Lighten samples brighter than the Phong colour of their neighbourhood's average density (eq. 4.4)",
+            "Hierarchy level of the neighbourhood: small levels enhance small details, large ones broad features "
+            "(thesis: 2 to 5)",
+            "Gamma of eq. 4.4: how strongly the luminance difference is added"),
+    **_pass("darken", "Darken", "2",
+            "Darken samples whose shaded colour is darker than the unshaded colour of their neighbourhood's "
+            "average density (eq. 4.5)",
+            "Hierarchy level for darkening (thesis: 2 or 3; larger levels give extra, unpleasant shadowed regions)",
+            "Gamma of eq. 4.5"),
     harmonize=Bool("Harmonized Colour", False, plain=None,  # in plain only with lighten (below)
                    description="Where a sample is much denser than its neighbourhood, turn its hue to "
                                "the complementary one and emphasise it (thesis 4.2.3; uses the "
@@ -97,7 +102,6 @@ PARAMS = Params(
                           "compares with this fraction of the sample's luminance (thesis 4.2.1: a "
                           "darker colour)"),
 )
-Settings = PARAMS.property_group("Settings", __name__)  # None outside Blender
 DEFAULTS = PARAMS.defaults(harmonize=False)
 
 
@@ -122,23 +126,13 @@ def draw(box, settings):
 
 class Unsharp(Effect):
     """Unsharp masking of the shaded colour (thesis ch. 4; docs/unsharp.md)."""
-    NAME = NAME
-    SCOPE = "volume"
-    DEFINE = DEFINE
-    MODES = ("DVR",)
+    NAME, DEFINE, PARAMS, DEFAULTS = NAME, DEFINE, PARAMS, DEFAULTS  # (Settings: from PARAMS)
     HOOKS = {"shade": "unsharp_shade"}
     PUSH = PUSH
-    DEFAULTS = DEFAULTS
-    Settings = Settings
+    plain, draw = staticmethod(plain), staticmethod(draw)  # (plain: harmonize only with lighten)
 
     def enabled(self, settings):
         return bool(settings.enabled) and (bool(settings.lighten) or bool(settings.darken))
-
-    def plain(self, settings):
-        return plain(settings)
-
-    def draw(self, layout, settings):
-        draw(layout, settings)
 
     def defines(self, plain, settings=None):
         space = getattr(settings, "working_space", None) or colour.DEFAULT_SPACE
@@ -166,3 +160,4 @@ class Unsharp(Effect):
 
 
 EFFECT = Unsharp()
+Settings = Unsharp.Settings  # None outside Blender

@@ -94,8 +94,7 @@ PARAMS = Params(
                           "label volume; 0 = all structures): its first-hit depth alone builds the "
                           "halo, nearer structures occlude it (thesis 5.2)"),
 )
-Settings = PARAMS.property_group("Settings", __name__)  # None outside Blender
-plain, DEFAULTS = PARAMS.plain, PARAMS.defaults()
+plain = PARAMS.plain
 
 
 @section
@@ -124,25 +123,13 @@ def draw(box, settings):
 
 class Vom(Effect):
     """Vicinity occlusion maps: AO and halos (thesis ch. 5.2; docs/vom.md)."""
-    NAME = NAME
-    SCOPE = "scene"
-    DEFINE = DEFINE
-    MODES = MODES
+    NAME, SCOPE, DEFINE, MODES, PARAMS = NAME, "scene", DEFINE, MODES, PARAMS  # (Settings, DEFAULTS, plain: PARAMS)
     HOOKS = {"composited": "vom_composited", "end": "vom_end"}
-    PUSH = PUSH
-    OUTPUTS = OUTPUTS
-    DEFAULTS = DEFAULTS
-    Settings = Settings
-    POST = True
+    PUSH, OUTPUTS, POST = PUSH, OUTPUTS, True
+    draw = staticmethod(draw)
 
     def enabled(self, settings):
         return bool(settings.enabled) and bool(settings.ao or settings.halo_external or settings.halo_internal)
-
-    def plain(self, settings):
-        return PARAMS.plain(settings)
-
-    def draw(self, layout, settings):
-        draw(layout, settings)
 
     def defines(self, plain, settings=None):
         """Pass-1 variant defines (the ray march only records the VOM depth; the post pass has its own variant)."""
@@ -177,3 +164,4 @@ class Vom(Effect):
 
 
 EFFECT = Vom()
+Settings, DEFAULTS = Vom.Settings, Vom.DEFAULTS  # (Settings: None outside Blender)
