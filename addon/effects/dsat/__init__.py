@@ -57,7 +57,7 @@ from ...render.params import Bool, Color, Enum, Float, Int, Params
 from ...render.panel import section
 from . import gpu, reference
 from .build import (bits_for, boxes, grid_dims, grid_map, grid_step, half_size, largest_box,  # noqa: F401
-                    needed_bricks, occlusion_key, quantization, quantized, table, voxel_boxes)
+                    needed_bricks, occlusion_key, own_grid, quantization, quantized, table, voxel_boxes)
 from .gpu import (OCC_DEFINE, PUSH, SAMPLERS, fill_occlusion, gradient_w, occlusion_texture,  # noqa: F401
                   table_texture, upsample_into_gradient_w, variant_resources)
 from .reference import half, occlusion, opacity_of, reference_shade, smoothstep, trilinear_corners  # noqa: F401
@@ -100,8 +100,7 @@ PARAMS = Params(
                ("4", "Every 4th Voxel", "64x fewer points, interpolated")],
         description="Spacing of the occlusion volume's points (Occlusion Volume evaluation)"),
 )
-Settings = PARAMS.property_group("Settings", __name__)  # None outside Blender
-plain, DEFAULTS = PARAMS.plain, PARAMS.defaults()
+plain = PARAMS.plain
 
 
 @section
@@ -131,21 +130,10 @@ def draw(box, settings):
 
 class Dsat(Effect):
     """Volumetric ambient occlusion from a density summed-area table (thesis ch. 5.3; docs/dsat.md)."""
-    NAME = NAME
-    SCOPE = "volume"
-    DEFINE = DEFINE
-    MODES = ("DVR",)
+    NAME, DEFINE, PARAMS = NAME, DEFINE, PARAMS  # (Settings, DEFAULTS, plain: from PARAMS)
     HOOKS = {"shade": "dsat_shade"}
-    SAMPLERS = SAMPLERS
-    PUSH = PUSH
-    DEFAULTS = DEFAULTS
-    Settings = Settings
-
-    def plain(self, settings):
-        return PARAMS.plain(settings)
-
-    def draw(self, layout, settings):
-        draw(layout, settings)
+    SAMPLERS, PUSH = SAMPLERS, PUSH
+    draw = staticmethod(draw)
 
     def defines(self, plain, settings=None):
         d = {DEFINE: "1"}
@@ -158,9 +146,10 @@ class Dsat(Effect):
         return d
 
     def item_defines(self, item, plain):
-        """A coarse occlusion grid (step > 1; read from its own texture only without precomputed gradients)."""
+        """A coarse occlusion grid (step > 1), and whether it stays in its own texture beside the gradient texture
+        (build.own_grid: volumes above 256^3)."""
         if plain.get("volume", False) and grid_step(item, plain) > 1:
-            return {"DSAT_OCC_GRID": "1"}
+            return {"DSAT_OCC_GRID": "1", **({gpu.OWN_GRID_DEFINE: "1"} if own_grid(item, plain) else {})}
         return {}
 
     def resources(self, kind, defines):
@@ -180,3 +169,4 @@ class Dsat(Effect):
 
 
 EFFECT = Dsat()
+Settings, DEFAULTS = Dsat.Settings, Dsat.DEFAULTS  # (Settings: None outside Blender)
