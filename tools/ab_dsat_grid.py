@@ -1,7 +1,8 @@
 """A/B of DSAT's coarse occlusion grid on a transfer-function edit (issue 20; docs/dsat.md "Large volumes"): 'w' =
 upsampled into the gradient texture's w, 'own' = its own R16F texture (``effects.dsat.build.OWN_GRID_MIN_VOXELS``
 set huge / 0 in turn), both in one process, interleaved per round; 'old' = whatever the installed build does (for a
-build without that constant, e.g. c2ce2b6: run this file with TREE set to that checkout). The scan and the edits are
+build without that constant, e.g. c2ce2b6: run this file with TREE set to a checkout whose tools/harness.py has
+``tf_edit``, and FABRICA_ZIP to the old build). The scan and the edits are
 the interactive bench section's (tools/benches/interactive.py: ct_like, the 'tf' child's window / ramp / opacity
 edits). Each round and mode: one untimed F12 (the switch), an edit + F12, an unchanged F12; wall time and the
 process's CPU time (``time.process_time()``: llvmpipe's threads included, which other jobs on the cores do not
@@ -41,22 +42,12 @@ def main(n, reps, modes):
     fs = obj.data.fabrica
     fs.dsat.enabled = True
     B = getattr(FAB.addon.effects.dsat, "build", None)
-    ramp = obj.data.materials[0].node_tree.nodes["Fabrica TF"].color_ramp
 
     def mode(m):
         if TH[m] is not None:
             B.OWN_GRID_MIN_VOXELS = TH[m]
 
-    def edit(i):  # interactive.py's 'tf' child
-        k = i % 3
-        if k == 0:
-            fs.window_center += 15.0 * (1 if i % 2 else -1)
-        elif k == 1:
-            el = ramp.elements[len(ramp.elements) // 2]
-            el.position = min(0.99, max(0.01, el.position + (0.01 if i % 2 else -0.01)))
-            obj.data.materials[0].node_tree.update_tag()
-        else:
-            fs.opacity_scale = 1.0 + (0.05 if i % 2 else 0.0)
+    edit = H.tf_edit(obj, (1.1, 1.05))  # the interactive section's edits (each changes the TF)
     for m in modes:  # warm-up: both variants compiled, the deferred gradient texture built (second frame)
         mode(m)
         H.render()

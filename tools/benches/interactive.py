@@ -143,7 +143,7 @@ def child(kind, path, reps, gradients="AUTO", grad_rounds=0):
         H.render()
         H.render()
         edits = []
-        edit = H.tf_edit(obj, opacities=(1.0, 1.05))
+        edit = H.tf_edit(obj, opacities=(1.1, 1.05))  # never the start value: every edit changes the TF
         t_edit, t_same = [], []
         for i in range(reps):
             edit(i)
