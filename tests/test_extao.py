@@ -94,12 +94,18 @@ def block_scene(fab, tmp_out, arr, spacing=(1.0, 1.0, 1.0), ramp=None, window=(0
 
 
 def _gpu_table(fab, item, plain):
+    """The GPU table read back and expanded to the full-volume SAT ((nz + 1, ny + 1, nx + 1)): it covers only the
+    occupied bricks' bounding box; the SAT at any corner is the table's at the corner clamped into the box."""
     E = fab.addon.effects.extao
     nz, ny, nx = item.array.shape
+    lo, hi = E.table_box(item)
+    shape = tuple(h - l + 1 for l, h in zip(lo[::-1], hi[::-1]))
     def run(dg):
         fab.addon.render.gpu_raycast.density_texture(item)  # what the march builds first
-        return fab.addon.lib.sat.read_uint32_texture_gpu(E.extinction_table(item, plain), (nz + 1, ny + 1, nx + 1))
-    return in_gpu_context(run)
+        return fab.addon.lib.sat.read_uint32_texture_gpu(E.extinction_table(item, plain), shape)
+    T = in_gpu_context(run)
+    idx = [np.clip(np.arange(n + 1), l, h) - l for n, l, h in zip((nz, ny, nx), lo[::-1], hi[::-1])]
+    return T[np.ix_(*idx)]
 
 
 def test_uniform_box_optical_depth_is_exact(fab, tmp_out):
@@ -283,17 +289,23 @@ def test_tf_edit_rebuilds_table_and_pass_once(fab, tmp_out):
     R = fab.addon.render
     obj = torso_scene(fab, tmp_out, n=32, shadows=True, sun=(0.6, 0.1, 0.8))
     a, _ = render()
-    builds, passes = E.stats["sat_builds"], E.stats["occ_passes"]
-    render()
-    assert (E.stats["sat_builds"], E.stats["occ_passes"]) == (builds, passes)
-    uploads = R.gpu_util.tex_uploads
+
+    def tables():
+        return [(k, R.gpu_util.peek(k)) for k in R.gpu_util.cached_keys() if k[0] == "extao_sat"]
+    before = tables()
+    assert len(before) == 1
+    again, _ = render()
+    assert fab.api.last_render()["uploads"] == 0 and tables() == before  # nothing made, the same table
+    assert np.array_equal(again, a)
     set_ramp(obj, [(p, (c[0], c[1], c[2], min(1.0, c[3] * 0.5))) for p, c in RAMP], WINDOW)
     b, _ = render()
-    assert (E.stats["sat_builds"], E.stats["occ_passes"]) == (builds + 1, passes + 1)
-    assert R.gpu_util.tex_uploads - uploads <= 6  # LUT, occupancy, brick mask + the two GPU-built textures
-    compare_covered(fab, b, min_cover=0.2, mean=2e-5, mx=1e-3, label="after the TF edit")
-    keys = [k for k in R.gpu_util.cached_keys() if k[0] == "extao_sat"]
-    assert len(keys) == 1  # the old table was replaced, not kept
+    # LUT, occupancy, brick mask + the GPU-built textures (the table and the needed-brick mask)
+    assert 1 <= fab.api.last_render()["uploads"] <= 6
+    after = tables()
+    assert len(after) == 1 and after[0][0] != before[0][0]  # the old table was replaced, not kept
+    compare_covered(fab, b, min_cover=0.2, mean=2e-5, mx=1e-3, label="after the TF edit")  # the pass re-ran
+    c, _ = render()
+    assert fab.api.last_render()["uploads"] == 0 and tables() == after and np.array_equal(c, b)
 
 
 @pytest.mark.parametrize("handed", ["right", "left"])

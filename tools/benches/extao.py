@@ -98,10 +98,10 @@ def _overhead(res, meta, quick):
     f12, imgs = {}, {}
     runs_passes = {}
     for cfg in ("ext_shadows", "ext_ao"):
-        p0 = FAB.addon.effects.extao.stats["occ_passes"] + FAB.addon.effects.extao.stats["upsamples"]
+        tex = FAB.addon.render.gpu_util
         t, im = C.interleaved_f12(C.with_twin(["phong", cfg], "phong"), apply, R)
-        # passes run in this run: 1 (the warm-up frame fills w), more would mean a refill per frame
-        runs_passes[cfg] = FAB.addon.effects.extao.stats["occ_passes"] + FAB.addon.effects.extao.stats["upsamples"] - p0
+        # the extao textures held after the run (one table; a grid only where F is not in w)
+        runs_passes[cfg] = sorted(str(k[0]) for k in tex.cached_keys() if str(k[0]).startswith("extao"))
         imgs.update(im)
         f12.update({(k if k == cfg else f"{k}@{cfg}"): v for k, v in t.items()})
         key = "ext_overhead_f12" if cfg == "ext_shadows" else "ext_ao_overhead_f12"
@@ -118,12 +118,12 @@ def _overhead(res, meta, quick):
     plain = item.effects["extao"]
     E = FAB.addon.effects.extao
     meta["extao_overhead"] = {"volume": f"torso({n}) {hu.shape[::-1]}", "image": [size, size], "rounds": R,
-                              "passes_per_run": runs_passes,
+                              "extao_textures_per_run": runs_passes,
                               "grid_step": E.grid_step(item, plain), "bits": E.bits_for(plain),
                               "boxes": len(E.shadow_boxes(plain)), "radii": E.ao_radii(plain),
                               "f12_ms": {lb: C.ms_list(ts) for lb, ts in f12.items()}}
     C.log(f"extao overhead: AO {res['ext_ao_overhead_f12']:+.3f}, AO + shadows {res['ext_overhead_f12']:+.3f} "
-          f"(noise {res['ext_overhead_f12_noise']:.3f}); GPU passes per run {runs_passes}, grid step "
+          f"(noise {res['ext_overhead_f12_noise']:.3f}); extao textures held {runs_passes}, grid step "
           f"{meta['extao_overhead']['grid_step']}")
     shutil.rmtree(work, ignore_errors=True)
 
@@ -157,14 +157,20 @@ def _tf_edit(res, meta, quick):
             else:
                 fs.opacity_scale = 1.0 + (0.05 if i % 2 else 0.1)  # never the start value: every edit changes the TF
         E = FAB.addon.effects.extao
-        builds = E.stats["sat_builds"]
-        t_edit, t_same = [], []
+        gu = FAB.addon.render.gpu_util
+
+        def table():
+            return [k for k in gu.cached_keys() if k[0] == "extao_sat"]
+        t_edit, t_same, tables = [], [], []
         for i in range(reps):
             edit(i)
             t_edit.append(H.render()[0])
+            tables.append(table())
             t_same.append(H.render()[0])
-        if E.stats["sat_builds"] - builds != reps:
-            raise RuntimeError(f"expected {reps} table rebuilds, got {E.stats['sat_builds'] - builds}")
+            if FAB.api.last_render()["uploads"] or table() != tables[-1]:
+                raise RuntimeError("the unchanged F12 after a TF edit made textures")
+        if len({tuple(k) for t in tables for k in t}) != reps or any(len(t) != 1 for t in tables):
+            raise RuntimeError(f"expected {reps} table rebuilds (one table each), got {tables}")
         d, _v = C.desc_now()
         it = d.volumes[0]
         res[f"tf_edit_over_frame_ext_{key}"] = float(np.median(t_edit)) / float(np.median(t_same))

@@ -66,7 +66,7 @@ from ...render.panel import section
 from . import gpu, reference, shared
 from .consts import DEFINE, HOOKS, MODES, NAME, PUSH, SAMPLERS, SCOPE  # noqa: F401
 from .gpu import (bind, defines, extinction_table, fill_factor, gradient_w, occlusion_texture,  # noqa: F401
-                  prepare, release, stats, table_key, variant_resources, volume_key)
+                  prepare, release, table_box, table_key, variant_resources, volume_key)
 from .reference import (RefTable, reference_factor, reference_grid, reference_levels, reference_occ,  # noqa: F401
                         reference_shade, reference_table, reference_tau, reference_transmittance)
 from .shared import (ALPHA_MAX, GRID_BUDGET, H_MAX, H_MIN, MAX_BOXES, NEAR_MAX, NEAR_STEP, TAU_MAX,  # noqa: F401

@@ -34,15 +34,28 @@ def table_key(item, plain):
     return ("extao_sat", item.key, bits_for(plain)) + _tf_key(item)
 
 
+def table_box(item):
+    """The box the table covers (x, y, z voxel corners lo, hi): the bounding box of the occupied bricks
+    (derived.occupancy, conservative: every voxel with alpha > 0 lies in one), clipped to the volume; (0, 0) when
+    nothing is occupied. Exact: outside it every voxel's optical depth is 0, so the full-volume SAT at a corner p
+    equals the SAT at p clamped into [lo, hi] per axis, which is what the pass looks up (extao_occ.comp.glsl)."""
+    from ...render import derived
+    occ = derived.occupancy(item, derived.ESS_BRICK)
+    nz, ny, nx = item.array.shape
+    if not occ.any():
+        return (0, 0, 0), (0, 0, 0)
+    idx = np.argwhere(occ > 0)
+    lo = idx.min(0) * derived.ESS_BRICK
+    hi = np.minimum((idx.max(0) + 1) * derived.ESS_BRICK, (nz, ny, nx))
+    return tuple(int(v) for v in lo[::-1]), tuple(int(v) for v in hi[::-1])
+
+
 def volume_key(item, plain):
     l, m = light_index(item, plain) if plain.get("shadows") else ((0.0, 0.0, 0.0), 0.0)
     return ("extao_occ", item.key, bits_for(plain), half_size(plain["size"]), bool(plain.get("shadows")),
             float(plain["softness"]), int(plain["length"]), tuple(np.round(l, 6)), round(m, 9),
             grid_step(item, plain), float(plain["strength"]),
             float(plain.get("shadow_strength", 0.7)) if plain.get("shadows") else 0.0) + _tf_key(item)
-
-
-stats = {"sat_builds": 0, "occ_passes": 0, "occ_points": 0, "upsamples": 0, "sigma_bricks": 0}
 
 
 def release():
@@ -66,14 +79,17 @@ def _shader(name, declare, source, defines=None):
 
 
 def extinction_table(item, plain):
-    """The exclusive uint32 SAT of the quantised extinction (R32UI (nx+1, ny+1, nz+1)), built on the GPU from the
-    density texture, cached by the volume and the TF (a TF edit rebuilds it; nothing but the LUT is uploaded)."""
+    """The exclusive uint32 SAT of the quantised extinction over ``table_box`` (R32UI (hi - lo + 1) per axis: texel
+    t is the full-volume SAT at corner lo + t), built on the GPU from the density texture, cached by the volume and
+    the TF (a TF edit rebuilds it; nothing but the LUT and the brick list is uploaded)."""
     import gpu
     from ...render import derived, progress
     from ...render.desc import tf_mapping
     bits = bits_for(plain)
     key = table_key(item, plain)
     nz, ny, nx = item.array.shape
+    box_lo, box_hi = table_box(item)
+    tx, ty, tz = (h - l + 1 for l, h in zip(box_lo, box_hi))
 
     def make():
         progress.note("Building the extinction table")
@@ -84,18 +100,18 @@ def extinction_table(item, plain):
             info.sampler(2, "FLOAT_2D", "u_bricks")
             info.image(0, "R32UI", "UINT_3D", "sat_img", qualifiers={"WRITE"})
             info.push_constant("IVEC3", "u_size")
+            info.push_constant("IVEC3", "u_origin")  # the table box's lo corner (voxel v -> texel v - lo + 1)
             info.push_constant("IVEC2", "u_list")  # bricks listed, work groups per row of the dispatch
             info.push_constant("VEC4", "u_tf")  # scale, offset, opacity scale, LUT size
             info.push_constant("VEC2", "u_q")   # the optical depth cap, levels per unit optical depth
         sh = _shader("sigma", declare, "effects/extao/extao_sigma.comp.glsl", {"BRICK": str(derived.ESS_BRICK)})
-        gpu_util.check_texture_size((nz + 1, ny + 1, nx + 1), "the extinction table")
-        tex = gpu.types.GPUTexture((nx + 1, ny + 1, nz + 1), format="R32UI")
+        gpu_util.check_texture_size((tz, ty, tx), "the extinction table")
+        tex = gpu.types.GPUTexture((tx, ty, tz), format="R32UI")
         # only the bricks where the TF may see anything are classified (derived.occupancy, conservative: a voxel
         # with alpha > 0 lies in an occupied brick); the rest of the table is cleared to 0
         tex.clear(format="UINT", value=(0,))
         bricks = np.argwhere(derived.occupancy(item, derived.ESS_BRICK) > 0)[:, ::-1].astype(np.float32)  # x, y, z
         n_b = len(bricks)
-        stats["sigma_bricks"] = n_b
         vmin, vmax = derived.value_range(item)
         tfs, tfo = tf_mapping(vmin, vmax, item.window)
         sh.bind()
@@ -107,7 +123,8 @@ def extinction_table(item, plain):
         sh.uniform_sampler("u_density", dens)
         sh.uniform_sampler("u_lut", gpu_util.lut_texture(item.lut))
         sh.image("sat_img", tex)
-        sh.uniform_int("u_size", (nx + 1, ny + 1, nz + 1))
+        sh.uniform_int("u_size", (tx, ty, tz))
+        sh.uniform_int("u_origin", box_lo)
         sh.uniform_float("u_tf", (tfs, tfo, float(item.opacity_scale), float(item.lut.shape[0])))
         sh.uniform_float("u_q", (TAU_MAX, float((1 << bits) - 1) / TAU_MAX))
         if n_b:
@@ -119,10 +136,9 @@ def extinction_table(item, plain):
             sh.uniform_sampler("u_bricks", gpu_util.keep(gpu_util.texture_2d(lst.reshape(rows, row, 4), "RGBA32F")))
             sh.uniform_int("u_list", (n_b, row))
             gpu.compute.dispatch(sh, row, rows, 1)
-        sat.scan_sat3d_gpu(tex, (nz + 1, ny + 1, nx + 1))
-        stats["sat_builds"] += 1
+        sat.scan_sat3d_gpu(tex, (tz, ty, tx))
         return tex
-    return gpu_util.texture(key, make, depth=nz + 1,
+    return gpu_util.texture(key, make, depth=tz,
                             replaces=lambda k: k[:2] == ("extao_sat", item.key) and k != key)
 
 
@@ -153,6 +169,8 @@ def fill_factor(item, plain, target, r):
         info.push_constant("IVEC3", "u_dims")
         info.push_constant("IVEC3", "u_grid")
         info.push_constant("INT", "u_step")
+        info.push_constant("IVEC3", "u_box_lo")      # the table's box (table_box): lookups clamp into it
+        info.push_constant("IVEC3", "u_box_hi")
         info.push_constant("FLOAT", "u_inv_levels")  # optical depth per reference length of one level
         info.push_constant("FLOAT", "u_ao_len")      # reference lengths per voxel
         info.push_constant("IVEC4", "u_radii")       # the shells' radii, count
@@ -176,6 +194,9 @@ def fill_factor(item, plain, target, r):
     sh.uniform_int("u_dims", (nx, ny, nz))
     sh.uniform_int("u_grid", (mx, my, mz))
     sh.uniform_int("u_step", int(r))
+    box_lo, box_hi = table_box(item)
+    sh.uniform_int("u_box_lo", box_lo)
+    sh.uniform_int("u_box_hi", box_hi)
     sh.uniform_float("u_inv_levels", TAU_MAX / float((1 << bits) - 1))
     sh.uniform_float("u_ao_len", voxel_length(item))
     rad = ao_radii(plain)
@@ -197,8 +218,6 @@ def fill_factor(item, plain, target, r):
         sh.uniform_sampler("u_lut", gpu_util.lut_texture(item.lut))
         sh.uniform_float("u_tf", (tfs, tfo, float(item.opacity_scale), float(item.lut.shape[0])))
     gpu.compute.dispatch(sh, -(-mx // 8), -(-my // 8), -(-mz // 8))
-    stats["occ_passes"] += 1
-    stats["occ_points"] += mx * my * mz
 
 
 def occlusion_texture(item, plain):
@@ -256,7 +275,6 @@ def _upsample_into_w(item, plain, gradient_tex):
     sh.uniform_int("u_step", int(r))
     mx, my, mz = dsat.grid_dims(item, r)
     gpu.compute.dispatch(sh, -(-mx // 8), -(-my // 8), -(-mz // 8))
-    stats["upsamples"] += 1
     del grid
     gpu_util.drop(lambda k: k[:2] == ("extao_occ", item.key))  # w holds it now
 

@@ -12,9 +12,11 @@ float ext_expm1(float y)
   return abs(y) < 1e-3 ? y * (1.0 + y * (0.5 + y / 6.0)) : exp(y) - 1.0;
 }
 
+/* The full-volume SAT at corner p: the table covers the box [u_box_lo, u_box_hi] (the occupied bricks' bounding box;
+ * every voxel outside has optical depth 0), so the SAT at p is the table's at p clamped into the box (exact). */
 uint ext_fetch(ivec3 p)
 {
-  return texelFetch(u_ext, p, 0).r;
+  return texelFetch(u_ext, clamp(p, u_box_lo, u_box_hi) - u_box_lo, 0).r;
 }
 
 /* Exact level sum over the box [lo, hi) clamped to the volume (wraps mod 2^32: exact below 2^32), and its count. */

@@ -1,7 +1,8 @@
 /* Extinction table, step 1 (addon/effects/extao.py: extinction_table). One work group (BRICK^3 invocations) per
  * listed brick (u_bricks: x, y, z brick coordinates of the occupied bricks, u_list.x of them, u_list.y per row of
- * the dispatch); the rest of the zero-padded R32UI image is cleared to 0 beforehand. Voxel v of the brick goes
- * into texel v + 1 (u_size = dims + 1 per axis; the pad planes x = 0, y = 0, z = 0 stay 0):
+ * the dispatch); the rest of the zero-padded R32UI image is cleared to 0 beforehand. The image covers the occupied
+ * bricks' bounding box [u_origin, u_origin + u_size - 1) (extao.gpu.table_box): voxel v of the brick goes into texel
+ * v - u_origin + 1 (the pad planes x = 0, y = 0, z = 0 stay 0):
  *   a   = clamp(LUT alpha(window(density)) * opacity scale, 0, 1)             (the ray caster's classification)
  *   tau = min(-ln(1 - a), TAU_MAX)                                               (per opacity reference length;
  *         the cap on tau, not on a: 1 - 1e-4 is not a float32, and 1 - a near it carries a's rounding)
@@ -16,7 +17,7 @@ void main()
   }
   ivec3 b = ivec3(texelFetch(u_bricks, ivec2(idx % u_list.y, idx / u_list.y), 0).xyz);
   ivec3 v = b * BRICK + ivec3(gl_LocalInvocationID);
-  ivec3 p = v + 1;
+  ivec3 p = v - u_origin + 1;
   if (any(greaterThanEqual(p, u_size))) {
     return;
   }
