@@ -9,7 +9,7 @@ import numpy as np
 from .. import dsat
 from ...lib import sat
 from ...render import gpu_util
-from .shared import _dsat_has_w, _tf_key, H_MAX, MAX_BOXES, NEAR_STEP, TAU_MAX, ao_radii, bits_for, factor, grid_step, half_size, light_index, light_world, near_end, near_samples, voxel_length
+from .shared import _dsat_has_w, _tf_key, H_MAX, MAX_BOXES, NEAR_STEP, TAU_MAX, ao_radii, bits_for, factor, grid_step, half_size, light_index, light_world, near_end, near_samples, needed_points, voxel_length
 from .consts import DEFINE, PUSH, SAMPLERS
 
 
@@ -62,14 +62,14 @@ def release():
     _shaders.clear()
 
 
-def _shader(name, declare, source, defines=None):
+def _shader(name, declare, source, defines=None, local=(8, 8, 8)):
     import gpu
     from ...render import shaders
-    key = (name, tuple(sorted((defines or {}).items())))
+    key = (name, tuple(sorted((defines or {}).items())), tuple(local))
     sh = _shaders.get(key)
     if sh is None:
         info = gpu.types.GPUShaderCreateInfo()
-        info.local_group_size(8, 8, 8)
+        info.local_group_size(*local)
         for k, v in (defines or {}).items():
             info.define(k, v)
         declare(info)
@@ -148,26 +148,51 @@ def _needed_texture(item):
                             depth=need.shape[0], replaces=lambda k: k[:2] == ("extao_need", item.key))
 
 
+LIST_ROW = 1024  # entries per row of a 2D list texture (bricks, points); work groups of LIST_LOCAL along a row
+
+
+LIST_LOCAL = 64
+
+
+def _list_texture(key_kind, item, ijk, extra=()):
+    """A list of integer (x, y, z) triples as an RGBA32F 2D texture of rows of LIST_ROW (exact below 2^24), cached
+    by its content; returns (texture or None, count, entries per row)."""
+    n = len(ijk)
+    if n == 0:
+        return None, 0, LIST_ROW
+    rows = -(-n // LIST_ROW)
+    lst = np.zeros((rows * LIST_ROW, 4), np.float32)
+    lst[:n, :3] = ijk
+    key = (key_kind, item.key) + tuple(extra) + (hash(lst.tobytes()),)
+    tex = gpu_util.texture(key, lambda: gpu_util.texture_2d(lst.reshape(rows, LIST_ROW, 4), "RGBA32F"),
+                           replaces=lambda k: k[:2] == (key_kind, item.key) and k != key)
+    return tex, n, LIST_ROW
+
+
 def fill_factor(item, plain, target, r):
-    """Run the compute pass: F at every point (step r) of the needed bricks into ``target``: the RGBA16F gradient
-    texture's w in place (r = 1) or an R16F grid."""
+    """Run the compute pass: F at the grid points (step r) a shaded sample reads (shared.needed_points, listed: one
+    invocation per point, so no SIMD lane of llvmpipe idles on a skipped point) into ``target``: the RGBA16F
+    gradient texture's w in place (r = 1) or an R16F grid."""
     import gpu
     from ...render import progress
     table = extinction_table(item, plain)
-    need = _needed_texture(item)
+    pts = np.argwhere(needed_points(item, r) > 0)[:, ::-1]  # (x, y, z) grid indices
+    plist, n_pts, row = _list_texture("extao_points", item, pts, (r,))
+    if n_pts == 0:
+        return
     shadows = bool(plain.get("shadows"))
     fmt = str(target.format)
 
     def declare(info):
         info.sampler(0, "UINT_3D", "u_ext")
-        info.sampler(1, "FLOAT_3D", "u_needed")
+        info.sampler(1, "FLOAT_2D", "u_points")
         if shadows:
             info.sampler(2, "FLOAT_3D", "u_density")
             info.sampler(3, "FLOAT_2D", "u_lut")
             info.push_constant("VEC4", "u_tf")  # scale, offset, opacity scale, LUT size
         info.image(0, fmt, "FLOAT_3D", "occ_img", qualifiers={"READ", "WRITE"})
         info.push_constant("IVEC3", "u_dims")
-        info.push_constant("IVEC3", "u_grid")
+        info.push_constant("IVEC2", "u_list")        # points listed, entries per row of the list
         info.push_constant("INT", "u_step")
         info.push_constant("IVEC3", "u_box_lo")      # the table's box (table_box): lookups clamp into it
         info.push_constant("IVEC3", "u_box_hi")
@@ -181,18 +206,17 @@ def fill_factor(item, plain, target, r):
     if shadows:
         defs.update(EXTAO_SHADOWS="1", H_MAX=repr(float(H_MAX)), MAX_BOXES=str(MAX_BOXES),
                     NEAR_STEP=repr(float(NEAR_STEP)), TAU_MAX=repr(float(TAU_MAX)))
-    sh = _shader("occ", declare, "effects/extao/extao_occ.comp.glsl", defs)
-    mx, my, mz = dsat.grid_dims(item, r)
-    progress.note(f"Computing the extinction occlusion ({mx * my * mz / 1e6:.1f} M points)")
+    sh = _shader("occ", declare, "effects/extao/extao_occ.comp.glsl", defs, local=(LIST_LOCAL, 1, 1))
+    progress.note(f"Computing the extinction occlusion ({n_pts / 1e6:.2f} M points)")
     nz, ny, nx = item.array.shape
     bits = bits_for(plain)
     t = math.tan(math.radians(float(plain["softness"])))
     sh.bind()
     sh.uniform_sampler("u_ext", table)
-    sh.uniform_sampler("u_needed", need)
+    sh.uniform_sampler("u_points", gpu_util.keep(plist))
     sh.image("occ_img", target)
     sh.uniform_int("u_dims", (nx, ny, nz))
-    sh.uniform_int("u_grid", (mx, my, mz))
+    sh.uniform_int("u_list", (n_pts, row))
     sh.uniform_int("u_step", int(r))
     box_lo, box_hi = table_box(item)
     sh.uniform_int("u_box_lo", box_lo)
@@ -217,7 +241,7 @@ def fill_factor(item, plain, target, r):
         sh.uniform_sampler("u_density", dens)
         sh.uniform_sampler("u_lut", gpu_util.lut_texture(item.lut))
         sh.uniform_float("u_tf", (tfs, tfo, float(item.opacity_scale), float(item.lut.shape[0])))
-    gpu.compute.dispatch(sh, -(-mx // 8), -(-my // 8), -(-mz // 8))
+    gpu.compute.dispatch(sh, row // LIST_LOCAL, -(-n_pts // row), 1)
 
 
 def occlusion_texture(item, plain):

@@ -148,6 +148,29 @@ def grid_step(item, plain) -> int:
     return 4
 
 
+def needed_points(item, r):
+    """uint8 (mz, my, mx): the grid points (step r) a shaded sample reads with a non-zero weight, directly (its own
+    grid, trilinear) or through the voxels the upsampling writes into w. A shaded sample lies in an occupied brick b
+    (derived.occupancy; per axis its position p in (8b - 1, 8b + 8)), so it reads the voxels 8b - 1 .. 8b + 8 and,
+    through them or directly, the grid points g with |g - p| < r: per axis 8b - r <= g <= 8b + 7 + r. Tighter than
+    DSAT's needed bricks (the occupied bricks dilated by a whole brick): the pass evaluates only these points."""
+    from ...render import derived
+    B = derived.ESS_BRICK
+    occ = derived.occupancy(item, B) > 0
+    m = dsat.grid_dims(item, r)  # x, y, z
+    out = occ
+    for axis, n in zip((2, 1, 0), m):  # the array's x, y, z axes
+        g = np.arange(n) * r
+        nb = out.shape[axis]
+        lo = np.clip(-(-(g - r - (B - 1)) // B), 0, nb)  # ceil((g - r - 7) / 8)
+        hi = np.clip((g + r) // B, -1, nb - 1)          # floor((g + r) / 8)
+        c = np.concatenate([np.zeros_like(np.take(out, [0], axis=axis), dtype=np.int32),
+                            np.cumsum(out, axis=axis, dtype=np.int32)], axis=axis)
+        cnt = np.take(c, np.maximum(hi + 1, lo), axis=axis) - np.take(c, lo, axis=axis)
+        out = cnt > 0
+    return out.astype(np.uint8)
+
+
 def factor(plain):
     """(k, ks): the shading factor F = (1 - k occ) (1 - ks (1 - T)) the pass stores (ks = 0 without shadows)."""
     return float(plain["strength"]), float(plain.get("shadow_strength", 0.7)) if plain.get("shadows") else 0.0

@@ -1,7 +1,8 @@
-/* Extinction ambient occlusion and shadow transmittance at grid points (addon/effects/extao.py: the formulas,
- * occlusion_texture, and the numpy reference). One invocation per grid point j (u_grid per axis), at voxel
- * v = u_step * j; points whose brick no shaded sample reads (u_needed) are skipped. u_ext: the exclusive uint32
- * SAT of the quantised optical depth ((n+1)^3 texels; wrap-around sums exact: bits chosen for the largest box).
+/* Extinction ambient occlusion and shadow transmittance at grid points (addon/effects/extao/: the formulas,
+ * gpu.fill_factor, and the numpy reference). One invocation per listed grid point j (u_points: the points a shaded
+ * sample reads, shared.needed_points), at voxel v = u_step * j. u_ext: the exclusive uint32 SAT of the quantised
+ * optical depth over the occupied bricks' bounding box (gpu.table_box; wrap-around sums exact: bits chosen for the
+ * largest box).
  * Output: the shading factor F = (1 - k occ) (1 - ks (1 - T)) (u_strength = (k, ks)), rounded to half to nearest
  * (drivers may truncate): GRADIENT_W -- the w of the RGBA16F gradient texture (xyz kept); OWN_VOLUME -- R16F. */
 
@@ -40,15 +41,13 @@ float ext_mean(ivec3 lo, ivec3 hi)
 
 void main()
 {
-  ivec3 j = ivec3(gl_GlobalInvocationID);
-  if (any(greaterThanEqual(j, u_grid))) {
+  /* the listed grid points (u_points: x, y, z grid indices, u_list.x of them, u_list.y per row) */
+  int idx = int(gl_GlobalInvocationID.y) * u_list.y + int(gl_GlobalInvocationID.x);
+  if (idx >= u_list.x) {
     return;
   }
+  ivec3 j = ivec3(texelFetch(u_points, ivec2(idx % u_list.y, idx / u_list.y), 0).xyz);
   ivec3 v = j * u_step;
-  ivec3 b = clamp(v / 8, ivec3(0), textureSize(u_needed, 0) - 1);
-  if (texelFetch(u_needed, b, 0).r < 0.5) {
-    return;
-  }
   /* 8 voxel-centred octants (per axis [v - r, v + 1) or [v, v + r + 1)), each the nested shells of radii
    * u_radii: tau = sum of (the shell's level sum / its voxel count) x its depth (radius step) */
   float occ = 0.0;
