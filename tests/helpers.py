@@ -92,6 +92,36 @@ def add_camera(location, target, ortho_scale=None, lens=50.0, clip=(0.01, 1000.0
     return cam
 
 
+def torso_volume(fab, tmpdir, ramp, window, n=40, aniso=False):
+    """The torso phantom (samples/phantoms.torso(n)) imported like a user's CT with the ``ramp`` over ``window``
+    (``aniso``: thicker slices, z spacing x 1.6, like a real scan's grid) and a camera looking at its centre from
+    the front right. Returns (object, hu array, affine)."""
+    from samples import phantoms
+    hu, _labels, aff, _meta = phantoms.torso(n)
+    aff = np.array(aff, float)
+    if aniso:
+        aff[:, 2] *= 1.6
+    obj = add_volume(fab, hu.astype(np.float32), aff, tmpdir, name="torso", scale=0.01, modality="CT")
+    set_ramp(obj, ramp, window)
+    c = np.array(obj.matrix_world) @ aff @ np.array([*(np.array(hu.shape[::-1]) / 2 - 0.5), 1.0])
+    add_camera(tuple(c[:3] + np.array([1.6, -4.0, 1.3])), tuple(c[:3]))
+    return obj, hu, aff
+
+
+def empty_node_material(name, attribute="density"):
+    """A material with no nodes but an output and an Attribute node reading ``attribute`` (a volume's grid):
+    (material, node tree, output node, attribute node), for building a Cycles volume shader."""
+    mat = bpy.data.materials.new(name)
+    mat.use_nodes = True
+    nt = mat.node_tree
+    for nd in list(nt.nodes):
+        nt.nodes.remove(nd)
+    out = nt.nodes.new("ShaderNodeOutputMaterial")
+    attr = nt.nodes.new("ShaderNodeAttribute")
+    attr.attribute_name = attribute
+    return mat, nt, out, attr
+
+
 def setup_render(width=64, height=64, spv=1.0, jitter=False, transparent=False, world=(0.0, 0.0, 0.0)):
     scene = bpy.context.scene
     scene.render.engine = "FABRICA"

@@ -6,7 +6,7 @@ import pytest
 import bpy
 
 from helpers import (add_camera, add_volume, compare_covered, desc_from_scene, in_gpu_context, render, set_ramp,
-                     setup_render)
+                     setup_render, torso_volume)
 from oracles import sat as sat_oracle
 
 # CT-like ramp over [-1000, 1500] HU: soft tissue faint, bone opaque
@@ -17,10 +17,7 @@ WINDOW = (-1000.0, 1500.0)
 
 def torso_scene(fab, tmp_out, n=40, size=16, vicinity="OCTANTS", all_samples=False, enabled=True, w=64, h=64,
                 evaluation="VOLUME", spv=1.0):
-    from samples import phantoms
-    hu, labels, aff, meta = phantoms.torso(n)
-    obj = add_volume(fab, hu.astype(np.float32), aff, tmp_out, name="torso", scale=0.01, modality="CT")
-    set_ramp(obj, RAMP, WINDOW)
+    obj, _hu, _aff = torso_volume(fab, tmp_out, RAMP, WINDOW, n=n)
     d = obj.data.fabrica.dsat
     d.enabled = enabled
     d.size = size
@@ -28,8 +25,6 @@ def torso_scene(fab, tmp_out, n=40, size=16, vicinity="OCTANTS", all_samples=Fal
     d.all_samples = all_samples
     d.evaluation = evaluation
     d.color = (0.7, 0.7, 0.7)
-    c = np.array(obj.matrix_world) @ aff @ np.array([*(np.array(hu.shape[::-1]) / 2 - 0.5), 1.0])
-    add_camera(tuple(c[:3] + np.array([1.6, -4.0, 1.3])), tuple(c[:3]))
     setup_render(w, h, spv=spv)
     return obj
 

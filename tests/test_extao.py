@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import bpy
 
-from helpers import (add_camera, add_volume, compare_covered, desc_from_scene, in_gpu_context, render, set_ramp,
-                     setup_render)
+from helpers import (add_camera, add_volume, compare_covered, desc_from_scene, empty_node_material, in_gpu_context,
+                     render, set_ramp, setup_render, torso_volume)
 
 RAMP = [(0.0, (0, 0, 0, 0)), (0.44, (0.9, 0.3, 0.25, 0.0)), (0.5, (0.9, 0.35, 0.3, 0.4)),
         (0.56, (1.0, 0.9, 0.8, 0.7)), (0.7, (1.0, 0.95, 0.85, 1.0)), (1.0, (1, 1, 1, 1.0))]
@@ -16,20 +16,12 @@ WINDOW = (-1000.0, 1500.0)
 
 def torso_scene(fab, tmp_out, n=40, size=10, shadows=False, light="AUTO", w=64, h=64, spv=1.0, aniso=True,
                 sun=None):
-    from samples import phantoms
-    hu, labels, aff, meta = phantoms.torso(n)
-    aff = np.array(aff, float)
-    if aniso:  # a real scan's grid: thicker slices
-        aff[:, 2] *= 1.6
-    obj = add_volume(fab, hu.astype(np.float32), aff, tmp_out, name="torso", scale=0.01, modality="CT")
-    set_ramp(obj, RAMP, WINDOW)
+    obj, _hu, _aff = torso_volume(fab, tmp_out, RAMP, WINDOW, n=n, aniso=aniso)  # thicker slices: a real scan's grid
     e = obj.data.fabrica.extao
     e.enabled = True
     e.size = size
     e.shadows = shadows
     e.light = light
-    c = np.array(obj.matrix_world) @ aff @ np.array([*(np.array(hu.shape[::-1]) / 2 - 0.5), 1.0])
-    add_camera(tuple(c[:3] + np.array([1.6, -4.0, 1.3])), tuple(c[:3]))
     if sun is not None:
         ld = bpy.data.lights.new("sun", "SUN")
         so = bpy.data.objects.new("sun", ld)
@@ -40,8 +32,8 @@ def torso_scene(fab, tmp_out, n=40, size=10, shadows=False, light="AUTO", w=64, 
     return obj
 
 
-@pytest.mark.parametrize("case", ["ao", "ao_head_shadow", "ao_sun_shadow", "grid2_sun", "grid3_ao", "unshaded_sun",
-                                  "otf_sun", "dsat_too_sun"])
+@pytest.mark.parametrize("case", ["ao", "ao_head_shadow", "ao_sun_shadow", "grid2_sun", "grid3_ao", "grid4_sun",
+                                  "unshaded_sun", "otf_sun", "dsat_too_sun"])
 def test_extao_matches_reference(fab, tmp_out, case):
     """GPU vs reference on the covered pixels: F in the gradient texture's w (step 1; steps 2 and 3 upsampled into
     w), in its own grid (gradients on the fly; DSAT's occlusion volume holding w; unshaded)."""
@@ -71,6 +63,41 @@ def test_extao_matches_reference(fab, tmp_out, case):
     assert d.max() > 0.05 and d.mean() > 3 * e.mean(), (d.max(), d.mean(), e.mean())
     if "sun" not in case:  # it only ever darkens (F <= 1; with a sun the diffuse term changes)
         assert (off[..., :3] - rgba[..., :3]).min() > -1e-5
+
+
+def test_needed_points_are_what_shaded_samples_read(fab, tmp_out):
+    """The pass evaluates only shared.needed_points: brute force, every sample position a shaded sample can have
+    (inside an occupied brick b: per axis p in (8b - 1, 8b + 8), on a 1/4-voxel lattice) and every voxel such a
+    sample reads (8b - 1 .. 8b + 8, the voxels the upsampling writes into w for it), and the grid points (step r)
+    each reads with a non-zero trilinear weight: their union is exactly needed_points, for r = 1..4, on the torso
+    (where it is sparser than DSAT's needed bricks: the test is not vacuous)."""
+    E = fab.addon.effects.extao
+    R = fab.addon.render
+    obj = torso_scene(fab, tmp_out, n=40)
+    item = desc_from_scene(fab).volumes[0]
+    occ = R.derived.occupancy(item, R.derived.ESS_BRICK) > 0
+    assert 0 < occ.mean() < 0.9
+    B = R.derived.ESS_BRICK
+    for r in (1, 2, 3, 4):
+        m = fab.addon.effects.dsat.grid_dims(item, r)[::-1]  # z, y, x
+        want = np.zeros(m, bool)
+        t = np.arange(1, 36) / 4.0 - 1.0  # offsets in (-1, 8) from 8b
+        for b in np.argwhere(occ):
+            axes = []
+            for a in range(3):
+                p = B * b[a] + np.concatenate([t, np.arange(-1, 9)])  # positions and the voxels themselves
+                g0 = np.floor(p / r).astype(int)
+                f = p / r - g0
+                g = np.concatenate([g0, (g0 + 1)[f > 0]])
+                axes.append(np.unique(g[(g >= 0) & (g < m[a])]))
+            want[np.ix_(*axes)] = True
+        got = E.shared.needed_points(item, r) > 0
+        assert np.array_equal(got, want), (r, got.sum(), want.sum())
+        dil = fab.addon.effects.dsat.needed_bricks(item) > 0
+        old = np.zeros(m, bool)
+        j = np.argwhere(np.ones(m, bool))
+        old[tuple(j.T)] = dil[tuple(np.minimum(j * r // B, np.array(dil.shape) - 1).T)]
+        assert got.sum() < old.sum() and not (got & ~old).any()
 
 
 # ----------------------------------------------------------------------------------------------- analytic cases
@@ -143,9 +170,9 @@ def test_uniform_box_optical_depth_is_exact(fab, tmp_out):
 
 
 def test_extinction_quantisation_and_guards(fab, tmp_out):
-    """A ramp of opacities 0 .. 1: the GPU's quantised levels equal the reference's (float32 vs float64 tau: at
-    most one level apart at a rounding tie), are within half a level of the exact optical depth; alpha = 0 gives
-    exactly 0, alpha -> 1 the finite cap."""
+    """A ramp of opacities 0 .. 1: the GPU's quantised levels equal the reference's (computed per voxel; the GPU
+    looks each voxel's unorm16 density up in the level table), are within half a level of the exact optical
+    depth; alpha = 0 gives exactly 0, alpha -> 1 the finite cap."""
     E = fab.addon.effects.extao
     x = np.linspace(0.0, 100.0, 24, dtype=np.float32)
     arr = np.broadcast_to(x[None, None, :], (6, 5, 24)).copy()
@@ -154,7 +181,7 @@ def test_extinction_quantisation_and_guards(fab, tmp_out):
     S = _gpu_table(fab, item, plain).astype(np.int64)
     q_gpu = np.diff(np.diff(np.diff(S, axis=0), axis=1), axis=2)  # back to the per-voxel levels
     q_ref = E.reference_levels(item, plain)
-    assert np.abs(q_gpu - q_ref).max() <= 1 and (q_gpu == q_ref).mean() > 0.95
+    assert np.array_equal(q_gpu, q_ref)  # the GPU looks each unorm16 density's level up (gpu.level_table)
     levels = (1 << E.bits_for(plain)) - 1
     tau = E.reference_tau(item)
     assert np.abs(q_ref * E.TAU_MAX / levels - tau).max() <= 0.5 * E.TAU_MAX / levels + 1e-12
@@ -339,14 +366,7 @@ def test_cycles_renders_fabricas_vdb_in_place(fab, tmp_out, handed):
     assert np.linalg.det(G[:3, :3]) > 0
     assert bool(grid.metadata.get("fabrica_flip", 0)) == (handed == "right")
     # Cycles: absorption only, white world, orthographic from +Z
-    mat = bpy.data.materials.new("absorb")
-    mat.use_nodes = True
-    nt = mat.node_tree
-    for nd in list(nt.nodes):
-        nt.nodes.remove(nd)
-    out = nt.nodes.new("ShaderNodeOutputMaterial")
-    at = nt.nodes.new("ShaderNodeAttribute")
-    at.attribute_name = "density"
+    mat, nt, out, at = empty_node_material("absorb")
     mul = nt.nodes.new("ShaderNodeMath")
     mul.operation = "MULTIPLY"
     mul.inputs[1].default_value = 400.0  # per Blender unit: optical depth ~48 through the ball's centre

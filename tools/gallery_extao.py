@@ -72,14 +72,8 @@ def cycles_material(obj, ref_mm, mm_per_bu):
     min(-ln(1 - alpha), ln 1e4) / ref_mm x mm_per_bu (per Blender unit)."""
     import bpy
     E = FAB.addon.effects.extao
-    mat = bpy.data.materials.new("extao cycles")
-    mat.use_nodes = True
-    nt = mat.node_tree
-    for n in list(nt.nodes):
-        nt.nodes.remove(n)
-    out = nt.nodes.new("ShaderNodeOutputMaterial")
-    attr = nt.nodes.new("ShaderNodeAttribute")
-    attr.attribute_name = "density"
+    from helpers import empty_node_material  # tests/helpers.py (on the path through harness)
+    mat, nt, out, attr = empty_node_material("extao cycles")
     rng = nt.nodes.new("ShaderNodeMapRange")
     rng.inputs["From Min"].default_value, rng.inputs["From Max"].default_value = WINDOW
     rng.clamp = True

@@ -16,6 +16,12 @@ from .consts import DEFINE, PUSH, SAMPLERS
 _shaders = {}
 
 
+LIST_ROW = 1024  # entries per row of a 2D list texture (the pass's points); work groups of LIST_LOCAL along a row
+
+
+LIST_LOCAL = 64
+
+
 def _in_w(defines):
     """The variant reads the factor from the gradient texture's w: precomputed gradients, and DSAT's occlusion
     volume (which rides in w first) is not compiled in."""
@@ -32,6 +38,18 @@ def variant_resources(attr, defines):
 
 def table_key(item, plain):
     return ("extao_sat", item.key, bits_for(plain)) + _tf_key(item)
+
+
+def level_table(item, bits):
+    """(256, 256) float32: the quantised level of each of the 65536 unorm16 densities (row-major: density k at
+    [k >> 8, k & 255]): round(min(-ln(1 - alpha), TAU_MAX) x (2^bits - 1) / TAU_MAX), alpha the ray caster's
+    post-classification (dsat.opacity_of: window, LUT, opacity scale); alpha = 0 gives 0 exactly, alpha = 1 the
+    cap. Levels < 2^16: exact in float32."""
+    a = dsat.opacity_of(item, np.arange(65536, dtype=np.float64) / 65535.0)
+    with np.errstate(divide="ignore"):
+        tau = np.minimum(-np.log1p(-a), TAU_MAX)
+    q = np.floor(tau * (float((1 << bits) - 1) / TAU_MAX) + 0.5)
+    return q.astype(np.float32).reshape(256, 256, 1)
 
 
 def table_box(item):
@@ -81,10 +99,9 @@ def _shader(name, declare, source, defines=None, local=(8, 8, 8)):
 def extinction_table(item, plain):
     """The exclusive uint32 SAT of the quantised extinction over ``table_box`` (R32UI (hi - lo + 1) per axis: texel
     t is the full-volume SAT at corner lo + t), built on the GPU from the density texture, cached by the volume and
-    the TF (a TF edit rebuilds it; nothing but the LUT and the brick list is uploaded)."""
+    the TF (a TF edit rebuilds it; nothing is uploaded but the 65536 densities' levels and the brick occupancy)."""
     import gpu
     from ...render import derived, progress
-    from ...render.desc import tf_mapping
     bits = bits_for(plain)
     key = table_key(item, plain)
     nz, ny, nx = item.array.shape
@@ -96,47 +113,31 @@ def extinction_table(item, plain):
 
         def declare(info):
             info.sampler(0, "FLOAT_3D", "u_density")
-            info.sampler(1, "FLOAT_2D", "u_lut")
-            info.sampler(2, "FLOAT_2D", "u_bricks")
+            info.sampler(1, "FLOAT_2D", "u_levels")
+            info.sampler(2, "FLOAT_3D", "u_occ")
             info.image(0, "R32UI", "UINT_3D", "sat_img", qualifiers={"WRITE"})
             info.push_constant("IVEC3", "u_size")
             info.push_constant("IVEC3", "u_origin")  # the table box's lo corner (voxel v -> texel v - lo + 1)
-            info.push_constant("IVEC2", "u_list")  # bricks listed, work groups per row of the dispatch
-            info.push_constant("VEC4", "u_tf")  # scale, offset, opacity scale, LUT size
-            info.push_constant("VEC2", "u_q")   # the optical depth cap, levels per unit optical depth
-        sh = _shader("sigma", declare, "effects/extao/extao_sigma.comp.glsl", {"BRICK": str(derived.ESS_BRICK)})
+        sh = _shader("sigma", declare, "effects/extao/extao_sigma.comp.glsl", {"BRICK": str(derived.ESS_BRICK)},
+                     local=(LIST_LOCAL, 1, 1))
         gpu_util.check_texture_size((tz, ty, tx), "the extinction table")
         tex = gpu.types.GPUTexture((tx, ty, tz), format="R32UI")
-        # only the bricks where the TF may see anything are classified (derived.occupancy, conservative: a voxel
-        # with alpha > 0 lies in an occupied brick); the rest of the table is cleared to 0
-        tex.clear(format="UINT", value=(0,))
-        bricks = np.argwhere(derived.occupancy(item, derived.ESS_BRICK) > 0)[:, ::-1].astype(np.float32)  # x, y, z
-        n_b = len(bricks)
-        vmin, vmax = derived.value_range(item)
-        tfs, tfo = tf_mapping(vmin, vmax, item.window)
-        sh.bind()
         # the core's density texture, built by the march before gradient_w / prepare run (no import of
         # gpu_raycast here: it imports the effects)
         dens = gpu_util.peek(("density", item.key))
         if dens is None:
             raise RuntimeError("extao: the volume's density texture is not built yet (gpu_raycast.density_texture)")
+        occ = derived.occupancy(item, derived.ESS_BRICK)
+        sh.bind()
         sh.uniform_sampler("u_density", dens)
-        sh.uniform_sampler("u_lut", gpu_util.lut_texture(item.lut))
+        # kept alive past the dispatch (it may run after Python dropped the textures)
+        sh.uniform_sampler("u_levels", gpu_util.keep(gpu_util.texture_2d(level_table(item, bits), "R32F")))
+        sh.uniform_sampler("u_occ", gpu_util.keep(gpu_util.texture_3d(occ, "R8")))
         sh.image("sat_img", tex)
         sh.uniform_int("u_size", (tx, ty, tz))
         sh.uniform_int("u_origin", box_lo)
-        sh.uniform_float("u_tf", (tfs, tfo, float(item.opacity_scale), float(item.lut.shape[0])))
-        sh.uniform_float("u_q", (TAU_MAX, float((1 << bits) - 1) / TAU_MAX))
-        if n_b:
-            row = min(n_b, 1024)
-            rows = -(-n_b // row)
-            lst = np.zeros((rows * row, 4), np.float32)
-            lst[:n_b, :3] = bricks
-            # kept alive past the dispatch (it may run after Python dropped the texture)
-            sh.uniform_sampler("u_bricks", gpu_util.keep(gpu_util.texture_2d(lst.reshape(rows, row, 4), "RGBA32F")))
-            sh.uniform_int("u_list", (n_b, row))
-            gpu.compute.dispatch(sh, row, rows, 1)
-        sat.scan_sat3d_gpu(tex, (tz, ty, tx))
+        gpu.compute.dispatch(sh, -(-ty // LIST_LOCAL), tz, 1)  # the x lines, then the y and z scans
+        sat.scan_sat3d_gpu(tex, (tz, ty, tx), axes=(1, 2))
         return tex
     return gpu_util.texture(key, make, depth=tz,
                             replaces=lambda k: k[:2] == ("extao_sat", item.key) and k != key)
@@ -146,12 +147,6 @@ def _needed_texture(item):
     need = dsat.needed_bricks(item)
     return gpu_util.texture(("extao_need", item.key, hash(need.tobytes())), lambda: gpu_util.texture_3d(need, "R8"),
                             depth=need.shape[0], replaces=lambda k: k[:2] == ("extao_need", item.key))
-
-
-LIST_ROW = 1024  # entries per row of a 2D list texture (bricks, points); work groups of LIST_LOCAL along a row
-
-
-LIST_LOCAL = 64
 
 
 def _list_texture(key_kind, item, ijk, extra=()):

@@ -1,32 +1,33 @@
-/* Extinction table, step 1 (addon/effects/extao.py: extinction_table). One work group (BRICK^3 invocations) per
- * listed brick (u_bricks: x, y, z brick coordinates of the occupied bricks, u_list.x of them, u_list.y per row of
- * the dispatch); the rest of the zero-padded R32UI image is cleared to 0 beforehand. The image covers the occupied
- * bricks' bounding box [u_origin, u_origin + u_size - 1) (extao.gpu.table_box): voxel v of the brick goes into texel
- * v - u_origin + 1 (the pad planes x = 0, y = 0, z = 0 stay 0):
- *   a   = clamp(LUT alpha(window(density)) * opacity scale, 0, 1)             (the ray caster's classification)
- *   tau = min(-ln(1 - a), TAU_MAX)                                               (per opacity reference length;
- *         the cap on tau, not on a: 1 - 1e-4 is not a float32, and 1 - a near it carries a's rounding)
- *   q   = round(tau * levels / TAU_MAX)                                          (u_q.y = levels / TAU_MAX)
- * and sat.scan_sat3d_gpu then makes it the exclusive SAT. */
+/* Extinction table, step 1 (addon/effects/extao/gpu.py: extinction_table): classification, quantisation and the
+ * x prefix sum in one pass. The R32UI image covers the occupied bricks' bounding box (gpu.table_box): texel
+ * t = (tx, ty, tz) is the full-volume SAT at voxel corner u_origin + t - 1 ... so voxel v = u_origin + t - 1 goes
+ * into texel t, and the pad planes x = 0, y = 0, z = 0 are 0. One invocation per x line (ty, tz) of the image
+ * (u_size texels per axis) walks x, adds each voxel's level and stores the running sum: every texel is written
+ * once (no clear), and sat.scan_sat3d_gpu then scans y and z. A voxel's level is 0 outside the occupied bricks
+ * (u_occ, derived.occupancy: conservative, a voxel with alpha > 0 lies in an occupied brick), else
+ *   q = u_levels[unorm16 density]    (gpu.level_table: round(min(-ln(1 - alpha_TF), TAU_MAX) x levels / TAU_MAX)
+ *                                     of the ray caster's classification of each of the 65536 densities)
+ * uint sums wrap mod 2^32 (the box sums stay exact below 2^32: sat.choose_bits). */
 
 void main()
 {
-  int idx = int(gl_WorkGroupID.y) * u_list.y + int(gl_WorkGroupID.x);
-  if (idx >= u_list.x) {
+  ivec2 yz = ivec2(gl_GlobalInvocationID.xy);
+  if (yz.x >= u_size.y || yz.y >= u_size.z) {
     return;
   }
-  ivec3 b = ivec3(texelFetch(u_bricks, ivec2(idx % u_list.y, idx / u_list.y), 0).xyz);
-  ivec3 v = b * BRICK + ivec3(gl_LocalInvocationID);
-  ivec3 p = v - u_origin + 1;
-  if (any(greaterThanEqual(p, u_size))) {
-    return;
+  bool pad = yz.x == 0 || yz.y == 0;
+  ivec3 v = u_origin + ivec3(0, yz.x - 1, yz.y - 1);
+  uint acc = 0u;
+  imageStore(sat_img, ivec3(0, yz), uvec4(0u));
+  bool occ = false;
+  for (int t = 1; t < u_size.x; t++, v.x++) {
+    if (t == 1 || v.x % BRICK == 0) {
+      occ = !pad && texelFetch(u_occ, v / BRICK, 0).r > 0.5;
+    }
+    if (occ) {
+      int k = int(texelFetch(u_density, v, 0).r * 65535.0 + 0.5);
+      acc += uint(texelFetch(u_levels, ivec2(k & 255, k >> 8), 0).r);
+    }
+    imageStore(sat_img, ivec3(t, yz), uvec4(acc));
   }
-  float d = texelFetch(u_density, v, 0).r;
-  float x = clamp(d * u_tf.x + u_tf.y, 0.0, 1.0);
-  float a = texture(u_lut, vec2((x * (u_tf.w - 1.0) + 0.5) / u_tf.w, 0.5)).a;
-  a = clamp(a * u_tf.z, 0.0, 1.0);
-  /* -log1p(-a): the series for small a (log(1 - a) loses digits there); a = 1: the cap */
-  float tau = a < 1e-4 ? a * (1.0 + a * (0.5 + a / 3.0)) : -log(max(1.0 - a, 1e-30));
-  tau = min(tau, u_q.x);
-  imageStore(sat_img, p, uvec4(uint(floor(tau * u_q.y + 0.5))));
 }
