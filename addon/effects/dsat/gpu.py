@@ -163,17 +163,9 @@ def upsample_into_gradient_w(item, plain, gradient_tex):
         info.push_constant("INT", "u_step")
         info.compute_source(shaders.load_source("effects/dsat/dsat_upsample.comp.glsl"))
         sh = _occ_shaders["dsat_upsample"] = shaders.compile_pass(info, "DSAT occlusion upsampling pass")
-    nz, ny, nx = item.array.shape
     progress.note("Interpolating the ambient occlusion")
-    sh.bind()
-    sh.uniform_sampler("u_grid_occ", grid)
-    sh.uniform_sampler("u_needed", need_tex)
-    sh.image("occ_img", gradient_tex)
-    sh.uniform_int("u_dims", (nx, ny, nz))
-    sh.uniform_int("u_step", int(r))
-    mx, my, mz = grid_dims(item, r)  # one invocation per grid cell
-    g = OCC_BRICK
-    gpu.compute.dispatch(sh, -(-mx // g), -(-my // g), -(-mz // g))
+    from ...lib import upsample  # one invocation per grid cell (shared with the extinction AO)
+    upsample.dispatch(sh, grid, need_tex, gradient_tex, item.array.shape, r, grid_dims(item, r), OCC_BRICK)
     del grid
     _drop_grids(item)  # w holds it now: the grid is rebuilt only if the gradient texture itself is
 

@@ -115,16 +115,14 @@ def plain(settings) -> dict:
 @section
 def draw(box, settings):
     col = box.column(align=True)
-    col.prop(settings, "size")
-    col.prop(settings, "strength")
+    for name in ("size", "strength"):
+        col.prop(settings, name)
     col = box.column(align=True)
     col.prop(settings, "shadows")
     sub = col.column(align=True)
     sub.active = settings.shadows
-    sub.prop(settings, "light")
-    sub.prop(settings, "shadow_strength")
-    sub.prop(settings, "softness")
-    sub.prop(settings, "length")
+    for name in ("light", "shadow_strength", "softness", "length"):
+        sub.prop(settings, name)
     box.prop(settings, "grid")
     try:
         box.label(text=f"Exact {bits_for(plain(settings))}-bit extinction table")
@@ -144,26 +142,18 @@ class ExtAO(Effect):
     def draw(self, layout, settings):
         draw(layout, settings)
 
-    def adjust_item(self, item, obj, va):
-        shared.adjust_item(item, obj, va)
-
     def defines(self, plain, settings=None):
         return gpu.defines(plain)
 
     def resources(self, kind, defines):
         return list(gpu.variant_resources(kind, defines))
 
-    def gradient_w(self, item, plain):
-        return gpu.gradient_w(item, plain)
-
-    def prepare(self, item, plain, view, defines):
-        gpu.prepare(item, plain, view, defines)
-
-    def bind(self, shader, item, plain, view):
-        gpu.bind(shader, item, plain, view)
-
-    def reference_shade(self, item, plain, col, s):
-        return reference.reference_shade(item, plain, col, s)
+    # the rest is the room's own functions (no per-method wrappers)
+    adjust_item = staticmethod(shared.adjust_item)
+    gradient_w = staticmethod(gpu.gradient_w)
+    prepare = staticmethod(gpu.prepare)
+    bind = staticmethod(gpu.bind)
+    reference_shade = staticmethod(reference.reference_shade)
 
 
 EFFECT = ExtAO()

@@ -7,7 +7,7 @@ import math
 import numpy as np
 
 from .. import dsat
-from ...lib import sat
+from ...lib import sat, upsample
 from ...render import gpu_util
 from .shared import _dsat_has_w, _tf_key, H_MAX, MAX_BOXES, NEAR_STEP, TAU_MAX, ao_radii, bits_for, factor, grid_step, half_size, light_index, light_world, near_end, near_samples, needed_points, voxel_length
 from .consts import DEFINE, PUSH, SAMPLERS
@@ -271,8 +271,7 @@ def gradient_w(item, plain):
 
 
 def _upsample_into_w(item, plain, gradient_tex):
-    import gpu
-    from ...render import progress, shaders
+    from ...render import progress
     r = grid_step(item, plain)
     grid = occlusion_texture(item, plain)
     need = _needed_texture(item)
@@ -284,16 +283,8 @@ def _upsample_into_w(item, plain, gradient_tex):
         info.push_constant("IVEC3", "u_dims")
         info.push_constant("INT", "u_step")
     sh = _shader("upsample", declare, "effects/dsat/dsat_upsample.comp.glsl")
-    nz, ny, nx = item.array.shape
     progress.note("Interpolating the extinction occlusion")
-    sh.bind()
-    sh.uniform_sampler("u_grid_occ", grid)
-    sh.uniform_sampler("u_needed", need)
-    sh.image("occ_img", gradient_tex)
-    sh.uniform_int("u_dims", (nx, ny, nz))
-    sh.uniform_int("u_step", int(r))
-    mx, my, mz = dsat.grid_dims(item, r)
-    gpu.compute.dispatch(sh, -(-mx // 8), -(-my // 8), -(-mz // 8))
+    upsample.dispatch(sh, grid, need, gradient_tex, item.array.shape, r, dsat.grid_dims(item, r), 8)
     del grid
     gpu_util.drop(lambda k: k[:2] == ("extao_occ", item.key))  # w holds it now
 
