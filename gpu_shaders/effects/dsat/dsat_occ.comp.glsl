@@ -64,10 +64,5 @@ void main()
   float occ = sqrt(sum / 8.0);
 #endif
   occ = fab_round_half(occ); /* the half store is then exact (the reference rounds to nearest too) */
-#ifdef GRADIENT_W
-  vec4 g = imageLoad(occ_img, j);
-  imageStore(occ_img, j, vec4(g.xyz, occ));
-#else
-  imageStore(occ_img, j, vec4(occ));
-#endif
+  fab_store_grid(j, occ);
 }

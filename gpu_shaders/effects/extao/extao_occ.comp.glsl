@@ -106,10 +106,5 @@ void main()
   T = exp(-tau);
 #endif
   float F = fab_round_half((1.0 - u_strength.x * occ) * (1.0 - u_strength.y * (1.0 - T)));
-#ifdef GRADIENT_W
-  vec4 g = imageLoad(occ_img, j);
-  imageStore(occ_img, j, vec4(g.xyz, F));
-#else
-  imageStore(occ_img, j, vec4(F));
-#endif
+  fab_store_grid(j, F);
 }
