@@ -330,6 +330,8 @@ def test_tf_edit_rebuilds_table_and_pass_once(fab, tmp_out):
     assert 1 <= fab.api.last_render()["uploads"] <= 6
     after = tables()
     assert len(after) == 1 and after[0][0] != before[0][0]  # the old table was replaced, not kept
+    # the same box (the occupied bricks did not change here): its texture was rewritten in place, not reallocated
+    assert after[0][0][-1] == before[0][0][-1] and after[0][1] is before[0][1]
     compare_covered(fab, b, min_cover=0.2, mean=2e-5, mx=1e-3, label="after the TF edit")  # the pass re-ran
     c, _ = render()
     assert fab.api.last_render()["uploads"] == 0 and tables() == after and np.array_equal(c, b)

@@ -37,7 +37,7 @@ def variant_resources(attr, defines):
 
 
 def table_key(item, plain):
-    return ("extao_sat", item.key, bits_for(plain)) + _tf_key(item)
+    return ("extao_sat", item.key, bits_for(plain)) + _tf_key(item) + (table_box(item),)
 
 
 def level_table(item, bits):
@@ -107,6 +107,12 @@ def extinction_table(item, plain):
     nz, ny, nx = item.array.shape
     box_lo, box_hi = table_box(item)
     tx, ty, tz = (h - l + 1 for l, h in zip(box_lo, box_hi))
+    # a TF edit that keeps the box reuses the old table's texture (the pass below writes every texel): allocating
+    # a new one was ~70 ms of the 256^3 bench scan's TF edit
+    reuse = None
+    if gpu_util.peek(key) is None:
+        old = [k for k in gpu_util.cached_keys() if k[:2] == ("extao_sat", item.key) and k[-1] == key[-1]]
+        reuse = gpu_util.take(old[0]) if old else None
 
     def make():
         progress.note("Building the extinction table")
@@ -121,7 +127,7 @@ def extinction_table(item, plain):
         sh = _shader("sigma", declare, "effects/extao/extao_sigma.comp.glsl", {"BRICK": str(derived.ESS_BRICK)},
                      local=(LIST_LOCAL, 1, 1))
         gpu_util.check_texture_size((tz, ty, tx), "the extinction table")
-        tex = gpu.types.GPUTexture((tx, ty, tz), format="R32UI")
+        tex = reuse if reuse is not None else gpu.types.GPUTexture((tx, ty, tz), format="R32UI")
         # the core's density texture, built by the march before gradient_w / prepare run (no import of
         # gpu_raycast here: it imports the effects)
         dens = gpu_util.peek(("density", item.key))
