@@ -7,13 +7,19 @@ import math
 import numpy as np
 
 from .. import dsat
-from ...lib import sat
+from ...lib import sat, upsample
 from ...render import gpu_util
-from .shared import _dsat_has_w, _tf_key, H_MAX, MAX_BOXES, NEAR_STEP, TAU_MAX, ao_radii, bits_for, factor, grid_step, half_size, light_index, light_world, near_end, near_samples, voxel_length
+from .shared import _dsat_has_w, _tf_key, H_MAX, MAX_BOXES, NEAR_STEP, TAU_MAX, ao_radii, bits_for, factor, grid_step, half_size, light_index, light_world, near_end, near_samples, needed_points, voxel_length
 from .consts import DEFINE, PUSH, SAMPLERS
 
 
 _shaders = {}
+
+
+LIST_ROW = 1024  # entries per row of a 2D list texture (the pass's points); work groups of LIST_LOCAL along a row
+
+
+LIST_LOCAL = 64
 
 
 def _in_w(defines):
@@ -31,7 +37,35 @@ def variant_resources(attr, defines):
 
 
 def table_key(item, plain):
-    return ("extao_sat", item.key, bits_for(plain)) + _tf_key(item)
+    return ("extao_sat", item.key, bits_for(plain)) + _tf_key(item) + (table_box(item),)
+
+
+def level_table(item, bits):
+    """(256, 256) float32: the quantised level of each of the 65536 unorm16 densities (row-major: density k at
+    [k >> 8, k & 255]): round(min(-ln(1 - alpha), TAU_MAX) x (2^bits - 1) / TAU_MAX), alpha the ray caster's
+    post-classification (dsat.opacity_of: window, LUT, opacity scale); alpha = 0 gives 0 exactly, alpha = 1 the
+    cap. Levels < 2^16: exact in float32."""
+    a = dsat.opacity_of(item, np.arange(65536, dtype=np.float64) / 65535.0)
+    with np.errstate(divide="ignore"):
+        tau = np.minimum(-np.log1p(-a), TAU_MAX)
+    q = np.floor(tau * (float((1 << bits) - 1) / TAU_MAX) + 0.5)
+    return q.astype(np.float32).reshape(256, 256, 1)
+
+
+def table_box(item):
+    """The box the table covers (x, y, z voxel corners lo, hi): the bounding box of the occupied bricks
+    (derived.occupancy, conservative: every voxel with alpha > 0 lies in one), clipped to the volume; (0, 0) when
+    nothing is occupied. Exact: outside it every voxel's optical depth is 0, so the full-volume SAT at a corner p
+    equals the SAT at p clamped into [lo, hi] per axis, which is what the pass looks up (extao_occ.comp.glsl)."""
+    from ...render import derived
+    occ = derived.occupancy(item, derived.ESS_BRICK)
+    nz, ny, nx = item.array.shape
+    if not occ.any():
+        return (0, 0, 0), (0, 0, 0)
+    idx = np.argwhere(occ > 0)
+    lo = idx.min(0) * derived.ESS_BRICK
+    hi = np.minimum((idx.max(0) + 1) * derived.ESS_BRICK, (nz, ny, nx))
+    return tuple(int(v) for v in lo[::-1]), tuple(int(v) for v in hi[::-1])
 
 
 def volume_key(item, plain):
@@ -42,21 +76,18 @@ def volume_key(item, plain):
             float(plain.get("shadow_strength", 0.7)) if plain.get("shadows") else 0.0) + _tf_key(item)
 
 
-stats = {"sat_builds": 0, "occ_passes": 0, "occ_points": 0, "upsamples": 0, "sigma_bricks": 0}
-
-
 def release():
     _shaders.clear()
 
 
-def _shader(name, declare, source, defines=None):
+def _shader(name, declare, source, defines=None, local=(8, 8, 8)):
     import gpu
     from ...render import shaders
-    key = (name, tuple(sorted((defines or {}).items())))
+    key = (name, tuple(sorted((defines or {}).items())), tuple(local))
     sh = _shaders.get(key)
     if sh is None:
         info = gpu.types.GPUShaderCreateInfo()
-        info.local_group_size(8, 8, 8)
+        info.local_group_size(*local)
         for k, v in (defines or {}).items():
             info.define(k, v)
         declare(info)
@@ -66,63 +97,55 @@ def _shader(name, declare, source, defines=None):
 
 
 def extinction_table(item, plain):
-    """The exclusive uint32 SAT of the quantised extinction (R32UI (nx+1, ny+1, nz+1)), built on the GPU from the
-    density texture, cached by the volume and the TF (a TF edit rebuilds it; nothing but the LUT is uploaded)."""
+    """The exclusive uint32 SAT of the quantised extinction over ``table_box`` (R32UI (hi - lo + 1) per axis: texel
+    t is the full-volume SAT at corner lo + t), built on the GPU from the density texture, cached by the volume and
+    the TF (a TF edit rebuilds it; nothing is uploaded but the 65536 densities' levels and the brick occupancy)."""
     import gpu
     from ...render import derived, progress
-    from ...render.desc import tf_mapping
     bits = bits_for(plain)
     key = table_key(item, plain)
     nz, ny, nx = item.array.shape
+    box_lo, box_hi = table_box(item)
+    tx, ty, tz = (h - l + 1 for l, h in zip(box_lo, box_hi))
+    # a TF edit that keeps the box reuses the old table's texture (the pass below writes every texel): allocating
+    # a new one was ~70 ms of the 256^3 bench scan's TF edit
+    reuse = None
+    if gpu_util.peek(key) is None:
+        old = [k for k in gpu_util.cached_keys() if k[:2] == ("extao_sat", item.key) and k[-1] == key[-1]]
+        reuse = gpu_util.take(old[0]) if old else None
 
     def make():
         progress.note("Building the extinction table")
 
         def declare(info):
             info.sampler(0, "FLOAT_3D", "u_density")
-            info.sampler(1, "FLOAT_2D", "u_lut")
-            info.sampler(2, "FLOAT_2D", "u_bricks")
+            info.sampler(1, "FLOAT_2D", "u_levels")
+            info.sampler(2, "FLOAT_3D", "u_occ")
             info.image(0, "R32UI", "UINT_3D", "sat_img", qualifiers={"WRITE"})
             info.push_constant("IVEC3", "u_size")
-            info.push_constant("IVEC2", "u_list")  # bricks listed, work groups per row of the dispatch
-            info.push_constant("VEC4", "u_tf")  # scale, offset, opacity scale, LUT size
-            info.push_constant("VEC2", "u_q")   # the optical depth cap, levels per unit optical depth
-        sh = _shader("sigma", declare, "effects/extao/extao_sigma.comp.glsl", {"BRICK": str(derived.ESS_BRICK)})
-        gpu_util.check_texture_size((nz + 1, ny + 1, nx + 1), "the extinction table")
-        tex = gpu.types.GPUTexture((nx + 1, ny + 1, nz + 1), format="R32UI")
-        # only the bricks where the TF may see anything are classified (derived.occupancy, conservative: a voxel
-        # with alpha > 0 lies in an occupied brick); the rest of the table is cleared to 0
-        tex.clear(format="UINT", value=(0,))
-        bricks = np.argwhere(derived.occupancy(item, derived.ESS_BRICK) > 0)[:, ::-1].astype(np.float32)  # x, y, z
-        n_b = len(bricks)
-        stats["sigma_bricks"] = n_b
-        vmin, vmax = derived.value_range(item)
-        tfs, tfo = tf_mapping(vmin, vmax, item.window)
-        sh.bind()
+            info.push_constant("IVEC3", "u_origin")  # the table box's lo corner (voxel v -> texel v - lo + 1)
+        sh = _shader("sigma", declare, "effects/extao/extao_sigma.comp.glsl", {"BRICK": str(derived.ESS_BRICK)},
+                     local=(LIST_LOCAL, 1, 1))
+        gpu_util.check_texture_size((tz, ty, tx), "the extinction table")
+        tex = reuse if reuse is not None else gpu.types.GPUTexture((tx, ty, tz), format="R32UI")
         # the core's density texture, built by the march before gradient_w / prepare run (no import of
         # gpu_raycast here: it imports the effects)
         dens = gpu_util.peek(("density", item.key))
         if dens is None:
             raise RuntimeError("extao: the volume's density texture is not built yet (gpu_raycast.density_texture)")
+        occ = derived.occupancy(item, derived.ESS_BRICK)
+        sh.bind()
         sh.uniform_sampler("u_density", dens)
-        sh.uniform_sampler("u_lut", gpu_util.lut_texture(item.lut))
+        # kept alive past the dispatch (it may run after Python dropped the textures)
+        sh.uniform_sampler("u_levels", gpu_util.keep(gpu_util.texture_2d(level_table(item, bits), "R32F")))
+        sh.uniform_sampler("u_occ", gpu_util.keep(gpu_util.texture_3d(occ, "R8")))
         sh.image("sat_img", tex)
-        sh.uniform_int("u_size", (nx + 1, ny + 1, nz + 1))
-        sh.uniform_float("u_tf", (tfs, tfo, float(item.opacity_scale), float(item.lut.shape[0])))
-        sh.uniform_float("u_q", (TAU_MAX, float((1 << bits) - 1) / TAU_MAX))
-        if n_b:
-            row = min(n_b, 1024)
-            rows = -(-n_b // row)
-            lst = np.zeros((rows * row, 4), np.float32)
-            lst[:n_b, :3] = bricks
-            # kept alive past the dispatch (it may run after Python dropped the texture)
-            sh.uniform_sampler("u_bricks", gpu_util.keep(gpu_util.texture_2d(lst.reshape(rows, row, 4), "RGBA32F")))
-            sh.uniform_int("u_list", (n_b, row))
-            gpu.compute.dispatch(sh, row, rows, 1)
-        sat.scan_sat3d_gpu(tex, (nz + 1, ny + 1, nx + 1))
-        stats["sat_builds"] += 1
+        sh.uniform_int("u_size", (tx, ty, tz))
+        sh.uniform_int("u_origin", box_lo)
+        gpu.compute.dispatch(sh, -(-ty // LIST_LOCAL), tz, 1)  # the x lines, then the y and z scans
+        sat.scan_sat3d_gpu(tex, (tz, ty, tx), axes=(1, 2))
         return tex
-    return gpu_util.texture(key, make, depth=nz + 1,
+    return gpu_util.texture(key, make, depth=tz,
                             replaces=lambda k: k[:2] == ("extao_sat", item.key) and k != key)
 
 
@@ -132,27 +155,48 @@ def _needed_texture(item):
                             depth=need.shape[0], replaces=lambda k: k[:2] == ("extao_need", item.key))
 
 
+def _list_texture(key_kind, item, ijk, extra=()):
+    """A list of integer (x, y, z) triples as an RGBA32F 2D texture of rows of LIST_ROW (exact below 2^24), cached
+    by its content; returns (texture or None, count, entries per row)."""
+    n = len(ijk)
+    if n == 0:
+        return None, 0, LIST_ROW
+    rows = -(-n // LIST_ROW)
+    lst = np.zeros((rows * LIST_ROW, 4), np.float32)
+    lst[:n, :3] = ijk
+    key = (key_kind, item.key) + tuple(extra) + (hash(lst.tobytes()),)
+    tex = gpu_util.texture(key, lambda: gpu_util.texture_2d(lst.reshape(rows, LIST_ROW, 4), "RGBA32F"),
+                           replaces=lambda k: k[:2] == (key_kind, item.key) and k != key)
+    return tex, n, LIST_ROW
+
+
 def fill_factor(item, plain, target, r):
-    """Run the compute pass: F at every point (step r) of the needed bricks into ``target``: the RGBA16F gradient
-    texture's w in place (r = 1) or an R16F grid."""
+    """Run the compute pass: F at the grid points (step r) a shaded sample reads (shared.needed_points, listed: one
+    invocation per point, so no SIMD lane of llvmpipe idles on a skipped point) into ``target``: the RGBA16F
+    gradient texture's w in place (r = 1) or an R16F grid."""
     import gpu
     from ...render import progress
     table = extinction_table(item, plain)
-    need = _needed_texture(item)
+    pts = np.argwhere(needed_points(item, r) > 0)[:, ::-1]  # (x, y, z) grid indices
+    plist, n_pts, row = _list_texture("extao_points", item, pts, (r,))
+    if n_pts == 0:
+        return
     shadows = bool(plain.get("shadows"))
     fmt = str(target.format)
 
     def declare(info):
         info.sampler(0, "UINT_3D", "u_ext")
-        info.sampler(1, "FLOAT_3D", "u_needed")
+        info.sampler(1, "FLOAT_2D", "u_points")
         if shadows:
             info.sampler(2, "FLOAT_3D", "u_density")
             info.sampler(3, "FLOAT_2D", "u_lut")
             info.push_constant("VEC4", "u_tf")  # scale, offset, opacity scale, LUT size
         info.image(0, fmt, "FLOAT_3D", "occ_img", qualifiers={"READ", "WRITE"})
         info.push_constant("IVEC3", "u_dims")
-        info.push_constant("IVEC3", "u_grid")
+        info.push_constant("IVEC2", "u_list")        # points listed, entries per row of the list
         info.push_constant("INT", "u_step")
+        info.push_constant("IVEC3", "u_box_lo")      # the table's box (table_box): lookups clamp into it
+        info.push_constant("IVEC3", "u_box_hi")
         info.push_constant("FLOAT", "u_inv_levels")  # optical depth per reference length of one level
         info.push_constant("FLOAT", "u_ao_len")      # reference lengths per voxel
         info.push_constant("IVEC4", "u_radii")       # the shells' radii, count
@@ -163,19 +207,21 @@ def fill_factor(item, plain, target, r):
     if shadows:
         defs.update(EXTAO_SHADOWS="1", H_MAX=repr(float(H_MAX)), MAX_BOXES=str(MAX_BOXES),
                     NEAR_STEP=repr(float(NEAR_STEP)), TAU_MAX=repr(float(TAU_MAX)))
-    sh = _shader("occ", declare, "effects/extao/extao_occ.comp.glsl", defs)
-    mx, my, mz = dsat.grid_dims(item, r)
-    progress.note(f"Computing the extinction occlusion ({mx * my * mz / 1e6:.1f} M points)")
+    sh = _shader("occ", declare, "effects/extao/extao_occ.comp.glsl", defs, local=(LIST_LOCAL, 1, 1))
+    progress.note(f"Computing the extinction occlusion ({n_pts / 1e6:.2f} M points)")
     nz, ny, nx = item.array.shape
     bits = bits_for(plain)
     t = math.tan(math.radians(float(plain["softness"])))
     sh.bind()
     sh.uniform_sampler("u_ext", table)
-    sh.uniform_sampler("u_needed", need)
+    sh.uniform_sampler("u_points", gpu_util.keep(plist))
     sh.image("occ_img", target)
     sh.uniform_int("u_dims", (nx, ny, nz))
-    sh.uniform_int("u_grid", (mx, my, mz))
+    sh.uniform_int("u_list", (n_pts, row))
     sh.uniform_int("u_step", int(r))
+    box_lo, box_hi = table_box(item)
+    sh.uniform_int("u_box_lo", box_lo)
+    sh.uniform_int("u_box_hi", box_hi)
     sh.uniform_float("u_inv_levels", TAU_MAX / float((1 << bits) - 1))
     sh.uniform_float("u_ao_len", voxel_length(item))
     rad = ao_radii(plain)
@@ -196,9 +242,7 @@ def fill_factor(item, plain, target, r):
         sh.uniform_sampler("u_density", dens)
         sh.uniform_sampler("u_lut", gpu_util.lut_texture(item.lut))
         sh.uniform_float("u_tf", (tfs, tfo, float(item.opacity_scale), float(item.lut.shape[0])))
-    gpu.compute.dispatch(sh, -(-mx // 8), -(-my // 8), -(-mz // 8))
-    stats["occ_passes"] += 1
-    stats["occ_points"] += mx * my * mz
+    gpu.compute.dispatch(sh, row // LIST_LOCAL, -(-n_pts // row), 1)
 
 
 def occlusion_texture(item, plain):
@@ -233,8 +277,7 @@ def gradient_w(item, plain):
 
 
 def _upsample_into_w(item, plain, gradient_tex):
-    import gpu
-    from ...render import progress, shaders
+    from ...render import progress
     r = grid_step(item, plain)
     grid = occlusion_texture(item, plain)
     need = _needed_texture(item)
@@ -246,17 +289,8 @@ def _upsample_into_w(item, plain, gradient_tex):
         info.push_constant("IVEC3", "u_dims")
         info.push_constant("INT", "u_step")
     sh = _shader("upsample", declare, "effects/dsat/dsat_upsample.comp.glsl")
-    nz, ny, nx = item.array.shape
     progress.note("Interpolating the extinction occlusion")
-    sh.bind()
-    sh.uniform_sampler("u_grid_occ", grid)
-    sh.uniform_sampler("u_needed", need)
-    sh.image("occ_img", gradient_tex)
-    sh.uniform_int("u_dims", (nx, ny, nz))
-    sh.uniform_int("u_step", int(r))
-    mx, my, mz = dsat.grid_dims(item, r)
-    gpu.compute.dispatch(sh, -(-mx // 8), -(-my // 8), -(-mz // 8))
-    stats["upsamples"] += 1
+    upsample.dispatch(sh, grid, need, gradient_tex, item.array.shape, r, dsat.grid_dims(item, r), 8)
     del grid
     gpu_util.drop(lambda k: k[:2] == ("extao_occ", item.key))  # w holds it now
 
