@@ -1,9 +1,20 @@
 // Fabrica ray-march template. One fragment per pixel of a full-screen triangle.
 // Everything is in the volume's voxel index space: voxel centres at integer (i, j, k), the box spans
-// [-0.5, dims - 0.5]. Samples sit at t_k = t0 + (k + jitter) * u_step along the normalised ray; in DVR sample k
-// is weighted by the true length of its stretch [t_k, min(t_k+1, t1)] (the first from t0).
+// [-0.5, dims - 0.5]. Samples sit at t_k = t0 + (k + jitter) * u_step along the normalised ray.
+// The render mode is one file of gpu_shaders/modes/ (dvr, mip, minip, lmip, mida, demip: addon/render/modes.py
+// MODE_GLSL), which the variant builder puts in below the hook chains; main calls its functions, the mode interface:
+//   struct FabModeState    the mode's per-ray state
+//   void fab_mode_init(inout FabModeState s)
+//   bool fab_mode_sample(inout FabModeState s, FabRay ray, vec3 p, float t, int k, int label, float v)
+//                          one visible sample (density v); true = stop the ray
+//   void fab_mode_finish(FabModeState s, FabRay ray, out vec4 acc, out float depth)
+//                          the pixel: premultiplied colour and camera depth (BACKGROUND_DEPTH: nothing)
+//   bool fab_mode_pick(FabModeState s, FabRay ray, vec4 acc, out vec3 p, out float t)           (USE_SELECTION)
+//                          the sample that gave the pixel (false: none), for the selection buffer
+//   bool fab_mode_normal_sample(FabModeState s, FabRay ray, vec4 acc, out vec3 p, out vec3 g)   (USE_NORMALS)
+//                          where the normal map looks (false: nowhere) and the gradient there
 // Variants are chosen by defines (compiled only when a scene uses them):
-//   MODE_DVR           front-to-back compositing with a post-classified 1D TF; other modes: modes.glsl
+//   MODE_<mode>        the render mode (the mode file is chosen by it; effects may test MODE_DVR)
 //   USE_SHADING        Blinn-Phong with central-difference gradients (headlight)
 //   USE_GRADIENT_TEX   gradients precomputed at voxel centres (RGBA16F), 1 fetch instead of 6: the same field,
 //                      since trilinear interpolation commutes with whole-voxel central differences
@@ -13,18 +24,21 @@
 //   USE_LABELS_LAZY    fab_label(p) and the label table for effects that fetch labels only where they need them
 //                      (every sample's label stays 0)
 //   USE_LABEL_TABLE    per-label table rows (fab_label_row): LABEL_ROW_COLOR, LABEL_ROW_VISIBLE, effects' rows
-//   USE_LABEL_COLOR    per-label colour override of the TF colour (row LABEL_ROW_COLOR: rgb, weight)
+//   USE_LABEL_COLOR    per-label colour override of the TF colour (row LABEL_ROW_COLOR: rgb, weight), DVR
 //   USE_LABEL_HIDE     per-label visibility (row LABEL_ROW_VISIBLE: x < 0.5 = hidden), every mode
 //   USE_SELECTION      selection buffer: out_sel_pos = (index-space position, camera depth) and
-//                      out_sel_label = label id (-1: no sample) of the first visible sample
+//                      out_sel_label = label id (-1: no sample) of the mode's picked sample (DVR: the first
+//                      visible sample with opacity)
 //   USE_NORMALS        normal map out_normal = (structure id, packed unit world normal towards the eye) at the
-//                      sample with the largest compositing weight (DVR) or the selected sample (other modes): its
-//                      label and gradient, looked up once per ray; the normal octahedral, 12 + 12 bits in one
+//                      mode's normal sample (DVR: the largest compositing weight; the others: the picked sample):
+//                      its label and gradient, looked up once per ray; the normal octahedral, 12 + 12 bits in one
 //                      exact float (-1: none); (-1, -1): no sample (render/maps.py)
 //   USE_LABEL_TEXTURE  the label volume for one lookup per ray (fab_label) without USE_LABELS' per-sample fetch
 // Hooks (addon/render/hooks.py has the table): the generated chains fab_hook_<name> call every enabled
 // effect's implementor in registry order; their prototypes, the effects' sources and the chains replace the
 // //@FAB_* lines below.
+// Blender 5's GLSL preprocessor rewrites this source (docs/architecture.md, "The shader source and Blender's
+// preprocessor"): gpu_raycast.fragment_source strips the comments before Blender sees it.
 
 #include "common.glsl"
 
@@ -121,12 +135,7 @@ vec2 fab_normal_at(vec3 p, vec3 g, vec3 view_world)
 //@FAB_PROTOTYPES
 //@FAB_EFFECTS
 //@FAB_CHAINS
-
-#ifndef MODE_DVR
-// Non-compositing modes (MIP family, MIDA, DeMIP...): struct FabModeState, fab_mode_init, fab_mode_sample
-// (true = stop the ray), fab_mode_finish, fab_mode_selected (the ray parameter of the selected sample).
-#  include "modes.glsl"
-#endif
+//@FAB_MODE
 
 void main()
 {
@@ -152,22 +161,8 @@ void main()
   fab_hook_interval(ray, t0, t1);
   ray.t0 = t0;
   ray.t1 = t1;
-  vec4 acc = vec4(0.0);
-  float depth = BACKGROUND_DEPTH;
-#ifdef USE_SELECTION
-  vec4 sel_pos = vec4(0.0, 0.0, 0.0, BACKGROUND_DEPTH);
-  float sel_label = -1.0;
-#endif
-#ifdef USE_NORMALS
-  vec2 nmap = vec2(-1.0);
-  float n_wmax = 0.0;   // the largest compositing weight so far, and where its sample is
-  vec3 n_pmax = vec3(0.0);
-  vec3 n_gmax = vec3(0.0);  // its gradient (shaded variants: the one Phong used)
-#endif
-#ifndef MODE_DVR
   FabModeState ms;
   fab_mode_init(ms);
-#endif
   if (t0 <= t1) {
     int nsteps = int(floor((t1 - t0) / u_step - ray.jit)) + 1;
     for (int k = 0; k < nsteps; k++) {
@@ -195,104 +190,35 @@ void main()
       if (!fab_hook_visible(ray, p, t, label)) {
         continue;
       }
-      float v = fab_density(p);
-#ifdef MODE_DVR
-      vec4 c = fab_classify(v);
-#  ifdef USE_LABEL_COLOR
-      vec4 lc = fab_label_row(label, LABEL_ROW_COLOR);
-      c.rgb = mix(c.rgb, lc.rgb, lc.w);
-#  endif
-      c = fab_hook_classify(c, ray, p, t, label);  // effects may restyle the sample (the identity without)
-      if (c.a > 0.0) {
-        FabSample s;
-        s.p = p;
-        s.t = t;
-        s.k = k;
-        s.v = v;
-        s.tf = c;
-        s.grad = vec3(0.0);
-        s.gw = 0.0;
-        s.label = label;
-        s.light = vec2(1.0, 0.0);  // unshaded: Phong(col) = col
-        // The sample stands for the stretch up to the next sample, clipped at the exit t1; the first one also for
-        // the stretch [t0, t) before it (jitter): the lengths add up to t1 - t0 exactly (docs/numerics.md). In
-        // steps, so an inner sample's factor is exactly 1 (its opacity bit-equal to a full step's).
-        float seg = min(1.0, (t1 - t) / u_step) + (k == 0 ? ray.jit : 0.0);
-        float a = fab_opacity_correct(c.a, ray.oc * seg);
-        vec3 col = c.rgb;
-#  ifdef USE_SHADING
-#    ifdef USE_GRADIENT_TEX
-        vec4 g4 = texture(u_gradient, (p + 0.5) * u_inv_dims);  // precomputed central differences (+ w)
-        s.grad = g4.xyz;
-        s.gw = g4.w;
-#    else
-        s.grad = fab_gradient(p);
-#    endif
-        s.light = fab_light(s.grad, ray.view_world);
-        col = col * s.light.x + s.light.y;  // fab_shade(col, s.grad, ray.view_world)
-#  endif
-        col = fab_hook_shade(col, s, ray);
-#  ifdef USE_NORMALS
-        float nw = (1.0 - acc.a) * a;  // the weight this sample's colour gets
-        if (nw > n_wmax) {
-          n_wmax = nw;
-          n_pmax = p;
-#    ifdef USE_SHADING
-          n_gmax = s.grad;
-#    endif
-        }
-#  endif
-        acc.rgb += (1.0 - acc.a) * a * col;
-        acc.a += (1.0 - acc.a) * a;
-        if (depth == BACKGROUND_DEPTH && acc.a >= u_depth_opacity) {
-          depth = t / ray.dlen;
-        }
-#  ifdef USE_SELECTION
-        if (sel_label < 0.0) {
-          sel_pos = vec4(p, t / ray.dlen);
-          sel_label = float(label);
-        }
-#  endif
-        fab_hook_composited(s, a, acc, ray);
-        if (acc.a > u_ert) {
-          break;
-        }
-      }
-#else
-      if (fab_mode_sample(ms, v, p, t, ray)) {
+      if (fab_mode_sample(ms, ray, p, t, k, label, fab_density(p))) {
         break;
       }
-#endif
     }
   }
-#if defined(USE_NORMALS) && defined(MODE_DVR)
-  if (n_wmax > 0.0) {  // one label fetch per ray (unshaded: and one gradient)
-#  ifndef USE_SHADING
-    n_gmax = fab_gradient(n_pmax);
-#  endif
-    nmap = fab_normal_at(n_pmax, n_gmax, ray.view_world);
+  vec4 acc;
+  float depth;
+  fab_mode_finish(ms, ray, acc, depth);
+#ifdef USE_NORMALS
+  vec2 nmap = vec2(-1.0);  // (-1, -1): no sample
+  vec3 pn;
+  vec3 gn;
+  if (fab_mode_normal_sample(ms, ray, acc, pn, gn)) {  // one label fetch per ray
+    nmap = fab_normal_at(pn, gn, ray.view_world);
   }
 #endif
-#ifndef MODE_DVR
-  fab_mode_finish(ms, ray, acc, depth);
-#  ifdef USE_NORMALS
-  if (acc.a > 0.0) {  // the selected sample (the selection buffer's)
-    vec3 pn = o + fab_mode_selected(ms) * ray.dir;
-    nmap = fab_normal_at(pn, fab_gradient(pn), ray.view_world);
-  }
-#  endif
-#  ifdef USE_SELECTION
-  if (acc.a > 0.0) {
-    float ts = fab_mode_selected(ms);
-    vec3 ps = o + ts * ray.dir;
+#ifdef USE_SELECTION
+  vec4 sel_pos = vec4(0.0, 0.0, 0.0, BACKGROUND_DEPTH);
+  float sel_label = -1.0;
+  vec3 ps;
+  float ts;
+  if (fab_mode_pick(ms, ray, acc, ps, ts)) {
     sel_pos = vec4(ps, ts / ray.dlen);
-#    ifdef USE_LABELS
+#  ifdef USE_LABELS
     sel_label = float(fab_label(ps));
-#    else
+#  else
     sel_label = 0.0;
-#    endif
-  }
 #  endif
+  }
 #endif
   fab_hook_end(ray, acc, depth);
   out_color = acc;

@@ -371,15 +371,17 @@ def core_uniforms(item, view, settings, spv, rays, occ_dims=(1, 1, 1), label_tab
 
 
 def fragment_source(defines: dict) -> str:
-    """The template with the hook prototypes, the sources of the effects compiled into this variant and the
-    generated hook chains at its //@FAB_* lines."""
+    """The template with the hook prototypes, the sources of the effects compiled into this variant, the generated
+    hook chains and the render mode's file (modes.glsl_file) at its //@FAB_* lines; comments stripped
+    (shaders.strip_comments: Blender's GLSL preprocessor mangles some commented sources)."""
     seen = {"common.glsl"}
     fx = effects.in_defines(defines)
     inc = "\n".join(e.glsl_source(seen) for e in fx)
     protos, chains = hooks.ray_hook_sources(fx, defines)
+    mode = shaders.load_source(modes.glsl_file(defines), seen)
     src = shaders.load_source("raycast.frag.glsl")
-    return (src.replace("//@FAB_PROTOTYPES", protos, 1).replace("//@FAB_EFFECTS", inc, 1)
-            .replace("//@FAB_CHAINS", chains, 1))
+    return shaders.strip_comments(src.replace("//@FAB_PROTOTYPES", protos, 1).replace("//@FAB_EFFECTS", inc, 1)
+                                  .replace("//@FAB_CHAINS", chains, 1).replace("//@FAB_MODE", mode, 1))
 
 
 def variant_key(defines: dict):

@@ -1,6 +1,7 @@
 """Render modes other than DVR (MIP family, MIDA, DeMIP): defines, uniforms and numpy references.
 
-The GLSL side is gpu_shaders/modes.glsl (included only for non-DVR modes). Parameters travel in
+The GLSL side is one file per mode in gpu_shaders/modes/ (``MODE_GLSL``; the projection modes share
+modes/projection.glsl), behind the mode interface raycast.frag.glsl calls. Parameters travel in
 ``item.mode_params`` (filled by snapshot.py from the volume's properties; missing keys take DEFAULTS) and reach
 the shader in one uniform buffer ``u_mode`` (struct FabModeParams) so the push constants do not grow.
 
@@ -61,6 +62,19 @@ MODE_ITEMS = (
 )
 ALL_MODES = tuple(m for m, _name, _desc in MODE_ITEMS)
 MODES = ALL_MODES[1:]
+#: The GLSL of each mode (gpu_shaders/): the variant builder puts exactly one of them into the ray-march template
+#: (gpu_raycast.fragment_source); DEMIP_SPHERE is DeMIP with USE_COLOR_SPHERE.
+MODE_GLSL = {"DVR": "modes/dvr.glsl", "MIP": "modes/mip.glsl", "MINIP": "modes/minip.glsl",
+             "LMIP": "modes/lmip.glsl", "MIDA": "modes/mida.glsl", "DEMIP": "modes/demip.glsl",
+             "DEMIP_SPHERE": "modes/demip.glsl"}
+
+
+def glsl_file(defines) -> str:
+    """The mode file of a variant, from its MODE_<mode> define(s) (DEMIP_SPHERE also defines MODE_DEMIP)."""
+    files = {MODE_GLSL[m] for m in ALL_MODES if f"MODE_{m}" in defines}
+    if len(files) != 1:
+        raise ValueError(f"a ray-march variant needs exactly one render mode, got {sorted(files) or 'none'}")
+    return files.pop()
 
 # Colour-sphere presets: (front, back) in linear RGB.
 SPHERE_PRESETS = {

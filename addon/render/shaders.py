@@ -15,6 +15,7 @@ from ..errors import FabricaError
 SHADER_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
                           "gpu_shaders")
 _INCLUDE = re.compile(r'^\s*#\s*include\s+"([^"]+)"\s*$', re.M)
+_COMMENT = re.compile(r"//[^\n]*|/\*.*?\*/", re.S)
 _cache: dict = {}
 compile_count = 0  # how many variants were compiled in this session (tests check reuse)
 
@@ -34,6 +35,18 @@ def resolve_includes(src, _seen=None):
     """GLSL text with its ``#include "file"`` lines (paths relative to gpu_shaders/) replaced by the files."""
     seen = _seen if _seen is not None else set()
     return _INCLUDE.sub(lambda m: load_source(m.group(1), seen), src)
+
+
+def strip_comments(src):
+    """GLSL text without its comments (C rules: the first of ``//`` or ``/*`` opens one), every line kept in place so
+    the compiler's line numbers still point into the source. Blender 5's GLSL preprocessor needs it: it removes
+    the block comments first and, when one of them has no end (a ``/*`` inside a line comment, as in
+    ``modes/*.glsl``), stops before removing the line comments; then its rewrite of the argument qualifiers (a
+    regex with no word boundary, across line breaks) turns a comment's last word ending in in/out (``origin``)
+    and the next line's declaration into one comment line (docs/architecture.md)."""
+    def blank(m):
+        return re.sub(r"[^\n]", " ", m.group(0)) if "\n" in m.group(0) else " "
+    return _COMMENT.sub(blank, src)
 
 
 def _capture_stderr(fn):
