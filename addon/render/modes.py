@@ -308,7 +308,7 @@ def reference_item(item, view, settings, spv=None, extras=None):
     anys = (m < 1.5) if is_min else (m > -0.5)  # some visible sample on the ray
     I = np.where(anys, np.clip(m * tfs + tfo, 0.0, 1.0), 0.0)
     depth = np.full((H, W), BACKGROUND_DEPTH)
-    tsel = tm  # the selection buffer's sample (fab_mode_selected)
+    tsel = tm  # the selection buffer's sample (fab_mode_pick, gpu_shaders/modes/)
     if mode in ("MIP", "MINIP", "LMIP"):
         out = output(colour(I))
         out[~anys] = 0.0
