@@ -51,60 +51,61 @@ bool fab_mode_sample(inout FabModeState s, FabRay ray, vec3 p, float t, int k, i
   c.rgb = mix(c.rgb, lc.rgb, lc.w);
 #endif
   c = fab_hook_classify(c, ray, p, t, label);  // effects may restyle the sample (the identity without)
-  if (!(c.a > 0.0)) {
-    return false;
-  }
-  FabSample smp;
-  smp.p = p;
-  smp.t = t;
-  smp.k = k;
-  smp.v = v;
-  smp.tf = c;
-  smp.grad = vec3(0.0);
-  smp.gw = 0.0;
-  smp.label = label;
-  smp.light = vec2(1.0, 0.0);  // unshaded: Phong(col) = col
-  // The lengths add up to t1 - t0 exactly (docs/numerics.md). In steps, so an inner sample's factor is exactly 1
-  // (its opacity bit-equal to a full step's).
-  float seg = min(1.0, (ray.t1 - t) / u_step) + (k == 0 ? ray.jit : 0.0);
-  float a = fab_opacity_correct(c.a, ray.oc * seg);
-  vec3 col = c.rgb;
+  if (c.a > 0.0) {
+    FabSample smp;
+    smp.p = p;
+    smp.t = t;
+    smp.k = k;
+    smp.v = v;
+    smp.tf = c;
+    smp.grad = vec3(0.0);
+    smp.gw = 0.0;
+    smp.label = label;
+    smp.light = vec2(1.0, 0.0);  // unshaded: Phong(col) = col
+    // The lengths add up to t1 - t0 exactly (docs/numerics.md). In steps, so an inner sample's factor is exactly 1
+    // (its opacity bit-equal to a full step's).
+    float seg = min(1.0, (ray.t1 - t) / u_step) + (k == 0 ? ray.jit : 0.0);
+    float a = fab_opacity_correct(c.a, ray.oc * seg);
+    vec3 col = c.rgb;
 #ifdef USE_SHADING
 #  ifdef USE_GRADIENT_TEX
-  vec4 g4 = texture(u_gradient, (p + 0.5) * u_inv_dims);  // precomputed central differences (+ w)
-  smp.grad = g4.xyz;
-  smp.gw = g4.w;
+    vec4 g4 = texture(u_gradient, (p + 0.5) * u_inv_dims);  // precomputed central differences (+ w)
+    smp.grad = g4.xyz;
+    smp.gw = g4.w;
 #  else
-  smp.grad = fab_gradient(p);
+    smp.grad = fab_gradient(p);
 #  endif
-  smp.light = fab_light(smp.grad, ray.view_world);
-  col = col * smp.light.x + smp.light.y;  // fab_shade(col, smp.grad, ray.view_world)
+    smp.light = fab_light(smp.grad, ray.view_world);
+    col = col * smp.light.x + smp.light.y;  // fab_shade(col, smp.grad, ray.view_world)
 #endif
-  col = fab_hook_shade(col, smp, ray);
+    col = fab_hook_shade(col, smp, ray);
 #ifdef USE_NORMALS
-  float nw = (1.0 - s.acc.a) * a;  // the weight this sample's colour gets
-  if (nw > s.n_wmax) {
-    s.n_wmax = nw;
-    s.n_pmax = p;
+    float nw = (1.0 - s.acc.a) * a;  // the weight this sample's colour gets
+    if (nw > s.n_wmax) {
+      s.n_wmax = nw;
+      s.n_pmax = p;
 #  ifdef USE_SHADING
-    s.n_gmax = smp.grad;
+      s.n_gmax = smp.grad;
 #  endif
-  }
+    }
 #endif
-  s.acc.rgb += (1.0 - s.acc.a) * a * col;
-  s.acc.a += (1.0 - s.acc.a) * a;
-  if (s.depth == BACKGROUND_DEPTH && s.acc.a >= u_depth_opacity) {
-    s.depth = t / ray.dlen;
-  }
+    s.acc.rgb += (1.0 - s.acc.a) * a * col;
+    s.acc.a += (1.0 - s.acc.a) * a;
+    if (s.depth == BACKGROUND_DEPTH && s.acc.a >= u_depth_opacity) {
+      s.depth = t / ray.dlen;
+    }
 #ifdef USE_SELECTION
-  if (!s.picked) {
-    s.picked = true;
-    s.pick_p = p;
-    s.pick_t = t;
-  }
+    if (!s.picked) {
+      s.picked = true;
+      s.pick_p = p;
+      s.pick_t = t;
+    }
 #endif
-  fab_hook_composited(smp, a, s.acc, ray);
-  return s.acc.a > u_ert;  // early ray termination
+    fab_hook_composited(smp, a, s.acc, ray);
+  }
+  return s.acc.a > u_ert;  // early ray termination (tested at every visible sample: acc only grows where c.a > 0,
+                           // and u_ert >= 0.5, so it stops where the template's test inside the branch stopped,
+                           // and the compiled code has no extra phi)
 }
 
 void fab_mode_finish(FabModeState s, FabRay ray, out vec4 acc, out float depth)
