@@ -112,7 +112,7 @@ def walk(item, plain, view, settings):
     """The selection buffer's sample of the pixel of a 1 x 1 ``view`` without a GPU: one ray walked on the host
     with the GPU's sample positions (t_k = t0 + k step after the box, the clip range and the cut's interval),
     density (unorm16, trilinear), TF and cut; the sample each mode selects (DVR: the first drawn one with
-    opacity; MIP / LMIP / MINIP / DeMIP / MIDA: as fab_mode_selected). Returns (position + depth (4,), label;
+    opacity; MIP / LMIP / MINIP / DeMIP / MIDA: as fab_mode_pick). Returns (position + depth (4,), label;
     -1 on the background). The numpy reference (render/reference.py) stays an independent check of it."""
     from ...render import modes as M
     from ...render.desc import index_to_mm, opacity_reference_mm, rays_for, tf_mapping
