@@ -21,8 +21,9 @@ lut_texture = gpu_util.lut_texture
 
 
 # ----------------------------------------------------------------------------------------------- textures
-SLAB_VOXELS = 1 << 23  # float voxels uploaded per slab when building the density texture (32 MB)
-DENSITY_RUN = 4  # voxels along x per invocation of the density build (512^3 on llvmpipe: 1.0-1.2 s -> 0.75-0.97 s)
+SLAB_VOXELS = 1 << 21  # float voxels uploaded per slab when building the density texture (8 MB; 32 MB slabs: the
+# same first frame within the noise, 5 interleaved rounds at 512^3, docs/performance.md)
+DENSITY_RUN = 4  # voxels along y per invocation of the density build (density_build.comp.glsl)
 
 
 def density_texture(item):
@@ -54,7 +55,7 @@ def density_texture(item):
             sh.uniform_int("u_dims", (nx, ny, slab.shape[0]))
             sh.uniform_int("u_z0", z0)
             sh.uniform_float("u_quant", (float(v0), float(k)))
-            gpu.compute.dispatch(sh, -(-nx // (8 * DENSITY_RUN)), -(-ny // 8), -(-slab.shape[0] // 8))
+            gpu.compute.dispatch(sh, -(-nx // 8), -(-ny // (8 * DENSITY_RUN)), -(-slab.shape[0] // 8))
             del src
         return tex
     return gpu_util.texture(("density", item.key), make, depth=item.array.shape[0])
