@@ -22,7 +22,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import harness as H  # noqa: E402  (installs the extension, imports bpy)
 import numpy as np  # noqa: E402
-from gallery_unsharp import apply, fresh  # noqa: E402  (one set of scene helpers for the unsharp tools)
+from gallery_unsharp import apply  # noqa: E402  (one set of scene helpers for the unsharp tools)
+fresh = H.fresh
 
 FAB = H.FAB
 LEVELS = (2, 3, 4, 5, 6, 8, 16, 32)
