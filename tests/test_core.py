@@ -563,17 +563,39 @@ def test_gpu_density_quantisation_equals_the_reference_bit_for_bit(fab, tmp_out,
     a[0, 0, 0], a[-1, -1, -1] = a.min() - 1.5, a.max() + 2.25
     item = R.desc.VolumeItem(key=("quant", kind), array=a, index_to_world=np.eye(4), lut=np.ones((2, 4)),
                              window=(0, 1))
-    old = R.gpu_raycast.SLAB_VOXELS
-    R.gpu_raycast.SLAB_VOXELS = 23 * 29 * 5  # 8 slabs
+    old = R.uploads.SLAB_VOXELS
+    R.uploads.SLAB_VOXELS = 23 * 29 * 5  # 8 slabs
     try:
         def run(dg):
             return R.gpu_util.read_3d(R.gpu_raycast.density_texture(item), a.shape)
         got = np.rint(in_gpu_context(run).astype(np.float64) * 65535).astype(np.int64)
     finally:
-        R.gpu_raycast.SLAB_VOXELS = old
+        R.uploads.SLAB_VOXELS = old
     want = R.desc.quantize_unorm16(a, float(a.min()), float(a.max())).astype(np.int64)
     assert want.min() == 0 and want.max() == 65535
     assert np.array_equal(got, want), np.count_nonzero(got != want)
+
+
+def test_gpu_label_texture_holds_every_id_exactly(fab):
+    """The label texture is built on the GPU slab by slab like the density (render/uploads.py, v0 = 0, k = 1): every
+    id 0 .. 65535 reads back as itself, including 257 (which a truncating float upload turned into 256 on Vulkan)
+    and 65535, across slab boundaries (slabs smaller than the volume) and at odd sizes."""
+    R = fab.addon.render
+    nz, ny, nx = 37, 23, 29
+    ids = np.concatenate([np.array([0, 1, 256, 257, 1000, 4097, 65534, 65535]),
+                          np.random.default_rng(5).integers(0, 65536, nz * ny * nx - 8)])
+    lab = ids.reshape(nz, ny, nx).astype(np.int32)
+    item = R.desc.VolumeItem(key=("labels-exact",), array=np.zeros(lab.shape, np.float32), index_to_world=np.eye(4),
+                             lut=np.ones((2, 4)), window=(0, 1), labels=lab)
+    old = R.uploads.SLAB_VOXELS
+    R.uploads.SLAB_VOXELS = ny * nx * 4  # 10 slabs
+    try:
+        def run(dg):
+            return R.gpu_util.read_3d(R.labels.labels_texture(item), lab.shape)
+        got = np.rint(in_gpu_context(run).astype(np.float64) * 65535).astype(np.int64)
+    finally:
+        R.uploads.SLAB_VOXELS = old
+    assert np.array_equal(got, lab), np.count_nonzero(got != lab)
 
 
 @pytest.mark.parametrize("order", [("u_a", "u_b", "u_c"), ("u_b", "u_a", "u_c"), ("u_c", "u_b", "u_a")])

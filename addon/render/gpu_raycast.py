@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import derived, gpu_util, hooks, labels, maps, modes, progress, shaders
+from . import derived, gpu_util, hooks, labels, maps, modes, progress, shaders, uploads
 from . import effect as effects
 from .desc import (BACKGROUND_DEPTH, index_to_mm, opacity_reference_mm, rays_for, tf_mapping, unorm16_scale,
                    use_gradient_texture)
@@ -21,43 +21,16 @@ lut_texture = gpu_util.lut_texture
 
 
 # ----------------------------------------------------------------------------------------------- textures
-SLAB_VOXELS = 1 << 21  # float voxels uploaded per slab when building the density texture (8 MB; 32 MB slabs: the
-# same first frame within the noise, 5 interleaved rounds at 512^3, docs/performance.md)
-DENSITY_RUN = 4  # voxels along y per invocation of the density build (density_build.comp.glsl)
-
-
 def density_texture(item):
     """The R16 unorm density texture, quantised on the GPU from the float data uploaded slab by slab
     (density_build.comp.glsl: the same float32 formula as desc.quantize_unorm16): no unorm16 copy in memory and
     no volume-sized float buffer."""
     def make():
-        import gpu
         a = item.array
         gpu_util.check_texture_size(a.shape)
         progress.note(f"Uploading {item.name or 'the volume'} ({a.size / 1e6:.0f} M voxels)")
-        nz, ny, nx = a.shape
-        tex = gpu.types.GPUTexture((nx, ny, nz), format="R16")
-        sh = _compute_shader("density", "density_build.comp.glsl", lambda info: (
-            info.define("DENSITY_RUN", str(DENSITY_RUN)),
-            info.image(0, "R32F", "FLOAT_3D", "src_img", qualifiers={"READ"}),
-            info.image(1, "R16", "FLOAT_3D", "dst_img", qualifiers={"WRITE"}),
-            info.push_constant("IVEC3", "u_dims"), info.push_constant("INT", "u_z0"),
-            info.push_constant("VEC2", "u_quant")))
-        vmin, vmax = derived.value_range(item)
-        v0, k = unorm16_scale(vmin, vmax)
-        dz = max(1, SLAB_VOXELS // max(1, nx * ny))
-        for z0 in range(0, nz, dz):
-            slab = np.ascontiguousarray(a[z0:z0 + dz], dtype=np.float32)
-            src = gpu_util.texture_3d(slab, "R32F")
-            sh.bind()
-            sh.image("src_img", src)
-            sh.image("dst_img", tex)
-            sh.uniform_int("u_dims", (nx, ny, slab.shape[0]))
-            sh.uniform_int("u_z0", z0)
-            sh.uniform_float("u_quant", (float(v0), float(k)))
-            gpu.compute.dispatch(sh, -(-nx // 8), -(-ny // (8 * DENSITY_RUN)), -(-slab.shape[0] // 8))
-            del src
-        return tex
+        v0, k = unorm16_scale(*derived.value_range(item))
+        return uploads.unorm16_texture(a, v0, k)
     return gpu_util.texture(("density", item.key), make, depth=item.array.shape[0])
 
 

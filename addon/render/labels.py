@@ -219,11 +219,11 @@ def labels_texture(item):
 
     def make():
         gpu_util.check_texture_size(lab.shape, "the label volume")
-        # (id + 1/4) / 65535: Blender's Vulkan backend converts the float upload to unorm16 by truncation (bpy 5.3.1
-        # on lavapipe: id 257 became 256), OpenGL rounds; a quarter step decodes to the id either way
-        a = lab.astype(np.float32)
-        a += np.float32(0.25)
-        return gpu_util.texture_3d(a, "R16", scale=1.0 / MAX_ID)
+        # the ids themselves (v0 = 0, k = 1), stored by the GPU build slab by slab (render/uploads.py): no
+        # volume-sized float copy. (An upload of floats would be converted to unorm16 by Blender's Vulkan backend
+        # with truncation -- bpy 5.3.1 on lavapipe: id 257 became 256; the shader's store rounds, like the density's.)
+        from . import uploads
+        return uploads.unorm16_texture(lab, 0.0, 1.0)
     if _patchers and gpu_util.peek(("labels", key)) is None:  # an edit of an uploaded volume: patch it
         tex = _patched(item, key, base, lab.shape[0])
         if tex is not None:
