@@ -125,6 +125,7 @@ def _overhead(res, meta, quick):
     C.log(f"extao overhead: AO {res['ext_ao_overhead_f12']:+.3f}, AO + shadows {res['ext_overhead_f12']:+.3f} "
           f"(noise {res['ext_overhead_f12_noise']:.3f}); extao textures held {runs_passes}, grid step "
           f"{meta['extao_overhead']['grid_step']}")
+    FAB.addon.cache_writer.wait()  # the import's background write lands in work/ before it goes
     shutil.rmtree(work, ignore_errors=True)
 
 
@@ -171,6 +172,7 @@ def _tf_edit(res, meta, quick):
         C.log(f"extao TF edit {n}^3: {res[f'tf_edit_over_frame_ext_{key}']:.2f}x "
               f"({res[f'tf_edit_ext_{key}_f12_ms']:.0f} / {res[f'tf_unchanged_ext_{key}_f12_ms']:.0f} ms, "
               f"grid step {out[key]['grid_step']})")
+        FAB.addon.cache_writer.wait()  # the import's background write lands in work/ before it goes
         bpy.ops.wm.read_homefile(use_empty=True)
         FAB.addon.render.derived.clear()
         shutil.rmtree(work, ignore_errors=True)
