@@ -549,6 +549,18 @@ def test_volume_order_paths_agree(fab):
         assert R.frame.volume_order(items, view) == R.reference.volume_order(items, view)
 
 
+def _unorm16_levels(R, build, shape, slab_voxels):
+    """The unorm16 levels (0..65535) of the R16 texture ``build()`` makes in the GPU context, with the slab builder
+    (render/uploads.py) cut to ``slab_voxels`` so that the volume spans several slabs."""
+    old = R.uploads.SLAB_VOXELS
+    R.uploads.SLAB_VOXELS = slab_voxels
+    try:
+        got = in_gpu_context(lambda dg: R.gpu_util.read_3d(build(), shape))
+    finally:
+        R.uploads.SLAB_VOXELS = old
+    return np.rint(got.astype(np.float64) * 65535).astype(np.int64)
+
+
 @pytest.mark.parametrize("kind", ["float", "int16"])
 def test_gpu_density_quantisation_equals_the_reference_bit_for_bit(fab, tmp_out, kind):
     """The density texture is quantised on the GPU slab by slab (float32: rint((x - vmin) * k)); the reference's
@@ -563,14 +575,7 @@ def test_gpu_density_quantisation_equals_the_reference_bit_for_bit(fab, tmp_out,
     a[0, 0, 0], a[-1, -1, -1] = a.min() - 1.5, a.max() + 2.25
     item = R.desc.VolumeItem(key=("quant", kind), array=a, index_to_world=np.eye(4), lut=np.ones((2, 4)),
                              window=(0, 1))
-    old = R.uploads.SLAB_VOXELS
-    R.uploads.SLAB_VOXELS = 23 * 29 * 5  # 8 slabs
-    try:
-        def run(dg):
-            return R.gpu_util.read_3d(R.gpu_raycast.density_texture(item), a.shape)
-        got = np.rint(in_gpu_context(run).astype(np.float64) * 65535).astype(np.int64)
-    finally:
-        R.uploads.SLAB_VOXELS = old
+    got = _unorm16_levels(R, lambda: R.gpu_raycast.density_texture(item), a.shape, slab_voxels=23 * 29 * 5)  # 8 slabs
     want = R.desc.quantize_unorm16(a, float(a.min()), float(a.max())).astype(np.int64)
     assert want.min() == 0 and want.max() == 65535
     assert np.array_equal(got, want), np.count_nonzero(got != want)
@@ -587,14 +592,7 @@ def test_gpu_label_texture_holds_every_id_exactly(fab):
     lab = ids.reshape(nz, ny, nx).astype(np.int32)
     item = R.desc.VolumeItem(key=("labels-exact",), array=np.zeros(lab.shape, np.float32), index_to_world=np.eye(4),
                              lut=np.ones((2, 4)), window=(0, 1), labels=lab)
-    old = R.uploads.SLAB_VOXELS
-    R.uploads.SLAB_VOXELS = ny * nx * 4  # 10 slabs
-    try:
-        def run(dg):
-            return R.gpu_util.read_3d(R.labels.labels_texture(item), lab.shape)
-        got = np.rint(in_gpu_context(run).astype(np.float64) * 65535).astype(np.int64)
-    finally:
-        R.uploads.SLAB_VOXELS = old
+    got = _unorm16_levels(R, lambda: R.labels.labels_texture(item), lab.shape, slab_voxels=ny * nx * 4)  # 10 slabs
     assert np.array_equal(got, lab), np.count_nonzero(got != lab)
 
 

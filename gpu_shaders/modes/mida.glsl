@@ -43,9 +43,7 @@ bool fab_mode_sample(inout FabModeState s, FabRay ray, vec3 p, float t, int k, i
 
 void fab_mode_finish(FabModeState s, FabRay ray, out vec4 acc, out float depth)
 {
-  acc = vec4(0.0);
-  depth = BACKGROUND_DEPTH;
-  if (!(s.m > -0.5)) {
+  if (!fab_projection_begin(s.m > -0.5, acc, depth)) {
     return;
   }
   float I = fab_mode_intensity(s.m);

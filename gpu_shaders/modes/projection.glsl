@@ -23,12 +23,18 @@ vec4 fab_mode_output(vec3 c)
   return vec4(c, max(max(c.r, c.g), c.b));
 }
 
-// MIP, MinIP and LMIP: the selected density m (any_sample: the ray had one) at ray parameter tm.
-void fab_projection_finish(float m, bool any_sample, float tm, FabRay ray, out vec4 acc, out float depth)
+// Every projection mode's finish starts here: nothing drawn (background depth) unless the ray had a sample.
+bool fab_projection_begin(bool any_sample, out vec4 acc, out float depth)
 {
   acc = vec4(0.0);
   depth = BACKGROUND_DEPTH;
-  if (!any_sample) {
+  return any_sample;
+}
+
+// MIP, MinIP and LMIP: the selected density m (any_sample: the ray had one) at ray parameter tm.
+void fab_projection_finish(float m, bool any_sample, float tm, FabRay ray, out vec4 acc, out float depth)
+{
+  if (!fab_projection_begin(any_sample, acc, depth)) {
     return;
   }
   acc = fab_mode_output(fab_mode_colour(fab_mode_intensity(m)));
